@@ -1,0 +1,18 @@
+"""sphere_patch: the spherical-interpolation surface of Gusyatin & Gusyatin (2013) for
+triangle meshes, evaluated and ray traced with Dr.Jit, rendered through Mitsuba 3.
+
+Importing the package first points Dr.Jit's LLVM backend at a libLLVM that works with
+Dr.Jit 1.5 (see :mod:`sphere_patch._llvm`), so import it before using Dr.Jit or Mitsuba.
+"""
+
+from .errors import LLVMNotFoundError, MeshError, SpherePatchError
+from . import _llvm
+
+LLVM_PATH = _llvm.configure()
+
+from .mesh import MeshWarning, PreparedMesh  # noqa: E402
+from .patchmesh import PatchMesh  # noqa: E402
+
+__version__ = "0.1.0"
+__all__ = ["PatchMesh", "PreparedMesh", "MeshError", "MeshWarning", "SpherePatchError",
+           "LLVMNotFoundError", "LLVM_PATH"]

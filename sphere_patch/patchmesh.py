@@ -1,0 +1,120 @@
+"""`PatchMesh`: the public, NumPy-in NumPy-out face of the surface construction."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import mesh as _mesh
+from . import surface as _surface
+from .errors import MeshError
+
+
+class PatchMesh:
+    """A triangle mesh turned into spherical-interpolation patches, one per face.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+        Face order is kept: ``face_ids`` of :meth:`evaluate` and :meth:`normal` index these rows.
+    normals : (V, 3) float or None
+        Vertex normals; None computes them by the Gouraud method (angle-weighted mean of the
+        face normals). Normalised either way.
+
+    Corners that share a position are welded when their normals agree (or are computed);
+    see :mod:`sphere_patch.mesh`. The per-face constants of the construction are computed
+    once, here, and kept in :attr:`table`.
+    """
+
+    def __init__(self, vertices, faces, normals=None, *, _prepared=None, **prepare_kwargs):
+        prep = _prepared or _mesh.prepare(vertices, faces, normals, **prepare_kwargs)
+        self.prepared: _mesh.PreparedMesh = prep
+        self.table = _surface.patch_table(prep.vertices, prep.faces, prep.normals, prep.valid)
+        self._dr_tables = {}
+
+    @classmethod
+    def load(cls, path, normals="file", **prepare_kwargs) -> "PatchMesh":
+        """Read any mesh format trimesh reads. ``normals="file"`` takes the file's normals when
+        it has them and computes Gouraud normals otherwise; ``"gouraud"`` always computes."""
+        prep = _mesh.load(path, normals=normals, **prepare_kwargs)
+        return cls(None, None, _prepared=prep)
+
+    # -- properties ----------------------------------------------------------------------
+    vertices = property(lambda self: self.prepared.vertices, doc="(V, 3) welded vertices")
+    faces = property(lambda self: self.prepared.faces, doc="(F, 3) faces, in input order")
+    normals = property(lambda self: self.prepared.normals, doc="(V, 3) unit vertex normals")
+    valid = property(lambda self: self.prepared.valid, doc="(F,) False for dropped faces")
+
+    @property
+    def face_count(self) -> int:
+        return len(self.prepared.faces)
+
+    def __repr__(self):
+        p = self.prepared
+        return (f"PatchMesh({p.source!r}, {len(p.vertices)} vertices, {len(p.faces)} faces, "
+                f"normals={p.normal_source})")
+
+    # -- Dr.Jit tables -------------------------------------------------------------------
+    def dr_table(self, Float) -> _surface.PatchTable:
+        """The per-face table as Dr.Jit arrays of type ``Float`` (cached per type)."""
+        key = Float
+        if key not in self._dr_tables:
+            self._dr_tables[key] = _surface.PatchTable.from_numpy(self.table, Float)
+        return self._dr_tables[key]
+
+    def _inputs(self, face_ids, bary):
+        face_ids = np.asarray(face_ids)
+        bary = np.asarray(bary, dtype=np.float64)
+        if face_ids.ndim != 1 or bary.shape != (len(face_ids), 3):
+            raise ValueError(f"face_ids must be (n,) and bary (n, 3); got {face_ids.shape} "
+                             f"and {bary.shape}")
+        if len(face_ids) and (face_ids.min() < 0 or face_ids.max() >= self.face_count):
+            raise IndexError(f"face_ids out of range [0, {self.face_count})")
+        if not np.all(np.isfinite(bary)):
+            raise ValueError("bary contains NaN or Inf")
+        return face_ids.astype(np.uint32), bary
+
+    def _jet(self, face_ids, bary, derivatives):
+        import drjit as dr
+
+        Float = dr.llvm.Float64
+        _, Array3, UInt32, _ = _surface.array_types(Float)
+        face, bary = self._inputs(face_ids, bary)
+        # Renormalise so that b1 + b2 + b3 = 1 exactly; b3 is implied.
+        s = bary.sum(axis=1, keepdims=True)
+        bary = bary / np.where(s != 0, s, 1.0)
+        patch = self.dr_table(Float).fetch(UInt32(face))
+        return patch, _surface.surface_jet(patch, Float(bary[:, 0]), Float(bary[:, 1]),
+                                           derivatives=derivatives)
+
+    # -- evaluation ----------------------------------------------------------------------
+    def evaluate(self, face_ids, bary) -> np.ndarray:
+        """Points r_s of the smooth surface, ``(n, 3)``, at barycentric coordinates ``bary``
+        ``(n, 3)`` of faces ``face_ids`` ``(n,)``. Evaluated in float64."""
+        if len(np.asarray(face_ids)) == 0:
+            return np.zeros((0, 3))
+        _, (r, _, _) = self._jet(face_ids, bary, derivatives=False)
+        return r.numpy().T.copy()
+
+    def normal(self, face_ids, bary) -> np.ndarray:
+        """Unit normals of the smooth surface itself (cross product of its analytic tangents,
+        not an interpolated vertex normal), ``(n, 3)``, oriented like the vertex normals."""
+        if len(np.asarray(face_ids)) == 0:
+            return np.zeros((0, 3))
+        patch, (_, dr1, dr2) = self._jet(face_ids, bary, derivatives=True)
+        return _surface.surface_normal(patch, dr1, dr2).numpy().T.copy()
+
+    def tangents(self, face_ids, bary):
+        """``(dr_s/db1, dr_s/db2)``, each ``(n, 3)``, with b3 = 1 - b1 - b2."""
+        _, (_, dr1, dr2) = self._jet(face_ids, bary, derivatives=True)
+        return dr1.numpy().T.copy(), dr2.numpy().T.copy()
+
+    # -- tessellation --------------------------------------------------------------------
+    def tessellate(self, segments: int, progress: bool = False):
+        """The smooth surface as a triangle mesh: every valid patch cut into ``segments**2``
+        triangles on a regular barycentric grid. Grid points on shared edges and vertices are
+        merged, so a closed input gives a closed output. Returns a ``trimesh.Trimesh`` with
+        the surface normals as vertex normals."""
+        from .tessellate import tessellate
+
+        return tessellate(self, segments, progress=progress)

@@ -1,0 +1,253 @@
+"""The spherical-interpolation surface of Gusyatin & Gusyatin (2013), eqs 1-22.
+
+Vocabulary (the paper's, used everywhere in this package):
+
+*support sphere* (eqs 2-10)
+    For a directed edge i -> j, the sphere through p_i and p_j whose centre lies on the normal
+    line p_i + t n_i. We store its signed curvature ``k_ij = 2 n_i.(p_j - p_i) / |p_j - p_i|^2``
+    (centre ``p_i + n_i / k_ij``; 0 is a plane). A face uses six; the two on an edge depend on
+    that edge only, so both faces of an edge share them.
+*interpolating sphere* (eqs 11-15)
+    At vertex i, for a point p of the face, the sphere tangent at p_i to the plane normal to
+    n_i whose curvature blends the two support spheres of the edges at i by the angle of p
+    seen from p_i: ``k_i(p) = k_ik (1 - u_i) + k_ij u_i``, ``u_i = angle(p_k - p_i, p - p_i) / alpha_i``.
+*guide field* (eq 1, 17)
+    The line along which the surface point of p is found: ``p + t vg(p)``,
+    ``vg = b1 n1 + b2 n2 + b3 n3`` (not normalised). On an edge it depends on that edge alone,
+    so neighbouring patches meet without cracks.
+*surface point* (eqs 16-22)
+    ``t_i`` is where the guide line meets interpolating sphere i (the root nearest the
+    triangle), and ``r_s(p) = p + h vg`` with ``h = b1 t1 + b2 t2 + b3 t3``.
+
+Layout: :func:`patch_table` (NumPy, once per mesh) computes the per-face constants;
+:func:`surface_jet` (Dr.Jit, generic over the array type, so that float64 evaluation on the
+CPU and float32 evaluation inside the intersection kernel on LLVM or CUDA share one code path)
+evaluates a point and its two tangent vectors. Vertex i of a face has j = i+1 and k = i+2
+(mod 3) as its other two vertices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import numpy as np
+
+# --------------------------------------------------------------------------------------
+# Per-face constants (NumPy)
+
+
+def support_curvature(p_i, n_i, p_j):
+    """Signed curvature of the support sphere of edge i -> j (closed form of eqs 4-9).
+
+    ``(..., 3)`` arrays in, ``(...)`` out. Negative where p_j lies below the tangent plane of
+    p_i (convex surface, outward normals)."""
+    e = p_j - p_i
+    return 2.0 * np.einsum("...k,...k->...", n_i, e) / np.einsum("...k,...k->...", e, e)
+
+
+#: Field names of the per-face table, in storage order. Vectors are (F, 3, 3): [face, corner, xyz].
+TABLE_FIELDS = ("p", "n", "k_ij", "k_ik", "twice_area", "ac", "aa", "alpha")
+
+
+def patch_table(vertices, faces, normals, valid=None):
+    """Per-face constants of the surface, computed once per mesh.
+
+    Returns a dict of float64 arrays:
+
+    ======================  ===========  ===============================================
+    ``p``, ``n``            (F, 3, 3)    corner positions and unit normals
+    ``k_ij``, ``k_ik``      (F, 3)       support curvatures at corner i towards j=i+1, k=i+2
+    ``twice_area``          (F,)         |(p_j - p_i) x (p_k - p_i)|
+    ``ac``, ``aa``          (F, 3)       (p_k - p_i).(p_j - p_i) and |p_k - p_i|^2 at corner i
+    ``alpha``               (F, 3)       interior angle at corner i (eq 11)
+    ======================  ===========  ===============================================
+
+    Faces with ``valid`` False (degenerate) get zero normals and curvatures, which makes
+    their patch the flat triangle.
+    """
+    p = vertices[faces].astype(np.float64)
+    n = normals[faces].astype(np.float64)
+    pj, pk = np.roll(p, -1, axis=1), np.roll(p, -2, axis=1)
+    c, a = pj - p, pk - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k_ij = support_curvature(p, n, pj)
+        k_ik = support_curvature(p, n, pk)
+    twice_area = np.linalg.norm(np.cross(c[:, 0], a[:, 0]), axis=1)
+    ac = np.einsum("fik,fik->fi", a, c)
+    aa = np.einsum("fik,fik->fi", a, a)
+    alpha = np.arctan2(twice_area[:, None], ac)
+    if valid is not None:
+        bad = ~np.asarray(valid, bool)
+        n[bad] = 0.0
+        k_ij[bad] = k_ik[bad] = 0.0
+    k_ij = np.nan_to_num(k_ij, nan=0.0, posinf=0.0, neginf=0.0)
+    k_ik = np.nan_to_num(k_ik, nan=0.0, posinf=0.0, neginf=0.0)
+    return {"p": p, "n": n, "k_ij": k_ij, "k_ik": k_ik, "twice_area": twice_area,
+            "ac": ac, "aa": aa, "alpha": alpha}
+
+
+# --------------------------------------------------------------------------------------
+# Dr.Jit evaluation
+
+
+def array_types(Float):
+    """(Float, Array3, UInt32, Bool) of the Dr.Jit backend and precision of ``Float``."""
+    import drjit as dr
+
+    mod = sys.modules[Float.__module__]
+    is64 = dr.type_v(Float) == dr.VarType.Float64
+    return Float, getattr(mod, "Array3f64" if is64 else "Array3f"), mod.UInt32, mod.Bool
+
+
+@dataclasses.dataclass
+class PatchTable:
+    """The per-face table as flat Dr.Jit arrays (structure of arrays), ready for gathers.
+
+    Build it once per mesh and array type with :meth:`from_numpy`; kernels gather the rows
+    they need with :meth:`fetch`."""
+
+    p: list       # 3 flat Float arrays of length 3F (xyz of corner i per face)
+    n: list
+    k_ij: list    # 3 Float arrays of length F
+    k_ik: list
+    twice_area: object
+    ac: list
+    aa: list
+    alpha: list
+    count: int
+
+    @classmethod
+    def from_numpy(cls, table, Float):
+        def vec(a, i):   # corner i of an (F, 3, 3) field, flattened xyz-interleaved
+            return Float(np.ascontiguousarray(a[:, i, :]).ravel())
+
+        def col(a, i):
+            return Float(np.ascontiguousarray(a[:, i]))
+
+        return cls(p=[vec(table["p"], i) for i in range(3)],
+                   n=[vec(table["n"], i) for i in range(3)],
+                   k_ij=[col(table["k_ij"], i) for i in range(3)],
+                   k_ik=[col(table["k_ik"], i) for i in range(3)],
+                   twice_area=Float(table["twice_area"]),
+                   ac=[col(table["ac"], i) for i in range(3)],
+                   aa=[col(table["aa"], i) for i in range(3)],
+                   alpha=[col(table["alpha"], i) for i in range(3)],
+                   count=len(table["twice_area"]))
+
+    def fetch(self, face, active=True):
+        """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`Patch`."""
+        import drjit as dr
+
+        Float = type(self.twice_area)
+        _, Array3, _, _ = array_types(Float)
+        g = lambda a: dr.gather(Float, a, face, active)
+        g3 = lambda a: dr.gather(Array3, a, face, active)
+        return Patch(p=[g3(x) for x in self.p], n=[g3(x) for x in self.n],
+                     k_ij=[g(x) for x in self.k_ij], k_ik=[g(x) for x in self.k_ik],
+                     twice_area=g(self.twice_area), ac=[g(x) for x in self.ac],
+                     aa=[g(x) for x in self.aa], alpha=[g(x) for x in self.alpha])
+
+
+@dataclasses.dataclass
+class Patch:
+    """Constants of one patch per lane (see :func:`patch_table` for the fields)."""
+
+    p: list
+    n: list
+    k_ij: list
+    k_ik: list
+    twice_area: object
+    ac: list
+    aa: list
+    alpha: list
+
+
+def surface_jet(patch: Patch, b1, b2, derivatives=True):
+    """The surface point r_s(b) and its tangents dr_s/db1, dr_s/db2 (b3 = 1 - b1 - b2).
+
+    Generic over the Dr.Jit array type of ``patch`` (float32 or float64, LLVM or CUDA).
+    Derivatives are analytic (chain rule through eqs 12-22), so the kernel that calls this
+    inside a symbolic loop needs no AD. The normal of r_s is ``cross(dr1, dr2)``, oriented like
+    the face normal (p2 - p1) x (p3 - p1).
+
+    Returns ``(r, dr1, dr2)``; ``dr1`` and ``dr2`` are None when ``derivatives`` is False.
+    """
+    import drjit as dr
+
+    b = [b1, b2, 1.0 - b1 - b2]
+    # Parameter directions: d/db1 moves weight from corner 3 to corner 1, d/db2 from 3 to 2.
+    dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
+    P, N = patch.p, patch.n
+
+    g = b[0] * N[0] + b[1] * N[1] + b[2] * N[2]          # guide vector vg(p)
+    gg = dr.squared_norm(g)
+    dg = [db[0] * N[0] + db[1] * N[1] + db[2] * N[2] for db in dirs]
+
+    h = 0.0
+    dh = [0.0 for _ in dirs]
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        c, a = P[j] - P[i], P[k] - P[i]
+        d = b[j] * c + b[k] * a                          # p - p_i, without cancellation
+        dd2 = dr.squared_norm(d)
+        # Angle of p seen from p_i, measured from edge ik towards edge ij (eq 12).
+        x = b[j] * patch.ac[i] + b[k] * patch.aa[i]
+        y = b[j] * patch.twice_area
+        theta = dr.atan2(y, x)
+        alpha = patch.alpha[i]
+        ok_alpha = alpha > 0
+        u = dr.select(ok_alpha, theta / dr.select(ok_alpha, alpha, 1.0), 0.0)
+        dk_du = patch.k_ij[i] - patch.k_ik[i]
+        kap = patch.k_ik[i] + dk_du * u                   # interpolating sphere (eq 13-15)
+
+        # Guide line x = p + t vg against sphere  kap |x - p_i|^2 - 2 n_i.(x - p_i) = 0.
+        ng, dg_ = dr.dot(N[i], g), dr.dot(d, g)
+        A = kap * gg
+        B = 2.0 * (kap * dg_ - ng)
+        C = kap * dd2 - 2.0 * dr.dot(N[i], d)
+        disc = dr.maximum(B * B - 4.0 * A * C, 0.0)
+        q = -0.5 * (B + dr.select(B >= 0, 1.0, -1.0) * dr.sqrt(disc))
+        ok_q = q != 0
+        t = dr.select(ok_q, C / dr.select(ok_q, q, 1.0), 0.0)   # root nearest the triangle
+        h += b[i] * t
+
+        if derivatives:
+            denom = 2.0 * A * t + B                           # dF/dt of the quadratic
+            ok_den = denom != 0
+            inv_den = dr.select(ok_den, 1.0 / dr.select(ok_den, denom, 1.0), 0.0)
+            ok_d = dd2 > 0
+            inv_dd2 = dr.select(ok_d, 1.0 / dr.select(ok_d, dd2, 1.0), 0.0)
+            for m, db in enumerate(dirs):
+                ddm = db[j] * c + db[k] * a
+                # d theta = S (b_k db_j - b_j db_k) / |d|^2  (from atan2(y, x), x^2+y^2 = aa |d|^2)
+                dtheta = patch.twice_area * (b[k] * db[j] - b[j] * db[k]) * inv_dd2
+                dkap = dk_du * dr.select(ok_alpha, dtheta / dr.select(ok_alpha, alpha, 1.0), 0.0)
+                dA = dkap * gg + 2.0 * kap * dr.dot(g, dg[m])
+                dB = 2.0 * (dkap * dg_ + kap * (dr.dot(ddm, g) + dr.dot(d, dg[m])) - dr.dot(N[i], dg[m]))
+                dC = dkap * dd2 + 2.0 * kap * dr.dot(d, ddm) - 2.0 * dr.dot(N[i], ddm)
+                dt = -(dA * t * t + dB * t + dC) * inv_den
+                dh[m] += db[i] * t + b[i] * dt
+
+    p = P[0] + b[1] * (P[1] - P[0]) + b[2] * (P[2] - P[0])
+    r = p + h * g
+    if not derivatives:
+        return r, None, None
+    tangents = []
+    for m, db in enumerate(dirs):
+        dp = db[0] * P[0] + db[1] * P[1] + db[2] * P[2]
+        tangents.append(dp + dh[m] * g + h * dg[m])
+    return r, tangents[0], tangents[1]
+
+
+def surface_normal(patch: Patch, dr1, dr2):
+    """Unit normal from the two tangents; where they are parallel (degenerate patch) the
+    normalised guide-field blend of the vertex normals stands in, so no NaN escapes."""
+    import drjit as dr
+
+    nrm = dr.cross(dr1, dr2)
+    length = dr.norm(nrm)
+    fallback = dr.normalize(patch.n[0] + patch.n[1] + patch.n[2] +
+                            dr.cross(patch.p[1] - patch.p[0], patch.p[2] - patch.p[0]))
+    ok = length > 0
+    return dr.select(ok, nrm / dr.select(ok, length, 1.0), fallback)
