@@ -241,13 +241,17 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
 
 
 def surface_normal(patch: Patch, dr1, dr2):
-    """Unit normal from the two tangents; where they are parallel (degenerate patch) the
-    normalised guide-field blend of the vertex normals stands in, so no NaN escapes."""
+    """Unit normal from the two tangents. Where they are parallel (a fold, or a dropped
+    degenerate face) the mean vertex normal, or +z, stands in, so no NaN escapes."""
     import drjit as dr
 
+    Array3 = type(dr1)
     nrm = dr.cross(dr1, dr2)
     length = dr.norm(nrm)
-    fallback = dr.normalize(patch.n[0] + patch.n[1] + patch.n[2] +
-                            dr.cross(patch.p[1] - patch.p[0], patch.p[2] - patch.p[0]))
+    # Dropped (zero-area) faces have zero normals in the table and no tangent plane: +z.
+    fallback = patch.n[0] + patch.n[1] + patch.n[2]
+    fb_len = dr.norm(fallback)
+    fallback = dr.select(fb_len > 0, fallback / dr.select(fb_len > 0, fb_len, 1.0),
+                         Array3(0.0, 0.0, 1.0))
     ok = length > 0
     return dr.select(ok, nrm / dr.select(ok, length, 1.0), fallback)

@@ -1,0 +1,33 @@
+import os
+
+import numpy as np
+import pytest
+
+import sphere_patch  # noqa: F401  (configures Dr.Jit's libLLVM before anything else)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MESHES = os.path.join(ROOT, "scenes", "meshes")
+
+
+def mesh_path(name):
+    return os.path.join(MESHES, name)
+
+
+def icosphere(subdivisions, radius=1.0):
+    """Icosphere vertices, faces and exact radial normals."""
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    v = np.asarray(ico.vertices, dtype=np.float64)
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return v, np.asarray(ico.faces), n
+
+
+@pytest.fixture(scope="session")
+def spot():
+    return sphere_patch.PatchMesh.load(mesh_path("spot.obj"))
+
+
+@pytest.fixture(scope="session")
+def teapot():
+    return sphere_patch.PatchMesh.load(mesh_path("teapot.obj"))

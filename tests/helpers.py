@@ -1,0 +1,38 @@
+"""Sampling helpers shared by the tests."""
+
+import numpy as np
+
+from sphere_patch.mesh import interior_edges
+
+
+def vertex_samples(face_count):
+    """(face_ids, bary) for the three corners of every face."""
+    return np.repeat(np.arange(face_count), 3), np.tile(np.eye(3), (face_count, 1))
+
+
+def edge_pairs(m, steps=9):
+    """Points along every interior edge, as seen from both of its faces.
+
+    Returns (f0, b0, f1, b1): the same surface points parameterised on face 0 and face 1."""
+    edge, faces, local = interior_edges(m.faces, m.valid)
+    t = np.linspace(0.0, 1.0, steps)
+    E = len(edge)
+    f0, f1 = np.repeat(faces[:, 0], steps), np.repeat(faces[:, 1], steps)
+    l0, l1 = np.repeat(local[:, 0], steps), np.repeat(local[:, 1], steps)
+    tt = np.tile(t, E)
+    start0 = m.faces[f0, l0]
+    start1 = m.faces[f1, l1]
+    t1 = np.where(start1 == start0, tt, 1.0 - tt)
+    rows = np.arange(len(f0))
+    b0 = np.zeros((len(f0), 3)); b0[rows, l0] = 1 - tt; b0[rows, (l0 + 1) % 3] = tt
+    b1 = np.zeros((len(f1), 3)); b1[rows, l1] = 1 - t1; b1[rows, (l1 + 1) % 3] = t1
+    return f0, b0, f1, b1
+
+
+def random_bary(rng, n, include_edges=True):
+    b = rng.dirichlet([1.0, 1.0, 1.0], n)
+    if include_edges:
+        k = n // 4
+        b[np.arange(k), rng.integers(0, 3, k)] = 0.0   # some points exactly on edges
+        b[:k] /= b[:k].sum(axis=1, keepdims=True)
+    return b

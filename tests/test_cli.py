@@ -1,0 +1,27 @@
+import subprocess
+import sys
+
+import trimesh
+
+from sphere_patch.cli import main
+
+from conftest import mesh_path
+
+
+def test_info(capsys):
+    assert main(["info", mesh_path("spot.obj")]) == 0
+    out = capsys.readouterr().out
+    assert "2930 after welding" in out and "295 corners welded" in out and "gouraud" in out
+
+
+def test_tessellate(tmp_path):
+    out = tmp_path / "spot.ply"
+    assert main(["tessellate", mesh_path("spot.obj"), "-o", str(out), "--segments", "2"]) == 0
+    t = trimesh.load_mesh(out, process=False)
+    assert len(t.faces) == 4 * 5856 and t.is_watertight
+
+
+def test_missing_file_is_a_clear_error(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "sphere_patch.cli", "info", str(tmp_path / "x.obj")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "x.obj: no such file" in r.stderr and "Traceback" not in r.stderr
