@@ -20,24 +20,33 @@ class PatchMesh:
     normals : (V, 3) float or None
         Vertex normals; None computes them by the Gouraud method (angle-weighted mean of the
         face normals). Normalised either way.
+    method : str
+        The surface construction (a key of :data:`sphere_patch.surface.CONSTRUCTIONS`);
+        "paper" (default) is exactly the paper's.
 
     Corners that share a position are welded when their normals agree (or are computed);
     see :mod:`sphere_patch.mesh`. The per-face constants of the construction are computed
     once, here, and kept in :attr:`table`.
     """
 
-    def __init__(self, vertices, faces, normals=None, *, _prepared=None, **prepare_kwargs):
+    def __init__(self, vertices, faces, normals=None, *, method="paper", _prepared=None,
+                 **prepare_kwargs):
+        if method not in _surface.CONSTRUCTIONS:
+            raise ValueError(f"unknown method {method!r}; choose from "
+                             f"{sorted(_surface.CONSTRUCTIONS)}")
         prep = _prepared or _mesh.prepare(vertices, faces, normals, **prepare_kwargs)
         self.prepared: _mesh.PreparedMesh = prep
-        self.table = _surface.patch_table(prep.vertices, prep.faces, prep.normals, prep.valid)
+        self.method = method
+        build, self._table_class = _surface.CONSTRUCTIONS[method]
+        self.table = build(prep.vertices, prep.faces, prep.normals, prep.valid)
         self._dr_tables = {}
 
     @classmethod
-    def load(cls, path, normals="file", **prepare_kwargs) -> "PatchMesh":
+    def load(cls, path, normals="file", method="paper", **prepare_kwargs) -> "PatchMesh":
         """Read any mesh format trimesh reads. ``normals="file"`` takes the file's normals when
         it has them and computes Gouraud normals otherwise; ``"gouraud"`` always computes."""
         prep = _mesh.load(path, normals=normals, **prepare_kwargs)
-        return cls(None, None, _prepared=prep)
+        return cls(None, None, method=method, _prepared=prep)
 
     # -- properties ----------------------------------------------------------------------
     vertices = property(lambda self: self.prepared.vertices, doc="(V, 3) welded vertices")
@@ -55,11 +64,11 @@ class PatchMesh:
                 f"normals={p.normal_source})")
 
     # -- Dr.Jit tables -------------------------------------------------------------------
-    def dr_table(self, Float) -> _surface.PatchTable:
+    def dr_table(self, Float):
         """The per-face table as Dr.Jit arrays of type ``Float`` (cached per type)."""
         key = Float
         if key not in self._dr_tables:
-            self._dr_tables[key] = _surface.PatchTable.from_numpy(self.table, Float)
+            self._dr_tables[key] = self._table_class.from_numpy(self.table, Float)
         return self._dr_tables[key]
 
     def _inputs(self, face_ids, bary):
@@ -84,8 +93,7 @@ class PatchMesh:
         s = bary.sum(axis=1, keepdims=True)
         bary = bary / np.where(s != 0, s, 1.0)
         patch = self.dr_table(Float).fetch(UInt32(face))
-        return patch, _surface.surface_jet(patch, Float(bary[:, 0]), Float(bary[:, 1]),
-                                           derivatives=derivatives)
+        return patch, patch.jet(Float(bary[:, 0]), Float(bary[:, 1]), derivatives=derivatives)
 
     # -- evaluation ----------------------------------------------------------------------
     def evaluate(self, face_ids, bary) -> np.ndarray:
@@ -118,3 +126,24 @@ class PatchMesh:
         from .tessellate import tessellate
 
         return tessellate(self, segments, progress=progress)
+
+    # -- ray intersection ----------------------------------------------------------------
+    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf):
+        """Nearest hits of rays with the smooth surface, traced directly (no tessellation).
+
+        ``origins`` and ``directions`` are ``(n, 3)``; ``t`` is in units of ``directions``
+        (which need not be unit). Returns a :class:`~sphere_patch.intersect.Hit` with ``t``
+        (inf where missed), ``face`` (-1 where missed), ``bary``, ``point`` and ``normal``
+        (NaN where missed). Uses the Mitsuba variant that is set (``llvm_ad_rgb`` if none)."""
+        return self.tracer().intersect(origins, directions, tmin, tmax)
+
+    def tracer(self):
+        """The cached :class:`~sphere_patch.intersect.Tracer` (bounding prisms in an Embree
+        scene) of this mesh, built on first use."""
+        from .intersect import Tracer
+        import mitsuba as mi
+
+        key = mi.variant()
+        if getattr(self, "_tracer", None) is None or self._tracer.variant != (key or "llvm_ad_rgb"):
+            self._tracer = Tracer(self)
+        return self._tracer

@@ -151,7 +151,11 @@ class PatchTable:
 
 @dataclasses.dataclass
 class Patch:
-    """Constants of one patch per lane (see :func:`patch_table` for the fields)."""
+    """Constants of one patch per lane (see :func:`patch_table` for the fields).
+
+    Every surface construction provides such a class with ``p`` and ``n`` (corner positions
+    and normals, which bound the guide field) and a ``jet`` method; the intersection kernel
+    only calls ``patch.jet``, so it serves any construction built on the guide field."""
 
     p: list
     n: list
@@ -161,6 +165,10 @@ class Patch:
     ac: list
     aa: list
     alpha: list
+
+    def jet(self, b1, b2, derivatives=True):
+        """``(r, dr/db1, dr/db2)`` of this construction; see :func:`surface_jet`."""
+        return surface_jet(self, b1, b2, derivatives)
 
 
 def surface_jet(patch: Patch, b1, b2, derivatives=True):
@@ -255,3 +263,10 @@ def surface_normal(patch: Patch, dr1, dr2):
                          Array3(0.0, 0.0, 1.0))
     ok = length > 0
     return dr.select(ok, nrm / dr.select(ok, length, 1.0), fallback)
+
+
+#: Surface constructions by name: ``(table builder, Dr.Jit table class)``. The builder maps
+#: ``(vertices, faces, normals, valid)`` to a dict of NumPy arrays; the class's
+#: ``from_numpy(table, Float)`` makes the Dr.Jit table whose ``fetch`` returns patches with a
+#: ``jet`` method. "paper" is exactly the paper's construction; other modules may add theirs.
+CONSTRUCTIONS = {"paper": (patch_table, PatchTable)}

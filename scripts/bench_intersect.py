@@ -1,0 +1,170 @@
+"""Ray-intersection throughput: the smooth surface traced directly vs Mitsuba's own Embree
+intersection of (i) the control mesh and (ii) its 8-segment tessellation (64x the triangles).
+
+Same rays, same process, same Mitsuba variant; times are the best of --repeat runs after a
+warm-up (so JIT compilation is excluded; it is reported separately). Prints rays/s and the
+ratios. Not a test: run it by hand.
+
+    .venv/bin/python scripts/bench_intersect.py [--rays 4194304] [--variant llvm_ad_rgb]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+import sphere_patch as sp
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def torus_mesh(major=2.0, minor=1.0, n_ring=12, n_tube=8):
+    """Torus vertices, faces and exact normals (n_ring x n_tube sections, 2 triangles each)."""
+    u = 2 * np.pi * np.arange(n_ring) / n_ring
+    v = 2 * np.pi * np.arange(n_tube) / n_tube
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    centre = np.stack([major * np.cos(uu), major * np.sin(uu), 0 * uu], -1)
+    normal = np.stack([np.cos(vv) * np.cos(uu), np.cos(vv) * np.sin(uu), np.sin(vv)], -1)
+    verts = (centre + minor * normal).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_ring), np.arange(n_tube), indexing="ij")
+    a = i * n_tube + j
+    b = ((i + 1) % n_ring) * n_tube + j
+    c = ((i + 1) % n_ring) * n_tube + (j + 1) % n_tube
+    d = i * n_tube + (j + 1) % n_tube
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    return verts, faces, normal.reshape(-1, 3)
+
+
+def native_scene(mi, vertices, faces):
+    mesh = mi.Mesh("m", len(vertices), len(faces))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    params.update()
+    return mi.load_dict({"type": "scene", "m": mesh})
+
+
+def random_rays(rng, lo, hi, n):
+    """Rays from a sphere around the box towards uniform points inside it."""
+    centre, radius = 0.5 * (lo + hi), 1.5 * np.linalg.norm(hi - lo)
+    o = rng.normal(size=(n, 3))
+    o = centre + radius * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = rng.uniform(lo, hi, (n, 3)) - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def best_time(fn, repeat):
+    fn()   # warm-up: JIT compilation
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def bench_case(mi, dr, name, m, n, repeat, rng):
+    from sphere_patch.intersect import Tracer, trace, INVALID
+
+    lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
+    o, d = random_rays(rng, lo, hi, n)
+    O, D = mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32))
+    ray = mi.Ray3f(O, D)
+
+    t0 = time.perf_counter()
+    tracer = Tracer(m, double=False)
+    build = time.perf_counter() - t0
+    control = native_scene(mi, m.vertices, m.faces[m.valid])
+    tess8 = m.tessellate(8)
+    fine = native_scene(mi, tess8.vertices, tess8.faces)
+
+    def native(scene):
+        def run():
+            si = scene.ray_intersect_preliminary(ray, coherent=False)
+            dr.eval(si.t, si.prim_index)
+            dr.sync_thread()   # LLVM launches are asynchronous
+        return run
+
+    stats = {}
+
+    def smooth():
+        res = trace(tracer.scene, tracer.patchset, O, D, mi.Float(0.0), mi.Float(dr.inf), True)
+        dr.eval(res.t, res.patch, res.b1, res.b2, res.crossings, res.newton_iterations)
+        dr.sync_thread()
+        stats["res"] = res
+
+    t_jit = time.perf_counter()
+    smooth()
+    t_jit = time.perf_counter() - t_jit
+    times = {"control mesh (Embree)": best_time(native(control), repeat),
+             "8-segment tessellation (Embree)": best_time(native(fine), repeat),
+             "smooth surface (sphere-patch)": best_time(smooth, repeat)}
+    res = stats["res"]
+    hit = (res.patch != INVALID).numpy()
+    its = res.newton_iterations.numpy()
+    crossings = res.crossings.numpy()
+
+    print(f"\n## {name}: {m.face_count} patches, {n} rays, {hit.mean():.1%} hit")
+    print(f"| method | triangles | Mrays/s | time (s) |")
+    print(f"|---|---|---|---|")
+    tri = {"control mesh (Embree)": int(m.valid.sum()),
+           "8-segment tessellation (Embree)": len(tess8.faces),
+           "smooth surface (sphere-patch)": len(tracer.hulls.faces)}
+    for k, t in times.items():
+        print(f"| {k} | {tri[k]} | {n / t / 1e6:.2f} | {t:.3f} |")
+    r_ctrl = times["control mesh (Embree)"] / times["smooth surface (sphere-patch)"]
+    r_fine = times["8-segment tessellation (Embree)"] / times["smooth surface (sphere-patch)"]
+    print(f"\nthroughput ratio smooth / control mesh: {r_ctrl:.3f}")
+    print(f"throughput ratio smooth / 8-segment tessellation: {r_fine:.3f} (target >= 0.333)")
+    print(f"first call incl. JIT compile: {t_jit:.2f} s; hull build: {build:.2f} s")
+    print(f"per ray: {crossings.mean():.2f} prism crossings, {its.mean():.2f} Newton iterations "
+          f"({its[hit].mean():.2f} on hitting rays)")
+    return r_fine
+
+
+def bench_build(mi, m):
+    from sphere_patch.hulls import build_hulls
+    import trimesh
+
+    big = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    while len(big.faces) < 90000:   # spot x 16 = 93696 patches
+        big = big.subdivide()
+    bm = sp.PatchMesh(big.vertices, big.faces)
+    t0 = time.perf_counter()
+    h = build_hulls(bm)
+    dt = time.perf_counter() - t0
+    per_patch = (h.nbytes + sum(v.nbytes for v in bm.table.values())) / bm.face_count
+    print(f"\n## hull build on {bm.face_count} patches (spot subdivided)")
+    print(f"build time {dt:.2f} s; {per_patch:.0f} bytes per patch on the host "
+          f"(float64 table + prisms); the float32 kernel table uses "
+          f"{4 * (9 + 9 + 3 + 3 + 1 + 3 + 3 + 3 + 1):d} bytes per patch, the Embree prisms "
+          f"{6 * 12 + 8 * 12} bytes per patch before the BVH")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rays", type=int, default=2 ** 22)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--variant", default="llvm_ad_rgb")
+    args = ap.parse_args()
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant(args.variant)
+    import platform
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+          f"variant {args.variant}; drjit {dr.__version__}, mitsuba {mi.__version__}")
+    rng = np.random.default_rng(0)
+    spot = sp.PatchMesh.load(os.path.join(ROOT, "scenes", "meshes", "spot.obj"))
+    bench_case(mi, dr, "spot.obj", spot, args.rays, args.repeat, rng)
+    v, f, n = torus_mesh()
+    bench_case(mi, dr, "torus 12x8", sp.PatchMesh(v, f, n), args.rays, args.repeat, rng)
+    bench_build(mi, spot)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,390 @@
+"""Ray intersection with the smooth surface itself: candidates from Embree, Newton on the patch.
+
+Two pieces, both free of Python-level state so that they compile into the caller's kernel
+(and could move into an ``mi.Shape`` once a Mitsuba release lets Python define one):
+
+:func:`newton_patch`
+    For one candidate patch per lane, solve ``r_s(b) = o + t d`` for (b1, b2) by Newton
+    iteration on the two components of ``r_s(b) - o`` perpendicular to the ray (t follows by
+    projection). The Jacobian is the analytic tangent pair of :func:`~sphere_patch.surface.surface_jet`.
+    Safeguards: a trust region on the barycentric step, iterates clamped to a slightly enlarged
+    triangle, and a fixed iteration budget, so it cannot diverge; a lane is a hit only when the
+    residual is at float precision and b lies in the patch.
+:func:`trace`
+    The candidate loop. Bounding prisms of the patches (:mod:`sphere_patch.hulls`) are
+    triangles of an ordinary Mitsuba mesh, so Embree (or OptiX) finds the next prism crossing;
+    every prism crossed before the best hit so far gets its patch tested, the nearest hit
+    wins. Other shapes in the same scene are opaque candidates. The walk starts ``backoff``
+    (the largest prism diameter) before ``tmin`` so that prisms containing the ray's origin
+    are entered, and seen, too: a ray leaving the surface starts inside its own prism.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .surface import surface_normal
+
+#: Newton iterations per candidate (the loop stops earlier when converged; see the benchmark
+#: for the count actually needed).
+NEWTON_ITERATIONS = 12
+#: Iterates stay within the triangle enlarged by this much in barycentric units.
+CLAMP_MARGIN = 0.1
+#: Largest barycentric step of one Newton iteration.
+TRUST_STEP = 0.5
+#: A converged point is accepted up to this far outside its patch (barycentric units): the
+#: two patches of an edge both accept rays aimed at the edge, so none slips between them.
+EDGE_TOLERANCE = 1e-5
+#: Upper bound on prism crossings visited per ray (termination guarantee).
+MAX_CROSSINGS = 64
+#: The walk continues past a prism crossing at x from t + STEP_EPS * (1 + max|x|): a few
+#: float32 ulps, so Embree does not report the same triangle again but nearby crossings are
+#: still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes).
+STEP_EPS = 2.0 ** -20
+INVALID = 0xFFFFFFFF
+
+
+@dataclasses.dataclass
+class PatchSet:
+    """What the kernel needs to know about the patches in a scene.
+
+    ``table`` holds every patch's constants, ``diameter`` its prism's size (for the
+    acceptance tolerance) and ``s_mid`` its mean offset (for Newton's starting point). Per prism q: ``prism_patch[q]`` is its row of ``table`` and
+    ``prism_neighbor[3q + e]`` the row of the patch across its edge e (INVALID on
+    boundaries). ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the
+    scene; ``backoff`` is the largest prism diameter."""
+
+    table: object
+    diameter: object
+    s_mid: object
+    prism_patch: object
+    prism_neighbor: object
+    hulls: list
+    backoff: float
+
+    def classify(self, pi):
+        """(is_hull, prism) of a preliminary intersection."""
+        is_hull = mi.Bool(False)
+        prism = mi.UInt32(INVALID)
+        for ptr, first in self.hulls:
+            mine = pi.is_valid() & (pi.shape == ptr)
+            is_hull |= mine
+            prism = dr.select(mine, first + pi.prim_index // 8, prism)
+        return is_hull, prism
+
+
+def _frame(d):
+    """Two unit vectors completing unit d to an orthonormal frame (Duff et al. 2017); generic
+    over precision, unlike ``mi.coordinate_system``."""
+    sign = dr.sign(d.z)
+    a = -1.0 / (sign + d.z)
+    b = d.x * d.y * a
+    Array3 = type(d)
+    return (Array3(1.0 + sign * d.x * d.x * a, sign * b, -sign * d.x),
+            Array3(b, sign + d.y * d.y * a, -d.y))
+
+
+def _project_to_triangle(p0, p1, p2, x):
+    """Barycentric (b1, b2) of the orthogonal projection of x onto triangle (p0, p1, p2)."""
+    u, v, w = p1 - p0, p2 - p0, x - p0
+    uu, uv, vv = dr.dot(u, u), dr.dot(u, v), dr.dot(v, v)
+    wu, wv = dr.dot(w, u), dr.dot(w, v)
+    det = uu * vv - uv * uv
+    inv = dr.select(det > 0, dr.rcp(det), 0.0)
+    beta2 = (vv * wu - uv * wv) * inv
+    beta3 = (uu * wv - uv * wu) * inv
+    return 1.0 - beta2 - beta3, beta2
+
+
+def _initial_guess(patch, s_mid, o, d, t_entry):
+    """Starting barycentrics for Newton: where the ray meets the plane of the offset triangle
+    T(s_mid) (corners p_i + s_mid n_i, the level set of the guide field at the patch's mean
+    offset). A point of T(s) has guide coordinates (b, s) exactly, so the first surface point
+    lies on the ray's own guide line, close to the hit. Rays nearly parallel to that plane
+    start from the projection of their prism entry point instead."""
+    q0 = patch.p[0] + s_mid * patch.n[0]
+    q1 = patch.p[1] + s_mid * patch.n[1]
+    q2 = patch.p[2] + s_mid * patch.n[2]
+    nrm = dr.cross(q1 - q0, q2 - q0)
+    dn = dr.dot(d, nrm)
+    steep = dr.abs(dn) > 0.2 * dr.norm(nrm)
+    t_plane = dr.dot(q0 - o, nrm) / dr.select(steep, dn, 1.0)
+    x = o + dr.select(steep, t_plane, t_entry) * d
+    b1, b2 = _project_to_triangle(q0, q1, q2, x)
+    b1e, b2e = _project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x)
+    return _clamp(dr.select(steep, b1, b1e), dr.select(steep, b2, b2e), 0.0)
+
+
+def _clamp(b1, b2, margin):
+    b1 = dr.maximum(b1, -margin)
+    b2 = dr.maximum(b2, -margin)
+    s = b1 + b2
+    scale = dr.select(s > 1.0 + margin, (1.0 + margin) / s, 1.0)
+    return b1 * scale, b2 * scale
+
+
+@dr.syntax
+def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
+                 iterations: int = NEWTON_ITERATIONS):
+    """Intersect ray (o, d) (d unit, e1/e2 completing an orthonormal frame) with one patch
+    per lane, starting from barycentric (b1, b2).
+
+    Returns ``(hit, t, b1, b2, iterations_used)``; (b1, b2) are clamped into the patch."""
+    it = mi.UInt32(0)
+    strikes = mi.UInt32(0)
+    done = mi.Bool(~active)
+    converged = 0.1 * dr.sqrt(dr.epsilon(type(b1)))
+    while ~done & (it < iterations):
+        r, t1, t2 = patch.jet(b1, b2)
+        v = r - o
+        g1, g2 = dr.dot(v, e1), dr.dot(v, e2)
+        j11, j12 = dr.dot(t1, e1), dr.dot(t2, e1)
+        j21, j22 = dr.dot(t1, e2), dr.dot(t2, e2)
+        det = j11 * j22 - j12 * j21
+        inv = dr.select(det != 0, dr.rcp(det), 0.0)
+        s1 = (j22 * g1 - j12 * g2) * inv
+        s2 = (j11 * g2 - j21 * g1) * inv
+        size = dr.maximum(dr.abs(s1), dr.abs(s2))
+        scale = dr.select(size > TRUST_STEP, TRUST_STEP / size, 1.0)
+        n1, n2 = b1 - s1 * scale, b2 - s2 * scale
+        # A root inside the patch attracts the iterates; being pushed out of the enlarged
+        # triangle twice in a row means the ray passes the patch by: stop early.
+        out = (n1 < -CLAMP_MARGIN) | (n2 < -CLAMP_MARGIN) | (n1 + n2 > 1.0 + CLAMP_MARGIN)
+        strikes = dr.select(out, strikes + 1, 0)
+        b1, b2 = _clamp(n1, n2, CLAMP_MARGIN)
+        # Quadratic convergence: once the step is below sqrt(eps) the next would be below eps.
+        done |= (size < converged) | (det == 0) | (strikes >= 2)
+        it += 1
+
+    inside = (b1 >= -EDGE_TOLERANCE) & (b2 >= -EDGE_TOLERANCE) & (b1 + b2 <= 1.0 + EDGE_TOLERANCE)
+    # Report a point of the patch itself: clamp the last few ulps outside back in.
+    b1, b2 = _clamp(b1, b2, 0.0)
+    r, _, _ = patch.jet(b1, b2, derivatives=False)
+    v = r - o
+    t = dr.dot(v, d)
+    residual = dr.norm(v - t * d)
+    eps = dr.epsilon(type(t))
+    scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
+    # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
+    # linear convergence at grazing incidence, where the ray is nearly tangent.
+    tol = 0.01 * dr.sqrt(eps) * diameter + 16.0 * eps * scale
+    hit = active & inside & (residual <= tol)
+    return hit, t, b1, b2, it
+
+
+@dataclasses.dataclass
+class TraceResult:
+    """Per lane: ``t`` (inf where nothing was hit), ``patch`` (row of the table, INVALID
+    where the hit is not a patch), ``b1``, ``b2``, and ``pi``: the preliminary intersection of
+    another shape where that was hit first (its ``t`` measured from the original origin)."""
+
+    t: object
+    patch: object
+    b1: object
+    b2: object
+    pi: object
+    crossings: object
+    newton_iterations: object
+
+
+@dr.syntax
+def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
+          iterations: int = NEWTON_ITERATIONS) -> TraceResult:
+    """Nearest hit within [tmin, tmax) of ray (o, d), d unit, among the smooth patches and the
+    other shapes of ``scene`` (whose hull meshes ``ps`` describes).
+
+    The precision of ``o`` and ``d`` (and of ``ps.table``) is the precision of the Newton
+    solve: ``mi.Point3f`` when rendering, float64 arrays for exact answers in
+    :meth:`PatchMesh.intersect`; Embree always sees the float32 ray."""
+    Float = type(o.x)
+    e1, e2 = _frame(d)
+    active = mi.Bool(active)
+    tmin = Float(tmin)
+    t_cur = tmin - ps.backoff
+    best_t = dr.select(active, Float(tmax), dr.inf)
+    best_patch = mi.UInt32(INVALID)
+    best_b1 = Float(0.0)
+    best_b2 = Float(0.0)
+    other_pi = dr.zeros(mi.PreliminaryIntersection3f)
+    last = mi.UInt32(INVALID)
+    pending = mi.UInt32(INVALID)
+    t_pending = Float(0.0)
+    crossings = mi.UInt32(0)
+    newton_its = mi.UInt32(0)
+    walking = mi.Bool(active)
+    while walking:
+        # Either test the neighbour queued by the last wall crossing, or find the next
+        # crossing. Neighbouring prisms can share a wall exactly (coplanar normals along an
+        # edge, as on spheres and cylinders); Embree then reports one of the two coincident
+        # triangles, and stepping past it would skip the other: so a wall crossing always
+        # tests the patch across that wall too.
+        use_pending = walking & (pending != INVALID)
+        tracing = walking & ~use_pending
+        ray = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d), mi.Float(best_t - t_cur))
+        pi = scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
+        hit = tracing & pi.is_valid()
+        t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
+        is_hull, prism = ps.classify(pi)
+        is_hull &= hit
+        local = pi.prim_index % 8
+        wall = is_hull & (local >= 2)
+        crossed = dr.gather(mi.UInt32, ps.prism_patch, prism, is_hull)
+        candidate = dr.select(use_pending, pending, dr.select(is_hull, crossed, INVALID))
+        test = (candidate != INVALID) & (candidate != last)
+        if test:
+            patch = ps.table.fetch(candidate, test)
+            b1, b2 = _initial_guess(patch, dr.gather(Float, ps.s_mid, candidate, test),
+                                    o, d, dr.maximum(t_c, tmin))
+            diameter = dr.gather(Float, ps.diameter, candidate, test)
+            ok, t_hit, b1, b2, its = newton_patch(patch, o, d, e1, e2, b1, b2, diameter, test,
+                                                  iterations)
+            newton_its += its
+            if ok & (t_hit >= tmin) & (t_hit < best_t):
+                best_t = t_hit
+                best_patch = candidate
+                best_b1 = b1
+                best_b2 = b2
+        if hit & ~is_hull & (t_c >= tmin):
+            # An ordinary shape: opaque, so nothing behind it matters.
+            best_t = t_c
+            best_patch = mi.UInt32(INVALID)
+            other_pi = pi
+            other_pi.t = mi.Float(t_c)
+        last = dr.select(test, candidate, last)
+        pending = dr.select(wall, dr.gather(mi.UInt32, ps.prism_neighbor,
+                                            prism * 3 + (local - 2) // 2, wall), INVALID)
+        t_pending = t_c
+        x_c = o + t_c * d
+        t_cur = dr.select(hit, t_c + (1.0 + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
+        crossings += dr.select(hit, 1, 0)
+        walking = (hit | use_pending | (pending != INVALID)) & (crossings < MAX_CROSSINGS)
+    other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
+    best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
+    return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,
+                       crossings=crossings, newton_iterations=newton_its)
+
+
+def surface_at(ps: PatchSet, patch_id, b1, b2, active=True):
+    """Point, unit true normal and the two tangents of the surface at a hit."""
+    patch = ps.table.fetch(patch_id, active)
+    r, t1, t2 = patch.jet(b1, b2)
+    return r, surface_normal(patch, t1, t2), t1, t2
+
+
+# --------------------------------------------------------------------------------------
+# NumPy-facing intersection (PatchMesh.intersect)
+
+
+def hull_mesh(name, hulls, Float=None):
+    """An ``mi.Mesh`` whose triangles are the prisms' (what Embree traces as candidates)."""
+    mesh = mi.Mesh(name, len(hulls.vertices), len(hulls.faces), has_vertex_normals=False,
+                   has_vertex_texcoords=False)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(hulls.vertices.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(hulls.faces.astype(np.uint32).ravel())
+    params.update()
+    return mesh
+
+
+def ensure_variant():
+    """The Mitsuba variant to trace with: the one set, or ``llvm_ad_rgb`` if none is."""
+    variant = mi.variant()
+    if variant is None:
+        mi.set_variant("llvm_ad_rgb")
+        variant = "llvm_ad_rgb"
+    if variant.startswith("scalar"):
+        from .errors import SpherePatchError
+
+        raise SpherePatchError(f"sphere_patch needs a vectorized Mitsuba variant (llvm_* or "
+                               f"cuda_*), not {variant!r}")
+    return variant
+
+
+@dataclasses.dataclass
+class Hit:
+    """Result of :meth:`PatchMesh.intersect`, NumPy arrays per ray."""
+
+    t: np.ndarray        # (n,) inf where missed
+    face: np.ndarray     # (n,) patch (face) index, -1 where missed
+    bary: np.ndarray     # (n, 3)
+    point: np.ndarray    # (n, 3) r_s
+    normal: np.ndarray   # (n, 3) true surface normal at the hit
+    crossings: np.ndarray
+    newton_iterations: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.face >= 0
+
+
+def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
+    """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``;
+    ``Float`` (default ``mi.Float``) is the precision of the table."""
+    Float = Float or mi.Float
+    from .mesh import interior_edges
+
+    F = patch_mesh.face_count
+    diameter = np.zeros(F)
+    diameter[hulls.patch] = hulls.diameter
+    s_mid = np.zeros(F)
+    s_mid[hulls.patch] = hulls.s_mean
+    # neighbour[f, e]: the face across edge (e, e+1) of face f
+    neighbor = np.full((F, 3), INVALID, dtype=np.uint32)
+    _, faces, local = interior_edges(patch_mesh.faces, patch_mesh.valid)
+    neighbor[faces[:, 0], local[:, 0]] = faces[:, 1]
+    neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
+    return PatchSet(table=patch_mesh.dr_table(Float),
+                    diameter=Float(diameter), s_mid=Float(s_mid),
+                    prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
+                    prism_neighbor=mi.UInt32(neighbor[hulls.patch].ravel()),
+                    hulls=hull_shapes, backoff=float(hulls.diameter.max()))
+
+
+class Tracer:
+    """A Mitsuba scene holding the prisms of one PatchMesh, and the kernel's PatchSet."""
+
+    def __init__(self, patch_mesh, hulls=None, double=True):
+        from .hulls import build_hulls
+
+        self.variant = ensure_variant()
+        self.hulls = hulls if hulls is not None else build_hulls(patch_mesh)
+        self.mesh = hull_mesh("spherepatch_hulls", self.hulls)
+        self.scene = mi.load_dict({"type": "scene", "hulls": self.mesh})
+        self.Float = dr.float64_array_t(mi.Float) if double else mi.Float
+        self.Array3 = dr.float64_array_t(mi.Point3f) if double else mi.Point3f
+        self.patchset = patch_set(patch_mesh, self.hulls, [(mi.ShapePtr(self.mesh), 0)],
+                                  self.Float)
+
+    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, iterations=NEWTON_ITERATIONS):
+        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        if o.shape != d.shape:
+            raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
+        length = np.linalg.norm(d, axis=1)
+        ok = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (length > 0)
+        du = np.where(ok[:, None], d / np.where(length > 0, length, 1)[:, None], [0, 0, 1])
+        o = np.where(ok[:, None], o, 0.0)
+        scale = np.where(ok, length, 1.0)
+        tmin_a = np.broadcast_to(np.asarray(tmin, float), len(o)) * scale
+        tmax_a = np.broadcast_to(np.asarray(tmax, float), len(o)) * scale
+        tmax_a = np.minimum(tmax_a, np.finfo(np.float32).max)
+
+        F, A3 = self.Float, self.Array3
+        res = trace(self.scene, self.patchset, A3(o.T), A3(du.T), F(tmin_a), F(tmax_a),
+                    mi.Bool(ok), iterations)
+        hit = res.patch != INVALID
+        r, nrm, _, _ = surface_at(self.patchset, res.patch, res.b1, res.b2, hit)
+        dr.eval(res.t, res.patch, res.b1, res.b2, r, nrm, res.crossings, res.newton_iterations)
+        mask = hit.numpy()
+        face = np.where(mask, res.patch.numpy().astype(np.int64), -1)
+        b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
+        bary = np.where(mask[:, None], np.stack([b1, b2, 1.0 - b1 - b2], axis=1), 0.0)
+        t = np.where(mask, res.t.numpy().astype(np.float64) / scale, np.inf)
+        point = np.where(mask[:, None], r.numpy().T.astype(np.float64), np.nan)
+        normal = np.where(mask[:, None], nrm.numpy().T.astype(np.float64), np.nan)
+        return Hit(t=t, face=face, bary=bary, point=point, normal=normal,
+                   crossings=res.crossings.numpy(), newton_iterations=res.newton_iterations.numpy())

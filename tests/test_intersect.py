@@ -1,0 +1,228 @@
+"""Direct ray intersection with the smooth surface (Newton along the patch, Embree candidates)."""
+
+import numpy as np
+import pytest
+
+import sphere_patch as sp
+
+from conftest import icosphere
+from helpers import edge_pairs, random_bary, vertex_samples
+
+
+def sphere_hits(o, d, radius=1.0):
+    """Analytic first hit of unit-direction rays with the sphere |x| = radius (inf: miss), and
+    the distance of each ray's line from the centre."""
+    b = np.einsum("ij,ij->i", o, d)
+    c = np.einsum("ij,ij->i", o, o) - radius ** 2
+    disc = b * b - c
+    t = np.where(disc >= 0, -b - np.sqrt(np.maximum(disc, 0)), np.inf)
+    t = np.where((t < 0) & (disc >= 0), -b + np.sqrt(np.maximum(disc, 0)), t)
+    t = np.where(t < 0, np.inf, t)
+    line_dist = np.sqrt(np.maximum(c + radius ** 2 - b * b, 0))
+    return t, line_dist
+
+
+def rays_at(rng, targets, distance):
+    """Rays from random points on a sphere of the given radius towards the targets."""
+    o = rng.normal(size=targets.shape)
+    o *= distance / np.linalg.norm(o, axis=1, keepdims=True)
+    d = targets - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@pytest.fixture(scope="module")
+def ico():
+    v, f, n = icosphere(2)
+    return sp.PatchMesh(v, f, n)
+
+
+def test_sphere_million_rays(ico):
+    rng = np.random.default_rng(0)
+    n = 10 ** 6
+    o, d = rays_at(rng, rng.uniform(-1.2, 1.2, (n, 3)), 3.0)
+    hit = ico.intersect(o, d)
+    t_ref, line_dist = sphere_hits(o, d)
+    clear = np.abs(line_dist - 1.0) > 1e-5          # not within 1e-5 R of tangency
+    assert np.isfinite(t_ref).sum() > 0.4 * n and (~np.isfinite(t_ref)).sum() > 0.3 * n
+    assert np.count_nonzero((hit.mask != np.isfinite(t_ref)) & clear) == 0
+    both = hit.mask & np.isfinite(t_ref)
+    assert np.abs(hit.t[both] - t_ref[both]).max() <= 1e-5
+
+
+def test_hits_lie_on_their_patch_and_on_the_ray(spot):
+    rng = np.random.default_rng(1)
+    lo, hi = spot.vertices.min(axis=0), spot.vertices.max(axis=0)
+    o, d = rays_at(rng, rng.uniform(lo, hi, (200000, 3)), 4.0)
+    d *= rng.uniform(0.5, 2.0, (len(d), 1))          # non-unit directions: t in their units
+    hit = spot.intersect(o, d)
+    assert hit.mask.mean() > 0.3
+    diag = spot.prepared.bbox_diagonal
+    m = hit.mask
+    assert np.all(hit.bary[m] >= 0) and np.allclose(hit.bary[m].sum(axis=1), 1)
+    assert np.abs(spot.evaluate(hit.face[m], hit.bary[m]) - hit.point[m]).max() <= 1e-6 * diag
+    assert np.abs(o[m] + hit.t[m, None] * d[m] - hit.point[m]).max() <= 1e-6 * diag
+    np.testing.assert_allclose(hit.normal[m], spot.normal(hit.face[m], hit.bary[m]), atol=1e-9)
+    assert np.all(np.isinf(hit.t[~m])) and np.all(hit.face[~m] == -1)
+
+
+def test_first_hit_matches_dense_tessellation(spot):
+    """Against Mitsuba's Embree on the 64-segment tessellation: same hits, same t within the
+    tessellation's own error, and no hit of ours lies behind a nearer surface."""
+    import mitsuba as mi
+
+    from sphere_patch.intersect import ensure_variant
+    from sphere_patch.tessellate import barycentric_grid
+
+    ensure_variant()
+    seg = 64
+    tess = spot.tessellate(seg)
+    mesh = mi.Mesh("tess", len(tess.vertices), len(tess.faces))
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(tess.vertices.astype(np.float32).ravel())
+    params["faces"] = mi.UInt32(tess.faces.astype(np.uint32).ravel())
+    params.update()
+    scene = mi.load_dict({"type": "scene", "m": mesh})
+    del tess, params
+
+    # The tessellation's own error: the surface's deviation from its sub-triangles, sampled
+    # at sub-triangle edge midpoints on every patch (bounds the chord error to ~10%).
+    ij, _ = barycentric_grid(2 * seg)
+    mid = (ij % 2).sum(axis=1) > 0
+    bm = np.stack([ij[mid, 0], ij[mid, 1], 2 * seg - ij[mid].sum(axis=1)], 1) / (2 * seg)
+    rng = np.random.default_rng(2)
+    fs = rng.choice(spot.face_count, 300, replace=False)
+    face = np.repeat(fs, len(bm))
+    bary = np.tile(bm, (len(fs), 1))
+    surf = spot.evaluate(face, bary)
+    # the flat sub-triangle point at a midpoint is the mean of the two grid neighbours
+    i2, j2 = ij[mid, 0], ij[mid, 1]
+    ia, ja = i2 // 2, j2 // 2
+    ib, jb = (i2 + 1) // 2, (j2 + 1) // 2
+    ga = np.stack([ia, ja, seg - ia - ja], 1) / seg
+    gb = np.stack([ib, jb, seg - ib - jb], 1) / seg
+    chord = 0.5 * (spot.evaluate(face, np.tile(ga, (len(fs), 1))) +
+                   spot.evaluate(face, np.tile(gb, (len(fs), 1))))
+    err_bound = 1.5 * np.linalg.norm(surf - chord, axis=1).max() + 1e-6
+
+    n = 300000
+    lo, hi = spot.vertices.min(axis=0), spot.vertices.max(axis=0)
+    o, d = rays_at(rng, rng.uniform(lo, hi, (n, 3)), 4.0)
+    hit = spot.intersect(o, d)
+    ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
+    si = scene.ray_intersect(ray)
+    t_tess = np.where(si.is_valid().numpy(), si.t.numpy(), np.inf)
+    cos = np.abs(np.einsum("ij,ij->i", si.n.numpy().T, d))
+    steep = np.isfinite(t_tess) & (cos > 0.2)
+    # every non-grazing hit of the tessellation is ours too, at the same t within the bound
+    assert steep.sum() > 0.3 * n
+    assert np.all(hit.mask[steep])
+    off = steep & (np.abs(hit.t - t_tess) > err_bound / 0.2 + 1e-5)
+    # Where they differ, Embree slipped through the tessellation between two of its
+    # triangles (it is not watertight at float32): our hit is nearer, and the tessellation
+    # is there, as a ray started just before our hit point shows. It must stay rare.
+    assert off.sum() <= 1e-4 * n
+    assert np.all(hit.t[off] < t_tess[off])
+    back = 1e-2
+    o2 = o[off] + (hit.t[off, None] - back) * d[off]
+    si2 = scene.ray_intersect(mi.Ray3f(mi.Point3f(o2.T.astype(np.float32)),
+                                       mi.Vector3f(d[off].T.astype(np.float32))))
+    assert np.all(np.abs(si2.t.numpy() - back) <= err_bound / 0.2 + 1e-5)
+    # and we never return a hit behind a nearer tessellated surface
+    both = hit.mask & np.isfinite(t_tess)
+    grazing_slack = err_bound / np.maximum(cos[both], 1e-3)
+    assert np.all(hit.t[both] <= t_tess[both] + grazing_slack + 1e-5)
+    # misses where the tessellation hits happen only at grazing incidence
+    assert np.all(cos[np.isfinite(t_tess) & ~hit.mask] < 0.2)
+
+
+@pytest.mark.parametrize("name", ["spot", "ico"])
+def test_watertight_no_pinholes(name, request, spot):
+    """Rays from outside aimed at vertices, at points on edges, and at points just inside a
+    closed surface must all hit it before (or at) the target: 0 pinholes in 10^6 rays."""
+    m = spot if name == "spot" else request.getfixturevalue("ico")
+    rng = np.random.default_rng(4)
+    fv, bv = vertex_samples(m.face_count)
+    f0, b0, _, _ = edge_pairs(m, steps=7)
+    k = 350000
+    iv = rng.integers(0, len(fv), k)
+    ie = rng.integers(0, len(f0), k)
+    fi = rng.integers(0, m.face_count, 10 ** 6 - 2 * k)
+    bi = random_bary(rng, len(fi), include_edges=False)
+    faces = np.concatenate([fv[iv], f0[ie], fi])
+    bary = np.concatenate([bv[iv], b0[ie], bi])
+    on_surface = m.evaluate(faces, bary)
+    inward = -m.normal(faces, bary)
+    depth = np.where(np.arange(len(faces)) < 2 * k, 0.0, 1e-3 * m.prepared.bbox_diagonal)
+    targets = on_surface + depth[:, None] * inward
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o, d = rays_at(rng, targets - centre, 2.0 * m.prepared.bbox_diagonal)
+    o += centre
+    t_target = np.einsum("ij,ij->i", targets - o, d)
+    hit = m.intersect(o, d)
+    slack = 1e-6 * m.prepared.bbox_diagonal
+    pinholes = ~hit.mask | (hit.t > t_target + slack)
+    assert np.count_nonzero(pinholes) == 0
+
+
+def test_rays_leaving_the_surface_do_not_return(ico, spot):
+    rng = np.random.default_rng(5)
+    for m, convex in ((ico, True), (spot, False)):
+        fid = rng.integers(0, m.face_count, 100000)
+        b = random_bary(rng, len(fid))
+        p, nrm = m.evaluate(fid, b), m.normal(fid, b)
+        d = rng.normal(size=p.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d *= np.sign(np.einsum("ij,ij->i", d, nrm))[:, None]    # away from the surface
+        diag = m.prepared.bbox_diagonal
+        hit = m.intersect(p, d, tmin=1e-6 * diag)
+        if convex:
+            assert hit.mask.sum() == 0
+        else:
+            assert np.all(hit.t[hit.mask] > 1e-3 * diag)
+
+
+def test_misses_tmax_and_origins_inside(ico):
+    rng = np.random.default_rng(6)
+    # rays far from every hull
+    o = np.tile([5.0, 5.0, 5.0], (1000, 1))
+    d = np.tile([1.0, 0.0, 0.0], (1000, 1))
+    assert ico.intersect(o, d).mask.sum() == 0
+    # tmax before the surface
+    o = np.tile([0.0, 0.0, 3.0], (1000, 1))
+    d = np.tile([0.0, 0.0, -1.0], (1000, 1))
+    assert ico.intersect(o, d, tmax=1.9).mask.sum() == 0
+    hit = ico.intersect(o, d, tmax=2.1)
+    assert hit.mask.all() and np.allclose(hit.t, 2.0, atol=1e-9)
+    # origins inside the prisms (just above and below the surface), both directions
+    fid = rng.integers(0, ico.face_count, 20000)
+    b = random_bary(rng, len(fid))
+    p = ico.evaluate(fid, b)
+    for offset, sign in ((1e-3, -1.0), (-1e-3, 1.0), (-1e-3, -1.0)):
+        o = p * (1.0 + offset)
+        d = sign * p
+        hit = ico.intersect(o, d)
+        t_ref, _ = sphere_hits(o, d / np.linalg.norm(d, axis=1, keepdims=True))
+        assert hit.mask.all()
+        np.testing.assert_allclose(hit.t * np.linalg.norm(d, axis=1), t_ref, atol=1e-9)
+
+
+def test_bad_rays_are_misses_not_nan(ico):
+    o = np.array([[0, 0, 3.0], [np.nan, 0, 0], [0, 0, 3.0]])
+    d = np.array([[0, 0, 0.0], [0, 0, -1.0], [0, 0, -1.0]])
+    hit = ico.intersect(o, d)
+    assert list(hit.face[:2]) == [-1, -1] and hit.face[2] >= 0
+
+
+def test_float32_render_path_is_accurate(ico):
+    """The float32 kernel that the renderer uses: hits agree with the sphere at float32 level."""
+    from sphere_patch.intersect import Tracer
+
+    tracer = Tracer(ico, double=False)
+    rng = np.random.default_rng(7)
+    o, d = rays_at(rng, rng.uniform(-0.9, 0.9, (200000, 3)), 3.0)
+    hit = tracer.intersect(o, d)
+    t_ref, line_dist = sphere_hits(o, d)
+    clear = np.abs(line_dist - 1.0) > 1e-3
+    assert np.count_nonzero((hit.mask != np.isfinite(t_ref)) & clear) == 0
+    both = hit.mask & np.isfinite(t_ref) & clear
+    assert np.abs(hit.t[both] - t_ref[both]).max() <= 2e-5
