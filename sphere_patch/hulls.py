@@ -31,6 +31,12 @@ SAMPLE_STEPS = 8
 MARGIN_REL = 0.25
 MARGIN_ABS = 1e-4
 
+#: Each prism is scaled by 1 + HULL_GROWTH about its centre, so neighbours overlap instead
+#: of sharing faces and edges exactly. Embree (in Mitsuba's non-robust mode) can let a ray
+#: slip between two triangles along a shared edge; a ray lying in the plane of a wall (radial
+#: rays through the edges of a sphere mesh do) would otherwise slip through both caps.
+HULL_GROWTH = 1e-3
+
 
 @dataclasses.dataclass(frozen=True)
 class Hulls:
@@ -97,6 +103,9 @@ def build_hulls(patch_mesh, steps=SAMPLE_STEPS) -> Hulls:
     bottom = P + lo[:, None, None] * N
     top = P + hi[:, None, None] * N
     corners = np.concatenate([bottom, top], axis=1)          # (P, 6, 3)
+    centre = corners.mean(axis=1, keepdims=True)
+    corners = centre + (1.0 + HULL_GROWTH) * (corners - centre)
+    bottom, top = corners[:, :3], corners[:, 3:]
 
     # Walls: for edge (i, j), quad B_i B_j T_j T_i. Outer diagonal = the one whose midpoint
     # lies further from the opposite corner, measured across the edge within the face plane.

@@ -35,12 +35,12 @@ NEWTON_ITERATIONS = 12
 #: Iterates stay within the triangle enlarged by this much in barycentric units.
 CLAMP_MARGIN = 0.1
 #: Largest barycentric step of one Newton iteration.
-TRUST_STEP = 0.5
+TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
 #: two patches of an edge both accept rays aimed at the edge, so none slips between them.
 EDGE_TOLERANCE = 1e-5
-#: Upper bound on prism crossings visited per ray (termination guarantee).
-MAX_CROSSINGS = 64
+#: Upper bound on the steps of the candidate walk per ray (termination guarantee).
+MAX_STEPS = 64
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (1 + max|x|): a few
 #: float32 ulps, so Embree does not report the same triangle again but nearby crossings are
 #: still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes).
@@ -53,16 +53,16 @@ class PatchSet:
     """What the kernel needs to know about the patches in a scene.
 
     ``table`` holds every patch's constants, ``diameter`` its prism's size (for the
-    acceptance tolerance) and ``s_mid`` its mean offset (for Newton's starting point). Per prism q: ``prism_patch[q]`` is its row of ``table`` and
-    ``prism_neighbor[3q + e]`` the row of the patch across its edge e (INVALID on
-    boundaries). ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the
+    acceptance tolerance), ``s_mid`` its mean offset (for Newton's starting point) and
+    ``neighbor[3f + e]`` the patch across edge e (corners e, e+1) of patch f (INVALID on
+    boundaries). ``prism_patch[q]`` is the patch of prism q. ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the
     scene; ``backoff`` is the largest prism diameter."""
 
     table: object
     diameter: object
     s_mid: object
     prism_patch: object
-    prism_neighbor: object
+    neighbor: object
     hulls: list
     backoff: float
 
@@ -100,23 +100,31 @@ def _project_to_triangle(p0, p1, p2, x):
     return 1.0 - beta2 - beta3, beta2
 
 
-def _initial_guess(patch, s_mid, o, d, t_entry):
-    """Starting barycentrics for Newton: where the ray meets the plane of the offset triangle
-    T(s_mid) (corners p_i + s_mid n_i, the level set of the guide field at the patch's mean
-    offset). A point of T(s) has guide coordinates (b, s) exactly, so the first surface point
-    lies on the ray's own guide line, close to the hit. Rays nearly parallel to that plane
-    start from the projection of their prism entry point instead."""
+def _initial_guesses(patch, s_mid, o, d, t_entry, t_far):
+    """Two starting points for Newton, and whether the ray is oblique to the patch.
+
+    The first is where the ray meets the plane of the offset triangle T(s_mid) (corners
+    p_i + s_mid n_i, the guide field's level set at the patch's mean offset): a point of T(s)
+    has guide coordinates (b, s) exactly, so for rays crossing the patch steeply the first
+    surface point lies on the ray's own guide line, next to the hit. Rays nearly parallel to
+    that plane start instead from the projection of their prism entry point. The second guess
+    (for a retry at grazing incidence, where the 2-D Newton map folds) is the projection of
+    the ray point ``t_far`` (further along the chord through the prism)."""
     q0 = patch.p[0] + s_mid * patch.n[0]
     q1 = patch.p[1] + s_mid * patch.n[1]
     q2 = patch.p[2] + s_mid * patch.n[2]
     nrm = dr.cross(q1 - q0, q2 - q0)
     dn = dr.dot(d, nrm)
-    steep = dr.abs(dn) > 0.2 * dr.norm(nrm)
+    cos = dr.abs(dn) / dr.maximum(dr.norm(nrm), dr.epsilon(type(dn)))
+    steep = cos > 0.2
     t_plane = dr.dot(q0 - o, nrm) / dr.select(steep, dn, 1.0)
     x = o + dr.select(steep, t_plane, t_entry) * d
     b1, b2 = _project_to_triangle(q0, q1, q2, x)
     b1e, b2e = _project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x)
-    return _clamp(dr.select(steep, b1, b1e), dr.select(steep, b2, b2e), 0.0)
+    first = _clamp(dr.select(steep, b1, b1e), dr.select(steep, b2, b2e), 0.0)
+    x2 = o + dr.select(steep, t_entry, t_far) * d
+    second = _clamp(*_project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x2), 0.0)
+    return first, second, cos < 0.5
 
 
 def _clamp(b1, b2, margin):
@@ -133,7 +141,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     """Intersect ray (o, d) (d unit, e1/e2 completing an orthonormal frame) with one patch
     per lane, starting from barycentric (b1, b2).
 
-    Returns ``(hit, t, b1, b2, iterations_used)``; (b1, b2) are clamped into the patch."""
+    Returns a :class:`NewtonResult`; (b1, b2) are clamped into the patch."""
     it = mi.UInt32(0)
     strikes = mi.UInt32(0)
     done = mi.Bool(~active)
@@ -160,20 +168,44 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         done |= (size < converged) | (det == 0) | (strikes >= 2)
         it += 1
 
-    inside = (b1 >= -EDGE_TOLERANCE) & (b2 >= -EDGE_TOLERANCE) & (b1 + b2 <= 1.0 + EDGE_TOLERANCE)
-    # Report a point of the patch itself: clamp the last few ulps outside back in.
-    b1, b2 = _clamp(b1, b2, 0.0)
+    eps = dr.epsilon(type(b1))
+    # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
+    # linear convergence at grazing incidence, where the ray is nearly tangent.
+    tol = 0.01 * dr.sqrt(eps) * diameter
     r, _, _ = patch.jet(b1, b2, derivatives=False)
     v = r - o
     t = dr.dot(v, d)
-    residual = dr.norm(v - t * d)
-    eps = dr.epsilon(type(t))
     scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
-    # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
-    # linear convergence at grazing incidence, where the ray is nearly tangent.
-    tol = 0.01 * dr.sqrt(eps) * diameter + 16.0 * eps * scale
-    hit = active & inside & (residual <= tol)
-    return hit, t, b1, b2, it
+    converged = active & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
+    b3 = 1.0 - b1 - b2
+    inside = dr.minimum(dr.minimum(b1, b2), b3) >= -EDGE_TOLERANCE
+    # A root on the patch's extension lies across the edge opposite the most negative
+    # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
+    exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
+                          dr.select(b2 <= b3, mi.UInt32(2), mi.UInt32(0)))
+    # Report a point of the patch itself: clamp the last few ulps outside back in.
+    c1, c2 = _clamp(b1, b2, 0.0)
+    r, _, _ = patch.jet(c1, c2, derivatives=False)
+    t_in = dr.dot(r - o, d)
+    hit = converged & inside
+    return NewtonResult(hit=hit, t=dr.select(inside, t_in, t), b1=c1, b2=c2, iterations=it,
+                        across=converged & ~inside, exit_edge=exit_edge)
+
+
+@dataclasses.dataclass
+class NewtonResult:
+    """Outcome of :func:`newton_patch` per lane: ``hit`` (converged inside the patch) at
+    ray parameter ``t`` and barycentrics ``(b1, b2)``; ``across``: converged on the patch's
+    extension beyond edge ``exit_edge``, so the surface point is probably on the neighbour
+    there."""
+
+    hit: object
+    t: object
+    b1: object
+    b2: object
+    iterations: object
+    across: object
+    exit_edge: object
 
 
 @dataclasses.dataclass
@@ -214,6 +246,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     pending = mi.UInt32(INVALID)
     t_pending = Float(0.0)
     crossings = mi.UInt32(0)
+    steps = mi.UInt32(0)
     newton_its = mi.UInt32(0)
     walking = mi.Bool(active)
     while walking:
@@ -235,19 +268,36 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         crossed = dr.gather(mi.UInt32, ps.prism_patch, prism, is_hull)
         candidate = dr.select(use_pending, pending, dr.select(is_hull, crossed, INVALID))
         test = (candidate != INVALID) & (candidate != last)
+        across = mi.UInt32(INVALID)
         if test:
             patch = ps.table.fetch(candidate, test)
-            b1, b2 = _initial_guess(patch, dr.gather(Float, ps.s_mid, candidate, test),
-                                    o, d, dr.maximum(t_c, tmin))
             diameter = dr.gather(Float, ps.diameter, candidate, test)
-            ok, t_hit, b1, b2, its = newton_patch(patch, o, d, e1, e2, b1, b2, diameter, test,
-                                                  iterations)
-            newton_its += its
-            if ok & (t_hit >= tmin) & (t_hit < best_t):
-                best_t = t_hit
+            t_in = dr.maximum(t_c, tmin)
+            first, second, oblique = _initial_guesses(
+                patch, dr.gather(Float, ps.s_mid, candidate, test), o, d, t_in,
+                t_in + 0.5 * diameter)
+            res = newton_patch(patch, o, d, e1, e2, first[0], first[1], diameter, test,
+                               iterations)
+            newton_its += res.iterations
+            retry = test & ~res.hit & ~res.across & oblique
+            if retry:
+                res2 = newton_patch(patch, o, d, e1, e2, second[0], second[1], diameter, retry,
+                                    iterations)
+                newton_its += res2.iterations
+                res = res2
+            if res.hit & (res.t >= tmin) & (res.t < best_t):
+                best_t = res.t
                 best_patch = candidate
-                best_b1 = b1
-                best_b2 = b2
+                best_b1 = res.b1
+                best_b2 = res.b2
+            # Converged just past one of its edges: the ray meets the neighbour there, whose
+            # prism crossing may have been too close to this one to be reported.
+            go_across = res.across & (res.t >= tmin) & (res.t < best_t)
+            if go_across:
+                across = dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + res.exit_edge, go_across)
+                # Both extensions past a ridge can meet a ray that passes over it; going back
+                # to the patch that sent us here would only repeat the pair.
+                across = dr.select(across == last, INVALID, across)
         if hit & ~is_hull & (t_c >= tmin):
             # An ordinary shape: opaque, so nothing behind it matters.
             best_t = t_c
@@ -255,13 +305,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             other_pi = pi
             other_pi.t = mi.Float(t_c)
         last = dr.select(test, candidate, last)
-        pending = dr.select(wall, dr.gather(mi.UInt32, ps.prism_neighbor,
-                                            prism * 3 + (local - 2) // 2, wall), INVALID)
+        wall_neighbor = dr.gather(mi.UInt32, ps.neighbor, crossed * 3 + (local - 2) // 2, wall)
+        pending = dr.select(across != INVALID, across, dr.select(wall, wall_neighbor, INVALID))
         t_pending = t_c
         x_c = o + t_c * d
         t_cur = dr.select(hit, t_c + (1.0 + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
         crossings += dr.select(hit, 1, 0)
-        walking = (hit | use_pending | (pending != INVALID)) & (crossings < MAX_CROSSINGS)
+        steps += 1
+        walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS)
     other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
     best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
     return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,
@@ -340,7 +391,7 @@ def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
     return PatchSet(table=patch_mesh.dr_table(Float),
                     diameter=Float(diameter), s_mid=Float(s_mid),
                     prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
-                    prism_neighbor=mi.UInt32(neighbor[hulls.patch].ravel()),
+                    neighbor=mi.UInt32(neighbor.ravel()),
                     hulls=hull_shapes, backoff=float(hulls.diameter.max()))
 
 
@@ -382,7 +433,7 @@ class Tracer:
         mask = hit.numpy()
         face = np.where(mask, res.patch.numpy().astype(np.int64), -1)
         b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
-        bary = np.where(mask[:, None], np.stack([b1, b2, 1.0 - b1 - b2], axis=1), 0.0)
+        bary = np.where(mask[:, None], np.stack([b1, b2, np.maximum(1.0 - b1 - b2, 0.0)], axis=1), 0.0)
         t = np.where(mask, res.t.numpy().astype(np.float64) / scale, np.inf)
         point = np.where(mask[:, None], r.numpy().T.astype(np.float64), np.nan)
         normal = np.where(mask[:, None], nrm.numpy().T.astype(np.float64), np.nan)
