@@ -12,6 +12,7 @@ LLVM_PATH = _llvm.configure()
 
 from .mesh import MeshWarning, PreparedMesh  # noqa: E402
 from .patchmesh import PatchMesh  # noqa: E402
+from . import smooth  # noqa: E402,F401  (registers method="smooth")
 
 __version__ = "0.1.0"
 __all__ = ["PatchMesh", "PreparedMesh", "MeshError", "MeshWarning", "SpherePatchError",

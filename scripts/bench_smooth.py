@@ -1,0 +1,73 @@
+"""Evaluation cost of the surface constructions: points per second of ``PatchMesh.evaluate``
+(the point only) and ``PatchMesh.normal`` (point and analytic tangents) on spot.obj, for
+``paper`` and ``smooth``, same random sample points, float64 on the LLVM backend.
+
+The Dr.Jit kernel is timed directly (gather + jet + dr.eval), best of --repeat runs after a
+warm-up, so JIT compilation and the NumPy conversions are excluded. Not a test.
+
+    .venv/bin/python scripts/bench_smooth.py [--points 1000000] [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+import sphere_patch as sp
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def bench(mesh, face, bary, derivatives, repeat, Float):
+    import drjit as dr
+
+    from sphere_patch.surface import array_types
+
+    _, _, UInt32, _ = array_types(Float)
+    table = mesh.dr_table(Float)
+    f = UInt32(face.astype(np.uint32))
+    b1, b2 = Float(bary[:, 0]), Float(bary[:, 1])
+    dr.eval(f, b1, b2)
+    best = np.inf
+    for _ in range(repeat + 1):
+        t0 = time.perf_counter()
+        r, t1, t2 = table.fetch(f).jet(b1, b2, derivatives=derivatives)
+        dr.eval(r, t1, t2) if derivatives else dr.eval(r)
+        dr.sync_thread()
+        best = min(best, time.perf_counter() - t0)
+    return len(face) / best
+
+
+def main():
+    import drjit as dr
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--points", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--mesh", default=os.path.join(ROOT, "scenes", "meshes", "spot.obj"))
+    ap.add_argument("--float32", action="store_true", help="float32 instead of float64")
+    args = ap.parse_args()
+    Float = dr.llvm.Float if args.float32 else dr.llvm.Float64
+    rng = np.random.default_rng(0)
+    base = sp.PatchMesh.load(args.mesh)
+    face = rng.integers(0, base.face_count, args.points)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], args.points)
+    print(f"{args.mesh}: {base.face_count} faces, {args.points} points, "
+          f"{'float32' if args.float32 else 'float64'}, LLVM, {dr.thread_count()} threads")
+    rates = {}
+    for method in ("paper", "smooth"):
+        mesh = sp.PatchMesh(None, None, method=method, _prepared=base.prepared)
+        for deriv in (False, True):
+            rates[method, deriv] = bench(mesh, face, bary, deriv, args.repeat, Float)
+            print(f"  {method:7s} {'point + tangents' if deriv else 'point only':17s} "
+                  f"{rates[method, deriv] / 1e6:8.2f} M points/s")
+    for deriv in (False, True):
+        print(f"  smooth / paper cost ({'point + tangents' if deriv else 'point only'}): "
+              f"{rates['paper', deriv] / rates['smooth', deriv]:.2f}x")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,566 @@
+"""``method="smooth"``: a tangent-continuous variant of the spherical interpolation.
+
+The paper's surface (:mod:`sphere_patch.surface`) finds the surface point of every point p of
+the flat triangle on its guide line ``p + t vg``, ``vg = b1 n1 + b2 n2 + b3 n3``, by blending
+three sphere intersections ``h = b1 t1 + b2 t2 + b3 t3``. Two things limit it: the blend's
+cross-edge derivative depends on the third corner of each face, so the normal jumps across
+edges; and the curvature of the interpolating sphere is linear in the angle between the two
+support spheres of a face, not a function of direction shared by all faces at a vertex.
+
+This construction keeps the guide field and changes what is found on the guide line:
+
+*vertex quadric*
+    At every vertex one symmetric matrix ``A_i`` (the second fundamental form ``II_i`` in the
+    tangent plane plus ``H_i n_i n_i^T``, ``H_i`` the mean curvature) fitted, by least squares
+    over all edges at the vertex, to the paper's support spheres: the support sphere of edge
+    i -> j is the circle through p_i and p_j tangent to the plane of n_i, with curvature
+    ``k_ij = 2 n_i.e / |e|^2``; a quadric ``Q_i(x) = (x - p_i)^T A_i (x - p_i) - 2 n_i.(x - p_i)``
+    passes through p_j exactly when ``ê^T A_i ê = k_ij`` (ê = e / |e|, the chord's direction),
+    so that is the fitted equation (Euler's formula ``k(w) = II(w, w)`` in the limit of short
+    chords). The support sphere itself is ``A = k I``; on a sphere every k is -1/R, the fit is
+    ``A = -I/R`` and ``Q_i`` is the sphere. Shared by every face at the vertex.
+*edge function*
+    ``F_e(x) = (1 - S(l)) Q_i(x) + S(l) Q_j(x)`` for edge i -> j, with
+    ``l = (x - p_i).e / |e|^2`` (the 3D projection onto the edge) and S the clamped smoothstep
+    ``3 l^2 - 2 l^3``. A function of 3D position built from the edge's data alone: both faces
+    of the edge see the same function. ``F_e`` vanishes at p_i and p_j with gradient
+    ``-2 n_i``, ``-2 n_j`` there (S' = 0 at the ends).
+*face function and surface point*
+    ``F(b, x) = sum_e W_e(b) F_e(x)`` with the weights of Gregory's convex combination,
+    ``W_e = (b_i b_j)^2 / ((b1 b2)^2 + (b2 b3)^2 + (b3 b1)^2)`` (1 on edge e, 0 on the other
+    two, all first derivatives zero on every edge). The surface point is
+    ``r(b) = p + t vg``, t the root of ``F(b, p + t vg) = 0`` nearest the triangle.
+
+Why it is tangent-continuous: on edge e the weights are (1, 0, 0) with zero gradient, so there
+``F = F_e`` and ``grad F = grad F_e`` (3D). The surface point of the edge is the point of the
+shared guide line where ``F_e = 0`` (no cracks), and differentiating ``F(b, r(b)) = 0`` gives
+``grad F_e . dr/db = 0``: the tangent plane is normal to ``grad F_e``, which both faces share.
+At a vertex every ``F_e`` has gradient ``-2 n_i``, so the surface interpolates p_i with
+normal n_i. On a sphere all Q_i are the sphere's own equation, so F is too: exact.
+
+Derivatives are analytic: the root t is found by a quadratic first guess and Newton steps on
+values; then ``dt/db = -(dF/db) / (dF/dt)`` at fixed t (implicit function theorem), with
+``dF/db`` carried through by a small forward-mode jet (:class:`_J`), so the code stays generic
+over Dr.Jit float32/float64 and every backend, and needs no AD inside symbolic loops.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import surface as _surface
+
+__all__ = ["smooth_table", "SmoothTable", "SmoothPatch", "smooth_jet", "vertex_quadrics",
+           "NEWTON_STEPS", "METHOD_NAME"]
+
+#: The name under which this construction is registered (``PatchMesh(..., method=...)``).
+METHOD_NAME = "smooth"
+
+#: Newton steps on the guide line after the quadratic first guess (exact on spheres at once).
+NEWTON_STEPS = 2
+
+#: The vertex function: "dupin" (every normal section a circle of curvature II(w, w), the
+#: paper's interpolating sphere with Euler's formula for its curvature) or "quadric"
+#: (``(x - p)^T (II + H n n^T) (x - p) - 2 n.(x - p)``).
+VERTEX_MODEL = "dupin"
+
+#: How an edge function blends its two corners' functions along the edge: "smoothstep"
+#: (clamped 3 l^2 - 2 l^3) or "linear" (l).
+EDGE_BLEND = "linear"
+
+#: Per-edge rank-1 correction of the corner forms (so that edge curves follow the support
+#: circles through both ends).
+RANK1_CORRECTION = True
+
+#: Relative weight of the isotropy prior in the per-vertex fit: it only decides directions the
+#: edges leave undetermined (two edges at a vertex) and is zero for isotropic data (spheres).
+ISOTROPY_PRIOR = 1e-7
+
+# Symmetric 3x3 storage order: xx, yy, zz, xy, xz, yz.
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+# --------------------------------------------------------------------------------------
+# Per-vertex quadrics and the per-face table (NumPy)
+
+
+def _tangent_frames(n):
+    """Orthonormal (u1, u2) completing unit normals n (V, 3); zero normals give any frame."""
+    a = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u1 = np.cross(n, a)
+    length = np.linalg.norm(u1, axis=1, keepdims=True)
+    u1 = np.where(length > 1e-12, u1 / np.where(length > 1e-12, length, 1.0), [[1.0, 0.0, 0.0]])
+    u2 = np.cross(n, u1)
+    return u1, u2
+
+
+def vertex_quadrics(vertices, faces, normals, valid=None, model=None):
+    """Per-vertex second fundamental forms, fitted to the support spheres of all edges at the
+    vertex: ``(II, H, abd, u1, u2)`` with ``II`` (V, 3, 3) the form embedded in 3D
+    (``a u1u1^T + b (u1u2^T + u2u1^T) + d u2u2^T``, zero along n), ``H = (a + d)/2``.
+
+    Least squares over the directed edges i -> j of the valid faces, of
+    ``II(w, w) / |w|^2 = k_ij`` (w the chord's projection on the tangent plane: Euler's formula;
+    the vertex function's normal section towards p_j is the support circle exactly when it
+    holds) for ``model="dupin"``, or of ``ê^T (II + H n n^T) ê = k_ij`` (ê the chord's
+    direction: the quadric passes through p_j) for ``model="quadric"``; plus a tiny isotropy
+    prior ``(a - d)^2 + 4 b^2`` that only decides what the edges leave open (two edges at a
+    vertex). Isotropic data (a sphere: every k_ij = -1/R) give ``II = -(I - n n^T)/R``."""
+    model = VERTEX_MODEL if model is None else model
+    v = np.asarray(vertices, np.float64)
+    n = np.asarray(normals, np.float64)
+    f = np.asarray(faces)
+    if valid is not None:
+        f = f[np.asarray(valid, bool)]
+    V = len(v)
+    pairs = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    pairs = np.concatenate([pairs, pairs[:, ::-1]])
+    pairs = np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    src, dst = pairs[:, 0], pairs[:, 1]
+    e = v[dst] - v[src]
+    ee = np.einsum("ek,ek->e", e, e)
+    u1, u2 = _tangent_frames(n)
+    c1 = np.einsum("ek,ek->e", e, u1[src])
+    c2 = np.einsum("ek,ek->e", e, u2[src])
+    cn = np.einsum("ek,ek->e", e, n[src])
+    tt = c1 * c1 + c2 * c2
+    ok = (ee > 0) & (tt > 1e-24 * ee)
+    src, e, ee, c1, c2, cn, tt = src[ok], e[ok], ee[ok], c1[ok], c2[ok], cn[ok], tt[ok]
+    k = 2.0 * cn / ee
+    if model == "quadric":
+        rows = np.stack([c1 * c1 + 0.5 * cn * cn, 2.0 * c1 * c2, c2 * c2 + 0.5 * cn * cn],
+                        axis=1) / ee[:, None]
+    else:
+        rows = np.stack([c1 * c1, 2.0 * c1 * c2, c2 * c2], axis=1) / tt[:, None]
+    M = np.zeros((V, 3, 3))
+    rhs = np.zeros((V, 3))
+    np.add.at(M, src, rows[:, :, None] * rows[:, None, :])
+    np.add.at(rhs, src, rows * k[:, None])
+    scale = np.trace(M, axis1=1, axis2=2) / 3.0
+    prior = np.array([[1.0, 0.0, -1.0], [0.0, 4.0, 0.0], [-1.0, 0.0, 1.0]])
+    M = M + (ISOTROPY_PRIOR * scale)[:, None, None] * prior + 1e-300 * np.eye(3)
+    # Vertices without edges (unused, or only on dropped faces): flat.
+    lonely = scale <= 0
+    M[lonely] = np.eye(3)
+    rhs[lonely] = 0.0
+    abd = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    a, b, d = abd.T
+    H = 0.5 * (a + d)
+    outer = lambda x, y: x[:, :, None] * y[:, None, :]
+    II = (a[:, None, None] * outer(u1, u1) + b[:, None, None] * (outer(u1, u2) + outer(u2, u1))
+          + d[:, None, None] * outer(u2, u2))
+    return II, H, abd, u1, u2
+
+
+#: Field names of the per-face table. p, n: (F, 3, 3); A: (F, 3, 6), the vertex forms II
+#: (symmetric, order xx yy zz xy xz yz); H: (F, 3) their mean curvatures; inv_ee: (F, 3),
+#: 1 / |p_{k+2} - p_{k+1}|^2 of the edge opposite corner k.
+TABLE_FIELDS = ("p", "n", "A", "H", "inv_ee")
+
+
+def smooth_table(vertices, faces, normals, valid=None):
+    """Per-face constants of the ``smooth`` construction (dict of float64 arrays, see
+    :data:`TABLE_FIELDS`). Faces with ``valid`` False get zero normals and forms: their
+    patch is the flat triangle."""
+    model = VERTEX_MODEL
+    II, H, _, _, _ = vertex_quadrics(vertices, faces, normals, valid, model=model)
+    p = np.asarray(vertices, np.float64)[faces]
+    n = np.asarray(normals, np.float64)[faces].copy()
+    Af = np.stack([II[:, r, c] for r, c in _SYM], axis=-1)[faces]       # (F, 3, 6)
+    Hf = H[faces]
+    IIf = II[faces]                                                      # (F, 3, 3, 3)
+    e = np.roll(p, -2, axis=1) - np.roll(p, -1, axis=1)                  # edge opposite corner k
+    ee = np.einsum("fik,fik->fi", e, e)
+    inv_ee = np.where(ee > 0, 1.0 / np.where(ee > 0, ee, 1.0), 0.0)
+    # Rank-1 corrections per edge end, so that the corner's function passes through the
+    # edge's other end (its normal section towards it is the support circle).
+    rho = np.zeros(ee.shape + (2,))
+    vdir = np.zeros(ee.shape + (2, 3))
+    for kk in range(3):
+        for end, (i, j) in enumerate((((kk + 1) % 3, (kk + 2) % 3), ((kk + 2) % 3, (kk + 1) % 3))):
+            ed = p[:, j] - p[:, i]
+            ni = n[:, i]
+            L2 = np.einsum("fk,fk->f", ed, ed)
+            en = np.einsum("fk,fk->f", ed, ni)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                k = 2.0 * en / L2
+                if model == "quadric":
+                    w = ed / np.sqrt(L2)[:, None]
+                    form = np.einsum("fa,fab,fb->f", w, IIf[:, i], w) + Hf[:, i] * (en * en / L2)
+                else:
+                    et = ed - en[:, None] * ni
+                    w = et / np.linalg.norm(et, axis=1, keepdims=True)
+                    form = np.einsum("fa,fab,fb->f", w, IIf[:, i], w)
+                r = k - form
+            good = np.isfinite(r) & np.all(np.isfinite(w), axis=1)
+            rho[:, kk, end] = np.where(good, r, 0.0)
+            vdir[:, kk, end] = np.where(good[:, None], w, 0.0)
+    if not RANK1_CORRECTION:
+        rho[:] = 0.0
+    if valid is not None:
+        bad = ~np.asarray(valid, bool)
+        n[bad] = 0.0
+        Af[bad] = 0.0
+        Hf[bad] = 0.0
+        rho[bad] = 0.0
+    return {"p": p, "n": n, "A": Af, "H": Hf, "inv_ee": inv_ee, "rho": rho, "v": vdir}
+
+
+# --------------------------------------------------------------------------------------
+# A forward-mode jet in the two parameter directions (value + d/db1 + d/db2)
+
+
+class _J:
+    """Value and derivatives (a list, empty when derivatives are off). Components are Dr.Jit
+    arrays (Float or Array3) or Python numbers; products of scalar and vector jets broadcast."""
+
+    __slots__ = ("v", "d")
+
+    def __init__(self, v, d):
+        self.v, self.d = v, d
+
+    def __add__(self, o):
+        if isinstance(o, _J):
+            return _J(self.v + o.v, [a + b for a, b in zip(self.d, o.d)])
+        return _J(self.v + o, self.d)
+
+    __radd__ = __add__
+
+    def __sub__(self, o):
+        if isinstance(o, _J):
+            return _J(self.v - o.v, [a - b for a, b in zip(self.d, o.d)])
+        return _J(self.v - o, self.d)
+
+    def __rsub__(self, o):
+        return _J(o - self.v, [-a for a in self.d])
+
+    def __neg__(self):
+        return _J(-self.v, [-a for a in self.d])
+
+    def __mul__(self, o):
+        if isinstance(o, _J):
+            return _J(self.v * o.v, [a * o.v + self.v * b for a, b in zip(self.d, o.d)])
+        return _J(self.v * o, [a * o for a in self.d])
+
+    __rmul__ = __mul__
+
+
+def _dot(x, y):
+    import drjit as dr
+
+    if isinstance(x, _J) and isinstance(y, _J):
+        return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
+    if isinstance(x, _J):
+        return _J(dr.dot(x.v, y), [dr.dot(a, y) for a in x.d])
+    return _J(dr.dot(x, y.v), [dr.dot(x, b) for b in y.d])
+
+
+def _symv(A, x):
+    """Symmetric 3x3 (6 Floats, order xx yy zz xy xz yz) times an Array3."""
+    Array3 = type(x)
+    return Array3(A[0] * x.x + A[3] * x.y + A[4] * x.z,
+                  A[3] * x.x + A[1] * x.y + A[5] * x.z,
+                  A[4] * x.x + A[5] * x.y + A[2] * x.z)
+
+
+def _symv_j(A, x):
+    return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
+
+
+# --------------------------------------------------------------------------------------
+# Dr.Jit evaluation
+
+
+def _blend(l):
+    """The edge blend S(l) with S', S'': clamped smoothstep or linear (:data:`EDGE_BLEND`)."""
+    if EDGE_BLEND == "linear":
+        return l, 1.0, 0.0
+    return _smoothstep(l)
+
+
+def _smoothstep(l):
+    """Clamped smoothstep S(l) = 3 l^2 - 2 l^3 on [0, 1], with S' and S'' (C1 overall)."""
+    import drjit as dr
+
+    c = dr.clip(l, 0.0, 1.0)
+    inside = (l > 0.0) & (l < 1.0)
+    return c * c * (3.0 - 2.0 * c), 6.0 * c * (1.0 - c), dr.select(inside, 6.0 - 12.0 * c, 0.0)
+
+
+def _jdiv(a, b):
+    """Jet quotient a / b."""
+    q = a.v / b.v
+    return _J(q, [(x - q * y) / b.v for x, y in zip(a.d, b.d)])
+
+
+def _poly(c, t):
+    """A polynomial with jet or value coefficients c (low order first) at a value t."""
+    out = c[-1]
+    for x in reversed(c[:-1]):
+        out = out * t + x
+    return out
+
+
+def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
+    """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
+    weight from corner 3 to corner 1): same conventions as
+    :func:`sphere_patch.surface.surface_jet`. Returns ``(r, dr1, dr2)`` (None, None without
+    ``derivatives``).
+
+    Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a
+    polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x), so their coefficients are
+    computed once, as jets in b; the root search then works on scalars only."""
+    import drjit as dr
+
+    steps = NEWTON_STEPS if newton_steps is None else newton_steps
+    model = VERTEX_MODEL if model is None else model
+    dupin = model != "quadric"
+    dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
+    P, N = patch.p, patch.n
+    bv = [b1, b2, 1.0 - b1 - b2]
+    b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
+    g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2],
+           [db[0] * N[0] + db[1] * N[1] + db[2] * N[2] for db in dirs])
+
+    # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x, s = |x|^2 and
+    # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
+    corner = []
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        c, a = P[j] - P[i], P[k] - P[i]
+        d = _J(bv[j] * c + bv[k] * a, [db[j] * c + db[k] * a for db in dirs])
+        Ig = _symv_j(patch.A[i], g)
+        ic = [_dot(d, _symv_j(patch.A[i], d)), 2.0 * _dot(d, Ig), _dot(g, Ig)]
+        nx = [_dot(d, N[i]), _dot(g, N[i])]
+        sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
+        if dupin:
+            T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
+        else:
+            ic = [ic[0] + nx[0] * nx[0] * patch.H[i], ic[1] + 2.0 * nx[0] * nx[1] * patch.H[i],
+                  ic[2] + nx[1] * nx[1] * patch.H[i]]
+            T = None
+        corner.append((d, ic, nx, sq, T, patch.H[i]))
+
+    # Edges: e opposite corner kk runs from corner i = kk+1 to j = kk+2; l(t) = l0 + l1 t;
+    # per end the rank-1 term rho (v.x)^2, v.x = v0 + v1 t.
+    edges = []
+    for kk in range(3):
+        i, j = (kk + 1) % 3, (kk + 2) % 3
+        e = P[j] - P[i]
+        inv = patch.inv_ee[kk]
+        ends = []
+        for end, m in ((0, i), (1, j)):
+            v = patch.v[kk][end]
+            ends.append((m, patch.rho[kk][end], [_dot(corner[m][0], v), _dot(g, v)]))
+        edges.append((_dot(corner[i][0], e) * inv, _dot(g, e) * inv, ends))
+
+    # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
+    u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
+    m = dr.maximum(dr.maximum(dr.abs(u[0].v), dr.abs(u[1].v)), dr.abs(u[2].v))
+    ok_m = m > 0
+    inv_m = dr.select(ok_m, 1.0 / dr.select(ok_m, m, 1.0), 0.0)
+    us = [x * inv_m for x in u]
+    sq_u = [x * x for x in us]
+    den = sq_u[0] + sq_u[1] + sq_u[2]
+    inv_den_v = dr.select(ok_m, 1.0 / dr.select(ok_m, den.v, 1.0), 0.0)
+    W = []
+    for kk in range(3):
+        # At a corner exactly all products vanish: the two edges at the corner share it
+        # (both edge functions vanish there with gradient -2 n), the opposite edge gets 0.
+        at_corner = (bv[kk] >= bv[(kk + 1) % 3]) & (bv[kk] >= bv[(kk + 2) % 3])
+        w_v = dr.select(ok_m, sq_u[kk].v * inv_den_v, dr.select(at_corner, 0.0, 0.5))
+        w_d = [dr.select(ok_m, (a - w_v * bb) * inv_den_v, 0.0)
+               for a, bb in zip(sq_u[kk].d, den.d)]
+        W.append(_J(w_v, w_d))
+
+    def q_end(m, rho, vx, t, order):
+        """Q of corner m with an edge's rank-1 term at value t: [Q, Q', (Q'')]."""
+        _, ic, nx, sq, T, H = corner[m]
+        v0, v1 = vx[0].v, vx[1].v
+        vt = v0 + v1 * t
+        num = [_poly([x.v for x in ic], t) + rho * vt * vt,
+               ic[1].v + 2.0 * ic[2].v * t + 2.0 * rho * v1 * vt,
+               2.0 * ic[2].v + 2.0 * rho * v1 * v1]
+        n0 = nx[0].v + nx[1].v * t
+        if not dupin:
+            return [num[0] - 2.0 * n0, num[1] - 2.0 * nx[1].v, num[2]][:order + 1]
+        s = [_poly([x.v for x in sq], t), sq[1].v + 2.0 * sq[2].v * t, 2.0 * sq[2].v]
+        dn = [_poly([x.v for x in T], t), T[1].v + 2.0 * T[2].v * t, 2.0 * T[2].v]
+        ok = dn[0] > 1e-30 * s[0]
+        inv = dr.select(ok, 1.0 / dr.select(ok, dn[0], 1.0), 0.0)
+        k0 = dr.select(ok, num[0] * inv, H)
+        k1 = dr.select(ok, (num[1] - k0 * dn[1]) * inv, 0.0)
+        out = [k0 * s[0] - 2.0 * n0, k1 * s[0] + k0 * s[1] - 2.0 * nx[1].v]
+        if order > 1:
+            k2 = dr.select(ok, (num[2] - 2.0 * k1 * dn[1] - k0 * dn[2]) * inv, 0.0)
+            out.append(k2 * s[0] + 2.0 * k1 * s[1] + k0 * s[2])
+        return out
+
+    def F_val(t, order):
+        """[F, F', (F'')] at value t."""
+        F = [0.0] * (order + 1)
+        for kk, (l0, l1, ends) in enumerate(edges):
+            qi = q_end(*ends[0], t, order)
+            qj = q_end(*ends[1], t, order)
+            S, S1, S2 = _blend(l0.v + l1.v * t)
+            L1 = l1.v
+            D = [y - x for x, y in zip(qi, qj)]
+            fe = [qi[0] + S * D[0], qi[1] + S1 * L1 * D[0] + S * D[1]]
+            if order > 1:
+                fe.append(qi[2] + S2 * L1 * L1 * D[0] + 2.0 * S1 * L1 * D[1] + S * D[2])
+            F = [f + W[kk].v * x for f, x in zip(F, fe)]
+        return F
+
+    # First guess: the root nearest 0 of F's quadratic Taylor polynomial at t = 0 (exact when
+    # F is quadratic in t, as on a sphere), then Newton.
+    qc, qb, F2 = F_val(0.0, 2)
+    qa = 0.5 * F2
+    disc = dr.maximum(qb * qb - 4.0 * qa * qc, 0.0)
+    q = -0.5 * (qb + dr.select(qb >= 0, 1.0, -1.0) * dr.sqrt(disc))
+    ok_q = q != 0
+    t = dr.select(ok_q, qc / dr.select(ok_q, q, 1.0), 0.0)
+    Ftv = qb
+    for _ in range(steps):
+        Fv, Ftv = F_val(t, 1)
+        ok = Ftv != 0
+        t = t - dr.select(ok, Fv / dr.select(ok, Ftv, 1.0), 0.0)
+
+    p = P[0] + bv[1] * (P[1] - P[0]) + bv[2] * (P[2] - P[0])
+    r = p + t * g.v
+    if not derivatives:
+        return r, None, None
+
+    # dt/db = -(dF/db at fixed t) / (dF/dt).
+    def q_jet(m, rho, vx, t):
+        _, ic, nx, sq, T, H = corner[m]
+        vt = vx[0] + vx[1] * t
+        num = _poly(ic, t) + vt * vt * rho
+        n0 = nx[0] + nx[1] * t
+        if not dupin:
+            return num - 2.0 * n0
+        dn = _poly(T, t)
+        s = _poly(sq, t)
+        ok = dn.v > 1e-30 * s.v
+        kap = _jdiv(num, _J(dr.select(ok, dn.v, 1.0), dn.d))
+        kap = _J(dr.select(ok, kap.v, H), [dr.select(ok, x, 0.0) for x in kap.d])
+        return kap * s - 2.0 * n0
+
+    Fb = None
+    for kk, (l0, l1, ends) in enumerate(edges):
+        qi = q_jet(*ends[0], t)
+        qj = q_jet(*ends[1], t)
+        l = l0 + l1 * t
+        S, S1, _ = _blend(l.v)
+        term = W[kk] * (qi + _J(S, [S1 * x for x in l.d]) * (qj - qi))
+        Fb = term if Fb is None else Fb + term
+    # dF/dt from the last Newton step (t moved by less than the step's own size since).
+    ok = Ftv != 0
+    inv_ft = dr.select(ok, 1.0 / dr.select(ok, Ftv, 1.0), 0.0)
+    tangents = []
+    for mm, db in enumerate(dirs):
+        dt = -Fb.d[mm] * inv_ft
+        dp = db[0] * P[0] + db[1] * P[1] + db[2] * P[2]
+        tangents.append(dp + dt * g.v + t * g.d[mm])
+    return r, tangents[0], tangents[1]
+
+
+@dataclasses.dataclass
+class SmoothPatch:
+    """Constants of one ``smooth`` patch per lane: ``p``, ``n`` (3 Array3 each: corner
+    positions and normals, which bound the guide field), ``A`` (3 lists of 6 Floats: the
+    vertex quadrics), ``inv_ee`` (3 Floats)."""
+
+    p: list
+    n: list
+    A: list
+    H: list
+    inv_ee: list
+    rho: list     # [edge][end] Float
+    v: list       # [edge][end] Array3
+
+    def jet(self, b1, b2, derivatives=True):
+        """``(r, dr/db1, dr/db2)``; see :func:`smooth_jet`."""
+        return smooth_jet(self, b1, b2, derivatives)
+
+
+@dataclasses.dataclass
+class SmoothTable:
+    """The ``smooth`` per-face table as flat Dr.Jit arrays, ready for gathers."""
+
+    p: list        # 3 flat Float arrays of length 3F (xyz of corner i)
+    n: list
+    A: list        # 3 x 6 Float arrays of length F
+    H: list        # 3 Float arrays of length F
+    inv_ee: list   # 3 Float arrays of length F
+    rho: list      # [edge][end] Float arrays of length F
+    v: list        # [edge][end] flat Float arrays of length 3F
+    count: int
+
+    @classmethod
+    def from_numpy(cls, table, Float):
+        vec = lambda a, i: Float(np.ascontiguousarray(a[:, i, :]).ravel())
+        col = lambda a: Float(np.ascontiguousarray(a))
+        return cls(p=[vec(table["p"], i) for i in range(3)],
+                   n=[vec(table["n"], i) for i in range(3)],
+                   A=[[col(table["A"][:, i, c]) for c in range(6)] for i in range(3)],
+                   H=[col(table["H"][:, i]) for i in range(3)],
+                   inv_ee=[col(table["inv_ee"][:, i]) for i in range(3)],
+                   rho=[[col(table["rho"][:, i, e]) for e in range(2)] for i in range(3)],
+                   v=[[Float(np.ascontiguousarray(table["v"][:, i, e, :]).ravel())
+                       for e in range(2)] for i in range(3)],
+                   count=len(table["inv_ee"]))
+
+    def fetch(self, face, active=True):
+        """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`SmoothPatch`."""
+        import drjit as dr
+
+        Float = type(self.inv_ee[0])
+        _, Array3, _, _ = _surface.array_types(Float)
+        g = lambda a: dr.gather(Float, a, face, active)
+        g3 = lambda a: dr.gather(Array3, a, face, active)
+        return SmoothPatch(p=[g3(x) for x in self.p], n=[g3(x) for x in self.n],
+                           A=[[g(x) for x in row] for row in self.A],
+                           H=[g(x) for x in self.H],
+                           inv_ee=[g(x) for x in self.inv_ee],
+                           rho=[[g(x) for x in row] for row in self.rho],
+                           v=[[g3(x) for x in row] for row in self.v])
+
+
+_surface.CONSTRUCTIONS[METHOD_NAME] = (smooth_table, SmoothTable)
+
+
+# --------------------------------------------------------------------------------------
+# Accuracy-study evaluator
+
+
+def _register_method():
+    from . import methods as _methods
+
+    class Smooth(_methods.Method):
+        """The tangent-continuous variant (:mod:`sphere_patch.smooth`), evaluated by a
+        PatchMesh with ``method="smooth"`` over the same prepared mesh."""
+
+        name = METHOD_NAME
+        label = "tangent-continuous spherical interpolation (smooth)"
+
+        def __init__(self, mesh):
+            super().__init__(mesh)
+            from .patchmesh import PatchMesh
+
+            self.smooth = (mesh if getattr(mesh, "method", None) == METHOD_NAME else
+                           PatchMesh(None, None, method=METHOD_NAME, _prepared=mesh.prepared))
+
+        def evaluate(self, face_ids, bary):
+            return self.smooth.evaluate(np.asarray(face_ids), np.asarray(bary, np.float64))
+
+        def normal(self, face_ids, bary):
+            return self.smooth.normal(np.asarray(face_ids), np.asarray(bary, np.float64))
+
+    _methods.register_method(Smooth)
+    return Smooth
+
+
+Smooth = _register_method()

@@ -1,0 +1,187 @@
+"""method="smooth": the tangent-continuous variant (sphere_patch/smooth.py).
+
+Exactness on spheres, interpolation, no cracks, tangent continuity, analytic tangents, ray
+intersection through the unchanged kernel, and the accuracy requirements of issue 8 that it
+meets, measured against paper / PN / Phong on identical samples (never hard-coded)."""
+
+import numpy as np
+import pytest
+
+import sphere_patch as sp
+from sphere_patch import accuracy as acc
+from sphere_patch import methods as _methods
+from sphere_patch import references as refs
+
+from conftest import icosphere
+from helpers import edge_pairs, random_bary, vertex_samples
+
+
+def smooth_of(m):
+    return sp.PatchMesh(None, None, method="smooth", _prepared=m.prepared)
+
+
+def angle_deg(a, b):
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=1),
+                                 np.einsum("ij,ij->i", a, b)))
+
+
+def test_registered():
+    assert "smooth" in sp.surface.CONSTRUCTIONS
+    assert "smooth" in _methods.METHODS
+    assert "paper" in sp.surface.CONSTRUCTIONS and sp.PatchMesh(
+        *icosphere(1)).method == "paper"
+
+
+@pytest.mark.parametrize("subdivisions", [1, 2, 3])
+@pytest.mark.parametrize("radius", [1e-3, 1.0, 1e3])
+def test_exact_on_spheres(subdivisions, radius):
+    v, f, n = icosphere(subdivisions, radius)
+    m = sp.PatchMesh(v, f, n, method="smooth")
+    rng = np.random.default_rng(subdivisions)
+    fid = rng.integers(0, len(f), 20000)
+    b = random_bary(rng, len(fid))
+    fv, bv = vertex_samples(len(f))
+    fid, b = np.concatenate([fid, fv]), np.concatenate([b, bv])
+    r = m.evaluate(fid, b)
+    rel = np.abs(np.linalg.norm(r, axis=1) - radius) / radius
+    assert rel.max() <= 1e-12
+    nrm = m.normal(fid, b)
+    cos = np.einsum("ij,ij->i", nrm, r / np.linalg.norm(r, axis=1, keepdims=True))
+    assert np.all(cos > 1 - 1e-12)
+
+
+@pytest.mark.parametrize("name", ["spot", "teapot"])
+def test_interpolates_vertices_and_normals(name, request):
+    m = smooth_of(request.getfixturevalue(name))
+    fv, bv = vertex_samples(m.face_count)
+    corners = m.vertices[m.faces].reshape(-1, 3)
+    np.testing.assert_allclose(m.evaluate(fv, bv), corners, rtol=0, atol=1e-12)
+    nrm = m.normal(fv, bv)
+    angle = angle_deg(nrm, m.normals[m.faces].reshape(-1, 3))
+    assert angle.max() <= 1e-3
+
+
+@pytest.mark.parametrize("name", ["spot", "teapot"])
+def test_no_cracks_on_real_meshes(name, request):
+    m = smooth_of(request.getfixturevalue(name))
+    f0, b0, f1, b1 = edge_pairs(m)
+    gap = np.linalg.norm(m.evaluate(f0, b0) - m.evaluate(f1, b1), axis=1)
+    assert len(gap) > 10000
+    assert gap.max() <= 1e-6 * m.prepared.bbox_diagonal
+
+
+def test_tangent_continuous_on_spot(spot):
+    """The normals of the two patches at the same edge point agree (the paper's jump)."""
+    m = smooth_of(spot)
+    f0, b0, f1, b1 = edge_pairs(m)
+    jump = angle_deg(m.normal(f0, b0), m.normal(f1, b1))
+    paper = angle_deg(spot.normal(f0, b0), spot.normal(f1, b1))
+    assert paper.max() > 5.0
+    assert np.percentile(jump, 99.9) <= 1e-4 and jump.max() <= 0.05
+
+
+def test_normal_is_the_true_surface_normal(spot):
+    m = smooth_of(spot)
+    rng = np.random.default_rng(3)
+    fid = rng.integers(0, m.face_count, 2000)
+    b = rng.dirichlet([3, 3, 3], len(fid))
+    eps = 1e-6
+    for d, tangent in zip(([1, 0, -1], [0, 1, -1]), m.tangents(fid, b)):
+        d = np.asarray(d, float)
+        fd = (m.evaluate(fid, b + eps * d) - m.evaluate(fid, b - eps * d)) / (2 * eps)
+        np.testing.assert_allclose(fd, tangent, atol=1e-7 * m.prepared.bbox_diagonal)
+
+
+def test_planar_mesh_gives_flat_triangles():
+    rng = np.random.default_rng(5)
+    v = np.concatenate([rng.random((60, 2)), np.zeros((60, 1))], axis=1)
+    from scipy.spatial import Delaunay
+
+    f = Delaunay(v[:, :2]).simplices
+    m = sp.PatchMesh(v, f, np.tile([0.0, 0.0, 1.0], (60, 1)), method="smooth")
+    fid = rng.integers(0, len(f), 5000)
+    r = m.evaluate(fid, random_bary(rng, len(fid)))
+    assert np.abs(r[:, 2]).max() <= 1e-12
+
+
+@pytest.fixture(scope="module")
+def study_level0():
+    """Level-0 metrics of paper, pn, phong and smooth on every reference surface."""
+    out = {}
+    for ref in refs.REFERENCES():
+        v, f, n = ref.mesh(0)
+        mesh = sp.PatchMesh(v, f, n)
+        out[ref.name] = {name: acc.measure(_methods.build(name, mesh), ref, mesh, steps=20)
+                         for name in ("paper", "pn", "phong", "smooth")}
+    return out
+
+
+def test_torus_normal_jump_at_most_one_degree(study_level0):
+    res = study_level0["torus"]
+    assert res["paper"]["jump_max"] > 20.0
+    assert res["smooth"]["jump_max"] <= 1.0
+    assert res["smooth"]["jump_max"] <= 1e-6          # tangent-continuous up to rounding
+
+
+def test_tangent_continuous_on_every_reference_with_shared_normals(study_level0):
+    for name, res in study_level0.items():
+        if name == "cone":     # apex corners split per face: no shared data there
+            continue
+        assert res["smooth"]["crack_max"] <= 1e-12, name
+        # G1 holds at the exact root; on cone-axis (an axis normal no surface has at the
+        # apex) two Newton steps leave a residual jump of about 0.01 degrees.
+        assert res["smooth"]["jump_max"] <= (0.1 if name == "cone-axis" else 1e-6), name
+
+
+def test_cone_axis_jump_is_newton_residual(monkeypatch):
+    import sphere_patch.smooth as smooth
+
+    monkeypatch.setattr(smooth, "NEWTON_STEPS", 5)
+    ref = [r for r in refs.REFERENCES() if r.name == "cone-axis"][0]
+    v, f, n = ref.mesh(0)
+    mesh = sp.PatchMesh(v, f, n, method="smooth")
+    fa, ba, fb, bb = acc.edge_samples(mesh.prepared, 20)
+    assert angle_deg(mesh.normal(fa, ba), mesh.normal(fb, bb)).max() <= 1e-6
+
+
+@pytest.mark.parametrize("name", ["cylinder", "cone"])
+def test_delta_max_at_most_half_of_paper(study_level0, name):
+    res = study_level0[name]
+    assert res["smooth"]["delta_max"] <= 0.5 * res["paper"]["delta_max"]
+
+
+@pytest.mark.parametrize("name", ["cylinder", "cone", "torus", "sphere", "ellipsoid"])
+def test_closest_point_error_below_pn_and_phong(study_level0, name):
+    res = study_level0[name]
+    assert res["smooth"]["dist_max"] < res["pn"]["dist_max"]
+    assert res["smooth"]["dist_max"] < res["phong"]["dist_max"]
+
+
+def test_jump_stays_at_rounding_under_refinement():
+    ref = refs.Torus()
+    for level in (1, 2):
+        v, f, n = ref.mesh(level)
+        mesh = sp.PatchMesh(v, f, n, method="smooth")
+        fa, ba, fb, bb = acc.edge_samples(mesh.prepared, 8)
+        jump = angle_deg(mesh.normal(fa, ba), mesh.normal(fb, bb))
+        assert jump.max() <= 1e-6
+
+
+def test_intersect_hits_lie_on_the_surface():
+    v, f, n = refs.Torus().mesh(0)
+    m = sp.PatchMesh(v, f, n, method="smooth")
+    rng = np.random.default_rng(7)
+    targets = rng.uniform([-3, -3, -1], [3, 3, 1], (50000, 3))
+    o = rng.normal(size=targets.shape)
+    o *= 8.0 / np.linalg.norm(o, axis=1, keepdims=True)
+    d = targets - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    hit = m.intersect(o, d)
+    mask = hit.mask
+    assert mask.mean() > 0.3
+    on_surface = m.evaluate(hit.face[mask], hit.bary[mask])
+    assert np.abs(on_surface - hit.point[mask]).max() <= 1e-4
+    on_ray = o[mask] + hit.t[mask, None] * d[mask]
+    assert np.abs(on_ray - hit.point[mask]).max() <= 1e-4
+    # and the reported normal is the smooth surface's own
+    assert angle_deg(hit.normal[mask], m.normal(hit.face[mask], hit.bary[mask])).max() <= 0.1
