@@ -9,22 +9,21 @@ support spheres of a face, not a function of direction shared by all faces at a 
 
 This construction keeps the guide field and changes what is found on the guide line:
 
-*vertex quadric*
-    At every vertex one symmetric matrix ``A_i`` (the second fundamental form ``II_i`` in the
-    tangent plane plus ``H_i n_i n_i^T``, ``H_i`` the mean curvature) fitted, by least squares
-    over all edges at the vertex, to the paper's support spheres: the support sphere of edge
-    i -> j is the circle through p_i and p_j tangent to the plane of n_i, with curvature
-    ``k_ij = 2 n_i.e / |e|^2``; a quadric ``Q_i(x) = (x - p_i)^T A_i (x - p_i) - 2 n_i.(x - p_i)``
-    passes through p_j exactly when ``ê^T A_i ê = k_ij`` (ê = e / |e|, the chord's direction),
-    so that is the fitted equation (Euler's formula ``k(w) = II(w, w)`` in the limit of short
-    chords). The support sphere itself is ``A = k I``; on a sphere every k is -1/R, the fit is
-    ``A = -I/R`` and ``Q_i`` is the sphere. Shared by every face at the vertex.
+*vertex function*
+    At every vertex one second fundamental form ``II_i`` (shared by every face at the vertex),
+    fitted by least squares over all edges at the vertex to the paper's support spheres
+    (Euler's formula: ``II(w, w) / |w|^2 = k_ij``, w the edge projected on the tangent plane;
+    see :func:`vertex_quadrics`). The vertex function is the paper's interpolating sphere
+    with that curvature, ``Q_i(x) = kappa(w) |x - p_i|^2 - 2 n_i.(x - p_i)``,
+    ``kappa(w) = II_i(w, w) / |w|^2``, w the tangential part of x - p_i (every normal section
+    a circle: "dupin"; a quadric variant is kept for comparison). Per edge end, a rank-1 term
+    ``rho (v.x)^2`` added to the form makes the section towards the other end exactly the
+    support circle. On a sphere every k_ij is -1/R, rho = 0 and Q_i is the sphere.
 *edge function*
-    ``F_e(x) = (1 - S(l)) Q_i(x) + S(l) Q_j(x)`` for edge i -> j, with
-    ``l = (x - p_i).e / |e|^2`` (the 3D projection onto the edge) and S the clamped smoothstep
-    ``3 l^2 - 2 l^3``. A function of 3D position built from the edge's data alone: both faces
-    of the edge see the same function. ``F_e`` vanishes at p_i and p_j with gradient
-    ``-2 n_i``, ``-2 n_j`` there (S' = 0 at the ends).
+    ``F_e(x) = (1 - S(l)) Q_i(x) + S(l) Q_j(x)`` for edge i -> j, ``l = (x - p_i).e / |e|^2``
+    (the 3D projection onto the edge), S linear (default) or the clamped smoothstep. A
+    function of 3D position built from the edge's data alone: both faces of the edge see the
+    same function. It vanishes at p_i and p_j with gradient ``-2 n_i``, ``-2 n_j`` there.
 *face function and surface point*
     ``F(b, x) = sum_e W_e(b) F_e(x)`` with the weights of Gregory's convex combination,
     ``W_e = (b_i b_j)^2 / ((b1 b2)^2 + (b2 b3)^2 + (b3 b1)^2)`` (1 on edge e, 0 on the other
