@@ -13,7 +13,11 @@ LLVM_PATH = _llvm.configure()
 from .mesh import MeshWarning, PreparedMesh  # noqa: E402
 from .patchmesh import PatchMesh  # noqa: E402
 from . import smooth  # noqa: E402,F401  (registers method="smooth")
+from . import plugins as _plugins  # noqa: E402
+
+_plugins.install()   # the Mitsuba plugins, for the variant set now and every one set later
 
 __version__ = "0.1.0"
-__all__ = ["PatchMesh", "PreparedMesh", "MeshError", "MeshWarning", "SpherePatchError",
+register = _plugins.register
+__all__ = ["register", "PatchMesh", "PreparedMesh", "MeshError", "MeshWarning", "SpherePatchError",
            "LLVMNotFoundError", "LLVM_PATH"]

@@ -39,6 +39,9 @@ TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
 #: two patches of an edge both accept rays aimed at the edge, so none slips between them.
 EDGE_TOLERANCE = 1e-5
+#: A root converged on the patch's extension at most this far past an edge (barycentric
+#: units) sends the walk to the neighbour across that edge; farther roots are misses.
+ACROSS_MARGIN = 0.05
 #: Upper bound on the steps of the candidate walk per ray (termination guarantee).
 MAX_STEPS = 64
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (1 + max|x|): a few
@@ -178,7 +181,8 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
     converged = active & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
     b3 = 1.0 - b1 - b2
-    inside = dr.minimum(dr.minimum(b1, b2), b3) >= -EDGE_TOLERANCE
+    b_min = dr.minimum(dr.minimum(b1, b2), b3)
+    inside = b_min >= -EDGE_TOLERANCE
     # A root on the patch's extension lies across the edge opposite the most negative
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
@@ -189,7 +193,8 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     t_in = dr.dot(r - o, d)
     hit = converged & inside
     return NewtonResult(hit=hit, t=dr.select(inside, t_in, t), b1=c1, b2=c2, iterations=it,
-                        across=converged & ~inside, exit_edge=exit_edge)
+                        across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
+                        exit_edge=exit_edge)
 
 
 @dataclasses.dataclass
@@ -257,7 +262,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # tests the patch across that wall too.
         use_pending = walking & (pending != INVALID)
         tracing = walking & ~use_pending
-        ray = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d), mi.Float(best_t - t_cur))
+        ray = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d))
+        ray.maxt = mi.Float(best_t - t_cur)   # (Ray3f's third positional argument is time)
         pi = scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
         hit = tracing & pi.is_valid()
         t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
@@ -372,10 +378,9 @@ class Hit:
         return self.face >= 0
 
 
-def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
-    """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``;
-    ``Float`` (default ``mi.Float``) is the precision of the table."""
-    Float = Float or mi.Float
+def patch_arrays(patch_mesh, hulls):
+    """Host-side (NumPy) per-patch arrays of the kernel: prism ``diameter``, mean offset
+    ``s_mid`` and edge ``neighbor`` (F, 3) (INVALID on boundaries)."""
     from .mesh import interior_edges
 
     F = patch_mesh.face_count
@@ -388,10 +393,18 @@ def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
     _, faces, local = interior_edges(patch_mesh.faces, patch_mesh.valid)
     neighbor[faces[:, 0], local[:, 0]] = faces[:, 1]
     neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
+    return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor}
+
+
+def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
+    """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``;
+    ``Float`` (default ``mi.Float``) is the precision of the table."""
+    Float = Float or mi.Float
+    arrays = patch_arrays(patch_mesh, hulls)
     return PatchSet(table=patch_mesh.dr_table(Float),
-                    diameter=Float(diameter), s_mid=Float(s_mid),
+                    diameter=Float(arrays["diameter"]), s_mid=Float(arrays["s_mid"]),
                     prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
-                    neighbor=mi.UInt32(neighbor.ravel()),
+                    neighbor=mi.UInt32(arrays["neighbor"].ravel()),
                     hulls=hull_shapes, backoff=float(hulls.diameter.max()))
 
 

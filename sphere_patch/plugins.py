@@ -1,0 +1,55 @@
+"""Registration of the Mitsuba plugins (``spherepatch`` shape, ``spherepatch_path``
+integrator) with every Mitsuba variant that gets set.
+
+``import sphere_patch`` registers them for the variant that is set, if any, and hooks
+``mi.set_variant`` so that later variants get them too."""
+
+from __future__ import annotations
+
+_REGISTERED = {}
+
+
+def register(variant=None):
+    """Register the plugins with the current (or given) Mitsuba variant. Idempotent."""
+    import mitsuba as mi
+
+    if variant is not None and mi.variant() != variant:
+        mi.set_variant(variant)
+    variant = mi.variant()
+    if variant is None or variant in _REGISTERED:
+        return _REGISTERED.get(variant)
+    from .shape import make_classes, make_scalar_refusal
+
+    if variant.startswith("scalar"):
+        mi.register_shape("spherepatch", make_scalar_refusal(mi))
+        _REGISTERED[variant] = None
+        return None
+    from .integrator import make_integrator_class
+
+    shape_cls, proxy_cls = make_classes(mi)
+    integrator_cls = make_integrator_class(shape_cls)
+    mi.register_bsdf("spherepatch_proxy", lambda props: proxy_cls(props))
+    mi.register_shape("spherepatch", lambda props: shape_cls(props))
+    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
+    _REGISTERED[variant] = (shape_cls, proxy_cls, integrator_cls)
+    return _REGISTERED[variant]
+
+
+def _on_variant_change(old, new):
+    if new is not None:
+        register()
+
+
+def install():
+    """Register for the current variant and for every variant set later."""
+    import mitsuba as mi
+
+    mi.detail.add_variant_callback(_on_variant_change)
+    if mi.variant() is not None:
+        register()
+
+
+def shape_class():
+    """The ``spherepatch`` shape class of the current variant."""
+    entry = register()
+    return entry[0] if entry else None

@@ -1,0 +1,191 @@
+"""The ``spherepatch`` Mitsuba shape: a mesh file turned into smooth patches.
+
+Mitsuba 3.9.1 cannot take a shape whose intersection is defined in Python, but it can take a
+Python subclass of ``mi.Mesh``. So the shape *is* a mesh, and its triangles are the bounding
+prisms of the patches (:mod:`sphere_patch.hulls`): Embree finds which patches a ray may meet,
+and the ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
+surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
+
+Any other integrator would see only the prisms. They carry a pass-through BSDF
+(``spherepatch_proxy``) that warns once, at render time, that the smooth surface is invisible
+to that integrator, so proxy geometry is never shown as if it were the surface.
+
+Properties (XML or ``mi.load_dict``):
+
+============== ========= =======================================================
+filename       string    mesh file (any format trimesh reads)
+to_world       transform placement in the scene (default: identity)
+flip_normals   boolean   flip the surface's orientation (default: false)
+normals        string    "file" (use the file's normals, else Gouraud) or "gouraud"
+method         string    surface construction (default "paper")
+bsdf           BSDF      nested or referenced; required
+============== ========= =======================================================
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+
+from .errors import SpherePatchError
+
+_WARNED = set()
+
+
+class SceneError(SpherePatchError, ValueError):
+    """A ``spherepatch`` shape or the scene around it is misconfigured."""
+
+
+def _transform_matrix(to_world):
+    if to_world is None:
+        return np.eye(4)
+    m = np.array(to_world.matrix, dtype=np.float64)
+    return m.reshape(4, 4)
+
+
+def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file", method="paper"):
+    """Load ``filename`` and place it in world space: a :class:`~sphere_patch.PatchMesh` whose
+    vertices and normals are transformed by ``to_world`` (so the patches are built on the
+    placed mesh; the construction commutes with rigid motions and uniform scaling)."""
+    from . import mesh as _mesh
+    from .patchmesh import PatchMesh
+
+    prep = _mesh.load(filename, normals=normals)
+    M = _transform_matrix(to_world)
+    v = prep.vertices @ M[:3, :3].T + M[:3, 3]
+    n = prep.normals @ np.linalg.inv(M[:3, :3])          # inverse transpose, row vectors
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    faces = prep.faces
+    if np.linalg.det(M[:3, :3]) < 0:                      # mirroring flips the winding
+        flip_normals = not flip_normals
+    corner_uv = prep.corner_uv
+    if flip_normals:
+        # Reversing the winding flips the orientation of the surface (its normal is
+        # cross(dr/db1, dr/db2)) while the vertex normals, which build it, stay.
+        faces = faces[:, [0, 2, 1]]
+        corner_uv = None if corner_uv is None else corner_uv[:, [0, 2, 1]]
+    prep2 = _mesh.PreparedMesh(vertices=v, faces=faces, normals=n, valid=prep.valid,
+                               corner_uv=corner_uv, normal_source=prep.normal_source,
+                               source=prep.source, corners_in=prep.corners_in)
+    return PatchMesh(None, None, method=method, _prepared=prep2), bool(flip_normals)
+
+
+def make_classes(mi):
+    """The shape and proxy-BSDF classes for the current Mitsuba variant (Python subclasses bind
+    to one variant's base classes)."""
+    from .hulls import build_hulls
+
+    class ProxyBSDF(mi.BSDF):
+        """Pass-through BSDF of the bounding prisms, seen only by integrators other than
+        ``spherepatch_path``: it lets rays through and warns that the surface is missing."""
+
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            self.m_flags = mi.BSDFFlags.Null | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
+            self.m_components = [self.m_flags]
+
+        def _warn(self):
+            key = mi.variant()
+            if key not in _WARNED:
+                _WARNED.add(key)
+                msg = ("sphere_patch: this scene has 'spherepatch' shapes, which only the "
+                       "'spherepatch_path' integrator renders; this integrator sees through "
+                       "them (they are missing from the image). Use "
+                       "<integrator type=\"spherepatch_path\"/>.")
+                warnings.warn(msg, RuntimeWarning, stacklevel=2)
+                mi.Log(mi.LogLevel.Warn, msg)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            self._warn()
+            bs = dr_zeros(mi.BSDFSample3f)
+            bs.wo = -si.wi
+            bs.pdf = mi.Float(1.0)
+            bs.eta = mi.Float(1.0)
+            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.Null)
+            bs.sampled_component = mi.UInt32(0)
+            return bs, mi.Spectrum(1.0)
+
+        def eval(self, ctx, si, wo, active=True):
+            self._warn()
+            return mi.Spectrum(0.0)
+
+        def pdf(self, ctx, si, wo, active=True):
+            return mi.Float(0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            self._warn()
+            return mi.Spectrum(0.0), mi.Float(0.0)
+
+        def to_string(self):
+            return "SpherePatchProxyBSDF[]"
+
+    class SpherePatchShape(mi.Mesh):
+        """See the module docstring."""
+
+        def __init__(self, props):
+            filename = props.get("filename", None)
+            where = f"spherepatch{' ' + repr(props.id()) if props.id() else ''}"
+            if not filename:
+                raise SceneError(f"{where}: the 'filename' property is required")
+            filename = str(filename)
+            if not os.path.isabs(filename):
+                resolver = mi.file_resolver()
+                filename = str(resolver.resolve(filename))
+            normals = str(props.get("normals", "file"))
+            if normals not in ("file", "gouraud"):
+                raise SceneError(f"{where}: normals must be 'file' or 'gouraud', got {normals!r}")
+            method = str(props.get("method", "paper"))
+            from .surface import CONSTRUCTIONS
+            if method not in CONSTRUCTIONS:
+                raise SceneError(f"{where}: unknown method {method!r}; choose from "
+                                 f"{sorted(CONSTRUCTIONS)}")
+            bsdf = None
+            for name, obj in props.objects():
+                if isinstance(obj, mi.Emitter):
+                    raise SceneError(f"{where}: an emitter on a spherepatch shape is not "
+                                     "supported (area lights on the smooth surface have no "
+                                     "sampling routine yet); use a mesh or analytic emitter")
+                if isinstance(obj, mi.BSDF):
+                    bsdf = obj
+            if bsdf is None:
+                raise SceneError(f"{where}: a nested or referenced <bsdf> is required "
+                                 f"({filename})")
+            to_world = props.get("to_world", None)
+            self.patch_mesh, self.flipped = world_patch_mesh(
+                filename, to_world, bool(props.get("flip_normals", False)), normals, method)
+            self.hulls = build_hulls(self.patch_mesh)
+            self.user_bsdf = bsdf
+            self.filename = filename
+            for key in props.property_names():
+                props.mark_queried(key)
+
+            inner = mi.Properties()
+            inner["bsdf"] = mi.load_dict({"type": "spherepatch_proxy"})
+            super().__init__(f"spherepatch:{os.path.basename(filename)}",
+                             len(self.hulls.vertices), len(self.hulls.faces), inner)
+            params = mi.traverse(self)
+            params["vertex_positions"] = mi.Float(self.hulls.vertices.astype(np.float32).ravel())
+            params["faces"] = mi.UInt32(self.hulls.faces.astype(np.uint32).ravel())
+            params.update()
+
+        def to_string(self):
+            return (f"SpherePatchShape[filename={self.filename!r}, "
+                    f"patches={self.patch_mesh.face_count}, method={self.patch_mesh.method}]")
+
+    def dr_zeros(t):
+        import drjit as dr
+        return dr.zeros(t)
+
+    return SpherePatchShape, ProxyBSDF
+
+
+def make_scalar_refusal(mi):
+    """For scalar variants: a shape plugin that explains which variants work."""
+
+    def refuse(props):
+        raise SceneError(f"spherepatch: the Mitsuba variant {mi.variant()!r} is scalar; "
+                         "sphere_patch needs a vectorized variant (llvm_ad_rgb, cuda_ad_rgb, ...):"
+                         " call mi.set_variant('llvm_ad_rgb') before loading the scene")
+    return refuse
