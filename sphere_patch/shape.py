@@ -158,7 +158,7 @@ def make_classes(mi):
             self.hulls = build_hulls(self.patch_mesh)
             self.user_bsdf = bsdf
             self.filename = filename
-            for key in props.property_names():
+            for key in props.keys():
                 props.mark_queried(key)
 
             inner = mi.Properties()

@@ -1,0 +1,185 @@
+"""The Mitsuba integration: spherepatch shape + spherepatch_path integrator.
+
+Image comparisons are statistical: each image is the mean of P independent passes, and the
+difference of two renders is tested per block of pixels against the pass-to-pass standard
+error (Student t with P - 1 degrees of freedom; |t| > 6 over ~100 blocks has a false-alarm
+probability below 1%)."""
+
+import glob
+import os
+
+import numpy as np
+import pytest
+
+import sphere_patch as sp
+from sphere_patch.render import load_scene
+
+from conftest import ROOT, icosphere
+
+mi = pytest.importorskip("mitsuba")
+PASSES = 16
+T_LIMIT = 6.0
+
+
+@pytest.fixture(autouse=True, scope="module")
+def variant():
+    mi.set_variant("llvm_ad_rgb")
+    sp.register()
+
+
+def passes(scene, spp, seed0=0, n=PASSES):
+    return np.stack([np.array(mi.render(scene, spp=spp, seed=seed0 + k)) for k in range(n)])
+
+
+def block_t(a, b, block=8):
+    """Per-block t statistics of mean(a) - mean(b); a, b are (P, H, W, C) pass stacks."""
+    P, H, W, C = a.shape
+    def blocks(x):
+        x = x[:, :H - H % block, :W - W % block].mean(axis=-1)
+        return x.reshape(P, H // block, block, W // block, block).mean(axis=(2, 4))
+    ba, bb = blocks(a), blocks(b)
+    diff = ba.mean(0) - bb.mean(0)
+    se = np.sqrt(ba.var(0, ddof=1) / P + bb.var(0, ddof=1) / P)
+    return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
+
+
+def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=None):
+    if kind == "patch":
+        obj = {"type": "spherepatch", "filename": path, "bsdf": bsdf}
+    else:
+        obj = {"type": "sphere", "radius": radius, "bsdf": bsdf}
+    return mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": integrator, "max_depth": 6},
+        "sensor": {"type": "perspective", "fov": 32,
+                   "to_world": mi.ScalarTransform4f().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 64, "height": 48,
+                            "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent"}},
+        "obj": obj,
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                  "to_world": mi.ScalarTransform4f().translate([0, 0, -1]).scale(5)},
+        "light": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [9, 9, 9]}},
+                  "to_world": mi.ScalarTransform4f().look_at([2, -2, 4], [0, 0, 0], [0, 0, 1])},
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}},
+    })
+
+
+@pytest.fixture(scope="module")
+def ico_file(tmp_path_factory):
+    import trimesh
+    v, f, n = icosphere(2)
+    path = str(tmp_path_factory.mktemp("ico") / "ico.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    return path
+
+
+def test_matches_mitsuba_path_on_the_cornell_box():
+    """Without any spherepatch, spherepatch_path is Mitsuba's path tracer."""
+    box = mi.cornell_box()
+    box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
+    box["integrator"] = {"type": "path", "max_depth": 6}
+    a = passes(mi.load_dict(box), 4, 0)
+    box["integrator"] = {"type": "spherepatch_path", "max_depth": 6}
+    b = passes(mi.load_dict(box), 4, 1000)
+    t = block_t(a, b)
+    assert np.abs(t).max() < T_LIMIT
+    assert np.all(np.isfinite(b))
+
+
+@pytest.mark.parametrize("bsdf", [
+    {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.3, 0.2]}},
+    {"type": "roughconductor", "material": "Cu", "alpha": 0.2},
+    {"type": "dielectric", "int_ior": 1.5},
+], ids=["diffuse", "roughconductor", "dielectric"])
+def test_icosphere_renders_as_the_analytic_sphere(bsdf, ico_file):
+    ref = passes(sphere_scene("sphere", bsdf, "path"), 4, 0)
+    ours = passes(sphere_scene("patch", bsdf, path=ico_file), 4, 1000)
+    assert np.all(np.isfinite(ours))
+    assert np.abs(block_t(ours, ref)).max() < T_LIMIT
+    # the comparison can fail: a sphere 2% larger is told apart (its silhouette moves)
+    if bsdf["type"] == "diffuse":
+        bigger = passes(sphere_scene("sphere", bsdf, "path", radius=1.02), 4, 2000)
+        assert np.abs(block_t(bigger, ref)).max() > T_LIMIT
+
+
+@pytest.mark.parametrize("scene_file", sorted(glob.glob(os.path.join(ROOT, "scenes", "*.xml"))),
+                         ids=os.path.basename)
+def test_every_scene_loads_and_renders_finite(scene_file):
+    scene = load_scene(scene_file, spp=2, resolution=(40, 30))
+    img = np.array(mi.render(scene))
+    assert img.shape[:2] == (30, 40) and np.all(np.isfinite(img))
+    assert img.mean() > 0.01                       # lit, not black
+    shapes = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"]
+    assert len(shapes) == 1
+
+
+def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "spherepatch_path"},
+        "sensor": {"type": "perspective", "fov": 50,
+                   "to_world": mi.ScalarTransform4f().look_at([0, -6, 0], [0, 0, 0], [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 48, "height": 24, "rfilter": {"type": "box"}}},
+        "red": {"type": "spherepatch", "filename": ico_file,
+                "to_world": mi.ScalarTransform4f().translate([-1.5, 0, 0]),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.9, 0.05, 0.05]}}},
+        "blue": {"type": "spherepatch", "filename": ico_file,
+                 "to_world": mi.ScalarTransform4f().translate([1.5, 0, 0]),
+                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.05, 0.05, 0.9]}}},
+        "env": {"type": "constant"},
+    })
+    img = np.array(mi.render(scene, spp=16))
+    left, right = img[8:16, 8:16].mean(axis=(0, 1)), img[8:16, 32:40].mean(axis=(0, 1))
+    assert left[0] > 3 * left[2] and right[2] > 3 * right[0]
+
+
+def test_other_integrators_warn_and_do_not_show_the_proxy(ico_file):
+    bsdf = {"type": "diffuse"}
+    scene = sphere_scene("patch", bsdf, "path", path=ico_file)
+    with pytest.warns(RuntimeWarning, match="spherepatch_path"):
+        from sphere_patch import shape as _shape
+        _shape._WARNED.clear()
+        mi.render(scene, spp=1)
+
+
+@pytest.mark.parametrize("props, match", [
+    ({"filename": "/nonexistent/mesh.obj"}, "no such file"),
+    ({}, "'filename' property is required"),
+    ({"filename": "ICO", "normals": "magic"}, "normals must be"),
+    ({"filename": "ICO", "method": "nope"}, "unknown method"),
+    ({"filename": "ICO", "nobsdf": True}, "bsdf"),
+    ({"filename": "ICO", "emitter": {"type": "area"}}, "emitter"),
+])
+def test_broken_shapes_fail_at_load_with_a_clear_message(props, match, ico_file):
+    d = {"type": "spherepatch", "bsdf": {"type": "diffuse"}}
+    d.update({k: (ico_file if v == "ICO" else v) for k, v in props.items()})
+    if d.pop("nobsdf", False):
+        d.pop("bsdf")
+    with pytest.raises(Exception, match=match):
+        mi.load_dict({"type": "scene", "s": d})
+
+
+def test_scalar_variant_is_refused_clearly(ico_file):
+    mi.set_variant("scalar_rgb")
+    try:
+        with pytest.raises(Exception, match="vectorized variant"):
+            mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": ico_file,
+                                                  "bsdf": {"type": "diffuse"}}})
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+
+
+def test_render_command_writes_exr_and_png(tmp_path):
+    import OpenEXR
+
+    from sphere_patch.cli import main
+
+    out = tmp_path / "ico.exr"
+    assert main(["render", os.path.join(ROOT, "scenes", "icosphere.xml"), "-o", str(out),
+                 "--spp", "4", "--resolution", "32x24", "--passes", "2"]) == 0
+    with OpenEXR.File(str(out)) as f:
+        spp, scene = f.header()["spp"], f.header()["scene"]
+        rgb = np.array(f.channels()["RGB"].pixels)
+    assert rgb.shape == (24, 32, 3) and np.all(np.isfinite(rgb))
+    assert spp == "4" and "icosphere.xml" in scene
+    assert (tmp_path / "ico.png").exists()
