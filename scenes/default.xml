@@ -1,6 +1,6 @@
 <scene version="3.0.0">
     <!-- Default scene (the main job): spot, the cow, as its smooth spherical-interpolation surface -->
-    <default name="spp" value="32"/>
+    <default name="spp" value="64"/>
     <default name="resx" value="480"/>
     <default name="resy" value="360"/>
     <default name="shading" value="true"/>

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Quickstart, main job: set up (idempotent), then turn spot.obj into its smooth surface.
+# Quickstart, main job: set up (idempotent), then render the default scene (spot as its smooth
+# spherical-interpolation surface) to out/default.exr and out/default.png. Extra arguments go
+# to `sphere-patch render` (e.g. --spp 128 --resolution 960x720).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/scripts/setup.sh"
 cd "$root"
-mkdir -p out
-.venv/bin/sphere-patch tessellate scenes/meshes/spot.obj -o out/spot_smooth.ply --segments 4 "$@"
+.venv/bin/sphere-patch render scenes/default.xml -o out/default.exr "$@"

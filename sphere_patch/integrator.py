@@ -190,7 +190,7 @@ def make_integrator_class(shape_class):
             """True where something (a smooth patch or another shape) blocks ``ray``."""
             if geo is None:
                 return scene.ray_test(ray, active)
-            res = trace(scene, geo.ps, ray.o, ray.d, 0.0, ray.maxt, active)
+            res = trace(scene, geo.ps, ray.o, ray.d, 0.0, ray.maxt, active, any_hit=True)
             return active & ((res.patch != INVALID) | res.pi.is_valid())
 
         # ---- the path tracer ----------------------------------------------------------

@@ -230,9 +230,10 @@ class TraceResult:
 
 @dr.syntax
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
-          iterations: int = NEWTON_ITERATIONS) -> TraceResult:
+          iterations: int = NEWTON_ITERATIONS, any_hit: bool = False) -> TraceResult:
     """Nearest hit within [tmin, tmax) of ray (o, d), d unit, among the smooth patches and the
-    other shapes of ``scene`` (whose hull meshes ``ps`` describes).
+    other shapes of ``scene`` (whose hull meshes ``ps`` describes). With ``any_hit`` the
+    walk stops at the first hit found (for visibility tests).
 
     The precision of ``o`` and ``d`` (and of ``ps.table``) is the precision of the Newton
     solve: ``mi.Point3f`` when rendering, float64 arrays for exact answers in
@@ -319,6 +320,9 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         crossings += dr.select(hit, 1, 0)
         steps += 1
         walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS)
+        if dr.hint(any_hit, mode="scalar"):
+            # Shadow rays: any blocker will do, the nearest is not needed.
+            walking &= (best_patch == INVALID) & ~other_pi.is_valid()
     other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
     best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
     return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,

@@ -40,11 +40,26 @@ def _on_variant_change(old, new):
         register()
 
 
+def _checked(render):
+    def render_checked(scene, *args, **kwargs):
+        from .shape import check_integrator
+
+        check_integrator(scene, kwargs.get("integrator"))
+        return render(scene, *args, **kwargs)
+
+    render_checked.__doc__ = render.__doc__
+    render_checked.__wrapped__ = render
+    return render_checked
+
+
 def install():
-    """Register for the current variant and for every variant set later."""
+    """Register for the current variant and for every variant set later, and make
+    ``mi.render`` warn when a scene with spherepatch shapes meets another integrator."""
     import mitsuba as mi
 
     mi.detail.add_variant_callback(_on_variant_change)
+    if not hasattr(mi.render, "__wrapped__"):
+        mi.render = _checked(mi.render)
     if mi.variant() is not None:
         register()
 

@@ -7,8 +7,8 @@ and the ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) interse
 surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
 
 Any other integrator would see only the prisms. They carry a pass-through BSDF
-(``spherepatch_proxy``) that warns once, at render time, that the smooth surface is invisible
-to that integrator, so proxy geometry is never shown as if it were the surface.
+(``spherepatch_proxy``), so proxy geometry is never shaded as if it were the surface, and
+``mi.render`` warns once, at render time, that the surface is invisible to that integrator.
 
 Properties (XML or ``mi.load_dict``):
 
@@ -18,6 +18,8 @@ to_world       transform placement in the scene (default: identity)
 flip_normals   boolean   flip the surface's orientation (default: false)
 normals        string    "file" (use the file's normals, else Gouraud) or "gouraud"
 method         string    surface construction (default "paper")
+crease_angle   float     degrees: sharper edges stay sharp and crack-free (default: none)
+sharp_boundaries boolean straight boundary curves, so touching meshes meet (default: false)
 bsdf           BSDF      nested or referenced; required
 ============== ========= =======================================================
 """
@@ -33,6 +35,30 @@ from .errors import SpherePatchError
 
 _WARNED = set()
 
+WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes, which only the "
+                    "'spherepatch_path' integrator renders; {name} sees through them (they are "
+                    "missing from the image). Use <integrator type=\"spherepatch_path\"/>.")
+
+
+def check_integrator(scene, integrator=None):
+    """Warn (once per integrator type) when a scene with ``spherepatch`` shapes is rendered by
+    an integrator that cannot see them. Called by the ``mi.render`` wrapper installed by
+    :func:`sphere_patch.plugins.install` (Dr.Jit traces every BSDF instance when it records a
+    virtual call, so the proxy BSDF itself cannot tell whether a render really uses it)."""
+    import mitsuba as mi
+
+    integrator = integrator or scene.integrator()
+    if integrator is None or type(integrator).__name__ == "SpherePatchPathIntegrator":
+        return
+    if not any(type(s).__name__ == "SpherePatchShape" for s in scene.shapes()):
+        return
+    name = integrator.class_().name() if hasattr(integrator, "class_") else type(integrator).__name__
+    if name not in _WARNED:
+        _WARNED.add(name)
+        msg = WRONG_INTEGRATOR.format(name=f"the {name!r} integrator")
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+        mi.Log(mi.LogLevel.Warn, msg)
+
 
 class SceneError(SpherePatchError, ValueError):
     """A ``spherepatch`` shape or the scene around it is misconfigured."""
@@ -45,14 +71,16 @@ def _transform_matrix(to_world):
     return m.reshape(4, 4)
 
 
-def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file", method="paper"):
+def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file", method="paper",
+                     crease_angle=None, sharp_boundaries=False):
     """Load ``filename`` and place it in world space: a :class:`~sphere_patch.PatchMesh` whose
     vertices and normals are transformed by ``to_world`` (so the patches are built on the
     placed mesh; the construction commutes with rigid motions and uniform scaling)."""
     from . import mesh as _mesh
     from .patchmesh import PatchMesh
 
-    prep = _mesh.load(filename, normals=normals)
+    prep = _mesh.load(filename, normals=normals, crease_angle=crease_angle,
+                      sharp_boundaries=sharp_boundaries)
     M = _transform_matrix(to_world)
     v = prep.vertices @ M[:3, :3].T + M[:3, 3]
     n = prep.normals @ np.linalg.inv(M[:3, :3])          # inverse transpose, row vectors
@@ -66,9 +94,9 @@ def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file"
         # cross(dr/db1, dr/db2)) while the vertex normals, which build it, stay.
         faces = faces[:, [0, 2, 1]]
         corner_uv = None if corner_uv is None else corner_uv[:, [0, 2, 1]]
-    prep2 = _mesh.PreparedMesh(vertices=v, faces=faces, normals=n, valid=prep.valid,
-                               corner_uv=corner_uv, normal_source=prep.normal_source,
-                               source=prep.source, corners_in=prep.corners_in)
+    import dataclasses
+
+    prep2 = dataclasses.replace(prep, vertices=v, faces=faces, normals=n, corner_uv=corner_uv)
     return PatchMesh(None, None, method=method, _prepared=prep2), bool(flip_normals)
 
 
@@ -79,26 +107,14 @@ def make_classes(mi):
 
     class ProxyBSDF(mi.BSDF):
         """Pass-through BSDF of the bounding prisms, seen only by integrators other than
-        ``spherepatch_path``: it lets rays through and warns that the surface is missing."""
+        ``spherepatch_path``: rays go through (the render warns, see check_integrator)."""
 
         def __init__(self, props):
             mi.BSDF.__init__(self, props)
             self.m_flags = mi.BSDFFlags.Null | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
             self.m_components = [self.m_flags]
 
-        def _warn(self):
-            key = mi.variant()
-            if key not in _WARNED:
-                _WARNED.add(key)
-                msg = ("sphere_patch: this scene has 'spherepatch' shapes, which only the "
-                       "'spherepatch_path' integrator renders; this integrator sees through "
-                       "them (they are missing from the image). Use "
-                       "<integrator type=\"spherepatch_path\"/>.")
-                warnings.warn(msg, RuntimeWarning, stacklevel=2)
-                mi.Log(mi.LogLevel.Warn, msg)
-
         def sample(self, ctx, si, sample1, sample2, active=True):
-            self._warn()
             bs = dr_zeros(mi.BSDFSample3f)
             bs.wo = -si.wi
             bs.pdf = mi.Float(1.0)
@@ -108,14 +124,12 @@ def make_classes(mi):
             return bs, mi.Spectrum(1.0)
 
         def eval(self, ctx, si, wo, active=True):
-            self._warn()
             return mi.Spectrum(0.0)
 
         def pdf(self, ctx, si, wo, active=True):
             return mi.Float(0.0)
 
         def eval_pdf(self, ctx, si, wo, active=True):
-            self._warn()
             return mi.Spectrum(0.0), mi.Float(0.0)
 
         def to_string(self):
@@ -141,6 +155,16 @@ def make_classes(mi):
             if method not in CONSTRUCTIONS:
                 raise SceneError(f"{where}: unknown method {method!r}; choose from "
                                  f"{sorted(CONSTRUCTIONS)}")
+            crease_angle = props.get("crease_angle", None)
+            if crease_angle is not None:
+                try:
+                    crease_angle = float(crease_angle)
+                except (TypeError, ValueError):
+                    crease_angle = None
+                if crease_angle is None or not 0.0 <= crease_angle <= 180.0:
+                    raise SceneError(f"{where}: crease_angle must be a number of degrees in "
+                                     f"[0, 180], got {props.get('crease_angle')!r}")
+            sharp_boundaries = bool(props.get("sharp_boundaries", False))
             bsdf = None
             for name, obj in props.objects():
                 if isinstance(obj, mi.Emitter):
@@ -154,7 +178,8 @@ def make_classes(mi):
                                  f"({filename})")
             to_world = props.get("to_world", None)
             self.patch_mesh, self.flipped = world_patch_mesh(
-                filename, to_world, bool(props.get("flip_normals", False)), normals, method)
+                filename, to_world, bool(props.get("flip_normals", False)), normals, method,
+                crease_angle, sharp_boundaries)
             self.hulls = build_hulls(self.patch_mesh)
             self.user_bsdf = bsdf
             self.filename = filename
