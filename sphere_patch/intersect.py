@@ -34,6 +34,9 @@ from .surface import surface_normal
 NEWTON_ITERATIONS = 12
 #: Iterates stay within the triangle enlarged by this much in barycentric units.
 CLAMP_MARGIN = 0.1
+#: From the fourth iteration on, Newton stops when the residual shrinks by less than this
+#: factor in one step (no root: the ray passes the patch by inside its prism).
+STALL_RATIO = 0.9
 #: Largest barycentric step of one Newton iteration.
 TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
@@ -42,6 +45,9 @@ EDGE_TOLERANCE = 1e-5
 #: A root converged on the patch's extension at most this far past an edge (barycentric
 #: units) sends the walk to the neighbour across that edge; farther roots are misses.
 ACROSS_MARGIN = 0.05
+#: At most this many consecutive jumps across edges (a ray skimming past a ridge can be met
+#: by the extensions of patch after patch; the skipped neighbour is always one or two away).
+MAX_HOPS = 2
 #: Upper bound on the steps of the candidate walk per ray (termination guarantee).
 MAX_STEPS = 64
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (1 + max|x|): a few
@@ -147,6 +153,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     Returns a :class:`NewtonResult`; (b1, b2) are clamped into the patch."""
     it = mi.UInt32(0)
     strikes = mi.UInt32(0)
+    prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
     converged = 0.1 * dr.sqrt(dr.epsilon(type(b1)))
     while ~done & (it < iterations):
@@ -160,6 +167,11 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         s1 = (j22 * g1 - j12 * g2) * inv
         s2 = (j11 * g2 - j21 * g1) * inv
         size = dr.maximum(dr.abs(s1), dr.abs(s2))
+        # Newton converges at least linearly near a root (quadratically unless the ray grazes);
+        # a residual that stops shrinking means there is no root here: give up early.
+        residual = dr.abs(g1) + dr.abs(g2)
+        stalled = (it >= 3) & (residual > STALL_RATIO * prev_residual)
+        prev_residual = residual
         scale = dr.select(size > TRUST_STEP, TRUST_STEP / size, 1.0)
         n1, n2 = b1 - s1 * scale, b2 - s2 * scale
         # A root inside the patch attracts the iterates; being pushed out of the enlarged
@@ -168,7 +180,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         strikes = dr.select(out, strikes + 1, 0)
         b1, b2 = _clamp(n1, n2, CLAMP_MARGIN)
         # Quadratic convergence: once the step is below sqrt(eps) the next would be below eps.
-        done |= (size < converged) | (det == 0) | (strikes >= 2)
+        done |= (size < converged) | (det == 0) | (strikes >= 2) | stalled
         it += 1
 
     eps = dr.epsilon(type(b1))
@@ -249,6 +261,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     best_b2 = Float(0.0)
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
     last = mi.UInt32(INVALID)
+    hops = mi.UInt32(0)
     pending = mi.UInt32(INVALID)
     t_pending = Float(0.0)
     crossings = mi.UInt32(0)
@@ -304,7 +317,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 across = dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + res.exit_edge, go_across)
                 # Both extensions past a ridge can meet a ray that passes over it; going back
                 # to the patch that sent us here would only repeat the pair.
-                across = dr.select(across == last, INVALID, across)
+                across = dr.select((across == last) | (hops >= MAX_HOPS), INVALID, across)
         if hit & ~is_hull & (t_c >= tmin):
             # An ordinary shape: opaque, so nothing behind it matters.
             best_t = t_c
@@ -312,6 +325,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             other_pi = pi
             other_pi.t = mi.Float(t_c)
         last = dr.select(test, candidate, last)
+        # hops: consecutive jumps across edges since the last prism crossing
+        hops = dr.select(across != INVALID, hops + 1, dr.select(hit, 0, hops))
         wall_neighbor = dr.gather(mi.UInt32, ps.neighbor, crossed * 3 + (local - 2) // 2, wall)
         pending = dr.select(across != INVALID, across, dr.select(wall, wall_neighbor, INVALID))
         t_pending = t_c
