@@ -13,7 +13,8 @@ import sys
 import time
 
 #: Modules that contribute subcommands, in the order they appear in ``--help``.
-COMMANDS = ("sphere_patch.cli", "sphere_patch.accuracy", "sphere_patch.render")
+COMMANDS = ("sphere_patch.cli", "sphere_patch.accuracy", "sphere_patch.render",
+            "sphere_patch.compare")
 
 
 def _info(args):
