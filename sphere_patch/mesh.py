@@ -56,6 +56,16 @@ class PreparedMesh:
         File name, or "<arrays>".
     corners_in : int
         Vertex count before welding.
+    sharp_mode : bool
+        True when edges whose two faces see different normals at an end are made sharp
+        (straight common boundary, :mod:`sphere_patch.creases`): set by ``crease_angle``,
+        ``sharp_boundaries``, or a repair that split corners.
+    sharp_boundaries : bool
+        Boundary edges are sharp (straight) too, so that meshes that touch meet exactly.
+    crease_angle : float or None
+        The crease angle (degrees) the mesh was split with, or None.
+    repairs : tuple of str
+        What was changed in the input, one sentence each (also issued as MeshWarnings).
     """
 
     vertices: np.ndarray
@@ -66,6 +76,10 @@ class PreparedMesh:
     normal_source: str
     source: str
     corners_in: int
+    sharp_mode: bool = False
+    sharp_boundaries: bool = False
+    crease_angle: float | None = None
+    repairs: tuple = ()
 
     @property
     def corners_welded(self) -> int:
@@ -163,14 +177,16 @@ def _check_arrays(source, vertices, faces, normals):
             raise MeshError(source, f"normals must have shape {vertices.shape}, got {normals.shape}")
         if not np.all(np.isfinite(normals)):
             bad = int(np.count_nonzero(~np.isfinite(normals).all(axis=1)))
-            raise MeshError(source, f"{bad} normals have NaN or Inf components")
+            raise MeshError(source, f"{bad} normals have NaN or Inf components; pass normals=None "
+                                    "(for a file: normals='gouraud') to compute them")
         length = np.linalg.norm(normals, axis=1)
         used = np.zeros(len(vertices), bool)
         used[faces.ravel()] = True
         zero = used & (length <= 1e-12)
         if zero.any():
             raise MeshError(source, f"{int(zero.sum())} zero-length normals (first at vertex "
-                                    f"{int(np.flatnonzero(zero)[0])}); pass normals=None to compute them")
+                                    f"{int(np.flatnonzero(zero)[0])}); pass normals=None (for a file: normals='gouraud') "
+                                    "to compute them")
         normals = normals / np.where(length > 0, length, 1.0)[:, None]
     return vertices, faces, normals
 
@@ -206,7 +222,8 @@ def weld(vertices, faces, normals=None, cos_tol=WELD_COS):
     if normals is not None:
         acc = np.zeros((len(first), 3))
         np.add.at(acc, index, normals)
-        new_normals = acc / np.linalg.norm(acc, axis=1, keepdims=True)
+        length = np.linalg.norm(acc, axis=1, keepdims=True)
+        new_normals = np.where(length > 0, acc / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
     return new_vertices, index[faces], new_normals, index
 
 
@@ -236,9 +253,157 @@ def gouraud_normals(vertices, faces, valid=None):
     return normals / np.linalg.norm(normals, axis=1, keepdims=True)
 
 
+def _warn(source, repairs, message):
+    repairs.append(message)
+    warnings.warn(f"{source}: {message}", MeshWarning, stacklevel=4)
+
+
+def duplicate_faces(faces, valid, pos):
+    """(F,) bool: valid faces that repeat an earlier valid face's three positions (in any
+    order or winding)."""
+    idx = np.flatnonzero(valid)
+    key = np.sort(pos[faces[idx]], axis=1)
+    _, first = np.unique(key, axis=0, return_index=True)
+    dup = valid.copy()
+    dup[idx[first]] = False
+    return dup
+
+
+def consistent_winding(vertices, faces, valid, normals=None):
+    """Faces to flip so that every edge shared by two faces is traversed in opposite
+    directions by them (consistent winding), per connected component, by position.
+
+    Each component keeps the orientation that agrees with the given normals (area-weighted
+    majority), else, when it is closed, the outward one (positive volume), else its
+    area-weighted majority. Returns ``(flip (F,) bool, conflicts)``: ``conflicts`` counts
+    edges that no choice makes consistent (non-orientable input). Vectorized: one
+    breadth-first search (SciPy) and pointer jumping for the parities."""
+    import scipy.sparse as sps
+    from scipy.sparse.csgraph import breadth_first_order, connected_components
+
+    from .creases import position_ids, position_interior_edges, unit_face_normals
+
+    F = len(faces)
+    flip = np.zeros(F, bool)
+    pos = position_ids(vertices)
+    pf, pl, _ = position_interior_edges(vertices, faces, valid)
+    if len(pf) == 0:
+        return flip, 0
+    fwd = pos[faces[pf, pl]] < pos[faces[pf, (pl + 1) % 3]]
+    inconsistent = fwd[:, 0] == fwd[:, 1]
+    if not inconsistent.any():
+        return flip, 0
+    data = np.concatenate([inconsistent, inconsistent]).astype(np.int64) + 1
+    rows = np.concatenate([pf[:, 0], pf[:, 1]])
+    cols = np.concatenate([pf[:, 1], pf[:, 0]])
+    G = sps.csr_matrix((data, (rows, cols)), shape=(F, F))
+    ncomp, comp = connected_components(G, directed=False)
+    # a super-root (node F) joined to one face of every component: one BFS covers all
+    _, rep = np.unique(comp, return_index=True)
+    R = sps.csr_matrix((np.ones(2 * len(rep), np.int64),
+                        (np.concatenate([np.full(len(rep), F), rep]),
+                         np.concatenate([rep, np.full(len(rep), F)]))), shape=(F + 1, F + 1))
+    G2 = sps.bmat([[G, None], [None, sps.csr_matrix((1, 1), dtype=np.int64)]]).tocsr() + R
+    _, pred = breadth_first_order(G2, F, directed=False, return_predecessors=True)
+    jump = np.where(pred < 0, np.arange(F + 1), pred)
+    jump[F] = F
+    par = np.zeros(F + 1, np.int64)
+    has = pred[:F] >= 0
+    par[:F][has] = (np.asarray(G2[np.flatnonzero(has), pred[:F][has]]).ravel() == 2)
+    while np.any(jump != jump[jump]):
+        par = par ^ par[jump]
+        jump = jump[jump]
+    par = par ^ par[jump]   # the root's parity (0) closes the chain
+    par = par[:F].astype(bool)
+    conflicts = int(np.count_nonzero((par[pf[:, 0]] ^ par[pf[:, 1]]) != inconsistent))
+    # orientation of each component
+    fn, area2 = unit_face_normals(vertices, faces)
+    sign = np.where(par, -1.0, 1.0)
+    w = np.where(valid, area2, 0.0)
+    if normals is not None:
+        agree = np.sign(np.einsum("fk,fk->f", fn, normals[faces].sum(axis=1)))
+        score = np.bincount(comp, w * sign * agree, minlength=ncomp)
+    else:
+        p = vertices[faces]
+        vol = np.einsum("fk,fk->f", p[:, 0], np.cross(p[:, 1], p[:, 2])) * sign
+        face_e, _, a, b = _face_edge_slots(faces, valid)
+        pa, pb = pos[a], pos[b]
+        key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
+        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        open_comp = np.bincount(comp[face_e], (cnt[inv.ravel()] == 1).astype(float),
+                                minlength=ncomp) > 0
+        score = np.where(open_comp, np.bincount(comp, w * sign, minlength=ncomp),
+                         np.bincount(comp, np.where(valid, vol, 0.0), minlength=ncomp))
+    flip = par ^ (score[comp] < 0)
+    return flip & valid, conflicts
+
+
+def _face_edge_slots(faces, valid):
+    from .creases import face_edges
+    return face_edges(faces, valid)
+
+
+def repair_guides(vertices, faces, normals, valid, given, min_cos):
+    """Corners whose normal points against (or along) their face, ``n . N <= min_cos``, where
+    the guide field folds. Given normals that point against most of their faces are flipped;
+    the normals of the remaining bad vertices are replaced by the Gouraud normal; corners
+    still bad get their own vertex with the face normal (a split corner: sharp edges keep
+    them crack-free). Returns ``(vertices, faces, normals, messages)``."""
+    from .creases import corner_angles, unit_face_normals
+
+    msgs = []
+    fn, _ = unit_face_normals(vertices, faces)
+    cosines = lambda nrm: np.einsum("fk,fik->fi", fn, nrm[faces])
+    c = cosines(normals)
+    bad = (c <= min_cos) & valid[:, None]
+    if not bad.any():
+        return vertices, faces, normals, msgs
+    normals = normals.copy()
+    if given:
+        ang = np.nan_to_num(corner_angles(vertices, faces))
+        score = np.zeros(len(vertices))
+        np.add.at(score, faces[valid].ravel(), (ang * c)[valid].ravel())
+        flip = np.zeros(len(vertices), bool)
+        flip[np.unique(faces[bad])] = True
+        flip &= score < 0
+        if flip.any():
+            normals[flip] *= -1.0
+            msgs.append(f"flipped {int(flip.sum())} vertex normals that pointed against "
+                        "their faces")
+            c = cosines(normals)
+            bad = (c <= min_cos) & valid[:, None]
+        if bad.any():
+            bv = np.unique(faces[bad])
+            normals[bv] = gouraud_normals(vertices, faces, valid)[bv]
+            msgs.append(f"replaced {len(bv)} vertex normals at nearly 90 degrees or more to a "
+                        "face (n . N <= %g, the guide field folds) by Gouraud normals" % min_cos)
+            c = cosines(normals)
+            bad = (c <= min_cos) & valid[:, None]
+    if bad.any():
+        f, l = np.nonzero(bad)
+        new = len(vertices) + np.arange(len(f))
+        vertices = np.concatenate([vertices, vertices[faces[f, l]]])
+        normals = np.concatenate([normals, fn[f]])
+        faces = faces.copy()
+        faces[f, l] = new
+        msgs.append(f"split {len(f)} corners that no vertex normal fits (a fold: n . N <= "
+                    f"{min_cos:g} for every candidate) off with their face's normal; their "
+                    "edges are made sharp (straight)")
+    return vertices, faces, normals, msgs
+
+
+#: A mesh whose extent is below this fraction of its largest coordinate (2^-12: under 2048
+#: float32 steps across) is warned about: its float32 bounding prisms are coarse.
+FLOAT32_MIN_SPAN = 2.0 ** -12
+
+#: Corners with n . N at or below this (about 89.4 degrees) fold the guide field: repaired.
+GUIDE_MIN_COS = 1e-2
+
+
 def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
-            normal_source=None, weld_vertices=True) -> PreparedMesh:
-    """Validate, weld and give normals to a mesh given as arrays.
+            normal_source=None, weld_vertices=True, crease_angle=None,
+            sharp_boundaries=False, repair=True) -> PreparedMesh:
+    """Validate, weld, repair and give normals to a mesh given as arrays.
 
     Parameters
     ----------
@@ -250,8 +415,32 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
         Per-vertex texture coordinates, kept per face corner.
     source : str
         Name used in error messages.
+    crease_angle : float or None
+        Degrees. Interior edges whose faces' normals differ by more are creases: the corners on
+        either side get their own (Gouraud) normals, and every edge whose two faces see
+        different normals at an end (creases, split corners from the file, a cone's apex) is
+        *sharp*: both patches keep the straight edge as their common boundary, so nothing
+        cracks. ``180`` joins split corners only. None (default): the paper's construction
+        everywhere (split corners crack; a MeshWarning says where).
+    sharp_boundaries : bool
+        Boundary edges are straight too, so that separate meshes that touch meet exactly.
+    repair : bool
+        Drop duplicate faces, make the winding consistent and fix normals that fold the guide
+        field (each with a MeshWarning saying what changed). Degenerate faces are always
+        dropped.
+
+    Refused (:class:`MeshError`): empty meshes, NaN/Inf coordinates or normals, zero-length
+    normals, out-of-range or non-integer indices, bad shapes, every face degenerate.
     """
-    vertices, faces, normals = _check_arrays(source, vertices, faces, normals)
+    vertices, faces, normals, = _check_arrays(source, vertices, faces, normals)
+    if crease_angle is not None:
+        try:
+            crease_angle = float(crease_angle)
+        except (TypeError, ValueError):
+            raise MeshError(source, f"crease_angle must be a number of degrees, got {crease_angle!r}")
+        if not (0.0 <= crease_angle <= 180.0):
+            raise MeshError(source, f"crease_angle must be in [0, 180] degrees, got {crease_angle:g}")
+    repairs = []
     corner_uv = None
     if uv is not None:
         uv = np.asarray(uv, dtype=np.float64)
@@ -263,20 +452,85 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
     valid = twice_area > DEGENERATE_REL_AREA * max(scale2, 1e-300)
     if not valid.all():
         bad = np.flatnonzero(~valid)
-        warnings.warn(f"{source}: dropped {len(bad)} degenerate (zero-area) faces "
-                      f"(first: face {int(bad[0])}); they get no patch", MeshWarning, stacklevel=3)
+        _warn(source, repairs, f"dropped {len(bad)} degenerate (zero-area) faces "
+                               f"(first: face {int(bad[0])}); they get no patch")
     if not valid.any():
         raise MeshError(source, "every face is degenerate (zero area)")
+
+    from . import creases as _creases
+
+    extent = float(np.ptp(vertices, axis=0).max())
+    far = float(np.abs(vertices).max())
+    if extent < FLOAT32_MIN_SPAN * far:
+        _warn(source, repairs, f"the mesh spans {extent:.3g} at distance {far:.3g} from the "
+                               f"origin: {extent / (far * 2.0 ** -23):.0f} float32 steps. "
+                               "Evaluation is float64 and unaffected, but Mitsuba traces the "
+                               "bounding prisms in float32, so rays may slip through "
+                               "(pinholes); move the scene near the origin")
+
+    if repair:
+        pos = _creases.position_ids(vertices)
+        dup = duplicate_faces(faces, valid, pos)
+        if dup.any():
+            valid = valid & ~dup
+            _warn(source, repairs, f"dropped {int(dup.sum())} duplicate faces (same three "
+                                   f"positions as an earlier face; first: face "
+                                   f"{int(np.flatnonzero(dup)[0])}); they get no patch")
 
     corners_in = len(vertices)
     if weld_vertices:
         vertices, faces, normals, _ = weld(vertices, faces, normals)
+
+    if repair:
+        flip, conflicts = consistent_winding(vertices, faces, valid, normals)
+        if flip.any():
+            faces = faces.copy()
+            faces[flip] = faces[flip][:, [0, 2, 1]]
+            if corner_uv is not None:
+                corner_uv = corner_uv.copy()
+                corner_uv[flip] = corner_uv[flip][:, [0, 2, 1]]
+            _warn(source, repairs, f"reversed the winding of {int(flip.sum())} faces to agree "
+                                   "with their neighbours (inconsistent winding; their corners "
+                                   "1 and 2 are swapped, face rows are kept)")
+        if conflicts:
+            _warn(source, repairs, f"{conflicts} edges join faces of opposite winding that no "
+                                   "reorientation fixes (a non-orientable surface)")
+        topo = edge_topology(faces, valid)
+        if topo["non_manifold"]:
+            _warn(source, repairs, f"{topo['non_manifold']} non-manifold edges (three or more "
+                                   "faces); each patch there is built from its own corners, and "
+                                   "rays are not walked across them")
+
+    given = normals is not None
     if normals is None:
         normals = gouraud_normals(vertices, faces, valid)
         normal_source = "gouraud"
+    creases = 0
+    if crease_angle is not None:
+        vertices, faces, normals, creases = _creases.split_creases(
+            vertices, faces, normals, valid, crease_angle)
+    sharp_mode = crease_angle is not None or bool(sharp_boundaries)
+    if repair:
+        nv = len(vertices)
+        vertices, faces, normals, msgs = repair_guides(vertices, faces, normals, valid, given,
+                                                       GUIDE_MIN_COS)
+        for msg in msgs:
+            _warn(source, repairs, msg)
+        if len(vertices) > nv:
+            sharp_mode = True
+    if not sharp_mode and (given or not weld_vertices):
+        split = _creases.sharp_edges(vertices, faces, valid).any(axis=1).sum()
+        if split:
+            warnings.warn(f"{source}: {int(split)} faces have an edge whose two faces give "
+                          "different normals to one of its ends (split corners): the paper's "
+                          "patches crack there. Pass crease_angle (180 to only join split "
+                          "corners) to make such edges sharp and crack-free", MeshWarning,
+                          stacklevel=3)
     return PreparedMesh(vertices=vertices, faces=faces, normals=normals, valid=valid,
                         corner_uv=corner_uv, normal_source=normal_source or "given",
-                        source=source, corners_in=corners_in)
+                        source=source, corners_in=corners_in, sharp_mode=sharp_mode,
+                        sharp_boundaries=bool(sharp_boundaries), crease_angle=crease_angle,
+                        repairs=tuple(repairs))
 
 
 def load(path, normals="file", **kwargs) -> PreparedMesh:

@@ -23,6 +23,10 @@ class PatchMesh:
     method : str
         The surface construction (a key of :data:`sphere_patch.surface.CONSTRUCTIONS`);
         "paper" (default) is exactly the paper's.
+    crease_angle : float or None
+        Degrees; edges whose faces' normals differ by more are sharp creases (straight and
+        crack-free, corners on either side with their own normals). See
+        :func:`sphere_patch.mesh.prepare`, which also takes ``sharp_boundaries`` and ``repair``.
 
     Corners that share a position are welded when their normals agree (or are computed);
     see :mod:`sphere_patch.mesh`. The per-face constants of the construction are computed
@@ -38,7 +42,20 @@ class PatchMesh:
         self.prepared: _mesh.PreparedMesh = prep
         self.method = method
         build, self._table_class = _surface.CONSTRUCTIONS[method]
-        self.table = build(prep.vertices, prep.faces, prep.normals, prep.valid)
+        #: (F, 3) bool, edge e (corners e, e+1) kept straight (see :mod:`sphere_patch.creases`)
+        self.sharp = None
+        if prep.sharp_mode:
+            from . import creases as _creases
+
+            sharp = _creases.sharp_edges(prep.vertices, prep.faces, prep.valid,
+                                         prep.sharp_boundaries)
+            if sharp.any():
+                self.sharp = sharp
+                build, self._table_class = _creases.wrap(_surface.CONSTRUCTIONS[method])
+        if self.sharp is None:
+            self.table = build(prep.vertices, prep.faces, prep.normals, prep.valid)
+        else:
+            self.table = build(prep.vertices, prep.faces, prep.normals, prep.valid, self.sharp)
         self._dr_tables = {}
 
     @classmethod

@@ -1,0 +1,436 @@
+"""Issue 7: real files, sharp edges, boundaries, hostile geometry and bad scene input.
+
+Item 5 (bad scene input) is mostly in test_render.py: test_broken_shapes_fail_at_load_with_a_clear_message
+(missing file, missing filename, unknown normals/method value, no BSDF, emitter) and
+test_scalar_variant_is_refused_clearly; the crease_angle property is tested here."""
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+import sphere_patch as sp
+from sphere_patch.creases import position_ids, position_interior_edges, unit_face_normals
+
+from conftest import icosphere, mesh_path
+from helpers import random_bary, vertex_samples
+
+
+# ---- helpers ---------------------------------------------------------------------------
+
+def position_edge_pairs(m, steps=9):
+    """Points along every edge shared by two faces *by position* (so the two sides of a split,
+    sharp edge pair up too), seen from both faces: (f0, b0, f1, b1)."""
+    pf, pl, start = position_interior_edges(m.vertices, m.faces, m.valid)
+    pos = position_ids(m.vertices)
+    t = np.tile(np.linspace(0.0, 1.0, steps), len(pf))
+    out = []
+    for s in range(2):
+        f, l = np.repeat(pf[:, s], steps), np.repeat(pl[:, s], steps)
+        tt = np.where(pos[m.faces[f, l]] == pos[np.repeat(start[:, s], steps)], t, 1.0 - t)
+        b = np.zeros((len(f), 3))
+        rows = np.arange(len(f))
+        b[rows, l], b[rows, (l + 1) % 3] = 1.0 - tt, tt
+        out += [f, b]
+    return tuple(out)
+
+
+def crack(m):
+    f0, b0, f1, b1 = position_edge_pairs(m)
+    return np.linalg.norm(m.evaluate(f0, b0) - m.evaluate(f1, b1), axis=1).max()
+
+
+def finite_everywhere(m, rays=4000, seed=0):
+    """evaluate, normal and intersect give no NaN/Inf (rays from all around at the mesh)."""
+    rng = np.random.default_rng(seed)
+    ok = np.flatnonzero(m.valid) if m.valid.any() else np.arange(m.face_count)
+    fid = rng.choice(np.arange(m.face_count), 2000)
+    b = random_bary(rng, len(fid))
+    assert np.all(np.isfinite(m.evaluate(fid, b))) and np.all(np.isfinite(m.normal(fid, b)))
+    c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    D = max(m.prepared.bbox_diagonal, 1e-300)
+    target = m.evaluate(rng.choice(ok, rays), random_bary(rng, rays))
+    o = rng.normal(size=(rays, 3))
+    o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
+    hit = m.intersect(o, target - o)
+    assert not np.isnan(hit.point[hit.mask]).any() and not np.isnan(hit.normal[hit.mask]).any()
+    assert np.all(np.isfinite(hit.t[hit.mask]))
+    return hit
+
+
+def pinholes(m, n=10 ** 6, seed=4):
+    """The intersection issue's pinhole test, with edges paired by position (sharp edges
+    included): rays from outside at vertices, at edge points and at points just inside. Near a
+    sharp edge "just inside" is at most 0.1 x the distance to the edge (a point 1e-3 of the
+    diagonal below one face of a convex crease can lie above the other face).
+    Returns (transversal pinholes, all pinholes)."""
+    rng = np.random.default_rng(seed)
+    fv, bv = vertex_samples(m.face_count)
+    f0, b0, _, _ = position_edge_pairs(m, steps=7)
+    k = 35 * n // 100
+    iv, ie = rng.integers(0, len(fv), k), rng.integers(0, len(f0), k)
+    fi = rng.integers(0, m.face_count, n - 2 * k)
+    faces = np.concatenate([fv[iv], f0[ie], fi])
+    bary = np.concatenate([bv[iv], b0[ie], random_bary(rng, len(fi), include_edges=False)])
+    keep = m.valid[faces]
+    faces, bary = faces[keep], bary[keep]
+    D = m.prepared.bbox_diagonal
+    depth = np.where(np.arange(len(faces)) < 2 * k, 0.0, 1e-3 * D)
+    if m.sharp is not None:
+        P = m.vertices[m.faces[faces]]
+        area2 = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+        for e in range(3):
+            i, j, kk = e, (e + 1) % 3, (e + 2) % 3
+            height = area2 / np.linalg.norm(P[:, j] - P[:, i], axis=1)
+            depth = np.where(m.sharp[faces, e], np.minimum(depth, 0.1 * bary[:, kk] * height), depth)
+    inward = -m.normal(faces, bary)
+    targets = m.evaluate(faces, bary) + depth[:, None] * inward
+    c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o = rng.normal(size=targets.shape)
+    o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = targets - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t_target = np.einsum("ij,ij->i", targets - o, d)
+    hit = m.intersect(o, d)
+    holes = ~hit.mask | (hit.t > t_target + 1e-6 * D)
+    transversal = np.abs(np.einsum("ij,ij->i", d, inward)) >= 0.05
+    assert transversal.sum() > 0.95 * len(d)
+    return int(np.count_nonzero(holes & transversal)), int(np.count_nonzero(holes))
+
+
+@pytest.fixture(scope="module")
+def fandisk():
+    return sp.PatchMesh.load(mesh_path("fandisk.obj"), crease_angle=30)
+
+
+# ---- item 1: real files ---------------------------------------------------------------
+
+@pytest.mark.parametrize("name, crease", [("spot", None), ("teapot", None), ("fandisk", 30)])
+def test_real_files_load_build_intersect_render(name, crease):
+    import mitsuba as mi
+
+    m = sp.PatchMesh.load(mesh_path(f"{name}.obj"), crease_angle=crease)
+    hit = finite_everywhere(m)
+    assert hit.mask.mean() > 0.9
+    mi.set_variant("llvm_ad_rgb")
+    sp.register()
+    shape = {"type": "spherepatch", "filename": mesh_path(f"{name}.obj"),
+             "bsdf": {"type": "diffuse"}}
+    if crease is not None:
+        shape["crease_angle"] = float(crease)
+    c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    D = m.prepared.bbox_diagonal
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 4},
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(list(c + [0.3 * D, -1.2 * D, 0.6 * D]),
+                                                              list(c), [0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 24, "rfilter": {"type": "box"}}},
+        "obj": shape, "env": {"type": "constant"}})
+    img = np.array(mi.render(scene, spp=4))
+    assert np.all(np.isfinite(img)) and img.mean() > 0.01
+    # the object is in the picture: its pixels differ from the constant background
+    assert np.mean(np.abs(img - 1.0).max(axis=-1) > 0.05) > 0.05
+
+
+def test_fandisk_has_no_pinholes(fandisk):
+    transversal, total = pinholes(fandisk)
+    assert transversal == 0 and total <= 3
+
+
+# ---- item 2: sharp edges --------------------------------------------------------------
+
+def test_fandisk_creases_are_crack_free_and_flat_faces_flat(fandisk):
+    m = fandisk
+    assert m.sharp is not None and m.sharp.sum() > 500
+    assert crack(m) <= 1e-12 * m.prepared.bbox_diagonal
+    # flat faces (every corner normal is the face normal) stay flat
+    fn, _ = unit_face_normals(m.vertices, m.faces)
+    flat = np.all(np.einsum("fk,fik->fi", fn, m.normals[m.faces]) > 1 - 1e-12, axis=1)
+    assert flat.sum() > 0.25 * m.face_count
+    rng = np.random.default_rng(1)
+    fid = np.repeat(np.flatnonzero(flat), 10)
+    b = random_bary(rng, len(fid))
+    off = np.einsum("nk,nk->n", m.evaluate(fid, b) - m.vertices[m.faces[fid, 0]], fn[fid])
+    assert np.abs(off).max() <= 1e-12 * m.prepared.bbox_diagonal
+    # without the crease angle the same faces bulge (the test can fail)
+    m0 = sp.PatchMesh.load(mesh_path("fandisk.obj"))
+    off0 = np.einsum("nk,nk->n", m0.evaluate(fid, b) - m0.vertices[m0.faces[fid, 0]], fn[fid])
+    assert np.abs(off0).max() > 1e-3 * m.prepared.bbox_diagonal
+
+
+def test_crease_tangents_are_the_derivatives(fandisk):
+    rng = np.random.default_rng(2)
+    fid = rng.choice(np.flatnonzero(fandisk.sharp.any(axis=1)), 2000)
+    b = rng.dirichlet([2, 2, 2], len(fid))
+    eps = 1e-6
+    for d, tangent in zip(([1, 0, -1], [0, 1, -1]), fandisk.tangents(fid, b)):
+        d = np.asarray(d, float)
+        fd = (fandisk.evaluate(fid, b + eps * d) - fandisk.evaluate(fid, b - eps * d)) / (2 * eps)
+        assert np.abs(fd - tangent).max() <= 1e-7 * fandisk.prepared.bbox_diagonal
+
+
+def test_cone_apex_no_crack_and_straight_slant_edges():
+    from sphere_patch import references as refs
+
+    ref = refs.Cone(apex="faces")
+    v, f, n = ref.mesh(0)
+    with pytest.warns(sp.MeshWarning, match="split corners"):
+        paper = sp.PatchMesh(v, f, n)
+    assert crack(paper) > 1e-4                       # the paper's construction cracks here
+    m = sp.PatchMesh(v, f, n, crease_angle=180)
+    assert crack(m) <= 1e-14
+    assert m.sharp[:, 1:].all() and not m.sharp[:, 0].any()   # slant edges only (corner 2: apex)
+    t = np.linspace(0, 1, 33)
+    for e in (1, 2):
+        fid = np.repeat(np.arange(len(f)), len(t))
+        tt = np.tile(t, len(f))
+        b = np.zeros((len(fid), 3))
+        b[np.arange(len(fid)), e], b[np.arange(len(fid)), (e + 1) % 3] = 1 - tt, tt
+        r = m.evaluate(fid, b)
+        assert ref.distance(r).max() <= 1e-14       # on the true cone's generators
+    # the rest of each patch is untouched near the base edge: the base edge is the paper's
+    tb = np.stack([1 - t, t, 0 * t], 1)
+    np.testing.assert_allclose(m.evaluate(np.zeros(33, int), tb), paper.evaluate(np.zeros(33, int), tb),
+                               atol=1e-15)
+    finite_everywhere(m)
+
+
+def test_paper_unchanged_without_creases(spot):
+    """No crease or split corner: crease_angle changes nothing (the table is the paper's)."""
+    m = sp.PatchMesh.load(mesh_path("spot.obj"), crease_angle=179)
+    assert m.sharp is None and m._table_class is spot._table_class
+    v, f, n = icosphere(2)
+    a, b = sp.PatchMesh(v, f, n), sp.PatchMesh(v, f, n, crease_angle=30)
+    assert b.sharp is None
+    rng = np.random.default_rng(3)
+    fid, bb = rng.integers(0, len(f), 1000), random_bary(rng, 1000)
+    np.testing.assert_array_equal(a.evaluate(fid, bb), b.evaluate(fid, bb))
+
+
+def test_smooth_method_with_creases():
+    m = sp.PatchMesh.load(mesh_path("fandisk.obj"), crease_angle=30, method="smooth")
+    assert crack(m) <= 1e-12 * m.prepared.bbox_diagonal
+    rng = np.random.default_rng(4)
+    fid, b = rng.integers(0, m.face_count, 5000), random_bary(rng, 5000)
+    assert np.all(np.isfinite(m.evaluate(fid, b))) and np.all(np.isfinite(m.normal(fid, b)))
+
+
+def test_bad_crease_angle():
+    v, f, n = icosphere(1)
+    with pytest.raises(sp.MeshError, match="crease_angle must be in"):
+        sp.PatchMesh(v, f, crease_angle=-5)
+    with pytest.raises(sp.MeshError, match="crease_angle must be a number"):
+        sp.PatchMesh(v, f, crease_angle="sharp")
+
+
+# ---- item 3: boundaries ---------------------------------------------------------------
+
+def test_open_boundaries_are_well_defined(teapot):
+    topo = sp.mesh.edge_topology(teapot.faces)
+    assert topo["boundary"] > 0
+    finite_everywhere(teapot)
+    m = sp.PatchMesh.load(mesh_path("teapot.obj"), sharp_boundaries=True)
+    assert m.sharp.sum() == topo["boundary"]
+    finite_everywhere(m)
+
+
+def _halves():
+    """An icosphere cut into two separate meshes along a zig-zag of edges; Gouraud normals
+    are computed per half, so the two disagree on the seam."""
+    v, f, _ = icosphere(2)
+    top = v[f].mean(axis=1)[:, 2] > 0
+    return v, f[top], f[~top]
+
+
+@pytest.mark.parametrize("sharp", [False, True])
+def test_touching_meshes_do_not_leak(sharp):
+    """Two separate meshes (halves of a sphere) that touch along a seam, each with its own
+    Gouraud normals: rays aimed between their two boundary curves (at the midpoint of the
+    seam points of both) meet one of them, with sharp_boundaries; without, they leak."""
+    v, fa, fb = _halves()
+    a = sp.PatchMesh(v, fa, sharp_boundaries=sharp)
+    b = sp.PatchMesh(v, fb, sharp_boundaries=sharp)
+    # both halves as one vertex-disjoint mesh, only to pair the seam edges of a and b
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        joint = sp.PatchMesh(np.vstack([a.vertices, b.vertices]),
+                             np.vstack([a.faces, b.faces + len(a.vertices)]),
+                             np.vstack([a.normals, b.normals]), weld_vertices=False,
+                             sharp_boundaries=sharp)
+    f0, b0, f1, b1 = position_edge_pairs(joint, steps=65)
+    ra, rb = joint.evaluate(f0, b0), joint.evaluate(f1, b1)
+    gap = np.linalg.norm(ra - rb, axis=1).max()
+    target = 0.5 * (ra + rb)
+    rng = np.random.default_rng(5)
+    out = target / np.linalg.norm(target, axis=1, keepdims=True)
+    o = target + 3 * (out + 0.4 * rng.normal(size=target.shape))
+    d = target - o
+    t_target = np.linalg.norm(d, axis=1)
+    d /= t_target[:, None]
+    t = np.minimum(a.intersect(o, d).t, b.intersect(o, d).t)
+    holes = np.count_nonzero(t > t_target + 1e-6)
+    if sharp:
+        assert gap < 1e-15 and holes == 0
+    else:
+        assert gap > 1e-3 and holes > 500   # the paper's curves of the halves differ: 1332 leak
+
+
+# ---- item 4: hostile geometry ---------------------------------------------------------
+
+def _hostile(case):
+    v, f, n = icosphere(2)
+    rng = np.random.default_rng(7)
+    if case == "degenerate":
+        return (v, np.vstack([f, [[0, 0, 1]], [[1, 2, 1]]]), n), "dropped 2 degenerate"
+    if case == "needle":
+        q = np.vstack([v, 0.5 * (v[f[0, 0]] + v[f[0, 1]]) + 1e-9])
+        return (q, np.vstack([f[1:], [[f[0, 0], len(v), f[0, 2]], [len(v), f[0, 1], f[0, 2]],
+                                      [f[0, 0], f[0, 1], len(v)]]]), None), None   # valid, kept
+    if case == "duplicate":
+        return (v, np.vstack([f, f[:10], f[10:20, ::-1]]), None), "dropped 20 duplicate faces"
+    if case == "non_manifold":
+        q = np.vstack([v, [[0.0, 0.0, 3.0]]])
+        return (q, np.vstack([f, [[f[0, 0], f[0, 1], len(v)]]]), None), "non-manifold edges"
+    if case == "winding":
+        g = f.copy()
+        flip = rng.random(len(f)) < 0.3
+        g[flip] = g[flip][:, ::-1]
+        return (v, g, None), "reversed the winding of %d faces" % flip.sum()
+    if case == "normals_against":
+        m = n.copy()
+        m[:20] *= -1
+        return (v, f, m), "flipped 20 vertex normals"
+    if case == "normals_random":
+        return (v, f, rng.normal(size=v.shape)), "replaced .* by Gouraud normals"
+    if case == "far":
+        return (v + 1e5, f, n), "float32 steps"
+    if case == "tiny":
+        return (v * 1e-4, f, n), None
+    raise KeyError(case)
+
+
+HOSTILE = ["degenerate", "needle", "duplicate", "non_manifold", "winding", "normals_against",
+           "normals_random", "far", "tiny"]
+
+
+@pytest.mark.parametrize("case", HOSTILE)
+def test_hostile_geometry_is_repaired_with_a_warning(case):
+    args, match = _hostile(case)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m = sp.PatchMesh(*args)
+    messages = [str(w.message) for w in caught if issubclass(w.category, sp.MeshWarning)]
+    if match is None:
+        assert messages == []
+    else:
+        assert any(__import__("re").search(match, s) for s in messages), messages
+        assert any(__import__("re").search(match, s) for s in m.prepared.repairs)
+    hit = finite_everywhere(m)
+    if case in ("winding", "normals_against", "duplicate", "tiny", "degenerate"):
+        # every ray aims at the surface; the clean icosphere misses 1 of these 4000 too
+        # (a ray grazing its silhouette)
+        assert np.count_nonzero(~hit.mask) <= 2
+    if case == "winding":
+        ref = sp.PatchMesh(*icosphere(2)[:2])
+        np.testing.assert_allclose(m.normals, ref.normals, atol=1e-12)
+        fn, _ = unit_face_normals(m.vertices, m.faces)
+        assert np.all(np.einsum("fk,fk->f", fn, m.vertices[m.faces].mean(axis=1)) > 0)
+    if case == "normals_against":
+        assert np.allclose(m.normals, icosphere(2)[2])
+    if case == "far":
+        assert hit.mask.mean() > 0.99               # float32 prisms: rare slips, no NaN
+
+
+@pytest.mark.parametrize("bad, match", [("zero", "zero-length normals"),
+                                        ("nan", "NaN or Inf components")])
+def test_zero_or_nan_normals_are_refused_clearly(bad, match, tmp_path):
+    v, f, n = icosphere(1)
+    n = n.copy()
+    n[4] = 0.0 if bad == "zero" else np.nan
+    with pytest.raises(sp.MeshError, match=match + ".*normals=None"):
+        sp.PatchMesh(v, f, n)
+
+
+def test_fold_corners_are_split_and_sharp():
+    """A vertex whose faces fold back over each other: no single normal has n . N > 0 for all
+    of them; the offending corners get the face normal and their edges are straight."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.0], [0.9, 0.9, 0.05]])
+    f = np.array([[0, 1, 2], [1, 3, 2], [1, 4, 3], [2, 3, 4]])
+    with pytest.warns(sp.MeshWarning):
+        m = sp.PatchMesh(v, f)
+    fn, _ = unit_face_normals(m.vertices, m.faces)
+    assert np.all(np.einsum("fk,fik->fi", fn, m.normals[m.faces])[m.valid] > sp.mesh.GUIDE_MIN_COS)
+    assert crack(m) <= 1e-14
+    finite_everywhere(m)
+
+
+# ---- property test: random meshes -----------------------------------------------------
+
+coord = st.floats(-2, 2, allow_nan=False, width=64)
+special = st.sampled_from(["none", "zero", "nan", "against", "random"])
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pts=st.lists(st.tuples(coord, coord, coord), min_size=4, max_size=9),
+       seed=st.integers(0, 2 ** 31), kind=special, crease=st.sampled_from([None, 30.0, 180.0]),
+       scale=st.sampled_from([1.0, 1e-4, 1e3]), dup=st.booleans())
+def test_random_meshes_never_nan(pts, seed, kind, crease, scale, dup):
+    rng = np.random.default_rng(seed)
+    v = np.asarray(pts, float) * scale
+    if dup:                                     # coincident points: degenerate/needle faces
+        v[-1] = v[0]
+    F = int(rng.integers(1, 3 * len(v)))
+    f = rng.integers(0, len(v), (F, 3))
+    n = None
+    if kind != "none":
+        n = rng.normal(size=v.shape)
+        if kind == "zero":
+            n[0] = 0.0
+        elif kind == "nan":
+            n[0] = np.nan
+        elif kind == "against":
+            n = -n
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        try:
+            m = sp.PatchMesh(v, f, n, crease_angle=crease)
+        except sp.MeshError:
+            return
+    fid = rng.integers(0, m.face_count, 200)
+    b = random_bary(rng, len(fid))
+    assert np.all(np.isfinite(m.evaluate(fid, b))) and np.all(np.isfinite(m.normal(fid, b)))
+    assert np.all(np.isfinite(np.concatenate(m.tangents(fid, b))))
+
+
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2 ** 31), kind=special, crease=st.sampled_from([None, 30.0]))
+def test_random_meshes_intersect_without_nan(seed, kind, crease):
+    """Random points on a sphere (Delaunay hull: a closed mesh), random or broken normals."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(int(rng.integers(8, 40)), 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    f = ConvexHull(v).simplices
+    n = None if kind in ("none", "zero", "nan") else rng.normal(size=v.shape)
+    if kind == "against":
+        n = -v
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        m = sp.PatchMesh(v, f, n, crease_angle=crease)
+    finite_everywhere(m, rays=1000, seed=seed % 1000)
+
+
+# ---- item 5: bad scene input (the rest is in test_render.py) ---------------------------
+
+@pytest.mark.parametrize("value, match", [(-3.0, "crease_angle must be"), ("steep", "crease_angle must be")])
+def test_bad_crease_angle_property_fails_at_load(value, match):
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    sp.register()
+    with pytest.raises(Exception, match=match):
+        mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": mesh_path("fandisk.obj"),
+                                             "crease_angle": value, "bsdf": {"type": "diffuse"}}})
