@@ -62,7 +62,8 @@ def scene_geometry(scene, shape_class):
     if len(methods) > 1:
         from .shape import SceneError
         raise SceneError(f"all spherepatch shapes of a scene must use one method; got {sorted(methods)}")
-    tables, hull_list, prism_patch, neighbor, diameter, s_mid, shape_idx, uvs = [], [], [], [], [], [], [], []
+    tables, hull_list, prism_patch, neighbor, diameter, s_mid, shape_idx, uvs, hull_normal = \
+        [], [], [], [], [], [], [], [], []
     patch_off = prism_off = 0
     for k, s in enumerate(shapes):
         pm, h = s.patch_mesh, s.hulls
@@ -73,6 +74,7 @@ def scene_geometry(scene, shape_class):
         nb = per["neighbor"]
         neighbor.append(np.where(nb == INVALID, INVALID, nb + patch_off).astype(np.uint32))
         diameter.append(per["diameter"])
+        hull_normal.append(per["hull_normal"])
         s_mid.append(per["s_mid"])
         shape_idx.append(np.full(pm.face_count, k, np.uint32))
         uv = pm.prepared.corner_uv
@@ -88,6 +90,7 @@ def scene_geometry(scene, shape_class):
                   s_mid=mi.Float(np.concatenate(s_mid)),
                   prism_patch=mi.UInt32(np.concatenate(prism_patch).astype(np.uint32)),
                   neighbor=mi.UInt32(np.concatenate(neighbor).ravel()),
+                  hull_normal=mi.Float(np.concatenate(hull_normal).ravel()),
                   hulls=hull_list,
                   backoff=float(max(s.hulls.diameter.max() for s in shapes)))
     return SceneGeometry(ps=ps, shapes=shapes,

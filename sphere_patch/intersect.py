@@ -64,7 +64,8 @@ class PatchSet:
     ``table`` holds every patch's constants, ``diameter`` its prism's size (for the
     acceptance tolerance), ``s_mid`` its mean offset (for Newton's starting point) and
     ``neighbor[3f + e]`` the patch across edge e (corners e, e+1) of patch f (INVALID on
-    boundaries). ``prism_patch[q]`` is the patch of prism q. ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the
+    boundaries). ``prism_patch[q]`` is the patch of prism q and ``hull_normal[8q + k]`` the
+    outward normal of its triangle k. ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the
     scene; ``backoff`` is the largest prism diameter."""
 
     table: object
@@ -72,6 +73,7 @@ class PatchSet:
     s_mid: object
     prism_patch: object
     neighbor: object
+    hull_normal: object
     hulls: list
     backoff: float
 
@@ -284,9 +286,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         is_hull, prism = ps.classify(pi)
         is_hull &= hit
         local = pi.prim_index % 8
-        wall = is_hull & (local >= 2)
+        # A prism left before the ray's origin (an exit crossing, the prism's triangles face
+        # outwards, behind tmin) cannot hold a hit: skip it and the neighbour behind its wall.
+        outward = dr.gather(mi.Vector3f, ps.hull_normal, prism * 8 + local, is_hull)
+        behind = is_hull & (t_c < tmin) & (dr.dot(outward, mi.Vector3f(d)) > 0)
+        is_useful = is_hull & ~behind
+        wall = is_useful & (local >= 2)
         crossed = dr.gather(mi.UInt32, ps.prism_patch, prism, is_hull)
-        candidate = dr.select(use_pending, pending, dr.select(is_hull, crossed, INVALID))
+        candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         test = (candidate != INVALID) & (candidate != last)
         across = mi.UInt32(INVALID)
         if test:
@@ -412,7 +419,10 @@ def patch_arrays(patch_mesh, hulls):
     _, faces, local = interior_edges(patch_mesh.faces, patch_mesh.valid)
     neighbor[faces[:, 0], local[:, 0]] = faces[:, 1]
     neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
-    return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor}
+    tri = hulls.vertices[hulls.faces]
+    outward = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
+            "hull_normal": outward.astype(np.float32)}
 
 
 def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
@@ -424,6 +434,7 @@ def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
                     diameter=Float(arrays["diameter"]), s_mid=Float(arrays["s_mid"]),
                     prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
                     neighbor=mi.UInt32(arrays["neighbor"].ravel()),
+                    hull_normal=mi.Float(arrays["hull_normal"].ravel()),
                     hulls=hull_shapes, backoff=float(hulls.diameter.max()))
 
 
