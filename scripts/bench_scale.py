@@ -77,7 +77,7 @@ def run(mode, path):
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])
-    raise RuntimeError(f"{mode} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    raise RuntimeError(f"{mode} failed (exit status {proc.returncode}; -9: killed, out of memory):\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
 
 
 def main(argv=None):
