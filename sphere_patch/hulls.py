@@ -25,6 +25,8 @@ _CAPS = np.array([[0, 2, 1], [3, 4, 5]])
 
 #: Barycentric grid steps used to sample h for the offset range.
 SAMPLE_STEPS = 8
+#: Faces per evaluation launch when sampling the offsets.
+CHUNK_FACES = 50000
 
 #: Relative margin added on both sides of the sampled offset range, and the absolute margin
 #: as a fraction of the longest edge (so flat patches get a hull of non-zero thickness).
@@ -71,23 +73,30 @@ class Hulls:
                                       self.diameter, self.s_mean))
 
 
-def offset_samples(patch_mesh, steps=SAMPLE_STEPS):
-    """Offsets h of every valid patch on a barycentric grid: (P, G) array, and the face ids."""
+def offset_samples(patch_mesh, steps=SAMPLE_STEPS, chunk=CHUNK_FACES):
+    """Offsets h of every valid patch on a barycentric grid: (P, G) array, and the face ids.
+
+    Evaluated ``chunk`` faces at a time, which bounds the memory of one Dr.Jit launch (a
+    million-triangle mesh would otherwise need tens of GiB at once)."""
     from .tessellate import barycentric_grid
 
     fids = np.flatnonzero(patch_mesh.valid)
     ij, _ = barycentric_grid(steps)
     bary = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps
     G = len(bary)
-    face = np.repeat(fids, G)
-    b = np.tile(bary, (len(fids), 1))
-    r = patch_mesh.evaluate(face, b)
-    P = patch_mesh.vertices[patch_mesh.faces[face]]
-    N = patch_mesh.normals[patch_mesh.faces[face]]
-    p = np.einsum("ni,nik->nk", b, P)
-    vg = np.einsum("ni,nik->nk", b, N)
-    h = np.einsum("nk,nk->n", r - p, vg) / np.maximum(np.einsum("nk,nk->n", vg, vg), 1e-300)
-    return h.reshape(len(fids), G), fids
+    h = np.empty((len(fids), G))
+    for a in range(0, len(fids), chunk):   # chunks of faces, not a loop over faces
+        f = fids[a:a + chunk]
+        face = np.repeat(f, G)
+        b = np.tile(bary, (len(f), 1))
+        r = patch_mesh.evaluate(face, b).reshape(len(f), G, 3)
+        P = patch_mesh.vertices[patch_mesh.faces[f]]                 # (f, 3, 3) corners
+        N = patch_mesh.normals[patch_mesh.faces[f]]
+        p = np.einsum("gi,fik->fgk", bary, P)
+        vg = np.einsum("gi,fik->fgk", bary, N)
+        h[a:a + chunk] = (np.einsum("fgk,fgk->fg", r - p, vg) /
+                          np.maximum(np.einsum("fgk,fgk->fg", vg, vg), 1e-300))
+    return h, fids
 
 
 def build_hulls(patch_mesh, steps=SAMPLE_STEPS) -> Hulls:
@@ -104,7 +113,12 @@ def build_hulls(patch_mesh, steps=SAMPLE_STEPS) -> Hulls:
     top = P + hi[:, None, None] * N
     corners = np.concatenate([bottom, top], axis=1)          # (P, 6, 3)
     centre = corners.mean(axis=1, keepdims=True)
-    corners = centre + (1.0 + HULL_GROWTH) * (corners - centre)
+    # Grow by HULL_GROWTH, and by at least a few float32 ulps of the position: Embree
+    # traces the prisms in float32, which far from the origin is coarser than HULL_GROWTH.
+    radius = np.linalg.norm(corners - centre, axis=2).max(axis=1, keepdims=True)
+    ulps = 4.0 * 2.0 ** -24 * np.abs(centre).max(axis=2)
+    growth = np.maximum(HULL_GROWTH, ulps / np.maximum(radius, 1e-300))
+    corners = centre + (1.0 + growth[:, :, None]) * (corners - centre)
     bottom, top = corners[:, :3], corners[:, 3:]
 
     # Walls: for edge (i, j), quad B_i B_j T_j T_i. Outer diagonal = the one whose midpoint
