@@ -183,3 +183,26 @@ def test_render_command_writes_exr_and_png(tmp_path):
     assert rgb.shape == (24, 32, 3) and np.all(np.isfinite(rgb))
     assert spp == "4" and "icosphere.xml" in scene
     assert (tmp_path / "ico.png").exists()
+
+
+def test_textures_follow_the_mesh_uvs():
+    """A checkerboard on spot (whose UVs are kept per corner through welding) shows up on the
+    smooth surface: the object's pixels split into dark and bright squares."""
+    spot = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
+    def render(reflectance):
+        return np.array(mi.render(mi.load_dict({
+            "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 2},
+            "sensor": {"type": "perspective", "fov": 30,
+                       "to_world": mi.ScalarTransform4f().look_at([0, 0.1, 4.5], [0, 0.1, 0], [0, 1, 0]),
+                       "film": {"type": "hdrfilm", "width": 64, "height": 64, "rfilter": {"type": "box"}}},
+            "spot": {"type": "spherepatch", "filename": spot,
+                     "bsdf": {"type": "diffuse", "reflectance": reflectance}},
+            "env": {"type": "constant"}}), spp=32))[:, :, 0]
+    checker = render({"type": "checkerboard", "color0": 0.05, "color1": 0.95,
+                      "to_uv": mi.ScalarTransform4f().scale([8, 8, 1])})
+    plain = render({"type": "rgb", "value": [0.5, 0.5, 0.5]})
+    obj = plain < 0.99                                   # pixels on the cow, not the sky
+    assert obj.sum() > 300
+    vals = checker[obj]
+    assert np.mean(vals < 0.2) > 0.15 and np.mean(vals > 0.6) > 0.15
+    assert np.std(plain[obj]) < 0.5 * np.std(vals)
