@@ -206,3 +206,20 @@ def test_textures_follow_the_mesh_uvs():
     vals = checker[obj]
     assert np.mean(vals < 0.2) > 0.15 and np.mean(vals > 0.6) > 0.15
     assert np.std(plain[obj]) < 0.5 * np.std(vals)
+
+
+def test_flip_normals_turns_the_surface_inside_out(ico_file):
+    """Mitsuba's diffuse BSDF is one-sided: with flipped normals the camera sees the back of
+    the surface, which reflects nothing."""
+    def render(flip):
+        return np.array(mi.render(mi.load_dict({
+            "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 3},
+            "sensor": {"type": "perspective", "fov": 30,
+                       "to_world": mi.ScalarTransform4f().look_at([0, -5, 0], [0, 0, 0], [0, 0, 1]),
+                       "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}}},
+            "s": {"type": "spherepatch", "filename": ico_file, "flip_normals": flip,
+                  "bsdf": {"type": "diffuse"}},
+            "env": {"type": "constant"}}), spp=8))
+    front, back = render(False), render(True)
+    centre = (slice(12, 20), slice(12, 20))
+    assert front[centre].mean() > 0.3 and back[centre].max() < 1e-6
