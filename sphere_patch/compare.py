@@ -36,7 +36,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import re
 import tempfile
 import time
 
@@ -263,23 +262,12 @@ def tessellation(patch_mesh, method, segments):
     a barycentric grid of ``segments`` per edge, points shared between faces evaluated once
     (crack-free grid keys), normals the surface's own."""
     from . import methods
-    from .tessellate import barycentric_grid, grid_keys
+    from .tessellate import grid_points
 
     ev = methods.build(method, patch_mesh)
     prep = patch_mesh.prepared
-    fids = np.flatnonzero(prep.valid)
-    faces = prep.faces[fids]
-    s = int(segments)
-    ij, tris = barycentric_grid(s)
-    keys = grid_keys(faces, ij, s)
-    uniq, first, inverse = np.unique(keys.ravel(), return_index=True, return_inverse=True)
-    inverse = inverse.reshape(keys.shape)
-    face_of = fids[first // len(ij)]
-    pt = first % len(ij)
-    bary = np.stack([ij[pt, 0], ij[pt, 1], s - ij[pt, 0] - ij[pt, 1]], axis=1) / s
-    V = ev.evaluate(face_of, bary)
-    N = ev.normal(face_of, bary)
-    return V, inverse[:, tris].reshape(-1, 3), N
+    face_of, bary, triangles = grid_points(prep.faces, prep.valid, segments)
+    return ev.evaluate(face_of, bary), triangles, ev.normal(face_of, bary)
 
 
 def write_ply(path, V, F, N):
@@ -746,12 +734,9 @@ def summary_lines(summary):
 
 
 def _cmd(args):
-    res = None
-    if args.resolution:
-        m = re.fullmatch(r"(\d+)x(\d+)", args.resolution)
-        if not m:
-            raise SpherePatchError(f"--resolution must be WxH, got {args.resolution!r}")
-        res = (int(m.group(1)), int(m.group(2)))
+    from .render import parse_resolution
+
+    res = parse_resolution(args.resolution)
     panels = tuple(args.panels.split(",")) if args.panels else DEFAULT_PANELS
     bad = sorted(set(panels) - set(PANELS))
     if bad:

@@ -116,13 +116,18 @@ def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_
     return image
 
 
+def parse_resolution(text):
+    """``"WxH"`` -> ``(W, H)``; None stays None."""
+    if not text:
+        return None
+    m = re.fullmatch(r"(\d+)x(\d+)", text)
+    if not m:
+        raise SpherePatchError(f"--resolution must be WxH, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
 def _cmd(args):
-    res = None
-    if args.resolution:
-        m = re.fullmatch(r"(\d+)x(\d+)", args.resolution)
-        if not m:
-            raise SpherePatchError(f"--resolution must be WxH, got {args.resolution!r}")
-        res = (int(m.group(1)), int(m.group(2)))
+    res = parse_resolution(args.resolution)
     render_file(args.scene, args.output, args.spp, res, args.variant, args.passes,
                 shading=args.shading, method=args.method)
 

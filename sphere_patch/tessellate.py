@@ -65,33 +65,38 @@ def grid_keys(faces, ij, segments):
     return keys
 
 
-def tessellate(patch_mesh, segments: int, progress: bool = False, chunk: int = 20000):
-    import trimesh
+def grid_points(faces, valid, segments):
+    """The distinct grid points of a crack-free tessellation of the valid faces.
 
+    Returns ``(face_of, bary, triangles)``: each distinct point as (face id, barycentrics) on
+    the first face that has it (points on shared edges and vertices appear once), and the
+    output triangles ``(T, 3)`` indexing those points, ``segments**2`` per valid face."""
     s = int(segments)
     if s < 1:
         raise ValueError("segments must be >= 1")
-    faces_all = patch_mesh.faces
-    fids = np.flatnonzero(patch_mesh.valid)
-    faces = faces_all[fids]
+    fids = np.flatnonzero(valid)
     ij, tris = barycentric_grid(s)
-    keys = grid_keys(faces, ij, s)
-    uniq, first, inverse = np.unique(keys.ravel(), return_index=True, return_inverse=True)
+    keys = grid_keys(faces[fids], ij, s)
+    _, first, inverse = np.unique(keys.ravel(), return_index=True, return_inverse=True)
     inverse = inverse.reshape(keys.shape)
-    # Evaluate each distinct point once, on the first face that has it.
     face_of = fids[first // len(ij)]
     pt = first % len(ij)
     bary = np.stack([ij[pt, 0], ij[pt, 1], s - ij[pt, 0] - ij[pt, 1]], axis=1) / s
+    return face_of, bary, inverse[:, tris].reshape(-1, 3)
 
-    points = np.empty((len(uniq), 3))
-    normals = np.empty((len(uniq), 3))
-    starts = range(0, len(uniq), chunk)
-    if progress and len(uniq) > chunk:
+
+def tessellate(patch_mesh, segments: int, progress: bool = False, chunk: int = 20000):
+    import trimesh
+
+    face_of, bary, out_faces = grid_points(patch_mesh.faces, patch_mesh.valid, segments)
+    points = np.empty((len(face_of), 3))
+    normals = np.empty((len(face_of), 3))
+    starts = range(0, len(face_of), chunk)
+    if progress and len(face_of) > chunk:
         from tqdm import tqdm
         starts = tqdm(starts, desc="tessellating", unit="chunk")
     for a in starts:   # chunks bound the memory of one Dr.Jit launch; not a loop over faces
         sl = slice(a, a + chunk)
         points[sl] = patch_mesh.evaluate(face_of[sl], bary[sl])
         normals[sl] = patch_mesh.normal(face_of[sl], bary[sl])
-    out_faces = inverse[:, tris].reshape(-1, 3)
     return trimesh.Trimesh(points, out_faces, vertex_normals=normals, process=False)
