@@ -115,7 +115,9 @@ def make_classes(mi):
             self.m_components = [self.m_flags]
 
         def sample(self, ctx, si, sample1, sample2, active=True):
-            bs = dr_zeros(mi.BSDFSample3f)
+            import drjit as dr
+
+            bs = dr.zeros(mi.BSDFSample3f)
             bs.wo = -si.wi
             bs.pdf = mi.Float(1.0)
             bs.eta = mi.Float(1.0)
@@ -198,10 +200,6 @@ def make_classes(mi):
         def to_string(self):
             return (f"SpherePatchShape[filename={self.filename!r}, "
                     f"patches={self.patch_mesh.face_count}, method={self.patch_mesh.method}]")
-
-    def dr_zeros(t):
-        import drjit as dr
-        return dr.zeros(t)
 
     return SpherePatchShape, ProxyBSDF
 
