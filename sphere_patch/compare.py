@@ -86,7 +86,6 @@ def _mi():
 def scene_case(path, resolution=None, spp=None):
     """The case of an XML scene: its spherepatch shapes become the compared objects."""
     from .render import load_scene
-    from .shape import world_patch_mesh  # noqa: F401  (the shapes carry their PatchMesh)
 
     mi = _mi()
     scene = load_scene(path, mi.variant(), spp, resolution)
@@ -127,7 +126,7 @@ def mesh_case(path, resolution=(320, 240), up="y", normals="file"):
     s = 1.0 / radius
     lift = (centre[2] - lo[2]) * s
     to_world = T().translate([0, 0, lift]).scale(s).translate((-centre).tolist()) @ rot
-    pm, _ = world_patch_mesh(path, to_world, False, normals, "paper")
+    pm = world_patch_mesh(path, to_world, False, normals, "paper")
     bsdf = mi.load_dict({"type": "roughplastic", "alpha": 0.15,
                          "diffuse_reflectance": {"type": "rgb", "value": [0.75, 0.55, 0.35]}})
     target = [0, 0, lift]

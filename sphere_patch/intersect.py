@@ -362,7 +362,7 @@ def surface_at(ps: PatchSet, patch_id, b1, b2, active=True):
 # NumPy-facing intersection (PatchMesh.intersect)
 
 
-def hull_mesh(name, hulls, Float=None):
+def hull_mesh(name, hulls):
     """An ``mi.Mesh`` whose triangles are the prisms' (what Embree traces as candidates)."""
     mesh = mi.Mesh(name, len(hulls.vertices), len(hulls.faces), has_vertex_normals=False,
                    has_vertex_texcoords=False)

@@ -12,20 +12,21 @@ Any other integrator would see only the prisms. They carry a pass-through BSDF
 
 Properties (XML or ``mi.load_dict``):
 
-============== ========= =======================================================
-filename       string    mesh file (any format trimesh reads)
-to_world       transform placement in the scene (default: identity)
-flip_normals   boolean   flip the surface's orientation (default: false)
-normals        string    "file" (use the file's normals, else Gouraud) or "gouraud"
-method         string    surface construction (default "paper")
-crease_angle   float     degrees: sharper edges stay sharp and crack-free (default: none)
-sharp_boundaries boolean straight boundary curves, so touching meshes meet (default: false)
-bsdf           BSDF      nested or referenced; required
-============== ========= =======================================================
+================ ========= =====================================================
+filename         string    mesh file (any format trimesh reads)
+to_world         transform placement in the scene (default: identity)
+flip_normals     boolean   flip the surface's orientation (default: false)
+normals          string    "file" (use the file's normals, else Gouraud) or "gouraud"
+method           string    surface construction (default "paper")
+crease_angle     float     degrees: sharper edges stay sharp and crack-free (default: none)
+sharp_boundaries boolean   straight boundary curves, so touching meshes meet (default: false)
+bsdf             BSDF      nested or referenced; required
+================ ========= =====================================================
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import warnings
 
@@ -94,10 +95,8 @@ def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file"
         # cross(dr/db1, dr/db2)) while the vertex normals, which build it, stay.
         faces = faces[:, [0, 2, 1]]
         corner_uv = None if corner_uv is None else corner_uv[:, [0, 2, 1]]
-    import dataclasses
-
     prep2 = dataclasses.replace(prep, vertices=v, faces=faces, normals=n, corner_uv=corner_uv)
-    return PatchMesh(None, None, method=method, _prepared=prep2), bool(flip_normals)
+    return PatchMesh(None, None, method=method, _prepared=prep2)
 
 
 def make_classes(mi):
@@ -179,7 +178,7 @@ def make_classes(mi):
                 raise SceneError(f"{where}: a nested or referenced <bsdf> is required "
                                  f"({filename})")
             to_world = props.get("to_world", None)
-            self.patch_mesh, self.flipped = world_patch_mesh(
+            self.patch_mesh = world_patch_mesh(
                 filename, to_world, bool(props.get("flip_normals", False)), normals, method,
                 crease_angle, sharp_boundaries)
             self.hulls = build_hulls(self.patch_mesh)

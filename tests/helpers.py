@@ -36,3 +36,18 @@ def random_bary(rng, n, include_edges=True):
         b[np.arange(k), rng.integers(0, 3, k)] = 0.0   # some points exactly on edges
         b[:k] /= b[:k].sum(axis=1, keepdims=True)
     return b
+
+
+def sphere_errors(m, radius, seed):
+    """On a PatchMesh of a sphere centred at the origin: relative radial error of r_s and the
+    cosine between its normal and the radial direction, at 20000 random points (a quarter on
+    edges) and at every corner."""
+    rng = np.random.default_rng(seed)
+    fid = rng.integers(0, m.face_count, 20000)
+    b = random_bary(rng, len(fid))
+    fv, bv = vertex_samples(m.face_count)
+    fid, b = np.concatenate([fid, fv]), np.concatenate([b, bv])
+    r = m.evaluate(fid, b)
+    rel = np.abs(np.linalg.norm(r, axis=1) - radius) / radius
+    cos = np.einsum("ij,ij->i", m.normal(fid, b), r / np.linalg.norm(r, axis=1, keepdims=True))
+    return rel, cos

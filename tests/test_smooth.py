@@ -13,7 +13,7 @@ from sphere_patch import methods as _methods
 from sphere_patch import references as refs
 
 from conftest import icosphere
-from helpers import edge_pairs, random_bary, vertex_samples
+from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
 
 
 def smooth_of(m):
@@ -36,18 +36,9 @@ def test_registered():
 @pytest.mark.parametrize("radius", [1e-3, 1.0, 1e3])
 def test_exact_on_spheres(subdivisions, radius):
     v, f, n = icosphere(subdivisions, radius)
-    m = sp.PatchMesh(v, f, n, method="smooth")
-    rng = np.random.default_rng(subdivisions)
-    fid = rng.integers(0, len(f), 20000)
-    b = random_bary(rng, len(fid))
-    fv, bv = vertex_samples(len(f))
-    fid, b = np.concatenate([fid, fv]), np.concatenate([b, bv])
-    r = m.evaluate(fid, b)
-    rel = np.abs(np.linalg.norm(r, axis=1) - radius) / radius
+    rel, cos = sphere_errors(sp.PatchMesh(v, f, n, method="smooth"), radius, subdivisions)
     assert rel.max() <= 1e-12
-    nrm = m.normal(fid, b)
-    cos = np.einsum("ij,ij->i", nrm, r / np.linalg.norm(r, axis=1, keepdims=True))
-    assert np.all(cos > 1 - 1e-12)
+    assert np.all(cos > 1 - 1e-12)   # the normal of the surface is the radial direction
 
 
 @pytest.mark.parametrize("name", ["spot", "teapot"])

@@ -8,26 +8,16 @@ import sphere_patch as sp
 from sphere_patch.surface import support_curvature
 
 from conftest import icosphere
-from helpers import edge_pairs, random_bary, vertex_samples
+from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
 
 
 @pytest.mark.parametrize("subdivisions", [1, 2, 3])
 @pytest.mark.parametrize("radius", [1e-3, 1.0, 1e3])
 def test_exact_on_spheres(subdivisions, radius):
     v, f, n = icosphere(subdivisions, radius)
-    m = sp.PatchMesh(v, f, n)
-    rng = np.random.default_rng(subdivisions)
-    fid = rng.integers(0, len(f), 20000)
-    b = random_bary(rng, len(fid))
-    fv, bv = vertex_samples(len(f))
-    fid, b = np.concatenate([fid, fv]), np.concatenate([b, bv])
-    r = m.evaluate(fid, b)
-    rel = np.abs(np.linalg.norm(r, axis=1) - radius) / radius
+    rel, cos = sphere_errors(sp.PatchMesh(v, f, n), radius, subdivisions)
     assert rel.max() <= 2e-6
-    # and the normal of the surface is the radial direction
-    nrm = m.normal(fid, b)
-    cos = np.einsum("ij,ij->i", nrm, r / np.linalg.norm(r, axis=1, keepdims=True))
-    assert np.all(cos > 1 - 1e-9)
+    assert np.all(cos > 1 - 1e-9)   # the normal of the surface is the radial direction
 
 
 def test_support_curvature_of_a_sphere_is_minus_inverse_radius():
