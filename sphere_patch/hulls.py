@@ -1,16 +1,30 @@
-"""Bounding hulls of the patches: the candidates that Embree traces (NumPy, once per mesh).
+"""Bounding prisms of the patches: the candidates that Embree traces (NumPy, once per mesh).
 
-In guide-field coordinates a point is ``X(b, s) = p(b) + s vg(b)``; for a constant offset s the
-level set is the flat triangle with corners ``p_i + s n_i`` (METHOD.md section 4). A patch is
-the graph ``s = h(b)``, so it lies in the *prism* between the triangles at ``s_min <= h`` and
-``s_max >= h``, whose side walls are the bilinear (ruled) surfaces swept by the corner normal
-lines. Each wall is replaced by the pair of triangles on its outer side (of the two ways to
-split a skew quad, the one whose diagonal lies further out), so the 8-triangle polyhedron
-contains the curved prism and therefore the patch.
+In guide-field coordinates a point is ``X(b, s) = p(b) + s vg(b)`` (METHOD.md section 4), and a
+patch is the graph ``s = h(b)`` over its triangle. Each patch is cut into ``k x k``
+sub-triangles (the barycentric grid of :func:`~sphere_patch.tessellate.barycentric_grid`),
+and each sub-triangle gets a thin prism around its piece of the surface:
 
-The offset range comes from sampling h on a barycentric grid; the margin covers what lies
-between samples (h is smooth, and its second derivative over a patch is bounded by the range
-of h itself times a small factor; the tests check containment on dense grids).
+* its three corner *guide lines* ``X(b_a, s)`` carry the corners, at
+  ``s = h(b_a) - delta_minus`` (bottom) and ``s = h(b_a) + delta_plus`` (top), where
+  ``delta`` bounds how far h leaves its linear interpolation between the corners (sampled on
+  a finer grid, plus a margin). The caps are therefore tilted like the surface piece and the
+  prism is a shell of thickness ``delta``, second order in the sub-triangle's size;
+* each side wall (a skew quad on two corner guide lines) is replaced by the pair of
+  triangles on its outer side (of the two ways to split it, the one whose diagonal lies
+  further out), so the 8-triangle polyhedron contains the bilinear wall.
+
+Neighbouring sub-prisms, in one patch or across an edge, share their corner guide lines and
+their corner heights (h is continuous, so both patches agree on an edge), hence the same
+bilinear walls: the shells meet without gaps. What the flat caps and bilinear walls miss of
+the curved level sets is second order, at most ``|dh| |d vg| / 3`` over the sub-triangle (dh
+and d vg the spreads of h and vg over its corners); every face is pushed out by that much
+(a mitred offset of the corners), then each prism grows by :data:`HULL_GROWTH`, so that
+neighbours overlap instead of sharing faces. The containment of the surface is checked by
+tests (winding numbers of dense surface samples).
+
+``k = 1`` is one prism per patch; finer shells cost Embree more triangles but make rays that
+cross a prism without meeting its patch rare, and give Newton a start next to the root.
 """
 
 from __future__ import annotations
@@ -19,17 +33,26 @@ import dataclasses
 
 import numpy as np
 
+from .tessellate import barycentric_grid
+
 #: Triangles of a prism, as indices into its 6 corners (0-2 bottom B_i, 3-5 top T_i), for the
-#: two caps. Walls are added per edge with the outer diagonal.
+#: two caps, wound outwards. Walls are added per edge with the outer diagonal.
 _CAPS = np.array([[0, 2, 1], [3, 4, 5]])
 
-#: Barycentric grid steps used to sample h for the offset range.
-SAMPLE_STEPS = 8
+#: Sub-prisms per patch edge (k: k^2 prisms per patch), chosen per patch among these ...
+LEVELS = (1, 2, 3, 4, 6)
+#: ... so that the shell is at most this thick relative to the sub-triangle's edge.
+THICKNESS = 0.005
+#: Sampling steps of h per sub-triangle edge (the fine grid has k * SAMPLES steps per edge,
+#: and at least MIN_STEPS).
+SAMPLES = 4
+MIN_STEPS = 8
 #: Faces per evaluation launch when sampling the offsets.
 CHUNK_FACES = 50000
 
-#: Relative margin added on both sides of the sampled offset range, and the absolute margin
-#: as a fraction of the longest edge (so flat patches get a hull of non-zero thickness).
+#: Relative margin added on both sides of the sampled deviation range, and the absolute margin
+#: as a fraction of the longest edge of the patch (so flat patches get a hull of non-zero
+#: thickness).
 MARGIN_REL = 0.25
 MARGIN_ABS = 1e-4
 
@@ -38,49 +61,68 @@ MARGIN_ABS = 1e-4
 #: slip between two triangles along a shared edge; a ray lying in the plane of a wall (radial
 #: rays through the edges of a sphere mesh do) would otherwise slip through both caps.
 HULL_GROWTH = 1e-3
+#: Longest corner push of the mitred offset, in units of the offset.
+MAX_MITRE = 64.0
 
 
 @dataclasses.dataclass(frozen=True)
 class Hulls:
-    """Prisms around the valid patches.
+    """Prisms around the valid patches, ``k^2`` per patch, a patch's prisms consecutive.
 
     Attributes
     ----------
-    vertices : (6P, 3) float64
-        Corners of P prisms: ``p_i + s_min n_i`` (i = 0..2), then ``p_i + s_max n_i``.
-    faces : (8P, 3) int64
-        8 triangles per prism, prism q owning rows 8q .. 8q+7.
-    patch : (P,) int64
+    vertices : (6Q, 3) float64
+        Corners of Q prisms: bottom ``B_a`` (a = 0..2), then top ``T_a``.
+    faces : (8Q, 3) int64
+        8 triangles per prism, prism q owning rows 8q .. 8q+7, wound outwards: rows 8q, 8q+1
+        the caps, 8q+2+2a and 8q+3+2a the wall over sub-triangle edge (a, a+1).
+    patch : (Q,) int64
         Face id (row of the mesh) of each prism.
-    s_range : (P, 2) float64
-        The offset range [s_min, s_max] of each prism.
-    diameter : (P,) float64
+    corner_bary : (Q, 3, 3) float64
+        Barycentric coordinates (in the patch) of the sub-triangle's corners.
+    surface_corners : (Q, 3, 3) float64
+        The surface points r_s at those corners (where Newton's first guess is taken).
+    wall_edge : (Q, 3) int8
+        The patch edge (0..2, edge e joins corners e and e+1) under wall a, or -1 where the
+        wall lies inside the patch.
+    offsets : (Q, 2) float64
+        ``(delta_minus, delta_plus)``: how far below and above the corners' linear
+        interpolation the prism reaches, in units of s.
+    diameter : (Q,) float64
         Diameter of each prism's corner set (bounds every chord through it).
-    s_mean : (P,) float64
-        Mean sampled offset of each patch (where Newton's first guess is taken).
+    s_mean : (Q,) float64
+        Mean sampled offset h of the prism's patch (Newton's start for a patch reached
+        without crossing one of its prisms).
+    subdivisions : (Q,) int8
+        k of each prism's patch.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     patch: np.ndarray
-    s_range: np.ndarray
+    corner_bary: np.ndarray
+    surface_corners: np.ndarray
+    wall_edge: np.ndarray
+    offsets: np.ndarray
     diameter: np.ndarray
     s_mean: np.ndarray
+    subdivisions: np.ndarray
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.vertices, self.faces, self.patch, self.s_range,
+        return sum(a.nbytes for a in (self.vertices, self.faces, self.patch, self.corner_bary,
+                                      self.surface_corners, self.wall_edge, self.offsets,
                                       self.diameter, self.s_mean))
 
 
-def offset_samples(patch_mesh, steps=SAMPLE_STEPS, chunk=CHUNK_FACES):
-    """Offsets h of every valid patch on a barycentric grid: (P, G) array, and the face ids.
+def offset_samples(patch_mesh, steps, fids=None, chunk=CHUNK_FACES):
+    """Offsets h of the patches ``fids`` (default: every valid patch) on the barycentric grid
+    of ``steps`` steps: (P, G) array (grid points in :func:`barycentric_grid` order), and the
+    face ids.
 
     Evaluated ``chunk`` faces at a time, which bounds the memory of one Dr.Jit launch (a
     million-triangle mesh would otherwise need tens of GiB at once)."""
-    from .tessellate import barycentric_grid
-
-    fids = np.flatnonzero(patch_mesh.valid)
+    fids = np.flatnonzero(patch_mesh.valid) if fids is None else np.asarray(fids)
     ij, _ = barycentric_grid(steps)
     bary = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps
     G = len(bary)
@@ -99,19 +141,129 @@ def offset_samples(patch_mesh, steps=SAMPLE_STEPS, chunk=CHUNK_FACES):
     return h, fids
 
 
-def build_hulls(patch_mesh, steps=SAMPLE_STEPS) -> Hulls:
-    """Bounding prisms of all valid patches of a :class:`~sphere_patch.PatchMesh`."""
-    h, fids = offset_samples(patch_mesh, steps)
-    P = patch_mesh.vertices[patch_mesh.faces[fids]]          # (P, 3, 3)
+def sub_triangles(k, samples):
+    """The k x k sub-triangles of a patch and where the fine sampling grid meets them.
+
+    Returns ``(corners, fine, lam)``: ``corners`` (T, 3, 3) barycentric coordinates of each
+    sub-triangle's corners (counter-clockwise like the face); ``fine`` (T, M) indices, into
+    the grid of ``k * samples`` steps, of the M fine points in each sub-triangle (its own
+    grid of ``samples`` steps); ``lam`` (M, 3) their weights on the sub-triangle's corners."""
+    S = k * samples
+    ij_fine, _ = barycentric_grid(S)
+    lookup = -np.ones((S + 1, S + 1), dtype=np.int64)
+    lookup[ij_fine[:, 0], ij_fine[:, 1]] = np.arange(len(ij_fine))
+    ij_k, tris = barycentric_grid(k)
+    ij_m, _ = barycentric_grid(samples)
+    lam = np.stack([ij_m[:, 0], ij_m[:, 1], samples - ij_m.sum(axis=1)], axis=1)   # (M, 3) ints
+    C = ij_k[tris]                                                  # (T, 3, 2) k-grid steps
+    fine_ij = np.einsum("ma,tac->tmc", lam, C)                      # steps on the fine grid
+    fine = lookup[fine_ij[..., 0], fine_ij[..., 1]]
+    corners = np.concatenate([C, (k - C.sum(axis=2))[..., None]], axis=2) / k
+    return corners, fine, lam / samples
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
+
+
+def _mitred_offset(corners, amount):
+    """Move the 6 corners of each prism so that each of its faces moves outwards by
+    ``amount`` (P,) (the three face planes meeting at a corner each move by that much)."""
+    B, T = corners[:, :3], corners[:, 3:]
+    centre = corners.mean(axis=1)
+    cap_t = _unit(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]))
+    cap_b = -_unit(np.cross(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0]))
+    wall = []
+    for a in range(3):                          # wall over edge (a, a+1): diagonals' cross
+        b = (a + 1) % 3
+        w = _unit(np.cross(T[:, b] - B[:, a], T[:, a] - B[:, b]))
+        mid = 0.25 * (B[:, a] + B[:, b] + T[:, a] + T[:, b])
+        w *= np.where(np.einsum("pk,pk->p", w, mid - centre) < 0, -1.0, 1.0)[:, None]
+        wall.append(w)
+    out = corners.copy()
+    for c in range(6):
+        a = c % 3
+        rows = np.stack([cap_b if c < 3 else cap_t, wall[a], wall[(a + 2) % 3]], axis=1)
+        det = np.linalg.det(rows)
+        ok = np.abs(det) > 1e-6
+        u = np.zeros((len(corners), 3))
+        u[ok] = np.linalg.solve(rows[ok], np.ones((ok.sum(), 3))[..., None])[..., 0]
+        # The mitre of an acute corner (a sliver sub-triangle) is long, 1 / sin(angle / 2):
+        # allow that up to MAX_MITRE; a degenerate corner is pushed away from the centre.
+        length = np.linalg.norm(u, axis=1, keepdims=True)
+        u = np.where(length > MAX_MITRE, MAX_MITRE * u / np.maximum(length, 1e-300), u)
+        u[~ok] = MAX_MITRE * _unit(corners[~ok, c] - centre[~ok])
+        out[:, c] += amount[:, None] * u
+    return out
+
+
+def choose_subdivisions(h, edge):
+    """k per patch: the least of :data:`LEVELS` whose shell is thinner than
+    :data:`THICKNESS` times the sub-triangle's edge. The shell's thickness falls like 1/k^2
+    (second order), its triangle count grows like k^2; the relative thickness of the single
+    prism, ``range(h) / edge``, tells how curved the patch is."""
+    rel = np.ptp(h, axis=1) / np.maximum(edge, 1e-300)
+    levels = np.asarray(LEVELS)
+    ok = rel[:, None] / levels[None, :] ** 2 <= THICKNESS
+    return np.where(ok.any(axis=1), levels[np.argmax(ok, axis=1)], levels[-1])
+
+
+def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
+    """Bounding prisms of all valid patches of a :class:`~sphere_patch.PatchMesh`:
+    ``k^2`` per patch, k chosen per patch by :func:`choose_subdivisions` or, if
+    ``subdivisions`` is given, that k for all."""
+    h, fids = offset_samples(patch_mesh, MIN_STEPS)
+    P = patch_mesh.vertices[patch_mesh.faces[fids]]
+    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+    ks = (np.full(len(fids), int(subdivisions)) if subdivisions is not None
+          else choose_subdivisions(h, edge))
+    parts = []
+    for k in np.unique(ks):   # a few levels, each vectorized over its patches
+        sel = ks == k
+        m = max(int(samples), -(-MIN_STEPS // k))
+        hk = h[sel] if k * m == MIN_STEPS else offset_samples(patch_mesh, k * m, fids[sel])[0]
+        parts.append(_shell(patch_mesh, fids[sel], hk, int(k), m))
+    if not parts:   # no valid patch: an empty set of prisms
+        parts.append(_shell(patch_mesh, fids, h, 1, MIN_STEPS))
+    offset = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
+    return Hulls(vertices=cat("vertices"),
+                 faces=np.concatenate([p.faces + o for p, o in zip(parts, offset)]),
+                 patch=cat("patch"), corner_bary=cat("corner_bary"),
+                 surface_corners=cat("surface_corners"), wall_edge=cat("wall_edge"),
+                 offsets=cat("offsets"), diameter=cat("diameter"), s_mean=cat("s_mean"),
+                 subdivisions=cat("subdivisions"))
+
+
+def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
+    """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
+    ``k * samples`` steps."""
+    corners_b, fine, lam = sub_triangles(k, samples)          # (T,3,3), (T,M), (M,3)
+    T = len(corners_b)
+    P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
     N = patch_mesh.normals[patch_mesh.faces[fids]]
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
-    lo, hi = h.min(axis=1), h.max(axis=1)
-    mean = h.mean(axis=1)
-    pad = MARGIN_REL * (hi - lo) + MARGIN_ABS * edge
-    lo, hi = np.minimum(lo, 0.0) - pad, np.maximum(hi, 0.0) + pad
-    bottom = P + lo[:, None, None] * N
-    top = P + hi[:, None, None] * N
-    corners = np.concatenate([bottom, top], axis=1)          # (P, 6, 3)
+
+    hs = h[:, fine]                                            # (F, T, M)
+    corner_idx = np.argmax(lam, axis=0)                        # fine points at the corners
+    H = hs[:, :, corner_idx]                                   # (F, T, 3) h at the corners
+    dev = hs - np.einsum("ma,fta->ftm", lam, H)
+    d_plus, d_minus = dev.max(axis=2), -dev.min(axis=2)
+    pad = MARGIN_REL * (d_plus + d_minus) + MARGIN_ABS * edge[:, None]
+    lo, hi = -(d_minus + pad), d_plus + pad                    # (F, T)
+
+    pf = np.einsum("tai,fik->ftak", corners_b, P)              # flat sub-corners (F,T,3,3)
+    vg = np.einsum("tai,fik->ftak", corners_b, N)              # guide vectors there
+    surf = pf + H[..., None] * vg                              # surface at the sub-corners
+    bottom = surf + lo[..., None, None] * vg
+    top = surf + hi[..., None, None] * vg
+    corners = np.concatenate([bottom, top], axis=2).reshape(-1, 6, 3)   # (Q, 6, 3)
+
+    # second-order gap between flat faces and the curved level sets / walls
+    spread = lambda x: np.linalg.norm(x[:, :, :, None] - x[:, :, None, :], axis=-1).max(axis=(2, 3))
+    dh = np.abs(H[:, :, :, None] - H[:, :, None, :]).max(axis=(2, 3))
+    gap = (dh * spread(vg) / 3.0).reshape(-1)
+    corners = _mitred_offset(corners, gap)
     centre = corners.mean(axis=1, keepdims=True)
     # Grow by HULL_GROWTH, and by at least a few float32 ulps of the position: Embree
     # traces the prisms in float32, which far from the origin is coarser than HULL_GROWTH.
@@ -123,24 +275,39 @@ def build_hulls(patch_mesh, steps=SAMPLE_STEPS) -> Hulls:
 
     # Walls: for edge (i, j), quad B_i B_j T_j T_i. Outer diagonal = the one whose midpoint
     # lies further from the opposite corner, measured across the edge within the face plane.
-    fn = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    Pq = pf.reshape(-1, 3, 3)
+    fn = np.repeat(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), T, axis=0)
     walls = []
     for i in range(3):   # the three edges of every prism at once
-        j, k = (i + 1) % 3, (i + 2) % 3
-        e = P[:, j] - P[:, i]
-        out = np.cross(e, fn)                                  # in-plane, away from p_k
-        out *= np.sign(np.einsum("pk,pk->p", out, P[:, i] - P[:, k]))[:, None]
+        j, kk = (i + 1) % 3, (i + 2) % 3
+        e = Pq[:, j] - Pq[:, i]
+        out = np.cross(e, fn)                                  # in-plane, away from corner kk
+        out *= np.sign(np.einsum("pk,pk->p", out, Pq[:, i] - Pq[:, kk]))[:, None]
         m1 = 0.5 * (bottom[:, i] + top[:, j])                  # diagonal B_i - T_j
         m2 = 0.5 * (top[:, i] + bottom[:, j])                  # diagonal T_i - B_j
         use1 = np.einsum("pk,pk->p", m1 - m2, out) >= 0
         Bi, Bj, Ti, Tj = i, j, 3 + i, 3 + j
-        # outward-facing winding is not needed (Embree reports both sides); keep it tidy
         t1 = np.where(use1[:, None], [Bi, Bj, Tj], [Bi, Bj, Ti])
         t2 = np.where(use1[:, None], [Bi, Tj, Ti], [Bj, Tj, Ti])
         walls += [t1, t2]
-    local = np.concatenate([np.broadcast_to(_CAPS, (len(fids), 2, 3)),
-                            np.stack(walls, axis=1)], axis=1)  # (P, 8, 3)
-    faces = (local + 6 * np.arange(len(fids))[:, None, None]).reshape(-1, 3)
+    Q = len(corners)
+    local = np.concatenate([np.broadcast_to(_CAPS, (Q, 2, 3)), np.stack(walls, axis=1)], axis=1)
+    faces = (local + 6 * np.arange(Q)[:, None, None]).reshape(-1, 3)
     diameter = np.max(np.linalg.norm(corners[:, :, None] - corners[:, None, :], axis=-1), axis=(1, 2))
-    return Hulls(vertices=corners.reshape(-1, 3), faces=faces.astype(np.int64), patch=fids,
-                 s_range=np.stack([lo, hi], axis=1), diameter=diameter, s_mean=mean)
+
+    # wall a (sub-edge a -> a+1) lies on patch edge e (corners e, e+1) where both its ends
+    # have no weight on corner e+2
+    zero = corners_b <= 0.0                                    # (T, 3 corners, 3 weights)
+    wall_edge = -np.ones((T, 3), dtype=np.int8)
+    for a in range(3):
+        both = zero[:, a] & zero[:, (a + 1) % 3]               # (T, 3): weight w zero at both
+        for e in range(3):
+            wall_edge[both[:, (e + 2) % 3], a] = e
+    return Hulls(vertices=corners.reshape(-1, 3), faces=faces.astype(np.int64),
+                 patch=np.repeat(fids, T),
+                 corner_bary=np.broadcast_to(corners_b, (len(fids), T, 3, 3)).reshape(-1, 3, 3).copy(),
+                 surface_corners=surf.reshape(-1, 3, 3),
+                 wall_edge=np.tile(wall_edge, (len(fids), 1)),
+                 offsets=np.stack([-lo.reshape(-1), hi.reshape(-1)], axis=1),
+                 diameter=diameter, s_mean=np.repeat(h.mean(axis=1), T),
+                 subdivisions=np.full(len(fids) * T, k, dtype=np.int8))

@@ -62,20 +62,18 @@ def scene_geometry(scene, shape_class):
     if len(methods) > 1:
         from .shape import SceneError
         raise SceneError(f"all spherepatch shapes of a scene must use one method; got {sorted(methods)}")
-    tables, hull_list, prism_patch, neighbor, diameter, s_mid, shape_idx, uvs, hull_normal = \
-        [], [], [], [], [], [], [], [], []
+    tables, hull_list, per_shape, prism_patch, shape_idx, uvs = [], [], [], [], [], []
     patch_off = prism_off = 0
     for k, s in enumerate(shapes):
         pm, h = s.patch_mesh, s.hulls
         per = patch_arrays(pm, h)
+        # patch ids become rows of the scene's concatenated table
+        for key in ("neighbor", "wall_patch"):
+            per[key] = np.where(per[key] == INVALID, INVALID, per[key] + patch_off).astype(np.uint32)
+        per_shape.append(per)
         tables.append(pm.table)
         hull_list.append((mi.ShapePtr(s), prism_off))
         prism_patch.append(h.patch + patch_off)
-        nb = per["neighbor"]
-        neighbor.append(np.where(nb == INVALID, INVALID, nb + patch_off).astype(np.uint32))
-        diameter.append(per["diameter"])
-        hull_normal.append(per["hull_normal"])
-        s_mid.append(per["s_mid"])
         shape_idx.append(np.full(pm.face_count, k, np.uint32))
         uv = pm.prepared.corner_uv
         if uv is None:   # Mitsuba's convention without texture coordinates: uv = (b2, b3)
@@ -85,12 +83,16 @@ def scene_geometry(scene, shape_class):
         prism_off += len(h.patch)
     table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
     table_class = shapes[0].patch_mesh._table_class
+    cat = lambda key: np.concatenate([per[key] for per in per_shape]).ravel()
     ps = PatchSet(table=table_class.from_numpy(table, mi.Float),
-                  diameter=mi.Float(np.concatenate(diameter)),
-                  s_mid=mi.Float(np.concatenate(s_mid)),
+                  diameter=mi.Float(cat("diameter")), s_mid=mi.Float(cat("s_mid")),
+                  neighbor=mi.UInt32(cat("neighbor")),
                   prism_patch=mi.UInt32(np.concatenate(prism_patch).astype(np.uint32)),
-                  neighbor=mi.UInt32(np.concatenate(neighbor).ravel()),
-                  hull_normal=mi.Float(np.concatenate(hull_normal).ravel()),
+                  hull_normal=mi.Float(cat("hull_normal")),
+                  wall_patch=mi.UInt32(cat("wall_patch")),
+                  prism_corner=mi.Float(cat("prism_corner")),
+                  prism_bary=mi.Float(cat("prism_bary")),
+                  prism_diameter=mi.Float(cat("prism_diameter")),
                   hulls=hull_list,
                   backoff=float(max(s.hulls.diameter.max() for s in shapes)))
     return SceneGeometry(ps=ps, shapes=shapes,

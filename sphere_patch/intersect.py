@@ -61,19 +61,29 @@ INVALID = 0xFFFFFFFF
 class PatchSet:
     """What the kernel needs to know about the patches in a scene.
 
-    ``table`` holds every patch's constants, ``diameter`` its prism's size (for the
-    acceptance tolerance), ``s_mid`` its mean offset (for Newton's starting point) and
-    ``neighbor[3f + e]`` the patch across edge e (corners e, e+1) of patch f (INVALID on
-    boundaries). ``prism_patch[q]`` is the patch of prism q and ``hull_normal[8q + k]`` the
-    outward normal of its triangle k. ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the
-    scene; ``backoff`` is the largest prism diameter."""
+    Per patch: ``table`` (every patch's constants), ``diameter`` (its size, for the
+    acceptance tolerance), ``s_mid`` (its mean offset, for Newton's start when the patch is
+    reached without crossing one of its prisms) and ``neighbor[3f + e]`` (the patch across
+    edge e, corners e and e+1, of patch f; INVALID on boundaries).
+
+    Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch): ``prism_patch[q]``, the patch;
+    ``hull_normal[8q + j]``, the outward normal of its triangle j; ``wall_patch[3q + a]``, the
+    patch across its wall a (INVALID where the wall lies inside the patch or on a boundary);
+    ``prism_corner[9q ..]`` the surface points at its sub-triangle's corners and
+    ``prism_bary[6q ..]`` their (b1, b2) (Newton's start); ``prism_diameter[q]``.
+    ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the scene;
+    ``backoff`` is the largest prism diameter."""
 
     table: object
     diameter: object
     s_mid: object
-    prism_patch: object
     neighbor: object
+    prism_patch: object
     hull_normal: object
+    wall_patch: object
+    prism_corner: object
+    prism_bary: object
+    prism_diameter: object
     hulls: list
     backoff: float
 
@@ -111,29 +121,45 @@ def _project_to_triangle(p0, p1, p2, x):
     return 1.0 - beta2 - beta3, beta2
 
 
-def _initial_guesses(patch, s_mid, o, d, t_entry, t_far):
+def _initial_guesses(ps, patch, candidate, prism, from_prism, o, d, t_entry, active):
     """Two starting points for Newton, and whether the ray is oblique to the patch.
 
-    The first is where the ray meets the plane of the offset triangle T(s_mid) (corners
-    p_i + s_mid n_i, the guide field's level set at the patch's mean offset): a point of T(s)
-    has guide coordinates (b, s) exactly, so for rays crossing the patch steeply the first
-    surface point lies on the ray's own guide line, next to the hit. Rays nearly parallel to
-    that plane start instead from the projection of their prism entry point. The second guess
-    (for a retry at grazing incidence, where the 2-D Newton map folds) is the projection of
-    the ray point ``t_far`` (further along the chord through the prism)."""
-    q0 = patch.p[0] + s_mid * patch.n[0]
-    q1 = patch.p[1] + s_mid * patch.n[1]
-    q2 = patch.p[2] + s_mid * patch.n[2]
-    nrm = dr.cross(q1 - q0, q2 - q0)
+    Reached through one of its prisms, a patch's first guess is where the ray meets the plane
+    through the surface points at the corners of that prism's sub-triangle (for rays nearly
+    parallel to it, the projection of the prism entry point), mapped to the patch's
+    barycentrics: the prism is a thin shell around that piece of the surface, so the guess is
+    next to the root. A patch reached otherwise (across an edge from its neighbour) starts
+    where the ray meets the offset triangle T(s_mid) (corners p_i + s_mid n_i, the guide
+    field's level set at the patch's mean offset), whose points have guide coordinates
+    (b, s_mid) exactly. The second guess (for a retry at grazing incidence, where the 2-D
+    Newton map folds) is the projection, onto the flat triangle, of the ray point half a prism
+    diameter past the entry."""
+    Float = type(t_entry)
+    Array3 = type(o)
+    # the sub-triangle's surface corners and their barycentrics
+    X = [dr.gather(Array3, ps.prism_corner, prism * 3 + a, from_prism) for a in range(3)]
+    Bc = [(dr.gather(Float, ps.prism_bary, prism * 6 + 2 * a, from_prism),
+           dr.gather(Float, ps.prism_bary, prism * 6 + 2 * a + 1, from_prism)) for a in range(3)]
+    s_mid = dr.gather(Float, ps.s_mid, candidate, active & ~from_prism)
+    Q = [dr.select(from_prism, X[a], patch.p[a] + s_mid * patch.n[a]) for a in range(3)]
+    nrm = dr.cross(Q[1] - Q[0], Q[2] - Q[0])
     dn = dr.dot(d, nrm)
-    cos = dr.abs(dn) / dr.maximum(dr.norm(nrm), dr.epsilon(type(dn)))
+    cos = dr.abs(dn) / dr.maximum(dr.norm(nrm), dr.epsilon(Float))
     steep = cos > 0.2
-    t_plane = dr.dot(q0 - o, nrm) / dr.select(steep, dn, 1.0)
+    t_plane = dr.dot(Q[0] - o, nrm) / dr.select(steep, dn, 1.0)
     x = o + dr.select(steep, t_plane, t_entry) * d
-    b1, b2 = _project_to_triangle(q0, q1, q2, x)
+    l0, l1 = _project_to_triangle(Q[0], Q[1], Q[2], x)
+    l2 = 1.0 - l0 - l1
+    sub = (l0 * Bc[0][0] + l1 * Bc[1][0] + l2 * Bc[2][0],
+           l0 * Bc[0][1] + l1 * Bc[1][1] + l2 * Bc[2][1])
+    # the level set T(s_mid) is the flat triangle scaled along the guides: same barycentrics;
+    # rays nearly parallel to it take the projection of their entry onto the flat triangle
     b1e, b2e = _project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x)
-    first = _clamp(dr.select(steep, b1, b1e), dr.select(steep, b2, b2e), 0.0)
-    x2 = o + dr.select(steep, t_entry, t_far) * d
+    flat = (dr.select(steep, l0, b1e), dr.select(steep, l1, b2e))
+    first = _clamp(dr.select(from_prism, sub[0], flat[0]), dr.select(from_prism, sub[1], flat[1]), 0.0)
+    far = dr.gather(Float, ps.prism_diameter, prism, from_prism)
+    far = dr.select(from_prism, far, dr.gather(Float, ps.diameter, candidate, active))
+    x2 = o + dr.select(steep, t_entry, t_entry + 0.5 * far) * d
     second = _clamp(*_project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x2), 0.0)
     return first, second, cos < 0.5
 
@@ -301,8 +327,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             diameter = dr.gather(Float, ps.diameter, candidate, test)
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique = _initial_guesses(
-                patch, dr.gather(Float, ps.s_mid, candidate, test), o, d, t_in,
-                t_in + 0.5 * diameter)
+                ps, patch, candidate, prism, test & ~use_pending, o, d, t_in, test)
             res = newton_patch(patch, o, d, e1, e2, first[0], first[1], diameter, test,
                                iterations)
             newton_its += res.iterations
@@ -334,7 +359,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         last = dr.select(test, candidate, last)
         # hops: consecutive jumps across edges since the last prism crossing
         hops = dr.select(across != INVALID, hops + 1, dr.select(hit, 0, hops))
-        wall_neighbor = dr.gather(mi.UInt32, ps.neighbor, crossed * 3 + (local - 2) // 2, wall)
+        wall_neighbor = dr.gather(mi.UInt32, ps.wall_patch, prism * 3 + (local - 2) // 2, wall)
         pending = dr.select(across != INVALID, across, dr.select(wall, wall_neighbor, INVALID))
         t_pending = t_c
         x_c = o + t_c * d
@@ -405,13 +430,19 @@ class Hit:
 
 
 def patch_arrays(patch_mesh, hulls):
-    """Host-side (NumPy) per-patch arrays of the kernel: prism ``diameter``, mean offset
-    ``s_mid`` and edge ``neighbor`` (F, 3) (INVALID on boundaries)."""
+    """Host-side (NumPy) arrays of the kernel for one PatchMesh and its prisms: per patch
+    ``diameter`` (of the union of its prisms), ``s_mid`` and ``neighbor`` (F, 3) (INVALID on
+    boundaries); per prism ``wall_patch`` (Q, 3), ``prism_corner`` (Q, 9), ``prism_bary``
+    (Q, 6), ``prism_diameter`` (Q,) and ``hull_normal`` (8Q, 3)."""
     from .mesh import interior_edges
 
     F = patch_mesh.face_count
-    diameter = np.zeros(F)
-    diameter[hulls.patch] = hulls.diameter
+    corners = hulls.vertices.reshape(-1, 6, 3)
+    lo = np.full((F, 3), np.inf)
+    hi = np.full((F, 3), -np.inf)
+    np.minimum.at(lo, hulls.patch, corners.min(axis=1))       # the union of a patch's prisms
+    np.maximum.at(hi, hulls.patch, corners.max(axis=1))
+    diameter = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), 0.0)
     s_mid = np.zeros(F)
     s_mid[hulls.patch] = hulls.s_mean
     # neighbour[f, e]: the face across edge (e, e+1) of face f
@@ -419,9 +450,15 @@ def patch_arrays(patch_mesh, hulls):
     _, faces, local = interior_edges(patch_mesh.faces, patch_mesh.valid)
     neighbor[faces[:, 0], local[:, 0]] = faces[:, 1]
     neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
+    edge = hulls.wall_edge.astype(np.int64)
+    wall_patch = np.where(edge >= 0, neighbor[hulls.patch[:, None], np.maximum(edge, 0)], INVALID)
     tri = hulls.vertices[hulls.faces]
     outward = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
+            "wall_patch": wall_patch.astype(np.uint32),
+            "prism_corner": hulls.surface_corners.reshape(-1, 9),
+            "prism_bary": hulls.corner_bary[:, :, :2].reshape(-1, 6),
+            "prism_diameter": hulls.diameter,
             "hull_normal": outward.astype(np.float32)}
 
 
@@ -429,12 +466,16 @@ def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
     """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``;
     ``Float`` (default ``mi.Float``) is the precision of the table."""
     Float = Float or mi.Float
-    arrays = patch_arrays(patch_mesh, hulls)
+    a = patch_arrays(patch_mesh, hulls)
     return PatchSet(table=patch_mesh.dr_table(Float),
-                    diameter=Float(arrays["diameter"]), s_mid=Float(arrays["s_mid"]),
+                    diameter=Float(a["diameter"]), s_mid=Float(a["s_mid"]),
+                    neighbor=mi.UInt32(a["neighbor"].ravel()),
                     prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
-                    neighbor=mi.UInt32(arrays["neighbor"].ravel()),
-                    hull_normal=mi.Float(arrays["hull_normal"].ravel()),
+                    hull_normal=mi.Float(a["hull_normal"].ravel()),
+                    wall_patch=mi.UInt32(a["wall_patch"].ravel()),
+                    prism_corner=Float(a["prism_corner"].ravel()),
+                    prism_bary=Float(a["prism_bary"].ravel()),
+                    prism_diameter=Float(a["prism_diameter"]),
                     hulls=hull_shapes, backoff=float(hulls.diameter.max()))
 
 

@@ -1,0 +1,105 @@
+"""The bounding prisms contain their patches (winding numbers of dense surface samples)."""
+
+import numpy as np
+import pytest
+
+import sphere_patch as sp
+from sphere_patch.hulls import build_hulls, sub_triangles
+from sphere_patch.tessellate import barycentric_grid
+
+from conftest import icosphere
+
+
+def winding_numbers(points, triangles):
+    """Generalized winding number of closed, outward-wound triangle sets (n, 8, 3, 3) at
+    points (n, 3) (Van Oosterom and Strackee's solid angle): 1 inside, 0 outside."""
+    a, b, c = (triangles[:, :, i] - points[:, None] for i in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    dot = lambda x, y: np.einsum("...k,...k->...", x, y)
+    num = dot(a, np.cross(b, c))
+    den = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
+    return (2.0 * np.arctan2(num, den)).sum(axis=1) / (4.0 * np.pi)
+
+
+def torus(n_ring, n_tube, major=2.0, minor=1.0):
+    u = 2 * np.pi * np.arange(n_ring) / n_ring
+    v = 2 * np.pi * np.arange(n_tube) / n_tube
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    normal = np.stack([np.cos(vv) * np.cos(uu), np.cos(vv) * np.sin(uu), np.sin(vv)], -1)
+    centre = np.stack([major * np.cos(uu), major * np.sin(uu), 0 * uu], -1)
+    i, j = np.meshgrid(np.arange(n_ring), np.arange(n_tube), indexing="ij")
+    a, b = i * n_tube + j, ((i + 1) % n_ring) * n_tube + j
+    c, d = ((i + 1) % n_ring) * n_tube + (j + 1) % n_tube, i * n_tube + (j + 1) % n_tube
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return sp.PatchMesh((centre + minor * normal).reshape(-1, 3), faces, normal.reshape(-1, 3))
+
+
+def containment(m, k, steps=12):
+    """Winding number, for every sample of a dense grid on every patch, of the prism that
+    holds it: its own sub-prism or, where that misses a point on the patch's boundary (the
+    patches of an edge meet there, and the shells overlap), the best of the prisms of the
+    faces that share a vertex with it."""
+    import scipy.sparse
+
+    hulls = build_hulls(m, subdivisions=k)
+    ij, _ = barycentric_grid(steps)
+    bary = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps
+    rows = np.flatnonzero(m.valid)
+    face = np.repeat(rows, len(bary))
+    b = np.tile(bary, (len(rows), 1))
+    points = m.evaluate(face, b)
+    # a patch's prisms are consecutive; the sub-triangle of its level k holding each sample
+    first = np.full(m.face_count, -1)
+    patch_ids, start = np.unique(hulls.patch, return_index=True)
+    first[patch_ids] = start
+    level = np.zeros(m.face_count, dtype=np.int64)
+    level[hulls.patch] = hulls.subdivisions
+    prism = np.empty(len(face), dtype=np.int64)
+    for kk in np.unique(level[rows]):   # a few levels
+        corners, _, _ = sub_triangles(int(kk), 1)
+        lam = np.linalg.solve(corners.transpose(0, 2, 1)[:, None], bary[None, :, :, None])[..., 0]
+        sub = np.argmax(lam.min(axis=2), axis=0)                  # (G,)
+        mine = level[face] == kk
+        prism[mine] = first[face[mine]] + np.tile(sub, len(rows))[mine]
+    tri = hulls.vertices[hulls.faces].reshape(-1, 8, 3, 3)
+    w = winding_numbers(points, tri[prism])
+    out = np.flatnonzero((np.abs(w - 1.0) > 1e-6) & (b.min(axis=1) <= 0.0))
+    if len(out):
+        # faces sharing a vertex with the sample's face, and all their prisms
+        row_of = -np.ones(m.face_count, dtype=np.int64)
+        row_of[rows] = np.arange(len(rows))
+        inc = scipy.sparse.csr_matrix((np.ones(3 * len(rows)), (np.repeat(np.arange(len(rows)), 3),
+                                       m.faces[rows].ravel())), shape=(len(rows), len(m.vertices)))
+        adj = (inc @ inc.T).tocsr()[row_of[face[out]]].tocoo()
+        f_adj = rows[adj.col]
+        count = level[f_adj] ** 2
+        which = np.repeat(adj.row, count)
+        cand = np.repeat(first[f_adj], count) + (np.arange(count.sum()) -
+                                                 np.repeat(np.cumsum(count) - count, count))
+        wc = winding_numbers(points[out][which], tri[cand])
+        best = np.full(len(out), np.inf)
+        np.minimum.at(best, which, np.abs(wc - 1.0))
+        w[out] = np.where(best < np.abs(w[out] - 1.0), 1.0 + best, w[out])
+    return w
+
+
+@pytest.mark.parametrize("k", [1, 2, 3, None])
+@pytest.mark.parametrize("name", ["spot", "teapot", "torus", "ico"])
+def test_prisms_contain_their_patches(name, k, request):
+    m = {"torus": lambda: torus(12, 8), "ico": lambda: sp.PatchMesh(*icosphere(1))}.get(
+        name, lambda: request.getfixturevalue(name))()
+    w = containment(m, k)
+    assert np.all(np.abs(w - 1.0) < 1e-6), (name, k, np.sort(w)[:5])
+
+
+def test_prisms_are_thin_and_wound_outwards(spot):
+    """Finer shells are thinner, and every prism is a closed polyhedron wound outwards
+    (its centre has winding number 1), which the walk relies on to tell exits from entries."""
+    thick = []
+    for k in (1, 2, 3):
+        h = build_hulls(spot, subdivisions=k)
+        tri = h.vertices[h.faces].reshape(-1, 8, 3, 3)
+        centres = h.vertices.reshape(-1, 6, 3).mean(axis=1)
+        assert np.allclose(winding_numbers(centres, tri), 1.0)
+        thick.append(np.median(h.offsets.sum(axis=1)))
+    assert thick[1] < 0.5 * thick[0] and thick[2] < 0.6 * thick[1]
