@@ -34,7 +34,9 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import sheets
 from .intersect import INVALID, PatchSet, patch_arrays, surface_at, trace
+from .sheets import sheet_spread
 
 
 def mis_weight(pdf_a, pdf_b):
@@ -70,6 +72,7 @@ def scene_geometry(scene, shape_class):
         # patch ids become rows of the scene's concatenated table
         for key in ("neighbor", "wall_patch"):
             per[key] = np.where(per[key] == INVALID, INVALID, per[key] + patch_off).astype(np.uint32)
+        per["stars"] = sheets.star_keys(pm.faces, pm.valid, patch_off)
         per_shape.append(per)
         tables.append(pm.table)
         hull_list.append((mi.ShapePtr(s), prism_off))
@@ -83,18 +86,26 @@ def scene_geometry(scene, shape_class):
         prism_off += len(h.patch)
     table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
     table_class = shapes[0].patch_mesh._table_class
-    cat = lambda key: np.concatenate([per[key] for per in per_shape]).ravel()
+    cat = lambda key: np.concatenate([per[key] for per in per_shape])
+    # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
+    stars = np.sort(np.concatenate([per["stars"] for per in per_shape]))
+    blockers = [(np.array(s.bbox().min), np.array(s.bbox().max)) for s in scene.shapes()
+                if not isinstance(s, shape_class)]
+    ball = cat("ball")
+    spread = sheet_spread(ball[:, :3], ball[:, 3], np.concatenate(prism_patch),
+                          cat("cone_axis"), cat("cone_half"), stars, blockers)
     ps = PatchSet(table=table_class.from_numpy(table, mi.Float),
                   diameter=mi.Float(cat("diameter")), s_mid=mi.Float(cat("s_mid")),
-                  neighbor=mi.UInt32(cat("neighbor")),
+                  neighbor=mi.UInt32(cat("neighbor").ravel()),
                   prism_patch=mi.UInt32(np.concatenate(prism_patch).astype(np.uint32)),
-                  hull_normal=mi.Float(cat("hull_normal")),
-                  wall_patch=mi.UInt32(cat("wall_patch")),
-                  prism_corner=mi.Float(cat("prism_corner")),
-                  prism_bary=mi.Float(cat("prism_bary")),
+                  wall_patch=mi.UInt32(cat("wall_patch").ravel()),
+                  prism_corner=mi.Float(cat("prism_corner").ravel()),
+                  prism_bary=mi.Float(cat("prism_bary").ravel()),
                   prism_diameter=mi.Float(cat("prism_diameter")),
+                  ball=mi.Float(ball.ravel()),
+                  sheet=mi.Float(np.concatenate([cat("cone_axis"), spread[:, None]], 1).ravel()),
                   hulls=hull_list,
-                  backoff=float(max(s.hulls.diameter.max() for s in shapes)))
+                  reach=float(max(s.hulls.diameter.max() for s in shapes)))
     return SceneGeometry(ps=ps, shapes=shapes,
                          patch_shape=mi.UInt32(np.concatenate(shape_idx)),
                          corner_uv=mi.Float(np.concatenate(uvs).ravel()))

@@ -11,12 +11,14 @@ Two pieces, both free of Python-level state so that they compile into the caller
     triangle, and a fixed iteration budget, so it cannot diverge; a lane is a hit only when the
     residual is at float precision and b lies in the patch.
 :func:`trace`
-    The candidate loop. Bounding prisms of the patches (:mod:`sphere_patch.hulls`) are
-    triangles of an ordinary Mitsuba mesh, so Embree (or OptiX) finds the next prism crossing;
-    every prism crossed before the best hit so far gets its patch tested, the nearest hit
-    wins. Other shapes in the same scene are opaque candidates. The walk starts ``backoff``
-    (the largest prism diameter) before ``tmin`` so that prisms containing the ray's origin
-    are entered, and seen, too: a ray leaving the surface starts inside its own prism.
+    The candidate loop. Bounding prisms of the patches (:mod:`sphere_patch.hulls`, a thin
+    shell around the surface) are triangles of an ordinary Mitsuba mesh, so Embree (or OptiX)
+    finds the next prism crossing; every prism crossed before the best hit so far gets its
+    patch tested, the nearest hit wins. Other shapes in the same scene are opaque candidates.
+    A ray that starts inside prisms (a ray leaving the surface does) meets their exits within
+    ``reach`` (the largest prism diameter), so the walk goes on at least that far and tests
+    exits too. Where the hit is found in an isolated prism and the ray crosses the surface
+    steeply enough, no nearer hit is possible and the walk stops (:mod:`sphere_patch.sheets`).
 """
 
 from __future__ import annotations
@@ -67,25 +69,27 @@ class PatchSet:
     edge e, corners e and e+1, of patch f; INVALID on boundaries).
 
     Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch): ``prism_patch[q]``, the patch;
-    ``hull_normal[8q + j]``, the outward normal of its triangle j; ``wall_patch[3q + a]``, the
-    patch across its wall a (INVALID where the wall lies inside the patch or on a boundary);
-    ``prism_corner[9q ..]`` the surface points at its sub-triangle's corners and
-    ``prism_bary[6q ..]`` their (b1, b2) (Newton's start); ``prism_diameter[q]``.
-    ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the scene;
-    ``backoff`` is the largest prism diameter."""
+    ``wall_patch[3q + a]``, the patch across its wall a (INVALID where the wall lies inside
+    the patch or on a boundary); ``prism_corner[9q ..]`` the surface points at its
+    sub-triangle's corners and ``prism_bary[6q ..]`` their (b1, b2) (Newton's start);
+    ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
+    ``sheet[4q ..]`` the axis and spread of the surface normals in that ball, which decide
+    whether a hit found from it ends the walk (:mod:`sphere_patch.sheets`). ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each
+    hull mesh in the scene; ``reach`` is the largest prism diameter."""
 
     table: object
     diameter: object
     s_mid: object
     neighbor: object
     prism_patch: object
-    hull_normal: object
     wall_patch: object
     prism_corner: object
     prism_bary: object
     prism_diameter: object
+    ball: object
+    sheet: object
     hulls: list
-    backoff: float
+    reach: float
 
     def classify(self, pi):
         """(is_hull, prism) of a preliminary intersection."""
@@ -181,6 +185,9 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     Returns a :class:`NewtonResult`; (b1, b2) are clamped into the patch."""
     it = mi.UInt32(0)
     strikes = mi.UInt32(0)
+    Array3 = type(patch.p[0])
+    t1 = dr.zeros(Array3, dr.width(b1))
+    t2 = dr.zeros(Array3, dr.width(b1))
     prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
     converged = 0.1 * dr.sqrt(dr.epsilon(type(b1)))
@@ -234,7 +241,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     hit = converged & inside
     return NewtonResult(hit=hit, t=dr.select(inside, t_in, t), b1=c1, b2=c2, iterations=it,
                         across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
-                        exit_edge=exit_edge)
+                        exit_edge=exit_edge, normal=dr.normalize(dr.cross(t1, t2)))
 
 
 @dataclasses.dataclass
@@ -242,7 +249,7 @@ class NewtonResult:
     """Outcome of :func:`newton_patch` per lane: ``hit`` (converged inside the patch) at
     ray parameter ``t`` and barycentrics ``(b1, b2)``; ``across``: converged on the patch's
     extension beyond edge ``exit_edge``, so the surface point is probably on the neighbour
-    there."""
+    there; ``normal``, the surface normal there."""
 
     hit: object
     t: object
@@ -251,6 +258,7 @@ class NewtonResult:
     iterations: object
     across: object
     exit_edge: object
+    normal: object      # unit normal of r_s at the last iterate but one (the tangents' cross)
 
 
 @dataclasses.dataclass
@@ -282,7 +290,9 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     e1, e2 = _frame(d)
     active = mi.Bool(active)
     tmin = Float(tmin)
-    t_cur = tmin - ps.backoff
+    t_cur = Float(tmin)
+    # prisms holding the origin are left within `reach`: go at least that far
+    t_reach = tmin + ps.reach
     best_t = dr.select(active, Float(tmax), dr.inf)
     best_patch = mi.UInt32(INVALID)
     best_b1 = Float(0.0)
@@ -305,23 +315,23 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         use_pending = walking & (pending != INVALID)
         tracing = walking & ~use_pending
         ray = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d))
-        ray.maxt = mi.Float(best_t - t_cur)   # (Ray3f's third positional argument is time)
+        ray.maxt = mi.Float(dr.maximum(best_t, t_reach) - t_cur)   # (3rd positional arg: time)
         pi = scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
         hit = tracing & pi.is_valid()
         t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
         is_hull, prism = ps.classify(pi)
         is_hull &= hit
         local = pi.prim_index % 8
-        # A prism left before the ray's origin (an exit crossing, the prism's triangles face
-        # outwards, behind tmin) cannot hold a hit: skip it and the neighbour behind its wall.
-        outward = dr.gather(mi.Vector3f, ps.hull_normal, prism * 8 + local, is_hull)
-        behind = is_hull & (t_c < tmin) & (dr.dot(outward, mi.Vector3f(d)) > 0)
-        is_useful = is_hull & ~behind
+        # Past the best hit (the walk goes on to `reach` to see the exits of prisms holding
+        # the origin) only a prism entered before it can hold a nearer one: its entry lies
+        # less than its diameter before this crossing.
+        is_useful = is_hull & (t_c - dr.gather(Float, ps.prism_diameter, prism, is_hull) < best_t)
         wall = is_useful & (local >= 2)
         crossed = dr.gather(mi.UInt32, ps.prism_patch, prism, is_hull)
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         test = (candidate != INVALID) & (candidate != last)
         across = mi.UInt32(INVALID)
+        stop = mi.Bool(False)
         if test:
             patch = ps.table.fetch(candidate, test)
             diameter = dr.gather(Float, ps.diameter, candidate, test)
@@ -337,11 +347,27 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                                     iterations)
                 newton_its += res2.iterations
                 res = res2
-            if res.hit & (res.t >= tmin) & (res.t < best_t):
+            found = res.hit & (res.t >= tmin) & (res.t < best_t)
+            if found:
                 best_t = res.t
                 best_patch = candidate
                 best_b1 = res.b1
                 best_b2 = res.b2
+                # A steep hit in an isolated prism, entered past `reach`: nothing nearer.
+                from_prism = ~use_pending & (t_c >= t_reach)
+                near = found & from_prism
+                ball = dr.gather(mi.Vector4f, ps.ball, prism, near)
+                cone = dr.gather(mi.Vector4f, ps.sheet, prism, near)   # axis, spread
+                n = mi.Vector3f(res.normal)
+                # sin and cos of angle(n, axis) + spread, the normals' largest angle to n
+                ca = dr.dot(n, mi.Vector3f(cone.x, cone.y, cone.z))
+                sa = dr.safe_sqrt(1.0 - ca * ca)
+                cs, ss = dr.cos(cone.w), dr.sin(cone.w)
+                steep = (ca > 0) & (ca * cs - sa * ss > 0) & \
+                    (dr.abs(dr.dot(n, mi.Vector3f(d))) > sa * cs + ca * ss)
+                x_hit = mi.Point3f(o + res.t * d)
+                inside = dr.norm(x_hit - mi.Point3f(ball.x, ball.y, ball.z)) <= ball.w
+                stop = near & steep & inside
             # Converged just past one of its edges: the ray meets the neighbour there, whose
             # prism crossing may have been too close to this one to be reported.
             go_across = res.across & (res.t >= tmin) & (res.t < best_t)
@@ -350,7 +376,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 # Both extensions past a ridge can meet a ray that passes over it; going back
                 # to the patch that sent us here would only repeat the pair.
                 across = dr.select((across == last) | (hops >= MAX_HOPS), INVALID, across)
-        if hit & ~is_hull & (t_c >= tmin):
+        if hit & ~is_hull & (t_c < best_t):
             # An ordinary shape: opaque, so nothing behind it matters.
             best_t = t_c
             best_patch = mi.UInt32(INVALID)
@@ -366,7 +392,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         t_cur = dr.select(hit, t_c + (1.0 + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
         crossings += dr.select(hit, 1, 0)
         steps += 1
-        walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS)
+        walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS) & ~stop
         if dr.hint(any_hit, mode="scalar"):
             # Shadow rays: any blocker will do, the nearest is not needed.
             walking &= (best_patch == INVALID) & ~other_pi.is_valid()
@@ -433,7 +459,9 @@ def patch_arrays(patch_mesh, hulls):
     """Host-side (NumPy) arrays of the kernel for one PatchMesh and its prisms: per patch
     ``diameter`` (of the union of its prisms), ``s_mid`` and ``neighbor`` (F, 3) (INVALID on
     boundaries); per prism ``wall_patch`` (Q, 3), ``prism_corner`` (Q, 9), ``prism_bary``
-    (Q, 6), ``prism_diameter`` (Q,) and ``hull_normal`` (8Q, 3)."""
+    (Q, 6), ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3)
+    and ``cone_half`` (Q,), and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
+    from . import sheets
     from .mesh import interior_edges
 
     F = patch_mesh.face_count
@@ -452,31 +480,38 @@ def patch_arrays(patch_mesh, hulls):
     neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
     edge = hulls.wall_edge.astype(np.int64)
     wall_patch = np.where(edge >= 0, neighbor[hulls.patch[:, None], np.maximum(edge, 0)], INVALID)
-    tri = hulls.vertices[hulls.faces]
-    outward = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    centre, radius = sheets.prism_balls(hulls)
+    axis, half = sheets.normal_cones(patch_mesh, hulls)
     return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_corner": hulls.surface_corners.reshape(-1, 9),
             "prism_bary": hulls.corner_bary[:, :, :2].reshape(-1, 6),
             "prism_diameter": hulls.diameter,
-            "hull_normal": outward.astype(np.float32)}
+            "ball": np.concatenate([centre, radius[:, None]], axis=1),
+            "cone_axis": axis, "cone_half": half,
+            "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid)}
 
 
 def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
-    """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``;
-    ``Float`` (default ``mi.Float``) is the precision of the table."""
+    """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``
+    (alone in their scene); ``Float`` (default ``mi.Float``) is the precision of the table."""
+    from .sheets import sheet_spread
+
     Float = Float or mi.Float
     a = patch_arrays(patch_mesh, hulls)
+    spread = sheet_spread(a["ball"][:, :3], a["ball"][:, 3], hulls.patch, a["cone_axis"],
+                          a["cone_half"], a["stars"])
     return PatchSet(table=patch_mesh.dr_table(Float),
                     diameter=Float(a["diameter"]), s_mid=Float(a["s_mid"]),
                     neighbor=mi.UInt32(a["neighbor"].ravel()),
                     prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
-                    hull_normal=mi.Float(a["hull_normal"].ravel()),
                     wall_patch=mi.UInt32(a["wall_patch"].ravel()),
                     prism_corner=Float(a["prism_corner"].ravel()),
                     prism_bary=Float(a["prism_bary"].ravel()),
                     prism_diameter=Float(a["prism_diameter"]),
-                    hulls=hull_shapes, backoff=float(hulls.diameter.max()))
+                    ball=mi.Float(a["ball"].ravel()),
+                    sheet=mi.Float(np.concatenate([a["cone_axis"], spread[:, None]], 1).ravel()),
+                    hulls=hull_shapes, reach=float(hulls.diameter.max()))
 
 
 class Tracer:
