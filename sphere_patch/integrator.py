@@ -35,7 +35,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import sheets
-from .intersect import INVALID, PatchSet, patch_arrays, surface_at, trace
+from .intersect import INVALID, Origin, PatchSet, patch_arrays, trace
 from .sheets import sheet_spread
 
 
@@ -73,6 +73,7 @@ def scene_geometry(scene, shape_class):
         for key in ("neighbor", "wall_patch"):
             per[key] = np.where(per[key] == INVALID, INVALID, per[key] + patch_off).astype(np.uint32)
         per["stars"] = sheets.star_keys(pm.faces, pm.valid, patch_off)
+        per["patch_first"] = per["patch_first"] + prism_off
         per_shape.append(per)
         tables.append(pm.table)
         hull_list.append((mi.ShapePtr(s), prism_off))
@@ -104,6 +105,8 @@ def scene_geometry(scene, shape_class):
                   prism_diameter=mi.Float(cat("prism_diameter")),
                   ball=mi.Float(ball.ravel()),
                   sheet=mi.Float(np.concatenate([cat("cone_axis"), spread[:, None]], 1).ravel()),
+                  patch_first=mi.UInt32(cat("patch_first")),
+                  patch_level=mi.UInt32(cat("patch_level")),
                   hulls=hull_list,
                   reach=float(max(s.hulls.diameter.max() for s in shapes)))
     return SceneGeometry(ps=ps, shapes=shapes,
@@ -146,12 +149,14 @@ def make_integrator_class(shape_class):
                     f"rr_depth={self.rr_depth}, shading={self.shading!r}]")
 
         # ---- ray queries against the scene and its smooth surfaces --------------------
-        def interaction(self, geo, scene, ray, active):
-            """Nearest surface interaction along ``ray`` and its BSDF."""
+        def interaction(self, geo, scene, ray, active, origin=None):
+            """Nearest surface interaction along ``ray``, its BSDF, and where it is on a
+            patch (an :class:`~sphere_patch.intersect.Origin` for the rays leaving it);
+            ``origin``: where ``ray`` leaves a patch."""
             if geo is None:
                 si = scene.ray_intersect(ray, mi.RayFlags.All, coherent=False, active=active)
-                return si, si.bsdf(ray)
-            res = trace(scene, geo.ps, ray.o, ray.d, 0.0, ray.maxt, active)
+                return si, si.bsdf(ray), None
+            res = trace(scene, geo.ps, ray.o, ray.d, 0.0, ray.maxt, active, origin=origin)
             is_patch = active & (res.patch != INVALID)
             regular = active & ~is_patch & res.pi.is_valid()
             si = res.pi.compute_surface_interaction(ray, mi.RayFlags.All, regular)
@@ -161,13 +166,18 @@ def make_integrator_class(shape_class):
             for k, shape in enumerate(geo.shapes):
                 mine = is_patch & (dr.gather(mi.UInt32, geo.patch_shape, res.patch, is_patch) == k)
                 bsdf = dr.select(mine, mi.BSDFPtr(shape.user_bsdf), bsdf)
-            return si, bsdf
+            return si, bsdf, Origin(patch=dr.select(is_patch, res.patch, INVALID), b1=res.b1,
+                                    b2=res.b2, normal=mi.Vector3f(si.n))
 
         def patch_interaction(self, geo, ray, res, active):
             patch_id = res.patch
             b1, b2 = res.b1, res.b2
             b3 = 1.0 - b1 - b2
-            p, n, t1, t2 = surface_at(geo.ps, patch_id, b1, b2, active)
+            p, t1, t2 = mi.Point3f(res.point), mi.Vector3f(res.dr1), mi.Vector3f(res.dr2)
+            n = dr.cross(t1, t2)
+            length = dr.norm(n)
+            # tangents parallel (a fold of the surface): face the ray
+            n = dr.select(length > 0, n / dr.select(length > 0, length, 1.0), -ray.d)
             si = dr.zeros(mi.SurfaceInteraction3f)
             si.t = dr.select(active, res.t, dr.inf)
             si.p = p
@@ -202,11 +212,12 @@ def make_integrator_class(shape_class):
             si.shape = shape_ptr
             return si
 
-        def occluded(self, geo, scene, ray, active):
+        def occluded(self, geo, scene, ray, active, origin=None):
             """True where something (a smooth patch or another shape) blocks ``ray``."""
             if geo is None:
                 return scene.ray_test(ray, active)
-            res = trace(scene, geo.ps, ray.o, ray.d, 0.0, ray.maxt, active, any_hit=True)
+            res = trace(scene, geo.ps, ray.o, ray.d, 0.0, ray.maxt, active, any_hit=True,
+                        origin=origin)
             return active & ((res.patch != INVALID) | res.pi.is_valid())
 
         # ---- the path tracer ----------------------------------------------------------
@@ -225,9 +236,12 @@ def make_integrator_class(shape_class):
             si_prev = dr.zeros(mi.SurfaceInteraction3f)
             bsdf_pdf_prev = mi.Float(1.0)
             bsdf_delta_prev = mi.Bool(True)
+            # where the ray leaves a patch, if it does (camera rays do not)
+            origin = None if geo is None else Origin(mi.UInt32(INVALID), mi.Float(0.0),
+                                                     mi.Float(0.0), mi.Vector3f(0.0))
 
             while dr.hint(active, label="spherepatch_path"):
-                si, bsdf = self.interaction(geo, scene, ray, active)
+                si, bsdf, here = self.interaction(geo, scene, ray, active, origin)
 
                 # ------------------------ direct emission -------------------------
                 ds = mi.DirectionSample3f(scene, si=si, ref=si_prev)
@@ -245,7 +259,7 @@ def make_integrator_class(shape_class):
                 ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
                 active_em &= ds.pdf != 0.0
                 shadow = si.spawn_ray_to(ds.p)
-                active_em &= ~self.occluded(geo, scene, shadow, active_em)
+                active_em &= ~self.occluded(geo, scene, shadow, active_em, here)
                 wo = si.to_local(ds.d)
                 bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
                 mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
@@ -255,6 +269,7 @@ def make_integrator_class(shape_class):
                 bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(),
                                               active_next)
                 ray = si.spawn_ray(si.to_world(bs.wo))
+                origin = here
                 eta *= bs.eta
                 beta *= bsdf_weight
                 si_prev = si

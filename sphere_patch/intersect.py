@@ -29,7 +29,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .surface import surface_normal
+from .surface import array_types, surface_normal
 
 #: Newton iterations per candidate (the loop stops earlier when converged; see the benchmark
 #: for the count actually needed).
@@ -74,7 +74,8 @@ class PatchSet:
     sub-triangle's corners and ``prism_bary[6q ..]`` their (b1, b2) (Newton's start);
     ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
     ``sheet[4q ..]`` the axis and spread of the surface normals in that ball, which decide
-    whether a hit found from it ends the walk (:mod:`sphere_patch.sheets`). ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each
+    whether a hit found from it ends the walk (:mod:`sphere_patch.sheets`);
+    ``patch_first[f]`` and ``patch_level[f]``: the first prism of patch f and its k. ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each
     hull mesh in the scene; ``reach`` is the largest prism diameter."""
 
     table: object
@@ -88,6 +89,8 @@ class PatchSet:
     prism_diameter: object
     ball: object
     sheet: object
+    patch_first: object
+    patch_level: object
     hulls: list
     reach: float
 
@@ -185,9 +188,6 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     Returns a :class:`NewtonResult`; (b1, b2) are clamped into the patch."""
     it = mi.UInt32(0)
     strikes = mi.UInt32(0)
-    Array3 = type(patch.p[0])
-    t1 = dr.zeros(Array3, dr.width(b1))
-    t2 = dr.zeros(Array3, dr.width(b1))
     prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
     converged = 0.1 * dr.sqrt(dr.epsilon(type(b1)))
@@ -222,7 +222,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
     # linear convergence at grazing incidence, where the ray is nearly tangent.
     tol = 0.01 * dr.sqrt(eps) * diameter
-    r, _, _ = patch.jet(b1, b2, derivatives=False)
+    r, t1, t2 = patch.jet(b1, b2)
     v = r - o
     t = dr.dot(v, d)
     scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
@@ -234,14 +234,14 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
                           dr.select(b2 <= b3, mi.UInt32(2), mi.UInt32(0)))
-    # Report a point of the patch itself: clamp the last few ulps outside back in.
+    # Report a point of the patch itself: clamp the last few ulps outside back in (at most
+    # EDGE_TOLERANCE for a hit, so the tangents move it there to second order, ~1e-10).
     c1, c2 = _clamp(b1, b2, 0.0)
-    r, _, _ = patch.jet(c1, c2, derivatives=False)
-    t_in = dr.dot(r - o, d)
+    r_in = r + t1 * (c1 - b1) + t2 * (c2 - b2)
     hit = converged & inside
-    return NewtonResult(hit=hit, t=dr.select(inside, t_in, t), b1=c1, b2=c2, iterations=it,
-                        across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
-                        exit_edge=exit_edge, normal=dr.normalize(dr.cross(t1, t2)))
+    return NewtonResult(hit=hit, t=dr.select(inside, dr.dot(r_in - o, d), t), b1=c1, b2=c2,
+                        iterations=it, across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
+                        exit_edge=exit_edge, point=r_in, dr1=t1, dr2=t2)
 
 
 @dataclasses.dataclass
@@ -249,7 +249,7 @@ class NewtonResult:
     """Outcome of :func:`newton_patch` per lane: ``hit`` (converged inside the patch) at
     ray parameter ``t`` and barycentrics ``(b1, b2)``; ``across``: converged on the patch's
     extension beyond edge ``exit_edge``, so the surface point is probably on the neighbour
-    there; ``normal``, the surface normal there."""
+    there; ``point``, ``dr1``, ``dr2``: r_s and its tangents at the returned barycentrics."""
 
     hit: object
     t: object
@@ -258,7 +258,9 @@ class NewtonResult:
     iterations: object
     across: object
     exit_edge: object
-    normal: object      # unit normal of r_s at the last iterate but one (the tangents' cross)
+    point: object       # r_s(b1, b2)
+    dr1: object         # the tangents there (to first order in the last clamp)
+    dr2: object
 
 
 @dataclasses.dataclass
@@ -274,14 +276,65 @@ class TraceResult:
     pi: object
     crossings: object
     newton_iterations: object
+    point: object        # r_s at the hit, and its tangents (where ``patch`` is valid)
+    dr1: object
+    dr2: object
+
+
+def _crosses_once(ps, prism, n, d, active):
+    """Whether a line of direction d through a point of normal n of the sheet in prism's
+    ball crosses that sheet only once there: its angle to the tangent plane exceeds the
+    largest angle between n and the sheet's normals, angle(n, axis) + spread
+    (:mod:`sphere_patch.sheets`). Also returns the ball (centre xyz, radius w)."""
+    ball = dr.gather(mi.Vector4f, ps.ball, prism, active)
+    cone = dr.gather(mi.Vector4f, ps.sheet, prism, active)   # axis, spread
+    ca = dr.dot(n, mi.Vector3f(cone.x, cone.y, cone.z))
+    sa = dr.safe_sqrt(1.0 - ca * ca)
+    cs, ss = dr.cos(cone.w), dr.sin(cone.w)
+    once = active & (ca > 0) & (ca * cs - sa * ss > 0) & (dr.abs(dr.dot(n, d)) > sa * cs + ca * ss)
+    return once, ball
+
+
+def _in_ball(x, ball):
+    return dr.norm(x - mi.Point3f(ball.x, ball.y, ball.z)) <= ball.w
+
+
+def sub_triangle(b1, b2, k):
+    """Index, in :func:`~sphere_patch.tessellate.barycentric_grid` order, of the sub-triangle
+    of a patch cut k x k (k a UInt32 per lane) that holds barycentrics (b1, b2)."""
+    kf = mi.Float(k)
+    x, y = mi.Float(b1) * kf, mi.Float(b2) * kf
+    i = dr.minimum(mi.UInt32(dr.maximum(dr.floor(x), 0.0)), k - 1)
+    j = dr.minimum(mi.UInt32(dr.maximum(dr.floor(y), 0.0)), k - 1 - i)
+    fx, fy = x - mi.Float(i), y - mi.Float(j)
+    up = (fx + fy <= 1.0) | (i + j + 1 >= k)
+    # grid points (i, j) run by i, then j: i k - i (i - 1) / 2 + j of them precede (i, j)
+    before = i * k - (i * (i - 1)) // 2 + j
+    return dr.select(up, before, (k * (k + 1)) // 2 + before - i)
+
+
+@dataclasses.dataclass
+class Origin:
+    """Where a ray leaves a patch: ``patch`` (INVALID where it does not start on one), the
+    barycentrics (b1, b2) and the true normal there."""
+
+    patch: object
+    b1: object
+    b2: object
+    normal: object
 
 
 @dr.syntax
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
-          iterations: int = NEWTON_ITERATIONS, any_hit: bool = False) -> TraceResult:
+          iterations: int = NEWTON_ITERATIONS, any_hit: bool = False,
+          origin: Origin = None) -> TraceResult:
     """Nearest hit within [tmin, tmax) of ray (o, d), d unit, among the smooth patches and the
     other shapes of ``scene`` (whose hull meshes ``ps`` describes). With ``any_hit`` the
     walk stops at the first hit found (for visibility tests).
+
+    A ray leaving the surface may say where from (``origin``). Where it leaves steeply enough
+    that it cannot meet the sheet of surface in the ball of its origin's prism again
+    (:func:`_crosses_once`), the walk starts where it leaves that ball.
 
     The precision of ``o`` and ``d`` (and of ``ps.table``) is the precision of the Newton
     solve: ``mi.Point3f`` when rendering, float64 arrays for exact answers in
@@ -291,12 +344,27 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     active = mi.Bool(active)
     tmin = Float(tmin)
     t_cur = Float(tmin)
-    # prisms holding the origin are left within `reach`: go at least that far
-    t_reach = tmin + ps.reach
+    if origin is not None:
+        leaving = active & (origin.patch != INVALID)
+        level = dr.gather(mi.UInt32, ps.patch_level, origin.patch, leaving)
+        q0 = dr.gather(mi.UInt32, ps.patch_first, origin.patch, leaving) + \
+            sub_triangle(origin.b1, origin.b2, level)
+        once, ball = _crosses_once(ps, q0, mi.Vector3f(origin.normal), mi.Vector3f(d), leaving)
+        once &= _in_ball(mi.Point3f(o), ball)
+        oc = mi.Point3f(ball.x, ball.y, ball.z) - mi.Point3f(o)
+        tc = dr.dot(oc, mi.Vector3f(d))
+        t_exit = tc + dr.safe_sqrt(ball.w * ball.w - (dr.squared_norm(oc) - tc * tc))
+        t_cur = dr.select(once, dr.maximum(t_cur, Float(t_exit)), t_cur)
+    # prisms holding the walk's start are left within `reach`: go at least that far
+    t_reach = t_cur + ps.reach
     best_t = dr.select(active, Float(tmax), dr.inf)
     best_patch = mi.UInt32(INVALID)
     best_b1 = Float(0.0)
     best_b2 = Float(0.0)
+    _, Array3, _, _ = array_types(type(ps.diameter))
+    best_p = dr.zeros(Array3, dr.width(best_t))
+    best_dr1 = dr.zeros(Array3, dr.width(best_t))
+    best_dr2 = dr.zeros(Array3, dr.width(best_t))
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
     last = mi.UInt32(INVALID)
     hops = mi.UInt32(0)
@@ -353,21 +421,15 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 best_patch = candidate
                 best_b1 = res.b1
                 best_b2 = res.b2
+                best_p = res.point
+                best_dr1 = res.dr1
+                best_dr2 = res.dr2
                 # A steep hit in an isolated prism, entered past `reach`: nothing nearer.
                 from_prism = ~use_pending & (t_c >= t_reach)
-                near = found & from_prism
-                ball = dr.gather(mi.Vector4f, ps.ball, prism, near)
-                cone = dr.gather(mi.Vector4f, ps.sheet, prism, near)   # axis, spread
-                n = mi.Vector3f(res.normal)
-                # sin and cos of angle(n, axis) + spread, the normals' largest angle to n
-                ca = dr.dot(n, mi.Vector3f(cone.x, cone.y, cone.z))
-                sa = dr.safe_sqrt(1.0 - ca * ca)
-                cs, ss = dr.cos(cone.w), dr.sin(cone.w)
-                steep = (ca > 0) & (ca * cs - sa * ss > 0) & \
-                    (dr.abs(dr.dot(n, mi.Vector3f(d))) > sa * cs + ca * ss)
-                x_hit = mi.Point3f(o + res.t * d)
-                inside = dr.norm(x_hit - mi.Point3f(ball.x, ball.y, ball.z)) <= ball.w
-                stop = near & steep & inside
+                steep, ball = _crosses_once(ps, prism,
+                                            mi.Vector3f(dr.normalize(dr.cross(res.dr1, res.dr2))),
+                                            mi.Vector3f(d), found & from_prism)
+                stop = steep & _in_ball(mi.Point3f(o + res.t * d), ball)
             # Converged just past one of its edges: the ray meets the neighbour there, whose
             # prism crossing may have been too close to this one to be reported.
             go_across = res.across & (res.t >= tmin) & (res.t < best_t)
@@ -399,7 +461,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
     best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
     return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,
-                       crossings=crossings, newton_iterations=newton_its)
+                       crossings=crossings, newton_iterations=newton_its, point=best_p,
+                       dr1=best_dr1, dr2=best_dr2)
 
 
 def surface_at(ps: PatchSet, patch_id, b1, b2, active=True):
@@ -480,6 +543,11 @@ def patch_arrays(patch_mesh, hulls):
     neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
     edge = hulls.wall_edge.astype(np.int64)
     wall_patch = np.where(edge >= 0, neighbor[hulls.patch[:, None], np.maximum(edge, 0)], INVALID)
+    first = np.zeros(F, dtype=np.uint32)
+    level = np.ones(F, dtype=np.uint32)
+    ids, start = np.unique(hulls.patch, return_index=True)   # a patch's prisms are consecutive
+    first[ids] = start
+    level[hulls.patch] = hulls.subdivisions
     centre, radius = sheets.prism_balls(hulls)
     axis, half = sheets.normal_cones(patch_mesh, hulls)
     return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
@@ -489,7 +557,8 @@ def patch_arrays(patch_mesh, hulls):
             "prism_diameter": hulls.diameter,
             "ball": np.concatenate([centre, radius[:, None]], axis=1),
             "cone_axis": axis, "cone_half": half,
-            "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid)}
+            "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
+            "patch_first": first, "patch_level": level}
 
 
 def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
@@ -511,6 +580,7 @@ def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
                     prism_diameter=Float(a["prism_diameter"]),
                     ball=mi.Float(a["ball"].ravel()),
                     sheet=mi.Float(np.concatenate([a["cone_axis"], spread[:, None]], 1).ravel()),
+                    patch_first=mi.UInt32(a["patch_first"]), patch_level=mi.UInt32(a["patch_level"]),
                     hulls=hull_shapes, reach=float(hulls.diameter.max()))
 
 

@@ -241,3 +241,41 @@ def test_float32_render_path_is_accurate(ico):
     assert np.count_nonzero((hit.mask != np.isfinite(t_ref)) & clear) == 0
     both = hit.mask & np.isfinite(t_ref) & clear
     assert np.abs(hit.t[both] - t_ref[both]).max() <= 2e-5
+
+
+@pytest.mark.parametrize("name", ["spot", "teapot"])
+def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
+    """A ray spawned on the surface may tell the walk its origin (patch, barycentrics, normal),
+    which then starts past the ball of the origin's prism where the ray cannot meet the
+    surface again there. That must not change any hit: same patch and t as the walk from the
+    origin, for rays leaving to both sides, steep and grazing."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from sphere_patch.intersect import INVALID, Origin, Tracer, trace
+
+    m = request.getfixturevalue(name)
+    tracer = Tracer(m, double=False)
+    rng = np.random.default_rng(8)
+    n = 200000
+    fid = rng.integers(0, m.face_count, n)
+    fid = fid[m.valid[fid]]
+    b = random_bary(rng, len(fid))
+    p, nrm = m.evaluate(fid, b), m.normal(fid, b)
+    d = rng.normal(size=p.shape)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    side = np.sign(np.einsum("ij,ij->i", d, nrm))
+    o = p + ((1 + np.abs(p).max(axis=1)) * 89 * 2.0 ** -24 * side)[:, None] * nrm
+    O, D = mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32))
+    origin = Origin(mi.UInt32(fid.astype(np.uint32)), mi.Float(b[:, 0]), mi.Float(b[:, 1]),
+                    mi.Vector3f(nrm.T.astype(np.float32)))
+    results = []
+    for kw in ({}, {"origin": origin}):
+        res = trace(tracer.scene, tracer.patchset, O, D, mi.Float(0.0), mi.Float(dr.inf), True, **kw)
+        dr.eval(res.t, res.patch)
+        results.append((res.t.numpy(), res.patch.numpy()))
+    (t0, f0), (t1, f1) = results
+    assert (f0 != INVALID).mean() > 0.2
+    assert np.array_equal(f0 != INVALID, f1 != INVALID)
+    hit = f0 != INVALID
+    assert np.abs(t0[hit] - t1[hit]).max() <= 1e-5 * m.prepared.bbox_diagonal
