@@ -190,6 +190,14 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     strikes = mi.UInt32(0)
     prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
+    by_step = mi.Bool(False)      # ended on a step below `converged`
+    gave_up = mi.Bool(False)      # ended pushed out of the patch
+    Array3 = type(patch.p[0])
+    r = dr.zeros(Array3, dr.width(b1))            # the last jet, at the iterate before b
+    t1 = dr.zeros(Array3, dr.width(b1))
+    t2 = dr.zeros(Array3, dr.width(b1))
+    db1 = dr.zeros(type(b1), dr.width(b1))        # b minus that iterate
+    db2 = dr.zeros(type(b1), dr.width(b1))
     converged = 0.1 * dr.sqrt(dr.epsilon(type(b1)))
     while ~done & (it < iterations):
         r, t1, t2 = patch.jet(b1, b2)
@@ -213,20 +221,32 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         # triangle twice in a row means the ray passes the patch by: stop early.
         out = (n1 < -CLAMP_MARGIN) | (n2 < -CLAMP_MARGIN) | (n1 + n2 > 1.0 + CLAMP_MARGIN)
         strikes = dr.select(out, strikes + 1, 0)
-        b1, b2 = _clamp(n1, n2, CLAMP_MARGIN)
+        n1, n2 = _clamp(n1, n2, CLAMP_MARGIN)
+        db1, db2 = n1 - b1, n2 - b2
+        b1, b2 = n1, n2
         # Quadratic convergence: once the step is below sqrt(eps) the next would be below eps.
-        done |= (size < converged) | (det == 0) | (strikes >= 2) | stalled
+        small = size < converged
+        by_step |= small
+        # (a stalled residual may have stalled at rounding level: that one is checked below)
+        gave_up |= (strikes >= 2) & ~small
+        done |= small | (det == 0) | (strikes >= 2) | stalled
         it += 1
 
     eps = dr.epsilon(type(b1))
     # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
     # linear convergence at grazing incidence, where the ray is nearly tangent.
     tol = 0.01 * dr.sqrt(eps) * diameter
-    r, t1, t2 = patch.jet(b1, b2)
+    # After a step below `converged` the surface at b is the last jet moved along its
+    # tangents, to second order in that step (~1e-10 relative): no new evaluation. Where the
+    # residual stalled or the budget ran out (slow convergence at grazing incidence),
+    # evaluate it.
+    r = r + t1 * db1 + t2 * db2
+    if active & ~by_step & ~gave_up:
+        r, t1, t2 = patch.jet(b1, b2)
     v = r - o
     t = dr.dot(v, d)
     scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
-    converged = active & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
+    converged = active & ~gave_up & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
     b3 = 1.0 - b1 - b2
     b_min = dr.minimum(dr.minimum(b1, b2), b3)
     inside = b_min >= -EDGE_TOLERANCE
@@ -613,6 +633,11 @@ class Tracer:
         tmax_a = np.broadcast_to(np.asarray(tmax, float), len(o)) * scale
         tmax_a = np.minimum(tmax_a, np.finfo(np.float32).max)
 
+        if len(o) == 0:
+            empty = np.zeros((0, 3))
+            return Hit(t=np.zeros(0), face=np.zeros(0, np.int64), bary=empty, point=empty,
+                       normal=empty, crossings=np.zeros(0, np.uint32),
+                       newton_iterations=np.zeros(0, np.uint32))
         F, A3 = self.Float, self.Array3
         res = trace(self.scene, self.patchset, A3(o.T), A3(du.T), F(tmin_a), F(tmax_a),
                     mi.Bool(ok), iterations)

@@ -226,6 +226,8 @@ def test_bad_rays_are_misses_not_nan(ico):
     d = np.array([[0, 0, 0.0], [0, 0, -1.0], [0, 0, -1.0]])
     hit = ico.intersect(o, d)
     assert list(hit.face[:2]) == [-1, -1] and hit.face[2] >= 0
+    none = ico.intersect(np.zeros((0, 3)), np.zeros((0, 3)))
+    assert none.t.shape == (0,) and none.point.shape == (0, 3)
 
 
 def test_float32_render_path_is_accurate(ico):
