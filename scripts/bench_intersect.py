@@ -120,15 +120,21 @@ def bench_case(mi, dr, name, m, n, repeat, rng):
     r_fine = times["8-segment tessellation (Embree)"] / times["smooth surface (sphere-patch)"]
     print(f"\nthroughput ratio smooth / control mesh: {r_ctrl:.3f}")
     print(f"throughput ratio smooth / 8-segment tessellation: {r_fine:.3f} (target >= 0.333)")
-    print(f"first call incl. JIT compile: {t_jit:.2f} s; hull build: {build:.2f} s")
+    print(f"first call incl. JIT compile: {t_jit:.2f} s; preprocessing (prisms, kernel arrays): "
+          f"{build:.2f} s; {len(tracer.hulls.patch) / m.face_count:.1f} prisms per patch")
     print(f"per ray: {crossings.mean():.2f} prism crossings, {its.mean():.2f} Newton iterations "
           f"({its[hit].mean():.2f} on hitting rays)")
     return r_fine
 
 
 def bench_build(mi, m):
-    from sphere_patch.hulls import build_hulls
+    import dataclasses
+
+    import drjit as dr
     import trimesh
+
+    from sphere_patch.hulls import build_hulls
+    from sphere_patch.intersect import Tracer
 
     big = trimesh.Trimesh(m.vertices, m.faces, process=False)
     while len(big.faces) < 90000:   # spot x 16 = 93696 patches
@@ -136,13 +142,25 @@ def bench_build(mi, m):
     bm = sp.PatchMesh(big.vertices, big.faces)
     t0 = time.perf_counter()
     h = build_hulls(bm)
-    dt = time.perf_counter() - t0
-    per_patch = (h.nbytes + sum(v.nbytes for v in bm.table.values())) / bm.face_count
-    print(f"\n## hull build on {bm.face_count} patches (spot subdivided)")
-    print(f"build time {dt:.2f} s; {per_patch:.0f} bytes per patch on the host "
-          f"(float64 table + prisms); the float32 kernel table uses "
-          f"{4 * (9 + 9 + 3 + 3 + 1 + 3 + 3 + 3 + 1):d} bytes per patch, the Embree prisms "
-          f"{6 * 12 + 8 * 12} bytes per patch before the BVH")
+    t1 = time.perf_counter()
+    tracer = Tracer(bm, hulls=h, double=False)   # kernel arrays, walk analysis, Embree scene
+    t2 = time.perf_counter()
+
+    def nbytes(x):
+        if dataclasses.is_dataclass(x):
+            return sum(nbytes(getattr(x, f.name)) for f in dataclasses.fields(x))
+        if isinstance(x, list):
+            return sum(nbytes(y) for y in x)
+        return 4 * dr.width(x) if dr.is_array_v(x) else 0
+
+    kernel = nbytes(tracer.patchset)
+    embree = 4 * (h.vertices.size + h.faces.size)
+    print(f"\n## preprocessing of {bm.face_count} patches (spot subdivided)")
+    print(f"bounding prisms: {len(h.patch)} ({len(h.patch) / bm.face_count:.2f} per patch), "
+          f"built in {t1 - t0:.2f} s; kernel arrays and walk analysis {t2 - t1:.2f} s")
+    print(f"device memory per patch: {kernel / bm.face_count:.0f} bytes of kernel arrays "
+          f"(float32 table and prisms) and {embree / bm.face_count:.0f} bytes of prism "
+          f"triangles for Embree before its BVH")
 
 
 def main():

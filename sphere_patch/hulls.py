@@ -40,9 +40,11 @@ from .tessellate import barycentric_grid
 _CAPS = np.array([[0, 2, 1], [3, 4, 5]])
 
 #: Sub-prisms per patch edge (k: k^2 prisms per patch), chosen per patch among these ...
-LEVELS = (1, 2, 3, 4, 6)
-#: ... so that the shell is at most this thick relative to the sub-triangle's edge.
-THICKNESS = 0.005
+LEVELS = (1, 2, 3, 4, 6, 8)
+#: ... so that the shell is at most this thick relative to the sub-triangle's edge ...
+THICKNESS = 0.0025
+#: ... unless that makes more prisms than this in all (then one per patch).
+MAX_PRISMS = 1_000_000
 #: Sampling steps of h per sub-triangle edge (the fine grid has k * SAMPLES steps per edge,
 #: and at least MIN_STEPS).
 SAMPLES = 4
@@ -183,11 +185,12 @@ def _mitred_offset(corners, amount):
     out = corners.copy()
     for c in range(6):
         a = c % 3
-        rows = np.stack([cap_b if c < 3 else cap_t, wall[a], wall[(a + 2) % 3]], axis=1)
-        det = np.linalg.det(rows)
+        # u . n_f = 1 for the three faces f at the corner (Cramer's rule)
+        na, nb, nc = cap_b if c < 3 else cap_t, wall[a], wall[(a + 2) % 3]
+        det = np.einsum("pk,pk->p", na, np.cross(nb, nc))
         ok = np.abs(det) > 1e-6
-        u = np.zeros((len(corners), 3))
-        u[ok] = np.linalg.solve(rows[ok], np.ones((ok.sum(), 3))[..., None])[..., 0]
+        u = (np.cross(nb, nc) + np.cross(nc, na) + np.cross(na, nb)) / \
+            np.where(ok, det, 1.0)[:, None]
         # The mitre of an acute corner (a sliver sub-triangle) is long, 1 / sin(angle / 2):
         # allow that up to MAX_MITRE; a degenerate corner is pushed away from the centre.
         length = np.linalg.norm(u, axis=1, keepdims=True)
@@ -217,6 +220,8 @@ def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
     ks = (np.full(len(fids), int(subdivisions)) if subdivisions is not None
           else choose_subdivisions(h, edge))
+    if subdivisions is None and np.sum(ks ** 2) > MAX_PRISMS:
+        ks[:] = 1   # a dense mesh: its patches are small, one prism each is a thin shell
     parts = []
     for k in np.unique(ks):   # a few levels, each vectorized over its patches
         sel = ks == k

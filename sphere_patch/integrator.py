@@ -35,7 +35,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import sheets
-from .intersect import INVALID, Origin, PatchSet, patch_arrays, trace
+from .intersect import INTERNAL, INVALID, Origin, PatchSet, patch_arrays, trace
 from .sheets import sheet_spread
 
 
@@ -71,7 +71,7 @@ def scene_geometry(scene, shape_class):
         per = patch_arrays(pm, h)
         # patch ids become rows of the scene's concatenated table
         for key in ("neighbor", "wall_patch"):
-            per[key] = np.where(per[key] == INVALID, INVALID, per[key] + patch_off).astype(np.uint32)
+            per[key] = np.where(per[key] >= INTERNAL, per[key], per[key] + patch_off).astype(np.uint32)
         per["stars"] = sheets.star_keys(pm.faces, pm.valid, patch_off)
         per["patch_first"] = per["patch_first"] + prism_off
         per_shape.append(per)

@@ -39,6 +39,9 @@ CLAMP_MARGIN = 0.1
 #: From the fourth iteration on, Newton stops when the residual shrinks by less than this
 #: factor in one step (no root: the ray passes the patch by inside its prism).
 STALL_RATIO = 0.9
+#: Newton has converged once its step (barycentric units) is below CONVERGED * sqrt(eps):
+#: the next one would be below eps (quadratic convergence).
+CONVERGED = 0.1
 #: Largest barycentric step of one Newton iteration.
 TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
@@ -57,6 +60,8 @@ MAX_STEPS = 64
 #: still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes).
 STEP_EPS = 2.0 ** -20
 INVALID = 0xFFFFFFFF
+#: ``wall_patch`` of a wall between two prisms of the same patch.
+INTERNAL = 0xFFFFFFFE
 
 
 @dataclasses.dataclass
@@ -69,8 +74,8 @@ class PatchSet:
     edge e, corners e and e+1, of patch f; INVALID on boundaries).
 
     Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch): ``prism_patch[q]``, the patch;
-    ``wall_patch[3q + a]``, the patch across its wall a (INVALID where the wall lies inside
-    the patch or on a boundary); ``prism_corner[9q ..]`` the surface points at its
+    ``wall_patch[3q + a]``, the patch across its wall a (INTERNAL where the wall lies inside
+    the patch, INVALID on a boundary); ``prism_corner[9q ..]`` the surface points at its
     sub-triangle's corners and ``prism_bary[6q ..]`` their (b1, b2) (Newton's start);
     ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
     ``sheet[4q ..]`` the axis and spread of the surface normals in that ball, which decide
@@ -198,7 +203,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     t2 = dr.zeros(Array3, dr.width(b1))
     db1 = dr.zeros(type(b1), dr.width(b1))        # b minus that iterate
     db2 = dr.zeros(type(b1), dr.width(b1))
-    converged = 0.1 * dr.sqrt(dr.epsilon(type(b1)))
+    converged = CONVERGED * dr.sqrt(dr.epsilon(type(b1)))
     while ~done & (it < iterations):
         r, t1, t2 = patch.jet(b1, b2)
         v = r - o
@@ -386,7 +391,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     best_dr1 = dr.zeros(Array3, dr.width(best_t))
     best_dr2 = dr.zeros(Array3, dr.width(best_t))
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
-    last = mi.UInt32(INVALID)
+    last = mi.UInt32(INVALID)          # the patch tested last, and the prism it was tested from
+    last_prism = mi.UInt32(INVALID)
     hops = mi.UInt32(0)
     pending = mi.UInt32(INVALID)
     t_pending = Float(0.0)
@@ -415,11 +421,18 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # less than its diameter before this crossing.
         is_useful = is_hull & (t_c - dr.gather(Float, ps.prism_diameter, prism, is_hull) < best_t)
         wall = is_useful & (local >= 2)
+        wall_neighbor = dr.gather(mi.UInt32, ps.wall_patch, prism * 3 + (local - 2) // 2, wall)
         crossed = dr.gather(mi.UInt32, ps.prism_patch, prism, is_hull)
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
-        test = (candidate != INVALID) & (candidate != last)
+        # The patch just tested is not tested again where the walk only leaves the prism it
+        # was tested from, or passes into the next prism of the same patch; a ray that comes
+        # back into the patch's shell elsewhere tests it again (a second root).
+        again = (candidate == last) & (use_pending | (prism == last_prism) |
+                                       (wall & (wall_neighbor == INTERNAL)))
+        test = (candidate != INVALID) & ~again
         across = mi.UInt32(INVALID)
         stop = mi.Bool(False)
+        behind = mi.Bool(False)
         if test:
             patch = ps.table.fetch(candidate, test)
             diameter = dr.gather(Float, ps.diameter, candidate, test)
@@ -435,6 +448,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                                     iterations)
                 newton_its += res2.iterations
                 res = res2
+            behind = res.hit & (res.t < tmin)
             found = res.hit & (res.t >= tmin) & (res.t < best_t)
             if found:
                 best_t = res.t
@@ -464,11 +478,15 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             best_patch = mi.UInt32(INVALID)
             other_pi = pi
             other_pi.t = mi.Float(t_c)
-        last = dr.select(test, candidate, last)
+        # A patch just tested is not tested again at its next crossing, unless Newton found
+        # the root behind tmin (a ray leaving the patch finds its origin): another start,
+        # from a crossing further on, can find a second root of the same patch.
+        last = dr.select(test & ~behind, candidate, last)
+        last_prism = dr.select(test | again, dr.select(use_pending, INVALID, prism), last_prism)
         # hops: consecutive jumps across edges since the last prism crossing
         hops = dr.select(across != INVALID, hops + 1, dr.select(hit, 0, hops))
-        wall_neighbor = dr.gather(mi.UInt32, ps.wall_patch, prism * 3 + (local - 2) // 2, wall)
-        pending = dr.select(across != INVALID, across, dr.select(wall, wall_neighbor, INVALID))
+        queued = wall & (wall_neighbor != INTERNAL)
+        pending = dr.select(across != INVALID, across, dr.select(queued, wall_neighbor, INVALID))
         t_pending = t_c
         x_c = o + t_c * d
         t_cur = dr.select(hit, t_c + (1.0 + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
@@ -545,7 +563,7 @@ def patch_arrays(patch_mesh, hulls):
     (Q, 6), ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3)
     and ``cone_half`` (Q,), and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
     from . import sheets
-    from .mesh import interior_edges
+    from .creases import position_interior_edges
 
     F = patch_mesh.face_count
     corners = hulls.vertices.reshape(-1, 6, 3)
@@ -557,19 +575,24 @@ def patch_arrays(patch_mesh, hulls):
     s_mid = np.zeros(F)
     s_mid[hulls.patch] = hulls.s_mean
     # neighbour[f, e]: the face across edge (e, e+1) of face f
+    # matched by position: across a sharp edge (split vertices) the surface goes on, too
     neighbor = np.full((F, 3), INVALID, dtype=np.uint32)
-    _, faces, local = interior_edges(patch_mesh.faces, patch_mesh.valid)
+    faces, local, _ = position_interior_edges(patch_mesh.vertices, patch_mesh.faces,
+                                              patch_mesh.valid)
     neighbor[faces[:, 0], local[:, 0]] = faces[:, 1]
     neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
     edge = hulls.wall_edge.astype(np.int64)
-    wall_patch = np.where(edge >= 0, neighbor[hulls.patch[:, None], np.maximum(edge, 0)], INVALID)
+    wall_patch = np.where(edge >= 0, neighbor[hulls.patch[:, None], np.maximum(edge, 0)], INTERNAL)
     first = np.zeros(F, dtype=np.uint32)
     level = np.ones(F, dtype=np.uint32)
     ids, start = np.unique(hulls.patch, return_index=True)   # a patch's prisms are consecutive
     first[ids] = start
     level[hulls.patch] = hulls.subdivisions
     centre, radius = sheets.prism_balls(hulls)
-    axis, half = sheets.normal_cones(patch_mesh, hulls)
+    if len(hulls.patch) <= sheets.MAX_PRISMS:
+        axis, half = sheets.normal_cones(patch_mesh, hulls)
+    else:   # too many prisms for the walk analysis (sheets.sheet_spread skips it)
+        axis, half = np.zeros((len(hulls.patch), 3)), np.full(len(hulls.patch), np.pi / 2)
     return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_corner": hulls.surface_corners.reshape(-1, 9),

@@ -36,8 +36,8 @@ CONE_PAD = np.radians(1.0)
 #: The stop test is used only where spread_q is below this.
 MAX_SPREAD = np.radians(70.0)
 #: Above this many prisms the analysis is skipped (the walk then never stops early).
-MAX_PRISMS = 4_000_000
-#: Overlap queries per batch (bounds the memory of the neighbour lists).
+MAX_PRISMS = 1_000_000
+#: Prisms per batch of normal evaluations.
 BATCH = 50_000
 
 
@@ -86,6 +86,27 @@ def _ball_meets_box(centre, radius, lo, hi):
     return np.linalg.norm(centre - nearest, axis=1) <= radius
 
 
+def _meeting_balls(centre, radius):
+    """Yield index arrays (i, j), both orders, of the pairs of balls that meet (each ball with
+    itself included). Balls are grouped by radius (factors of two), and each pair of groups
+    is one k-d tree query at the sum of their largest radii, so a few big balls do not make
+    every query wide."""
+    from scipy.spatial import cKDTree
+
+    group = np.floor(np.log2(np.maximum(radius, 1e-300) / max(radius.min(), 1e-300))).astype(np.int64)
+    members = [np.flatnonzero(group == g) for g in np.unique(group)]
+    trees = [cKDTree(centre[m]) for m in members]
+    r_max = [radius[m].max() for m in members]
+    for a in range(len(members)):   # a few radius groups
+        for b in range(a, len(members)):
+            pairs = trees[a].sparse_distance_matrix(trees[b], r_max[a] + r_max[b],
+                                                    output_type="ndarray")
+            i, j = members[a][pairs["i"]], members[b][pairs["j"]]
+            meet = pairs["v"] <= radius[i] + radius[j]
+            i, j = i[meet], j[meet]
+            yield np.concatenate([i, j]), np.concatenate([j, i])
+
+
 def sheet_spread(centre, radius, prism_patch, axis, half, stars, blockers=()):
     """Per prism q, the angle ``spread_q`` (radians) that bounds the angle between axis_q and
     every true normal of the surface in q's ball, where q is isolated; pi/2 (never stop)
@@ -93,26 +114,15 @@ def sheet_spread(centre, radius, prism_patch, axis, half, stars, blockers=()):
     docstring; ``prism_patch`` are patch ids unique across the scene, ``stars`` the sorted
     keys of :func:`star_keys` for all of them, ``blockers`` (lo, hi) boxes of the scene's
     other shapes."""
-    from scipy.spatial import cKDTree
-
     Q = len(centre)
     never = np.full(Q, np.pi / 2)
-    if Q == 0 or Q > MAX_PRISMS:
+    if Q == 0 or Q > MAX_PRISMS:   # (the scene's prisms together)
         return never
     isolated = np.ones(Q, dtype=bool)
     for lo, hi in blockers:
         isolated &= ~_ball_meets_box(centre, radius, np.asarray(lo), np.asarray(hi))
     spread = half.copy()                                      # the prism's own cone
-    tree = cKDTree(centre)
-    for a in range(0, Q, BATCH):   # batches of prisms, not a loop over prisms
-        idx = np.arange(a, min(a + BATCH, Q))
-        # balls that meet lie within twice the larger radius: the larger one finds the pair
-        near = tree.query_ball_point(centre[idx], 2.0 * radius[idx])
-        count = np.fromiter((len(x) for x in near), dtype=np.int64, count=len(idx))
-        i = np.repeat(idx, count)
-        j = np.fromiter((y for x in near for y in x), dtype=np.int64, count=count.sum())
-        meet = np.linalg.norm(centre[i] - centre[j], axis=1) <= radius[i] + radius[j]
-        i, j = np.concatenate([i[meet], j[meet]]), np.concatenate([j[meet], i[meet]])
+    for i, j in _meeting_balls(centre, radius):
         key = prism_patch[i].astype(np.int64) * 2 ** 32 + prism_patch[j]
         pos = np.minimum(np.searchsorted(stars, key), len(stars) - 1)
         np.logical_and.at(isolated, i, stars[pos] == key)

@@ -274,10 +274,17 @@ def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
     results = []
     for kw in ({}, {"origin": origin}):
         res = trace(tracer.scene, tracer.patchset, O, D, mi.Float(0.0), mi.Float(dr.inf), True, **kw)
-        dr.eval(res.t, res.patch)
-        results.append((res.t.numpy(), res.patch.numpy()))
-    (t0, f0), (t1, f1) = results
+        dr.eval(res.t, res.patch, res.b1, res.b2)
+        results.append((res.t.numpy(), res.patch.numpy(), res.b1.numpy(), res.b2.numpy()))
+    (t0, f0, b1, b2), (t1, f1, _, _) = results
     assert (f0 != INVALID).mean() > 0.2
-    assert np.array_equal(f0 != INVALID, f1 != INVALID)
     hit = f0 != INVALID
-    assert np.abs(t0[hit] - t1[hit]).max() <= 1e-5 * m.prepared.bbox_diagonal
+    differ = (hit != (f1 != INVALID)) | (hit & (np.abs(np.where(hit, t0 - t1, 0.0)) >
+                                                1e-5 * m.prepared.bbox_diagonal))
+    # Only a ray that touches the surface tangentially (a near miss that float32 accepts)
+    # may end differently: t is ill-conditioned there.
+    k = np.flatnonzero(differ & hit)
+    bary = np.stack([b1[k], b2[k], 1.0 - b1[k] - b2[k]], axis=1)
+    cos = np.abs(np.einsum("ij,ij->i", m.normal(f0[k].astype(np.int64), bary), d[k]))
+    assert np.all(cos < 0.05) and np.count_nonzero(differ & ~hit) == 0, cos
+    assert np.count_nonzero(differ) <= 1e-4 * len(d)
