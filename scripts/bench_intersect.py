@@ -103,6 +103,8 @@ def bench_case(mi, dr, name, m, n, repeat, rng):
     times = {"control mesh (Embree)": best_time(native(control), repeat),
              "8-segment tessellation (Embree)": best_time(native(fine), repeat),
              "smooth surface (sphere-patch)": best_time(smooth, repeat)}
+    # what one Embree query over the prism shell costs (the walk makes at least one)
+    shell = best_time(native(tracer.scene), repeat)
     res = stats["res"]
     hit = (res.patch != INVALID).numpy()
     its = res.newton_iterations.numpy()
@@ -122,6 +124,8 @@ def bench_case(mi, dr, name, m, n, repeat, rng):
     print(f"throughput ratio smooth / 8-segment tessellation: {r_fine:.3f} (target >= 0.333)")
     print(f"first call incl. JIT compile: {t_jit:.2f} s; preprocessing (prisms, kernel arrays): "
           f"{build:.2f} s; {len(tracer.hulls.patch) / m.face_count:.1f} prisms per patch")
+    print(f"one Embree query over the prism shell alone: {shell:.3f} s "
+          f"({times['8-segment tessellation (Embree)'] / shell:.2f}x the tessellation's throughput)")
     print(f"per ray: {crossings.mean():.2f} prism crossings, {its.mean():.2f} Newton iterations "
           f"({its[hit].mean():.2f} on hitting rays)")
     return r_fine
