@@ -93,8 +93,8 @@ def test_prisms_contain_their_patches(name, k, request):
 
 
 def test_prisms_are_thin_and_wound_outwards(spot):
-    """Finer shells are thinner, and every prism is a closed polyhedron wound outwards
-    (its centre has winding number 1), which the walk relies on to tell exits from entries."""
+    """Finer shells are thinner, and every prism is a closed polyhedron wound outwards (its
+    centre has winding number 1), which the containment test above relies on."""
     thick = []
     for k in (1, 2, 3):
         h = build_hulls(spot, subdivisions=k)
