@@ -35,7 +35,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import sheets
-from .intersect import INTERNAL, INVALID, Origin, PatchSet, patch_arrays, trace
+from .intersect import INTERNAL, INVALID, Origin, PatchSet, build_patch_set, patch_arrays, trace
 from .sheets import sheet_spread
 
 
@@ -87,28 +87,16 @@ def scene_geometry(scene, shape_class):
         prism_off += len(h.patch)
     table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
     table_class = shapes[0].patch_mesh._table_class
-    cat = lambda key: np.concatenate([per[key] for per in per_shape])
+    arrays = {key: np.concatenate([per[key] for per in per_shape]) for key in per_shape[0]}
+    prism_patch = np.concatenate(prism_patch)
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
-    stars = np.sort(np.concatenate([per["stars"] for per in per_shape]))
     blockers = [(np.array(s.bbox().min), np.array(s.bbox().max)) for s in scene.shapes()
                 if not isinstance(s, shape_class)]
-    ball = cat("ball")
-    spread = sheet_spread(ball[:, :3], ball[:, 3], np.concatenate(prism_patch),
-                          cat("cone_axis"), cat("cone_half"), stars, blockers)
-    ps = PatchSet(table=table_class.from_numpy(table, mi.Float),
-                  diameter=mi.Float(cat("diameter")), s_mid=mi.Float(cat("s_mid")),
-                  neighbor=mi.UInt32(cat("neighbor").ravel()),
-                  prism_patch=mi.UInt32(np.concatenate(prism_patch).astype(np.uint32)),
-                  wall_patch=mi.UInt32(cat("wall_patch").ravel()),
-                  prism_corner=mi.Float(cat("prism_corner").ravel()),
-                  prism_bary=mi.Float(cat("prism_bary").ravel()),
-                  prism_diameter=mi.Float(cat("prism_diameter")),
-                  ball=mi.Float(ball.ravel()),
-                  sheet=mi.Float(np.concatenate([cat("cone_axis"), spread[:, None]], 1).ravel()),
-                  patch_first=mi.UInt32(cat("patch_first")),
-                  patch_level=mi.UInt32(cat("patch_level")),
-                  hulls=hull_list,
-                  reach=float(max(s.hulls.diameter.max() for s in shapes)))
+    ball = arrays["ball"]
+    spread = sheet_spread(ball[:, :3], ball[:, 3], prism_patch, arrays["cone_axis"],
+                          arrays["cone_half"], np.sort(arrays["stars"]), blockers)
+    ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch, spread,
+                         hull_list, max(s.hulls.diameter.max() for s in shapes), mi.Float)
     return SceneGeometry(ps=ps, shapes=shapes,
                          patch_shape=mi.UInt32(np.concatenate(shape_idx)),
                          corner_uv=mi.Float(np.concatenate(uvs).ravel()))

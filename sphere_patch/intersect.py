@@ -80,8 +80,9 @@ class PatchSet:
     ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
     ``sheet[4q ..]`` the axis and spread of the surface normals in that ball, which decide
     whether a hit found from it ends the walk (:mod:`sphere_patch.sheets`);
-    ``patch_first[f]`` and ``patch_level[f]``: the first prism of patch f and its k. ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each
-    hull mesh in the scene; ``reach`` is the largest prism diameter."""
+    ``patch_first[f]`` and ``patch_level[f]``: the first prism of patch f and its k.
+    ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the scene;
+    ``reach`` is the largest prism diameter."""
 
     table: object
     diameter: object
@@ -604,6 +605,27 @@ def patch_arrays(patch_mesh, hulls):
             "patch_first": first, "patch_level": level}
 
 
+def build_patch_set(table, a, prism_patch, spread, hulls, reach, Float) -> PatchSet:
+    """A :class:`PatchSet` from the Dr.Jit ``table``, the arrays ``a`` of
+    :func:`patch_arrays` (of one mesh, or of a scene's meshes concatenated), the prisms'
+    patches and sheet spreads (:func:`sphere_patch.sheets.sheet_spread`), the hull meshes and
+    ``reach``; ``Float`` is the precision of the table."""
+    flat = lambda key, T: T(np.asarray(a[key]).ravel())
+    return PatchSet(table=table,
+                    diameter=flat("diameter", Float), s_mid=flat("s_mid", Float),
+                    neighbor=flat("neighbor", mi.UInt32),
+                    prism_patch=mi.UInt32(np.asarray(prism_patch, dtype=np.uint32)),
+                    wall_patch=flat("wall_patch", mi.UInt32),
+                    prism_corner=flat("prism_corner", Float),
+                    prism_bary=flat("prism_bary", Float),
+                    prism_diameter=flat("prism_diameter", Float),
+                    ball=flat("ball", mi.Float),
+                    sheet=mi.Float(np.concatenate([a["cone_axis"], spread[:, None]], 1).ravel()),
+                    patch_first=flat("patch_first", mi.UInt32),
+                    patch_level=flat("patch_level", mi.UInt32),
+                    hulls=hulls, reach=float(reach))
+
+
 def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
     """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``
     (alone in their scene); ``Float`` (default ``mi.Float``) is the precision of the table."""
@@ -613,18 +635,8 @@ def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
     a = patch_arrays(patch_mesh, hulls)
     spread = sheet_spread(a["ball"][:, :3], a["ball"][:, 3], hulls.patch, a["cone_axis"],
                           a["cone_half"], a["stars"])
-    return PatchSet(table=patch_mesh.dr_table(Float),
-                    diameter=Float(a["diameter"]), s_mid=Float(a["s_mid"]),
-                    neighbor=mi.UInt32(a["neighbor"].ravel()),
-                    prism_patch=mi.UInt32(hulls.patch.astype(np.uint32)),
-                    wall_patch=mi.UInt32(a["wall_patch"].ravel()),
-                    prism_corner=Float(a["prism_corner"].ravel()),
-                    prism_bary=Float(a["prism_bary"].ravel()),
-                    prism_diameter=Float(a["prism_diameter"]),
-                    ball=mi.Float(a["ball"].ravel()),
-                    sheet=mi.Float(np.concatenate([a["cone_axis"], spread[:, None]], 1).ravel()),
-                    patch_first=mi.UInt32(a["patch_first"]), patch_level=mi.UInt32(a["patch_level"]),
-                    hulls=hull_shapes, reach=float(hulls.diameter.max()))
+    return build_patch_set(patch_mesh.dr_table(Float), a, hulls.patch, spread, hull_shapes,
+                           hulls.diameter.max(), Float)
 
 
 class Tracer:

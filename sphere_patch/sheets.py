@@ -3,7 +3,7 @@ of the surface around them (NumPy, once per scene).
 
 The walk over prism crossings (:func:`sphere_patch.intersect.trace`) normally goes on past a
 hit until no nearer one is possible, which costs one more Embree query per ray. Around a
-prism q take the smallest ball holding it (centre c_q, radius r_q). Call q *isolated* when
+prism q take a ball holding it (centre c_q, radius r_q: :func:`prism_balls`). Call q *isolated* when
 every prism whose ball meets q's belongs to a patch that shares a vertex with q's patch (its
 *vertex star*) and no other shape of the scene comes near: inside the ball there is then only
 the one connected sheet of surface around q. If the true normals of that sheet stay within
