@@ -5,26 +5,30 @@ patch is the graph ``s = h(b)`` over its triangle. Each patch is cut into ``k x 
 sub-triangles (the barycentric grid of :func:`~sphere_patch.tessellate.barycentric_grid`),
 and each sub-triangle gets a thin prism around its piece of the surface:
 
-* its three corner *guide lines* ``X(b_a, s)`` carry the corners, at
-  ``s = h(b_a) - delta_minus`` (bottom) and ``s = h(b_a) + delta_plus`` (top), where
-  ``delta`` bounds how far h leaves its linear interpolation between the corners (sampled on
-  a finer grid, plus a margin). The caps are therefore tilted like the surface piece and the
-  prism is a shell of thickness ``delta``, second order in the sub-triangle's size;
-* each side wall (a skew quad on two corner guide lines) is replaced by the pair of
-  triangles on its outer side (of the two ways to split it, the one whose diagonal lies
-  further out), so the 8-triangle polyhedron contains the bilinear wall.
+* its corners lie on the guide lines of the grid points, at ``s = h(b_v) - delta_minus_v``
+  (bottom) and ``s = h(b_v) + delta_plus_v`` (top), where delta bounds how far h leaves its
+  linear interpolation over every sub-triangle at that grid point (sampled on a finer grid,
+  plus a margin): the caps are tilted like the surface and the shell is thin, second order
+  in the sub-triangle's size. Neighbouring prisms of a patch share their corners, so the cap
+  sheets meet without gaps;
+* what the flat caps and bilinear walls miss of the curved level sets is second order, at
+  most ``|dh| |d vg| / 3`` over a sub-triangle (dh and d vg the spreads of h and vg over its
+  corners): the caps move out by that much along the guides, and the grid points on the
+  patch's edges move out of the patch (a mitre at its corners); then each patch's shell
+  grows by :data:`HULL_GROWTH`, so that the shells of neighbouring patches overlap instead
+  of sharing faces.
 
-Neighbouring sub-prisms, in one patch or across an edge, share their corner guide lines and
-their corner heights (h is continuous, so both patches agree on an edge), hence the same
-bilinear walls: the shells meet without gaps. What the flat caps and bilinear walls miss of
-the curved level sets is second order, at most ``|dh| |d vg| / 3`` over the sub-triangle (dh
-and d vg the spreads of h and vg over its corners); every face is pushed out by that much
-(a mitred offset of the corners), then each prism grows by :data:`HULL_GROWTH`, so that
-neighbours overlap instead of sharing faces. The containment of the surface is checked by
-tests (winding numbers of dense surface samples).
+Embree traces, per patch, the boundary of the union of its prisms: the two cap sheets and the
+walls over the patch's edges (each a skew quad on two guide lines, split along its outer
+diagonal). A crossing of that shell names the prism whose face it is; walls between prisms of
+one patch are inside the shell and are never crossed. Each prism on its own is the closed
+polyhedron of its caps and three walls (:meth:`Hulls.prism_triangles`), for the walk analysis
+(:mod:`sphere_patch.sheets`). The containment of the surface is checked by tests (winding
+numbers of dense surface samples).
 
-``k = 1`` is one prism per patch; finer shells cost Embree more triangles but make rays that
-cross a prism without meeting its patch rare, and give Newton a start next to the root.
+``k = 1`` is one prism per patch; finer shells cost Embree more triangles (2k^2 + 6k per
+patch) but make rays that cross a shell without meeting its patch rare, and give Newton a
+start next to the root.
 """
 
 from __future__ import annotations
@@ -40,9 +44,9 @@ from .tessellate import barycentric_grid
 _CAPS = np.array([[0, 2, 1], [3, 4, 5]])
 
 #: Sub-prisms per patch edge (k: k^2 prisms per patch), chosen per patch among these ...
-LEVELS = (1, 2, 3, 4, 6, 8)
+LEVELS = (1, 2, 3, 4, 6, 8, 12)
 #: ... so that the shell is at most this thick relative to the sub-triangle's edge ...
-THICKNESS = 0.0025
+THICKNESS = 0.002
 #: ... unless that makes more prisms than this in all (then one per patch).
 MAX_PRISMS = 1_000_000
 #: Sampling steps of h per sub-triangle edge (the fine grid has k * SAMPLES steps per edge,
@@ -65,6 +69,12 @@ MARGIN_ABS = 1e-4
 HULL_GROWTH = 1e-3
 #: Longest corner push of the mitred offset, in units of the offset.
 MAX_MITRE = 64.0
+#: The caps' offset along a guide is the gap over the cosine between guide and cap normal,
+#: that cosine taken at least this large.
+MIN_COS = 0.1
+#: Patches with a corner normal this close to their plane (|cos| below it) get independent
+#: prisms (:func:`_loose_prisms`) instead of a shared shell.
+MIN_GUIDE_COS = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,11 +83,17 @@ class Hulls:
 
     Attributes
     ----------
-    vertices : (6Q, 3) float64
-        Corners of Q prisms: bottom ``B_a`` (a = 0..2), then top ``T_a``.
-    faces : (8Q, 3) int64
-        8 triangles per prism, prism q owning rows 8q .. 8q+7, wound outwards: rows 8q, 8q+1
-        the caps, 8q+2+2a and 8q+3+2a the wall over sub-triangle edge (a, a+1).
+    vertices, faces : (V, 3) float64, (n, 3) int64
+        What Embree traces: per patch the boundary of the union of its prisms (both cap
+        sheets, and the walls over the patch's edges), wound outwards.
+    face_prism, face_kind : (n,) int64, (n,) int8
+        The prism of each of those triangles, and which of its faces it is (``prism_faces``).
+    corners : (Q, 6, 3) float64
+        Corners of Q prisms: bottom ``B_a`` (a = 0..2), then top ``T_a``; neighbours in a
+        patch share theirs.
+    prism_faces : (Q, 8, 3) int8
+        Each prism as a closed polyhedron, triangles as indices into its corners, wound
+        outwards: 0, 1 the caps, 2+2a and 3+2a the wall over sub-triangle edge (a, a+1).
     patch : (Q,) int64
         Face id (row of the mesh) of each prism.
     corner_bary : (Q, 3, 3) float64
@@ -101,6 +117,10 @@ class Hulls:
 
     vertices: np.ndarray
     faces: np.ndarray
+    face_prism: np.ndarray
+    face_kind: np.ndarray
+    corners: np.ndarray
+    prism_faces: np.ndarray
     patch: np.ndarray
     corner_bary: np.ndarray
     surface_corners: np.ndarray
@@ -112,9 +132,12 @@ class Hulls:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.vertices, self.faces, self.patch, self.corner_bary,
-                                      self.surface_corners, self.wall_edge, self.offsets,
-                                      self.diameter, self.s_mean))
+        return sum(getattr(self, f.name).nbytes for f in dataclasses.fields(self))
+
+    def prism_triangles(self, rows=slice(None)):
+        """(q, 8, 3, 3): the prisms ``rows`` as closed polyhedra."""
+        corners = self.corners[rows]
+        return corners[np.arange(len(corners))[:, None, None], self.prism_faces[rows]]
 
 
 def offset_samples(patch_mesh, steps, fids=None, chunk=CHUNK_FACES):
@@ -222,27 +245,179 @@ def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
           else choose_subdivisions(h, edge))
     if subdivisions is None and np.sum(ks ** 2) > MAX_PRISMS:
         ks[:] = 1   # a dense mesh: its patches are small, one prism each is a thin shell
+    N = patch_mesh.normals[patch_mesh.faces[fids]]
+    fn = _unit(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]))
+    twisted = np.abs(np.einsum("fik,fk->fi", _unit(N), fn)).min(axis=1) < MIN_GUIDE_COS
     parts = []
     for k in np.unique(ks):   # a few levels, each vectorized over its patches
-        sel = ks == k
-        m = max(int(samples), -(-MIN_STEPS // k))
-        hk = h[sel] if k * m == MIN_STEPS else offset_samples(patch_mesh, k * m, fids[sel])[0]
-        parts.append(_shell(patch_mesh, fids[sel], hk, int(k), m))
+        for build, sel in ((_shell, (ks == k) & ~twisted), (_loose_prisms, (ks == k) & twisted)):
+            if not sel.any():
+                continue
+            m = max(int(samples), -(-MIN_STEPS // k))
+            hk = h[sel] if k * m == MIN_STEPS else offset_samples(patch_mesh, k * m, fids[sel])[0]
+            parts.append(build(patch_mesh, fids[sel], hk, int(k), m))
     if not parts:   # no valid patch: an empty set of prisms
         parts.append(_shell(patch_mesh, fids, h, 1, MIN_STEPS))
     offset = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    first = np.cumsum([0] + [len(p.patch) for p in parts[:-1]])
     cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
     return Hulls(vertices=cat("vertices"),
                  faces=np.concatenate([p.faces + o for p, o in zip(parts, offset)]),
+                 face_prism=np.concatenate([p.face_prism + q for p, q in zip(parts, first)]),
+                 face_kind=cat("face_kind"), corners=cat("corners"),
+                 prism_faces=cat("prism_faces"),
                  patch=cat("patch"), corner_bary=cat("corner_bary"),
                  surface_corners=cat("surface_corners"), wall_edge=cat("wall_edge"),
                  offsets=cat("offsets"), diameter=cat("diameter"), s_mean=cat("s_mean"),
                  subdivisions=cat("subdivisions"))
 
 
+def _on_edges(bary):
+    """(G, 3) bool: grid point g lies on patch edge e (corners e, e+1: no weight on e+2)."""
+    return np.stack([bary[:, (e + 2) % 3] <= 0.0 for e in range(3)], axis=1)
+
+
 def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
     ``k * samples`` steps."""
+    corners_b, fine, lam = sub_triangles(k, samples)          # (T,3,3), (T,M), (M,3)
+    ij, tris = barycentric_grid(k)                             # (G, 2), (T, 3): the same grid
+    grid_b = np.concatenate([ij, (k - ij.sum(axis=1))[:, None]], axis=1) / k   # (G, 3)
+    G, T, F = len(ij), len(tris), len(fids)
+    P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
+    N = patch_mesh.normals[patch_mesh.faces[fids]]
+    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+
+    hs = h[:, fine]                                            # (F, T, M)
+    corner_idx = np.argmax(lam, axis=0)                        # fine points at the corners
+    H = hs[:, :, corner_idx]                                   # (F, T, 3) h at the corners
+    dev = hs - np.einsum("ma,fta->ftm", lam, H)
+    d_plus, d_minus = dev.max(axis=2), -dev.min(axis=2)
+    pad = MARGIN_REL * (d_plus + d_minus) + MARGIN_ABS * edge[:, None]
+
+    def at_vertices(per_triangle):
+        """(F, T, 3) or (F, T) values -> (F, G): the largest over the sub-triangles at each
+        grid point (a corner value taken at least that far out holds every sub-triangle)."""
+        v = np.broadcast_to(per_triangle[..., None] if per_triangle.ndim == 2 else per_triangle,
+                            (F, T, 3)).reshape(F, 3 * T)
+        out = np.full((G, F), -np.inf)
+        np.maximum.at(out, tris.ravel(), v.T)
+        return out.T
+
+    h_v = np.empty((F, G))
+    h_v[:, tris] = H
+    up, down = at_vertices(d_plus + pad), at_vertices(d_minus + pad)
+    p_v = np.einsum("gi,fik->fgk", grid_b, P)
+    vg_v = np.einsum("gi,fik->fgk", grid_b, N)
+    surf_v = p_v + h_v[..., None] * vg_v
+
+    # Second-order gap between the flat faces and the curved level sets and walls, per
+    # sub-triangle; taken as extra offset along the guides (the caps' normal component of
+    # each guide), and as a push out of the patch for the points on its edges (the walls).
+    vg_t = vg_v[:, tris]                                       # (F, T, 3, 3)
+    spread = np.linalg.norm(vg_t[:, :, :, None] - vg_t[:, :, None, :], axis=-1).max(axis=(2, 3))
+    gap = np.ptp(H, axis=2) * spread / 3.0                     # (F, T)
+    length = np.maximum(np.linalg.norm(vg_t, axis=-1), 1e-300)  # (F, T, 3)
+
+    def cap_offset(points):
+        c = points[:, tris]
+        n = _unit(np.cross(c[:, :, 1] - c[:, :, 0], c[:, :, 2] - c[:, :, 0]))
+        cos = np.abs(np.einsum("ftk,ftak->fta", n, vg_t)) / length
+        return at_vertices(gap[..., None] / (length * np.maximum(cos, MIN_COS)))
+
+    top = surf_v + (up + cap_offset(surf_v + up[..., None] * vg_v))[..., None] * vg_v
+    bottom = surf_v - (down + cap_offset(surf_v - down[..., None] * vg_v))[..., None] * vg_v
+    fn = _unit(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]))
+    out = []
+    for e in range(3):   # in-plane unit normal of edge e, pointing out of the patch
+        o = _unit(np.cross(P[:, (e + 1) % 3] - P[:, e], fn))
+        o *= np.sign(np.einsum("fk,fk->f", o, P[:, e] - P[:, (e + 2) % 3]))[:, None]
+        out.append(o)
+    on = _on_edges(grid_b)                                     # (G, 3)
+    S = np.einsum("ge,efk->fgk", on.astype(float), np.stack(out))
+    # at a patch corner (two edges) the mitre: u . out_e = 1 for both, u = 2 S / |S|^2
+    S2 = np.einsum("fgk,fgk->fg", S, S)
+    two = on.sum(axis=1) == 2
+    u = np.where(two[None, :, None], 2.0 * S / np.maximum(S2, 1e-300)[..., None], S)
+    ulen = np.linalg.norm(u, axis=2, keepdims=True)
+    u = np.where(ulen > MAX_MITRE, MAX_MITRE * u / np.maximum(ulen, 1e-300), u)
+    push = at_vertices(gap)[..., None] * u
+    top, bottom = top + push, bottom + push
+
+    # Grow about each patch's centre by HULL_GROWTH, and by at least a few float32 ulps of
+    # the position: Embree traces the shell in float32, which far from the origin is
+    # coarser than HULL_GROWTH.
+    both = np.concatenate([bottom, top], axis=1)               # (F, 2G, 3)
+    centre = both.mean(axis=1, keepdims=True)
+    radius = np.linalg.norm(both - centre, axis=2).max(axis=1)[:, None, None]
+    ulps = 4.0 * 2.0 ** -24 * np.abs(centre).max(axis=2, keepdims=True)
+    growth = np.maximum(HULL_GROWTH, ulps / np.maximum(radius, 1e-300))
+    both = centre + (1.0 + growth) * (both - centre)
+    bottom, top = both[:, :G], both[:, G:]
+    corners = np.concatenate([bottom[:, tris], top[:, tris]], axis=2)   # (F, T, 6, 3)
+
+    # Walls of the prism polyhedra: for edge (i, j), quad B_i B_j T_j T_i split along its
+    # outer diagonal (the one whose midpoint lies further out across the edge, within the
+    # face plane), so each prism is convex where its quads are nearly planar.
+    pf = np.einsum("tai,fik->ftak", corners_b, P).reshape(-1, 3, 3)   # flat sub-corners
+    cq = corners.reshape(-1, 6, 3)
+    fnq = np.repeat(fn, T, axis=0)
+    walls = []
+    for i in range(3):
+        j, kk = (i + 1) % 3, (i + 2) % 3
+        o = np.cross(pf[:, j] - pf[:, i], fnq)
+        o *= np.sign(np.einsum("pk,pk->p", o, pf[:, i] - pf[:, kk]))[:, None]
+        use1 = np.einsum("pk,pk->p", 0.5 * (cq[:, i] + cq[:, 3 + j]) - 0.5 * (cq[:, 3 + i] + cq[:, j]), o) >= 0
+        Bi, Bj, Ti, Tj = i, j, 3 + i, 3 + j
+        walls += [np.where(use1[:, None], [Bi, Bj, Tj], [Bi, Bj, Ti]),
+                  np.where(use1[:, None], [Bi, Tj, Ti], [Bj, Tj, Ti])]
+    Q = F * T
+    prism_faces = np.concatenate([np.broadcast_to(_CAPS, (Q, 2, 3)), np.stack(walls, axis=1)],
+                                 axis=1).astype(np.int8)                       # (Q, 8, 3)
+    diameter = np.max(np.linalg.norm(cq[:, :, None] - cq[:, None, :], axis=-1), axis=(1, 2))
+
+    # wall a (sub-edge a -> a+1) lies on patch edge e (corners e, e+1) where both its ends
+    # have no weight on corner e+2
+    zero = corners_b <= 0.0                                    # (T, 3 corners, 3 weights)
+    wall_edge = -np.ones((T, 3), dtype=np.int8)
+    for a in range(3):
+        both_zero = zero[:, a] & zero[:, (a + 1) % 3]
+        for e in range(3):
+            wall_edge[both_zero[:, (e + 2) % 3], a] = e
+
+    # What Embree traces: per patch the boundary of the union of its prisms, the two cap
+    # sheets (sub-triangles sharing grid points, so they meet without gaps) and the walls
+    # over the patch's edges; walls between prisms of a patch are inside it.
+    fr = np.arange(F)
+    local_to_grid = np.concatenate([tris, tris + G], axis=1)           # (T, 6)
+    tri_local, tri_prism, tri_kind = [], [], []
+    for kind in range(8):
+        rows = np.arange(T) if kind < 2 else np.flatnonzero(wall_edge[:, (kind - 2) // 2] >= 0)
+        loc = prism_faces.reshape(F, T, 8, 3)[:, rows, kind]           # (F, R, 3) local corners
+        tri_local.append(np.take_along_axis(np.broadcast_to(local_to_grid[rows], (F, len(rows), 6)),
+                                            loc.astype(np.int64), axis=2) + (2 * G * fr)[:, None, None])
+        tri_prism.append(fr[:, None] * T + rows[None, :])
+        tri_kind.append(np.full((F, len(rows)), kind, dtype=np.int8))
+    faces = np.concatenate([t.reshape(-1, 3) for t in tri_local])
+    return Hulls(vertices=both.reshape(-1, 3), faces=faces.astype(np.int64),
+                 face_prism=np.concatenate([t.ravel() for t in tri_prism]).astype(np.int64),
+                 face_kind=np.concatenate([t.ravel() for t in tri_kind]),
+                 corners=cq, prism_faces=prism_faces,
+                 patch=np.repeat(fids, T),
+                 corner_bary=np.broadcast_to(corners_b, (F, T, 3, 3)).reshape(-1, 3, 3).copy(),
+                 surface_corners=surf_v[:, tris].reshape(-1, 3, 3),
+                 wall_edge=np.tile(wall_edge, (F, 1)),
+                 offsets=np.stack([down[:, tris].mean(axis=2).reshape(-1),
+                                   up[:, tris].mean(axis=2).reshape(-1)], axis=1),
+                 diameter=diameter, s_mean=np.repeat(h.mean(axis=1), T),
+                 subdivisions=np.full(Q, k, dtype=np.int8))
+
+
+def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
+    """Independent prisms (each with its own corners and all 8 faces traced) for the patches
+    ``fids`` whose guides lie nearly in their plane (see :data:`MIN_GUIDE_COS`): each prism
+    is offset on its own (a mitre at each corner), which holds such twisted pieces where the
+    shared cap sheets of :func:`_shell` may not."""
     corners_b, fine, lam = sub_triangles(k, samples)          # (T,3,3), (T,M), (M,3)
     T = len(corners_b)
     P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
@@ -309,6 +484,8 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
         for e in range(3):
             wall_edge[both[:, (e + 2) % 3], a] = e
     return Hulls(vertices=corners.reshape(-1, 3), faces=faces.astype(np.int64),
+                 face_prism=np.repeat(np.arange(Q), 8), face_kind=np.tile(np.arange(8, dtype=np.int8), Q),
+                 corners=corners, prism_faces=local.astype(np.int8),
                  patch=np.repeat(fids, T),
                  corner_bary=np.broadcast_to(corners_b, (len(fids), T, 3, 3)).reshape(-1, 3, 3).copy(),
                  surface_corners=surf.reshape(-1, 3, 3),

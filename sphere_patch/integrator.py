@@ -36,7 +36,6 @@ import numpy as np
 
 from . import sheets
 from .intersect import INTERNAL, INVALID, Origin, PatchSet, build_patch_set, patch_arrays, trace
-from .sheets import sheet_spread
 
 
 def mis_weight(pdf_a, pdf_b):
@@ -65,7 +64,7 @@ def scene_geometry(scene, shape_class):
         from .shape import SceneError
         raise SceneError(f"all spherepatch shapes of a scene must use one method; got {sorted(methods)}")
     tables, hull_list, per_shape, prism_patch, shape_idx, uvs = [], [], [], [], [], []
-    patch_off = prism_off = 0
+    patch_off = prism_off = face_off = 0
     for k, s in enumerate(shapes):
         pm, h = s.patch_mesh, s.hulls
         per = patch_arrays(pm, h)
@@ -74,9 +73,11 @@ def scene_geometry(scene, shape_class):
             per[key] = np.where(per[key] >= INTERNAL, per[key], per[key] + patch_off).astype(np.uint32)
         per["stars"] = sheets.star_keys(pm.faces, pm.valid, patch_off)
         per["patch_first"] = per["patch_first"] + prism_off
+        per["face_prism"] = per["face_prism"] + prism_off
         per_shape.append(per)
         tables.append(pm.table)
-        hull_list.append((mi.ShapePtr(s), prism_off))
+        hull_list.append((mi.ShapePtr(s), face_off))
+        face_off += len(h.faces)
         prism_patch.append(h.patch + patch_off)
         shape_idx.append(np.full(pm.face_count, k, np.uint32))
         uv = pm.prepared.corner_uv
@@ -92,11 +93,9 @@ def scene_geometry(scene, shape_class):
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
     blockers = [(np.array(s.bbox().min), np.array(s.bbox().max)) for s in scene.shapes()
                 if not isinstance(s, shape_class)]
-    ball = arrays["ball"]
-    spread = sheet_spread(ball[:, :3], ball[:, 3], prism_patch, arrays["cone_axis"],
-                          arrays["cone_half"], np.sort(arrays["stars"]), blockers)
-    ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch, spread,
-                         hull_list, max(s.hulls.diameter.max() for s in shapes), mi.Float)
+    ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch,
+                         hull_list, max(s.hulls.diameter.max() for s in shapes), mi.Float,
+                         blockers)
     return SceneGeometry(ps=ps, shapes=shapes,
                          patch_shape=mi.UInt32(np.concatenate(shape_idx)),
                          corner_uv=mi.Float(np.concatenate(uvs).ravel()))

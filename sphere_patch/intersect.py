@@ -24,6 +24,7 @@ Two pieces, both free of Python-level state so that they compile into the caller
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import drjit as dr
 import mitsuba as mi
@@ -41,7 +42,7 @@ CLAMP_MARGIN = 0.1
 STALL_RATIO = 0.9
 #: Newton has converged once its step (barycentric units) is below CONVERGED * sqrt(eps):
 #: the next one would be below eps (quadratic convergence).
-CONVERGED = 0.1
+CONVERGED = 3.0
 #: Largest barycentric step of one Newton iteration.
 TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
@@ -75,13 +76,17 @@ class PatchSet:
 
     Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch): ``prism_patch[q]``, the patch;
     ``wall_patch[3q + a]``, the patch across its wall a (INTERNAL where the wall lies inside
-    the patch, INVALID on a boundary); ``prism_corner[9q ..]`` the surface points at its
-    sub-triangle's corners and ``prism_bary[6q ..]`` their (b1, b2) (Newton's start);
-    ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
-    ``sheet[4q ..]`` the axis and spread of the surface normals in that ball, which decide
-    whether a hit found from it ends the walk (:mod:`sphere_patch.sheets`);
+    the patch, INVALID on a boundary); ``guess[12q ..]`` the plane through the surface points
+    at its sub-triangle's corners and the affine map from space to the patch's (b1, b2) of
+    the projection onto it (Newton's start, :func:`guess_maps`; rows Q + f hold patch f's
+    level set T(s_mid)); ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
+    ``cone[4q ..]`` the axis of the surface normals around it and the sine of their spread
+    inside the prism, ``sin_spread[q]`` that of their spread in the ball, which decide whether
+    a hit found through it ends the walk (:mod:`sphere_patch.sheets`); ``prism_local[q]``:
+    its patch's k (high 16 bits) and its index among that patch's prisms;
     ``patch_first[f]`` and ``patch_level[f]``: the first prism of patch f and its k.
-    ``hulls`` lists ``(mi.ShapePtr, first prism)`` for each hull mesh in the scene;
+    Per triangle of the hull meshes: ``face_prism`` and ``face_kind`` (which face of its
+    prism). ``hulls`` lists ``(mi.ShapePtr, first triangle)`` for each hull mesh in the scene;
     ``reach`` is the largest prism diameter."""
 
     table: object
@@ -90,25 +95,31 @@ class PatchSet:
     neighbor: object
     prism_patch: object
     wall_patch: object
-    prism_corner: object
-    prism_bary: object
+    guess: object
     prism_diameter: object
     ball: object
-    sheet: object
+    cone: object
+    sin_spread: object
+    prism_local: object
+    face_prism: object
+    face_kind: object
     patch_first: object
     patch_level: object
     hulls: list
     reach: float
+    prism_count: int
 
     def classify(self, pi):
-        """(is_hull, prism) of a preliminary intersection."""
+        """(is_hull, prism, face kind) of a preliminary intersection (see
+        :class:`~sphere_patch.hulls.Hulls`: 0, 1 the caps, 2 + 2a and 3 + 2a wall a)."""
         is_hull = mi.Bool(False)
-        prism = mi.UInt32(INVALID)
+        face = mi.UInt32(0)
         for ptr, first in self.hulls:
             mine = pi.is_valid() & (pi.shape == ptr)
             is_hull |= mine
-            prism = dr.select(mine, first + pi.prim_index // 8, prism)
-        return is_hull, prism
+            face = dr.select(mine, first + pi.prim_index, face)
+        return (is_hull, dr.gather(mi.UInt32, self.face_prism, face, is_hull),
+                dr.gather(mi.UInt32, self.face_kind, face, is_hull))
 
 
 def _frame(d):
@@ -122,59 +133,47 @@ def _frame(d):
             Array3(b, sign + d.y * d.y * a, -d.y))
 
 
-def _project_to_triangle(p0, p1, p2, x):
-    """Barycentric (b1, b2) of the orthogonal projection of x onto triangle (p0, p1, p2)."""
-    u, v, w = p1 - p0, p2 - p0, x - p0
-    uu, uv, vv = dr.dot(u, u), dr.dot(u, v), dr.dot(v, v)
-    wu, wv = dr.dot(w, u), dr.dot(w, v)
-    det = uu * vv - uv * uv
-    inv = dr.select(det > 0, dr.rcp(det), 0.0)
-    beta2 = (vv * wu - uv * wv) * inv
-    beta3 = (uu * wv - uv * wu) * inv
-    return 1.0 - beta2 - beta3, beta2
-
-
 def _initial_guesses(ps, patch, candidate, prism, from_prism, o, d, t_entry, active):
-    """Two starting points for Newton, and whether the ray is oblique to the patch.
+    """Two starting points for Newton, whether the ray is oblique to the patch, the size of
+    the prism (or patch) and the map from ray parameter to barycentrics.
 
     Reached through one of its prisms, a patch's first guess is where the ray meets the plane
     through the surface points at the corners of that prism's sub-triangle (for rays nearly
     parallel to it, the projection of the prism entry point), mapped to the patch's
     barycentrics: the prism is a thin shell around that piece of the surface, so the guess is
     next to the root. A patch reached otherwise (across an edge from its neighbour) starts
-    where the ray meets the offset triangle T(s_mid) (corners p_i + s_mid n_i, the guide
-    field's level set at the patch's mean offset), whose points have guide coordinates
-    (b, s_mid) exactly. The second guess (for a retry at grazing incidence, where the 2-D
-    Newton map folds) is the projection, onto the flat triangle, of the ray point half a prism
-    diameter past the entry."""
+    likewise on the offset triangle T(s_mid) (corners p_i + s_mid n_i, the guide field's
+    level set at the patch's mean offset), whose points have guide coordinates (b, s_mid)
+    exactly. Both maps are precomputed (:func:`guess_maps`): one gather of 12 numbers. The
+    second guess (for a retry at grazing incidence, where the 2-D Newton map folds) maps the
+    ray point half a prism diameter past the entry."""
     Float = type(t_entry)
+    Array4 = _array4(Float)
     Array3 = type(o)
-    # the sub-triangle's surface corners and their barycentrics
-    X = [dr.gather(Array3, ps.prism_corner, prism * 3 + a, from_prism) for a in range(3)]
-    Bc = [(dr.gather(Float, ps.prism_bary, prism * 6 + 2 * a, from_prism),
-           dr.gather(Float, ps.prism_bary, prism * 6 + 2 * a + 1, from_prism)) for a in range(3)]
-    s_mid = dr.gather(Float, ps.s_mid, candidate, active & ~from_prism)
-    Q = [dr.select(from_prism, X[a], patch.p[a] + s_mid * patch.n[a]) for a in range(3)]
-    nrm = dr.cross(Q[1] - Q[0], Q[2] - Q[0])
+    row = dr.select(from_prism, prism, ps.prism_count + candidate)
+    plane = dr.gather(Array4, ps.guess, row * 3, active)       # unit normal, offset
+    m1 = dr.gather(Array4, ps.guess, row * 3 + 1, active)      # b1 = m1.xyz . x + m1.w
+    m2 = dr.gather(Array4, ps.guess, row * 3 + 2, active)
+    nrm = Array3(plane.x, plane.y, plane.z)
     dn = dr.dot(d, nrm)
-    cos = dr.abs(dn) / dr.maximum(dr.norm(nrm), dr.epsilon(Float))
+    cos = dr.abs(dn)
     steep = cos > 0.2
-    t_plane = dr.dot(Q[0] - o, nrm) / dr.select(steep, dn, 1.0)
-    x = o + dr.select(steep, t_plane, t_entry) * d
-    l0, l1 = _project_to_triangle(Q[0], Q[1], Q[2], x)
-    l2 = 1.0 - l0 - l1
-    sub = (l0 * Bc[0][0] + l1 * Bc[1][0] + l2 * Bc[2][0],
-           l0 * Bc[0][1] + l1 * Bc[1][1] + l2 * Bc[2][1])
-    # the level set T(s_mid) is the flat triangle scaled along the guides: same barycentrics;
-    # rays nearly parallel to it take the projection of their entry onto the flat triangle
-    b1e, b2e = _project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x)
-    flat = (dr.select(steep, l0, b1e), dr.select(steep, l1, b2e))
-    first = _clamp(dr.select(from_prism, sub[0], flat[0]), dr.select(from_prism, sub[1], flat[1]), 0.0)
+    t_plane = (plane.w - dr.dot(nrm, o)) / dr.select(steep, dn, 1.0)
+
+    def bary(t):
+        x = o + t * d
+        return _clamp(dr.dot(Array3(m1.x, m1.y, m1.z), x) + m1.w,
+                      dr.dot(Array3(m2.x, m2.y, m2.z), x) + m2.w, 0.0)
+
     far = dr.gather(Float, ps.prism_diameter, prism, from_prism)
     far = dr.select(from_prism, far, dr.gather(Float, ps.diameter, candidate, active))
-    x2 = o + dr.select(steep, t_entry, t_entry + 0.5 * far) * d
-    second = _clamp(*_project_to_triangle(patch.p[0], patch.p[1], patch.p[2], x2), 0.0)
-    return first, second, cos < 0.5
+    return (bary(dr.select(steep, t_plane, t_entry)),
+            bary(dr.select(steep, t_entry, t_entry + 0.5 * far)), cos < 0.5, far, bary)
+
+
+def _array4(Float):
+    mod = sys.modules[Float.__module__]
+    return getattr(mod, "Array4f64" if dr.type_v(Float) == dr.VarType.Float64 else "Array4f")
 
 
 def _clamp(b1, b2, margin):
@@ -302,23 +301,27 @@ class TraceResult:
     pi: object
     crossings: object
     newton_iterations: object
+    steps: object        # steps of the walk (Embree queries and queued tests)
     point: object        # r_s at the hit, and its tangents (where ``patch`` is valid)
     dr1: object
     dr2: object
 
 
-def _crosses_once(ps, prism, n, d, active):
-    """Whether a line of direction d through a point of normal n of the sheet in prism's
-    ball crosses that sheet only once there: its angle to the tangent plane exceeds the
-    largest angle between n and the sheet's normals, angle(n, axis) + spread
-    (:mod:`sphere_patch.sheets`). Also returns the ball (centre xyz, radius w)."""
+def _final(ps, prism, b1, b2, point, d, active):
+    """Whether a hit at ``point`` (barycentrics b1, b2 of the patch of ``prism``) of a ray of
+    direction d, whose walk has seen every crossing up to one of that prism, is the nearest:
+    the hit is on the prism's own piece of surface and the ray meets the sheet through the
+    prism only once, or the hit is in the prism's ball and the ray meets the sheet there only
+    once (:mod:`sphere_patch.sheets`)."""
+    dv = mi.Vector3f(d)
+    code = dr.gather(mi.UInt32, ps.prism_local, prism, active)
+    cone = dr.gather(mi.Vector4f, ps.cone, prism, active)       # axis, sin(stop)
     ball = dr.gather(mi.Vector4f, ps.ball, prism, active)
-    cone = dr.gather(mi.Vector4f, ps.sheet, prism, active)   # axis, spread
-    ca = dr.dot(n, mi.Vector3f(cone.x, cone.y, cone.z))
-    sa = dr.safe_sqrt(1.0 - ca * ca)
-    cs, ss = dr.cos(cone.w), dr.sin(cone.w)
-    once = active & (ca > 0) & (ca * cs - sa * ss > 0) & (dr.abs(dr.dot(n, d)) > sa * cs + ca * ss)
-    return once, ball
+    sin_spread = dr.gather(mi.Float, ps.sin_spread, prism, active)
+    steep = dr.abs(dr.dot(dv, mi.Vector3f(cone.x, cone.y, cone.z)))
+    own = sub_triangle(b1, b2, code >> 16) == (code & 0xFFFF)
+    return active & ((own & (steep > cone.w)) |
+                     ((steep > sin_spread) & _in_ball(mi.Point3f(point), ball)))
 
 
 def _in_ball(x, ball):
@@ -360,7 +363,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
 
     A ray leaving the surface may say where from (``origin``). Where it leaves steeply enough
     that it cannot meet the sheet of surface in the ball of its origin's prism again
-    (:func:`_crosses_once`), the walk starts where it leaves that ball.
+    (:mod:`sphere_patch.sheets`), the walk starts where it leaves that ball.
 
     The precision of ``o`` and ``d`` (and of ``ps.table``) is the precision of the Newton
     solve: ``mi.Point3f`` when rendering, float64 arrays for exact answers in
@@ -375,8 +378,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         level = dr.gather(mi.UInt32, ps.patch_level, origin.patch, leaving)
         q0 = dr.gather(mi.UInt32, ps.patch_first, origin.patch, leaving) + \
             sub_triangle(origin.b1, origin.b2, level)
-        once, ball = _crosses_once(ps, q0, mi.Vector3f(origin.normal), mi.Vector3f(d), leaving)
-        once &= _in_ball(mi.Point3f(o), ball)
+        cone = dr.gather(mi.Vector4f, ps.cone, q0, leaving)
+        ball = dr.gather(mi.Vector4f, ps.ball, q0, leaving)
+        once = leaving & _in_ball(mi.Point3f(o), ball) & (
+            dr.abs(dr.dot(mi.Vector3f(d), mi.Vector3f(cone.x, cone.y, cone.z))) >
+            dr.gather(mi.Float, ps.sin_spread, q0, leaving))
         oc = mi.Point3f(ball.x, ball.y, ball.z) - mi.Point3f(o)
         tc = dr.dot(oc, mi.Vector3f(d))
         t_exit = tc + dr.safe_sqrt(ball.w * ball.w - (dr.squared_norm(oc) - tc * tc))
@@ -392,6 +398,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     best_dr1 = dr.zeros(Array3, dr.width(best_t))
     best_dr2 = dr.zeros(Array3, dr.width(best_t))
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
+    # shapes other than the hull meshes: opaque candidates too
+    others = len(scene.shapes()) > len(ps.hulls)
     last = mi.UInt32(INVALID)          # the patch tested last, and the prism it was tested from
     last_prism = mi.UInt32(INVALID)
     hops = mi.UInt32(0)
@@ -414,9 +422,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         pi = scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
         hit = tracing & pi.is_valid()
         t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
-        is_hull, prism = ps.classify(pi)
+        is_hull, prism, local = ps.classify(pi)
         is_hull &= hit
-        local = pi.prim_index % 8
         # Past the best hit (the walk goes on to `reach` to see the exits of prisms holding
         # the origin) only a prism entered before it can hold a nearer one: its entry lies
         # less than its diameter before this crossing.
@@ -438,17 +445,30 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             patch = ps.table.fetch(candidate, test)
             diameter = dr.gather(Float, ps.diameter, candidate, test)
             t_in = dr.maximum(t_c, tmin)
-            first, second, oblique = _initial_guesses(
+            first, second, oblique, far, to_bary = _initial_guesses(
                 ps, patch, candidate, prism, test & ~use_pending, o, d, t_in, test)
             res = newton_patch(patch, o, d, e1, e2, first[0], first[1], diameter, test,
                                iterations)
             newton_its += res.iterations
-            retry = test & ~res.hit & ~res.across & oblique
+            # (also where the first run ended on the patch's extension: at grazing incidence
+            # that can be a fold of the map rather than the neighbour's root)
+            retry = test & ~res.hit & oblique
             if retry:
                 res2 = newton_patch(patch, o, d, e1, e2, second[0], second[1], diameter, retry,
                                     iterations)
                 newton_its += res2.iterations
-                res = res2
+                if res2.hit | ~res.across:
+                    res = res2
+            # A grazing ray can meet a patch twice inside its shell, and Newton from near the
+            # entry can land on the farther root: look again from halfway to it.
+            farther = test & res.hit & oblique & (res.t - t_in > 0.5 * far)
+            if farther:
+                mid = to_bary(t_in + 0.5 * (res.t - t_in))
+                res3 = newton_patch(patch, o, d, e1, e2, mid[0], mid[1], diameter, farther,
+                                    iterations)
+                newton_its += res3.iterations
+                if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
+                    res = res3
             behind = res.hit & (res.t < tmin)
             found = res.hit & (res.t >= tmin) & (res.t < best_t)
             if found:
@@ -459,12 +479,6 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 best_p = res.point
                 best_dr1 = res.dr1
                 best_dr2 = res.dr2
-                # A steep hit in an isolated prism, entered past `reach`: nothing nearer.
-                from_prism = ~use_pending & (t_c >= t_reach)
-                steep, ball = _crosses_once(ps, prism,
-                                            mi.Vector3f(dr.normalize(dr.cross(res.dr1, res.dr2))),
-                                            mi.Vector3f(d), found & from_prism)
-                stop = steep & _in_ball(mi.Point3f(o + res.t * d), ball)
             # Converged just past one of its edges: the ray meets the neighbour there, whose
             # prism crossing may have been too close to this one to be reported.
             go_across = res.across & (res.t >= tmin) & (res.t < best_t)
@@ -473,12 +487,18 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 # Both extensions past a ridge can meet a ray that passes over it; going back
                 # to the patch that sent us here would only repeat the pair.
                 across = dr.select((across == last) | (hops >= MAX_HOPS), INVALID, across)
-        if hit & ~is_hull & (t_c < best_t):
-            # An ordinary shape: opaque, so nothing behind it matters.
-            best_t = t_c
-            best_patch = mi.UInt32(INVALID)
-            other_pi = pi
-            other_pi.t = mi.Float(t_c)
+        # The best hit so far is final once the walk, past `reach`, crosses a prism of its
+        # patch through which the ray meets the sheet only once (:mod:`sphere_patch.sheets`).
+        check = is_useful & ~use_pending & (t_c >= t_reach) & (best_patch == crossed)
+        if check:
+            stop = _final(ps, prism, best_b1, best_b2, best_p, d, check)
+        if dr.hint(others, mode="scalar"):
+            if hit & ~is_hull & (t_c < best_t):
+                # An ordinary shape: opaque, so nothing behind it matters.
+                best_t = t_c
+                best_patch = mi.UInt32(INVALID)
+                other_pi = pi
+                other_pi.t = mi.Float(t_c)
         # A patch just tested is not tested again at its next crossing, unless Newton found
         # the root behind tmin (a ray leaving the patch finds its origin): another start,
         # from a crossing further on, can find a second root of the same patch.
@@ -500,7 +520,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
     best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
     return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,
-                       crossings=crossings, newton_iterations=newton_its, point=best_p,
+                       crossings=crossings, newton_iterations=newton_its, steps=steps,
+                       point=best_p,
                        dr1=best_dr1, dr2=best_dr2)
 
 
@@ -560,14 +581,15 @@ class Hit:
 def patch_arrays(patch_mesh, hulls):
     """Host-side (NumPy) arrays of the kernel for one PatchMesh and its prisms: per patch
     ``diameter`` (of the union of its prisms), ``s_mid`` and ``neighbor`` (F, 3) (INVALID on
-    boundaries); per prism ``wall_patch`` (Q, 3), ``prism_corner`` (Q, 9), ``prism_bary``
-    (Q, 6), ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3)
-    and ``cone_half`` (Q,), and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
+    boundaries) and ``patch_guess`` (F, 12); per prism ``wall_patch`` (Q, 3), ``prism_guess``
+    (Q, 12) (:func:`guess_maps`), ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3)
+    and ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
+    (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
     from . import sheets
     from .creases import position_interior_edges
 
     F = patch_mesh.face_count
-    corners = hulls.vertices.reshape(-1, 6, 3)
+    corners = hulls.corners
     lo = np.full((F, 3), np.inf)
     hi = np.full((F, 3), -np.inf)
     np.minimum.at(lo, hulls.patch, corners.min(axis=1))       # the union of a patch's prisms
@@ -575,6 +597,8 @@ def patch_arrays(patch_mesh, hulls):
     diameter = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), 0.0)
     s_mid = np.zeros(F)
     s_mid[hulls.patch] = hulls.s_mean
+    corners = patch_mesh.faces
+    level_set = patch_mesh.vertices[corners] + s_mid[:, None, None] * patch_mesh.normals[corners]
     # neighbour[f, e]: the face across edge (e, e+1) of face f
     # matched by position: across a sharp edge (split vertices) the surface goes on, too
     neighbor = np.full((F, 3), INVALID, dtype=np.uint32)
@@ -589,38 +613,83 @@ def patch_arrays(patch_mesh, hulls):
     ids, start = np.unique(hulls.patch, return_index=True)   # a patch's prisms are consecutive
     first[ids] = start
     level[hulls.patch] = hulls.subdivisions
+    prism_local = np.arange(len(hulls.patch)) - first[hulls.patch]
     centre, radius = sheets.prism_balls(hulls)
-    if len(hulls.patch) <= sheets.MAX_PRISMS:
+    Q = len(hulls.patch)
+    if Q <= sheets.MAX_PRISMS:
         axis, half = sheets.normal_cones(patch_mesh, hulls)
-    else:   # too many prisms for the walk analysis (sheets.sheet_spread skips it)
-        axis, half = np.zeros((len(hulls.patch), 3)), np.full(len(hulls.patch), np.pi / 2)
+        planes, convex = sheets.prism_planes(hulls)
+    else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
+        axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
+        planes, convex = np.zeros((Q, 8, 4)), np.zeros(Q, dtype=bool)
     return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
-            "prism_corner": hulls.surface_corners.reshape(-1, 9),
-            "prism_bary": hulls.corner_bary[:, :, :2].reshape(-1, 6),
+            "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
+            "patch_guess": guess_maps(level_set, np.broadcast_to(np.eye(3), (F, 3, 3))),
             "prism_diameter": hulls.diameter,
             "ball": np.concatenate([centre, radius[:, None]], axis=1),
-            "cone_axis": axis, "cone_half": half,
+            "cone_axis": axis, "cone_half": half, "planes": planes, "convex": convex,
+            "corners": hulls.corners,
+            "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
-            "patch_first": first, "patch_level": level}
+            "patch_first": first, "patch_level": level, "prism_local": prism_local,
+            "prism_level": hulls.subdivisions}
 
 
-def build_patch_set(table, a, prism_patch, spread, hulls, reach, Float) -> PatchSet:
+def guess_maps(corners, bary):
+    """Newton's starting maps (:func:`_initial_guesses`) of triangles with ``corners`` (T, 3, 3)
+    whose corners have patch barycentrics ``bary`` (T, 3, 3): (T, 12) rows of the unit normal
+    and offset of the triangle's plane, then two affine maps x -> b1, x -> b2 (3 coefficients
+    and a constant each) that give the patch barycentrics of x's orthogonal projection onto
+    that plane. Degenerate triangles map every point to their first corner and have a zero
+    normal (so no ray counts as steep)."""
+    corners = np.asarray(corners, np.float64)
+    bary = np.asarray(bary, np.float64)
+    u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    n = np.cross(u, v)
+    length = np.linalg.norm(n, axis=1)
+    ok = length > 0
+    n = np.where(ok[:, None], n / np.where(ok, length, 1.0)[:, None], 0.0)
+    # weights (w1, w2) of u, v in the projection of x: Gram^-1 [u; v] (x - X0)
+    uu, uv, vv = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
+    det = uu * vv - uv * uv
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
+    w1 = (vv[:, None] * u - uv[:, None] * v) * inv
+    w2 = (uu[:, None] * v - uv[:, None] * u) * inv
+    rows = [n, (n * corners[:, 0]).sum(1, keepdims=True)]
+    for c in range(2):   # b_c = bary[0, c] + w1 (bary[1, c] - bary[0, c]) + w2 (...)
+        lin = (bary[:, 1, c] - bary[:, 0, c])[:, None] * w1 + \
+              (bary[:, 2, c] - bary[:, 0, c])[:, None] * w2
+        rows += [lin, (bary[:, 0, c] - (lin * corners[:, 0]).sum(1))[:, None]]
+    return np.concatenate(rows, axis=1)
+
+
+def build_patch_set(table, a, prism_patch, hulls, reach, Float, blockers=()) -> PatchSet:
     """A :class:`PatchSet` from the Dr.Jit ``table``, the arrays ``a`` of
     :func:`patch_arrays` (of one mesh, or of a scene's meshes concatenated), the prisms'
-    patches and sheet spreads (:func:`sphere_patch.sheets.sheet_spread`), the hull meshes and
-    ``reach``; ``Float`` is the precision of the table."""
+    patches (unique ids across the scene), the hull meshes and ``reach``; ``Float`` is the
+    precision of the table, ``blockers`` the (lo, hi) boxes of the scene's other shapes (for
+    :func:`sphere_patch.sheets.sheet_spreads`)."""
+    from .sheets import sheet_spreads
+
+    spread, stop = sheet_spreads(a, prism_patch, blockers)
+    # where the walk never stops (spread pi/2): 2, which no |cos| exceeds, even rounded
+    sin_of = lambda angle: np.where(angle < np.pi / 2, np.sin(angle), 2.0)
     flat = lambda key, T: T(np.asarray(a[key]).ravel())
     return PatchSet(table=table,
                     diameter=flat("diameter", Float), s_mid=flat("s_mid", Float),
                     neighbor=flat("neighbor", mi.UInt32),
                     prism_patch=mi.UInt32(np.asarray(prism_patch, dtype=np.uint32)),
                     wall_patch=flat("wall_patch", mi.UInt32),
-                    prism_corner=flat("prism_corner", Float),
-                    prism_bary=flat("prism_bary", Float),
+                    guess=Float(np.concatenate([a["prism_guess"], a["patch_guess"]]).ravel()),
+                    prism_count=len(prism_patch),
                     prism_diameter=flat("prism_diameter", Float),
                     ball=flat("ball", mi.Float),
-                    sheet=mi.Float(np.concatenate([a["cone_axis"], spread[:, None]], 1).ravel()),
+                    cone=mi.Float(np.concatenate([a["cone_axis"], sin_of(stop)[:, None]], 1).ravel()),
+                    sin_spread=mi.Float(sin_of(spread)),
+                    prism_local=mi.UInt32((a["prism_level"].astype(np.uint32) << 16) |
+                                          a["prism_local"].astype(np.uint32)),
+                    face_prism=flat("face_prism", mi.UInt32), face_kind=flat("face_kind", mi.UInt32),
                     patch_first=flat("patch_first", mi.UInt32),
                     patch_level=flat("patch_level", mi.UInt32),
                     hulls=hulls, reach=float(reach))
@@ -629,13 +698,9 @@ def build_patch_set(table, a, prism_patch, spread, hulls, reach, Float) -> Patch
 def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
     """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``
     (alone in their scene); ``Float`` (default ``mi.Float``) is the precision of the table."""
-    from .sheets import sheet_spread
-
     Float = Float or mi.Float
     a = patch_arrays(patch_mesh, hulls)
-    spread = sheet_spread(a["ball"][:, :3], a["ball"][:, 3], hulls.patch, a["cone_axis"],
-                          a["cone_half"], a["stars"])
-    return build_patch_set(patch_mesh.dr_table(Float), a, hulls.patch, spread, hull_shapes,
+    return build_patch_set(patch_mesh.dr_table(Float), a, hulls.patch, hull_shapes,
                            hulls.diameter.max(), Float)
 
 

@@ -2,23 +2,32 @@
 of the surface around them (NumPy, once per scene).
 
 The walk over prism crossings (:func:`sphere_patch.intersect.trace`) normally goes on past a
-hit until no nearer one is possible, which costs one more Embree query per ray. Around a
-prism q take a ball holding it (centre c_q, radius r_q: :func:`prism_balls`). Call q *isolated* when
-every prism whose ball meets q's belongs to a patch that shares a vertex with q's patch (its
-*vertex star*) and no other shape of the scene comes near: inside the ball there is then only
-the one connected sheet of surface around q. If the true normals of that sheet stay within
-an angle Delta_q of each other, a straight line that meets it at an angle of more than
-Delta_q to its tangent plane crosses it once inside the ball (along the line, the height
-above the tangent plane is strictly monotonic). So a ray that enters q at t_e, meets q's
-patch at a point in the ball at t_h with ``|cos(d, n)| > sin(Delta)``, Delta bounding the
-angle between n (the normal at the hit) and every normal of the sheet, and whose walk has
-seen every crossing before t_e, can have no nearer hit: any point between t_e and t_h lies
-in the ball.
+hit until no nearer one is possible, which costs one more Embree query per ray. It may stop
+at a hit x_h once it has seen every crossing up to one at t_c and can show that the surface
+has no point on the segment between the ray points at t_c and t_h. Two ways, both resting on
+one fact: a connected sheet of surface whose true normals all lie within an angle Delta of an
+axis a is a graph over the plane normal to a, and a line that makes an angle of more than
+Delta with that plane crosses it at most once (along the line, the height above the plane
+grows faster than the sheet's).
 
-The bound comes from normal cones (axis and half-angle alpha of the sampled true normals)
-of the prisms whose balls meet q's: every normal of the sheet lies within
-``spread_q = max_a angle(axis_q, axis_a) + alpha_a`` of axis_q (:func:`sheet_spread`), so
-``Delta = angle(n, axis_q) + spread_q``, evaluated per ray.
+*Own prism* (the common case). Let the crossing at t_c be of prism q (a convex one,
+:func:`prism_planes`) and x_h lie on q's own piece of surface, which q holds up to the
+second-order gap of its walls between prisms of a patch: the segment lies in q grown by
+that gap (:data:`SEPARATION_MARGIN` bounds it). The surface there is q's own piece, its
+continuation across those walls, and the pieces of other patches whose prisms come that
+near (:func:`_separated`). Call q *isolated* when those patches all share a vertex with q's patch
+(its *vertex star*) and no other shape of the scene comes near: the surface in q is then one
+sheet, and its normals lie within ``stop_q = max(alpha_q, max_p angle(axis_q, axis_p) +
+alpha_p)`` of axis_q, over the other-patch prisms p that overlap q, where (axis, alpha) are
+normal cones sampled on each sub-triangle grown by :data:`CONE_GROW` (which holds the
+same-patch overlaps). So ``|d . axis_q| > sin(stop_q)`` makes x_h the nearest hit.
+
+*Ball* (for hits off the crossed prism's own piece, and for rays leaving the surface). Take
+a ball holding q (centre c_q, radius r_q: :func:`prism_balls`) and the prisms whose balls
+meet it; with the same isolation test, every normal in the ball lies within ``spread_q =
+max_a angle(axis_q, axis_a) + alpha_a`` of axis_q, and ``|d . axis_q| > sin(spread_q)`` makes
+a hit x_h in the ball the nearest (x_c is in the ball too, hence the segment). A ray that
+leaves the sheet that steeply from a point in the ball meets it nowhere else in the ball.
 """
 
 from __future__ import annotations
@@ -29,6 +38,18 @@ from .tessellate import barycentric_grid
 
 #: Sampling steps per sub-triangle edge for the normal cones.
 NORMAL_STEPS = 3
+#: The cones are sampled on each sub-triangle scaled about its centroid by 1 + CONE_GROW
+#: (clipped to its patch), which holds the parts of its same-patch neighbours' surface that
+#: enter its prism (the prisms overlap by HULL_GROWTH and the mitred offsets, far less).
+CONE_GROW = 0.05
+#: A prism is convex when no corner lies outside one of its face planes by more than this
+#: fraction of its size.
+CONVEX_TOL = 1e-9
+#: Two prisms count as apart when a face plane of one has the other more than this fraction
+#: of the first one's diameter outside it.
+SEPARATION_MARGIN = 0.02
+#: Prism pairs per batch of the overlap test.
+PAIR_BATCH = 200_000
 #: Half-angles of the sampled cones are widened by this factor and this many radians (the
 #: normal between samples).
 CONE_WIDEN = 1.25
@@ -44,22 +65,24 @@ BATCH = 50_000
 def prism_balls(hulls):
     """Centre (Q, 3) and radius (Q,) of a ball around each prism (its corners' centroid and
     the farthest corner, which bound the polyhedron: its faces are spanned by the corners)."""
-    corners = hulls.vertices.reshape(-1, 6, 3)
+    corners = hulls.corners
     centre = corners.mean(axis=1)
     return centre, np.linalg.norm(corners - centre[:, None], axis=2).max(axis=1)
 
 
-def normal_cones(patch_mesh, hulls, steps=NORMAL_STEPS):
+def normal_cones(patch_mesh, hulls, steps=NORMAL_STEPS, grow=CONE_GROW):
     """Axis (Q, 3) and half-angle (Q,) of the true normals sampled on each prism's piece of
-    surface (its sub-triangle of the patch)."""
+    surface (its sub-triangle of the patch, scaled about its centroid by 1 + ``grow``)."""
     ij, _ = barycentric_grid(steps)
     lam = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps   # (G, 3)
+    lam = 1.0 / 3.0 + (1.0 + grow) * (lam - 1.0 / 3.0)
     Q, G = len(hulls.patch), len(lam)
     axis = np.empty((Q, 3))
     half = np.empty(Q)
     for a in range(0, Q, BATCH):   # batches of prisms, not a loop over prisms
         sl = slice(a, a + BATCH)
-        bary = np.einsum("ga,qai->qgi", lam, hulls.corner_bary[sl]).reshape(-1, 3)
+        bary = np.maximum(np.einsum("ga,qai->qgi", lam, hulls.corner_bary[sl]), 0.0)
+        bary = (bary / bary.sum(axis=2, keepdims=True)).reshape(-1, 3)
         n = patch_mesh.normal(np.repeat(hulls.patch[sl], G), bary).reshape(-1, G, 3)
         mean = n.sum(axis=1)
         ax = mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-300)
@@ -107,25 +130,71 @@ def _meeting_balls(centre, radius):
             yield np.concatenate([i, j]), np.concatenate([j, i])
 
 
-def sheet_spread(centre, radius, prism_patch, axis, half, stars, blockers=()):
-    """Per prism q, the angle ``spread_q`` (radians) that bounds the angle between axis_q and
-    every true normal of the surface in q's ball, where q is isolated; pi/2 (never stop)
-    where it is not, or where the spread exceeds :data:`MAX_SPREAD`. See the module
-    docstring; ``prism_patch`` are patch ids unique across the scene, ``stars`` the sorted
-    keys of :func:`star_keys` for all of them, ``blockers`` (lo, hi) boxes of the scene's
-    other shapes."""
+def prism_planes(hulls):
+    """Planes (Q, 8, 4) of the prisms' triangles (outward unit normal, offset) and whether each
+    prism is convex (every corner on the inner side of every face plane, to
+    :data:`CONVEX_TOL`). Degenerate triangles get a zero plane, which separates nothing."""
+    Q = len(hulls.patch)
+    tri = hulls.prism_triangles()
+    n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
+    offset = np.einsum("qfk,qfk->qf", n, tri[:, :, 0])
+    corners = hulls.corners
+    side = np.einsum("qfk,qck->qfc", n, corners) - offset[:, :, None]
+    size = np.linalg.norm(corners.max(axis=1) - corners.min(axis=1), axis=1)
+    convex = (side <= CONVEX_TOL * size[:, None, None]).all(axis=(1, 2))
+    return np.concatenate([n, offset[:, :, None]], axis=2), convex
+
+
+def _separated(planes, corners, margin, i, j):
+    """Whether a face plane of prism i has every corner of prism j more than ``margin[i]``
+    outside it: then, i being convex, j lies apart from i grown by that margin (j lies in the
+    hull of its corners)."""
+    side = np.matmul(planes[i, :, :3], corners[j].transpose(0, 2, 1)) - planes[i, :, 3:]
+    return (side > margin[i, None, None]).all(axis=2).any(axis=1)
+
+
+def sheet_spreads(a, prism_patch, blockers=()):
+    """Per prism q, ``(spread_q, stop_q)`` in radians (see the module docstring): the normal
+    spread in q's ball and in q itself, each pi/2 (never stop) where q is not isolated in
+    that sense or the spread exceeds :data:`MAX_SPREAD`. ``a`` holds the arrays of
+    :func:`sphere_patch.intersect.patch_arrays` (``ball``, ``cone_axis``, ``cone_half``,
+    ``stars``, ``planes``, ``convex``, ``corners``; one mesh's or a scene's concatenated),
+    ``prism_patch`` patch ids unique across the scene, ``blockers`` (lo, hi) boxes of the
+    scene's other shapes."""
+    centre, radius = a["ball"][:, :3], a["ball"][:, 3]
+    axis, half, stars = a["cone_axis"], a["cone_half"], np.sort(a["stars"])
     Q = len(centre)
     never = np.full(Q, np.pi / 2)
     if Q == 0 or Q > MAX_PRISMS:   # (the scene's prisms together)
-        return never
+        return never, never
+    planes, corners, convex = a["planes"], a["corners"], a["convex"]
+    # q's own piece may leave q by the second-order gap between its flat walls and the
+    # curved guide surfaces between prisms of a patch, far less than this
+    margin = SEPARATION_MARGIN * a["prism_diameter"]
     isolated = np.ones(Q, dtype=bool)
     for lo, hi in blockers:
         isolated &= ~_ball_meets_box(centre, radius, np.asarray(lo), np.asarray(hi))
-    spread = half.copy()                                      # the prism's own cone
-    for i, j in _meeting_balls(centre, radius):
-        key = prism_patch[i].astype(np.int64) * 2 ** 32 + prism_patch[j]
-        pos = np.minimum(np.searchsorted(stars, key), len(stars) - 1)
-        np.logical_and.at(isolated, i, stars[pos] == key)
-        angle = np.arccos(np.clip(np.einsum("pk,pk->p", axis[i], axis[j]), -1.0, 1.0)) + half[j]
-        np.maximum.at(spread, i, angle)
-    return np.where(isolated & (spread < MAX_SPREAD), spread, never)
+    alone = isolated & convex                                  # the own-prism test
+    spread = half.copy()
+    stop = half.copy()
+    for I, J in _meeting_balls(centre, radius):
+        for b in range(0, len(I), PAIR_BATCH):
+            i, j = I[b:b + PAIR_BATCH], J[b:b + PAIR_BATCH]
+            key = prism_patch[i].astype(np.int64) * 2 ** 32 + prism_patch[j]
+            pos = np.minimum(np.searchsorted(stars, key), len(stars) - 1)
+            in_star = stars[pos] == key
+            angle = np.arccos(np.clip(np.einsum("pk,pk->p", axis[i], axis[j]), -1.0, 1.0)) + half[j]
+            np.logical_and.at(isolated, i, in_star)
+            np.maximum.at(spread, i, angle)
+            # other patches' prisms that may overlap q = i: not separated by a face plane
+            # of a convex one (same-patch overlaps are in q's grown cone)
+            other = np.flatnonzero(prism_patch[i] != prism_patch[j])
+            sep = _separated(planes, corners, margin, i[other], j[other])
+            rest = other[~sep & convex[j[other]]]
+            sep[~sep & convex[j[other]]] = _separated(planes, corners, margin, j[rest], i[rest])
+            meets = other[~sep]
+            np.logical_and.at(alone, i[meets], in_star[meets])
+            np.maximum.at(stop, i[meets], angle[meets])
+    return (np.where(isolated & (spread < MAX_SPREAD), spread, never),
+            np.where(alone & (stop < MAX_SPREAD), stop, never))

@@ -1,10 +1,11 @@
-"""The bounding prisms contain their patches (winding numbers of dense surface samples)."""
+"""The shells of bounding prisms contain their patches (winding numbers of dense surface
+samples)."""
 
 import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch.hulls import build_hulls, sub_triangles
+from sphere_patch.hulls import build_hulls
 from sphere_patch.tessellate import barycentric_grid
 
 from conftest import icosphere
@@ -34,10 +35,22 @@ def torus(n_ring, n_tube, major=2.0, minor=1.0):
     return sp.PatchMesh((centre + minor * normal).reshape(-1, 3), faces, normal.reshape(-1, 3))
 
 
+def shells(hulls, faces):
+    """(len(faces), n, 3, 3): the shell of each of these patches, the triangles Embree traces
+    for it (patches of one level k have the same number)."""
+    tri = hulls.vertices[hulls.faces]
+    patch = hulls.patch[hulls.face_prism]
+    order = np.argsort(patch, kind="stable")
+    start = np.searchsorted(patch[order], faces)
+    count = np.searchsorted(patch[order], faces, side="right") - start
+    assert np.all(count == count[0])
+    return tri[order[start[:, None] + np.arange(count[0])]]
+
+
 def containment(m, k, steps=12):
-    """Winding number, for every sample of a dense grid on every patch, of the prism that
-    holds it: its own sub-prism or, where that misses a point on the patch's boundary (the
-    patches of an edge meet there, and the shells overlap), the best of the prisms of the
+    """Winding number, for every sample of a dense grid on every patch, of the shell that
+    holds it: its own patch's or, where that misses a point on the patch's boundary (the
+    patches of an edge meet there, and the shells overlap), the largest of the shells of the
     faces that share a vertex with it."""
     import scipy.sparse
 
@@ -48,38 +61,30 @@ def containment(m, k, steps=12):
     face = np.repeat(rows, len(bary))
     b = np.tile(bary, (len(rows), 1))
     points = m.evaluate(face, b)
-    # a patch's prisms are consecutive; the sub-triangle of its level k holding each sample
-    first = np.full(m.face_count, -1)
-    patch_ids, start = np.unique(hulls.patch, return_index=True)
-    first[patch_ids] = start
-    level = np.zeros(m.face_count, dtype=np.int64)
-    level[hulls.patch] = hulls.subdivisions
-    prism = np.empty(len(face), dtype=np.int64)
-    for kk in np.unique(level[rows]):   # a few levels
-        corners, _, _ = sub_triangles(int(kk), 1)
-        lam = np.linalg.solve(corners.transpose(0, 2, 1)[:, None], bary[None, :, :, None])[..., 0]
-        sub = np.argmax(lam.min(axis=2), axis=0)                  # (G,)
-        mine = level[face] == kk
-        prism[mine] = first[face[mine]] + np.tile(sub, len(rows))[mine]
-    tri = hulls.vertices[hulls.faces].reshape(-1, 8, 3, 3)
-    w = winding_numbers(points, tri[prism])
-    out = np.flatnonzero((np.abs(w - 1.0) > 1e-6) & (b.min(axis=1) <= 0.0))
+
+    size = np.zeros(m.face_count, dtype=np.int64)   # triangles of each patch's shell
+    np.add.at(size, hulls.patch[hulls.face_prism], 1)
+
+    def winding(pts, fs):
+        w = np.empty(len(pts))
+        for n in np.unique(size[fs]):   # a few sizes (levels; shared or loose prisms)
+            mine = size[fs] == n
+            w[mine] = winding_numbers(pts[mine], shells(hulls, fs[mine]))
+        return w
+
+    w = winding(points, face)
+    out = np.flatnonzero((w < 1.0 - 1e-6) & (b.min(axis=1) <= 0.0))
     if len(out):
-        # faces sharing a vertex with the sample's face, and all their prisms
+        # faces sharing a vertex with the sample's face
         row_of = -np.ones(m.face_count, dtype=np.int64)
         row_of[rows] = np.arange(len(rows))
         inc = scipy.sparse.csr_matrix((np.ones(3 * len(rows)), (np.repeat(np.arange(len(rows)), 3),
                                        m.faces[rows].ravel())), shape=(len(rows), len(m.vertices)))
         adj = (inc @ inc.T).tocsr()[row_of[face[out]]].tocoo()
-        f_adj = rows[adj.col]
-        count = level[f_adj] ** 2
-        which = np.repeat(adj.row, count)
-        cand = np.repeat(first[f_adj], count) + (np.arange(count.sum()) -
-                                                 np.repeat(np.cumsum(count) - count, count))
-        wc = winding_numbers(points[out][which], tri[cand])
-        best = np.full(len(out), np.inf)
-        np.minimum.at(best, which, np.abs(wc - 1.0))
-        w[out] = np.where(best < np.abs(w[out] - 1.0), 1.0 + best, w[out])
+        wc = winding(points[out][adj.row], rows[adj.col])
+        best = np.full(len(out), -np.inf)
+        np.maximum.at(best, adj.row, wc)
+        w[out] = np.maximum(w[out], best)
     return w
 
 
@@ -89,17 +94,22 @@ def test_prisms_contain_their_patches(name, k, request):
     m = {"torus": lambda: torus(12, 8), "ico": lambda: sp.PatchMesh(*icosphere(1))}.get(
         name, lambda: request.getfixturevalue(name))()
     w = containment(m, k)
-    assert np.all(np.abs(w - 1.0) < 1e-6), (name, k, np.sort(w)[:5])
+    # 1 inside a shared shell; patches with loose prisms count every prism that holds it
+    assert np.all(w > 1.0 - 1e-6), (name, k, np.sort(w)[:5])
 
 
 def test_prisms_are_thin_and_wound_outwards(spot):
-    """Finer shells are thinner, and every prism is a closed polyhedron wound outwards (its
-    centre has winding number 1), which the containment test above relies on."""
+    """Finer shells are thinner, and every prism, and every patch's shell, is a closed
+    polyhedron wound outwards (the centre of each prism has winding number 1 in both), which
+    the containment test above relies on."""
     thick = []
     for k in (1, 2, 3):
         h = build_hulls(spot, subdivisions=k)
-        tri = h.vertices[h.faces].reshape(-1, 8, 3, 3)
-        centres = h.vertices.reshape(-1, 6, 3).mean(axis=1)
-        assert np.allclose(winding_numbers(centres, tri), 1.0)
+        centres = h.corners.mean(axis=1)
+        assert np.allclose(winding_numbers(centres, h.prism_triangles()), 1.0)
+        size = np.bincount(h.patch[h.face_prism], minlength=spot.face_count)
+        for n in np.unique(size[h.patch]):
+            mine = size[h.patch] == n
+            assert np.allclose(winding_numbers(centres[mine], shells(h, h.patch[mine])), 1.0)
         thick.append(np.median(h.offsets.sum(axis=1)))
     assert thick[1] < 0.5 * thick[0] and thick[2] < 0.6 * thick[1]

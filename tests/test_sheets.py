@@ -1,0 +1,72 @@
+"""The walk stops early on what sphere_patch.sheets claims; check its claims on dense samples.
+
+Where the analysis lets a prism q end the walk on a hit of its own piece of surface (its
+``stop`` spread is below pi/2), every surface point inside q, grown by the separation margin,
+must belong to q's vertex star and have its true normal within ``stop_q`` of q's axis; where
+it lets q's ball end it, the same must hold in the ball with ``spread_q``. A wrong spread or
+a missed neighbour would let the walk stop before a nearer hit.
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import sphere_patch as sp
+from sphere_patch import sheets
+from sphere_patch.intersect import patch_arrays
+from sphere_patch.tessellate import barycentric_grid
+
+from test_hulls import torus
+
+
+def analysed(m):
+    from sphere_patch.hulls import build_hulls
+
+    h = build_hulls(m)
+    a = patch_arrays(m, h)
+    spread, stop = sheets.sheet_spreads(a, h.patch)
+    return h, a, spread, stop
+
+
+def samples(m, steps):
+    ij, _ = barycentric_grid(steps)
+    bary = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps
+    rows = np.flatnonzero(m.valid)
+    face = np.repeat(rows, len(bary))
+    b = np.tile(bary, (len(rows), 1))
+    return face, m.evaluate(face, b), m.normal(face, b)
+
+
+@pytest.mark.parametrize("name", ["spot", "torus"])
+def test_stop_spreads_bound_the_normals_they_claim(name, request):
+    m = torus(12, 8) if name == "torus" else request.getfixturevalue(name)
+    h, a, spread, stop = analysed(m)
+    assert np.mean(stop < np.pi / 2) > 0.5   # the analysis does let most prisms stop
+    face, x, n = samples(m, 16)
+    centre, radius = a["ball"][:, :3], a["ball"][:, 3]
+    stars = np.sort(a["stars"])
+    margin = sheets.SEPARATION_MARGIN * a["prism_diameter"]
+    tree = cKDTree(x)
+    checked = 0
+    for q0 in range(0, len(radius), 20000):   # batches of prisms
+        q = np.arange(q0, min(q0 + 20000, len(radius)))
+        near = tree.query_ball_point(centre[q], radius[q])
+        count = np.array([len(p) for p in near])
+        qq = np.repeat(q, count)
+        pts = np.concatenate([np.asarray(p, dtype=np.int64) for p in near])
+        key = h.patch[qq].astype(np.int64) * 2 ** 32 + face[pts]
+        pos = np.minimum(np.searchsorted(stars, key), len(stars) - 1)
+        in_star = stars[pos] == key
+        cos_axis = np.einsum("pk,pk->p", n[pts], a["cone_axis"][qq])
+        angle = np.arccos(np.clip(cos_axis, -1.0, 1.0))
+        # in the ball
+        ball = spread[qq] < np.pi / 2
+        assert np.all(in_star[ball]), name
+        assert np.all(angle[ball] <= spread[qq][ball] + 1e-9), name
+        # in the prism, grown by the margin
+        side = np.einsum("pfk,pk->pf", a["planes"][qq, :, :3], x[pts]) - a["planes"][qq, :, 3]
+        inside = np.all(side <= margin[qq, None], axis=1) & (stop[qq] < np.pi / 2)
+        assert np.all(in_star[inside]), name
+        assert np.all(angle[inside] <= stop[qq][inside] + 1e-9), name
+        checked += inside.sum()
+    assert checked > 0.5 * len(x)   # most samples lie in a prism that may stop the walk
