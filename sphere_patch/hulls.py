@@ -277,23 +277,31 @@ def _on_edges(bary):
     return np.stack([bary[:, (e + 2) % 3] <= 0.0 for e in range(3)], axis=1)
 
 
-def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
-    """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
-    ``k * samples`` steps."""
+def _deviations(patch_mesh, fids, h, k, samples):
+    """Per sub-triangle of the patches ``fids`` (offsets h on the grid of ``k * samples``
+    steps): its corners' barycentrics (T, 3, 3), the patches' corners P and normals N
+    (F, 3, 3), h at the sub-triangle's corners H (F, T, 3), how far h rises above and falls
+    below their linear interpolation (F, T), and the margin added to both (F, T)."""
     corners_b, fine, lam = sub_triangles(k, samples)          # (T,3,3), (T,M), (M,3)
-    ij, tris = barycentric_grid(k)                             # (G, 2), (T, 3): the same grid
-    grid_b = np.concatenate([ij, (k - ij.sum(axis=1))[:, None]], axis=1) / k   # (G, 3)
-    G, T, F = len(ij), len(tris), len(fids)
     P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
     N = patch_mesh.normals[patch_mesh.faces[fids]]
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
-
     hs = h[:, fine]                                            # (F, T, M)
     corner_idx = np.argmax(lam, axis=0)                        # fine points at the corners
     H = hs[:, :, corner_idx]                                   # (F, T, 3) h at the corners
     dev = hs - np.einsum("ma,fta->ftm", lam, H)
     d_plus, d_minus = dev.max(axis=2), -dev.min(axis=2)
     pad = MARGIN_REL * (d_plus + d_minus) + MARGIN_ABS * edge[:, None]
+    return corners_b, P, N, H, d_plus, d_minus, pad
+
+
+def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
+    """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
+    ``k * samples`` steps."""
+    corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples)
+    ij, tris = barycentric_grid(k)                             # (G, 2), (T, 3): the same grid
+    grid_b = np.concatenate([ij, (k - ij.sum(axis=1))[:, None]], axis=1) / k   # (G, 3)
+    G, T, F = len(ij), len(tris), len(fids)
 
     def at_vertices(per_triangle):
         """(F, T, 3) or (F, T) values -> (F, G): the largest over the sub-triangles at each
@@ -418,18 +426,8 @@ def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
     ``fids`` whose guides lie nearly in their plane (see :data:`MIN_GUIDE_COS`): each prism
     is offset on its own (a mitre at each corner), which holds such twisted pieces where the
     shared cap sheets of :func:`_shell` may not."""
-    corners_b, fine, lam = sub_triangles(k, samples)          # (T,3,3), (T,M), (M,3)
+    corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples)
     T = len(corners_b)
-    P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
-    N = patch_mesh.normals[patch_mesh.faces[fids]]
-    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
-
-    hs = h[:, fine]                                            # (F, T, M)
-    corner_idx = np.argmax(lam, axis=0)                        # fine points at the corners
-    H = hs[:, :, corner_idx]                                   # (F, T, 3) h at the corners
-    dev = hs - np.einsum("ma,fta->ftm", lam, H)
-    d_plus, d_minus = dev.max(axis=2), -dev.min(axis=2)
-    pad = MARGIN_REL * (d_plus + d_minus) + MARGIN_ABS * edge[:, None]
     lo, hi = -(d_minus + pad), d_plus + pad                    # (F, T)
 
     pf = np.einsum("tai,fik->ftak", corners_b, P)              # flat sub-corners (F,T,3,3)
