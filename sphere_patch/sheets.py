@@ -172,7 +172,7 @@ def sheet_spreads(a, prism_patch, blockers=()):
     # q's own piece may leave q by the second-order gap between its flat walls and the
     # curved guide surfaces between prisms of a patch, far less than this
     margin = SEPARATION_MARGIN * a["prism_diameter"]
-    lo, hi = corners.min(axis=1) - margin[:, None], corners.max(axis=1) + margin[:, None]
+    box_lo, box_hi = corners.min(axis=1) - margin[:, None], corners.max(axis=1) + margin[:, None]
     isolated = np.ones(Q, dtype=bool)
     for lo, hi in blockers:
         isolated &= ~_ball_meets_box(centre, radius, np.asarray(lo), np.asarray(hi))
@@ -193,7 +193,7 @@ def sheet_spreads(a, prism_patch, blockers=()):
             other = np.flatnonzero(prism_patch[i] != prism_patch[j])
             io, jo = i[other], j[other]
             # boxes apart (the cheap test first), else a face plane apart
-            other = other[np.all((lo[io] <= hi[jo]) & (lo[jo] <= hi[io]), axis=1)]
+            other = other[np.all((box_lo[io] <= box_hi[jo]) & (box_lo[jo] <= box_hi[io]), axis=1)]
             sep = _separated(planes, corners, margin, i[other], j[other])
             rest = other[~sep & convex[j[other]]]
             sep[~sep & convex[j[other]]] = _separated(planes, corners, margin, j[rest], i[rest])

@@ -70,3 +70,20 @@ def test_stop_spreads_bound_the_normals_they_claim(name, request):
         assert np.all(angle[inside] <= stop[qq][inside] + 1e-9), name
         checked += inside.sum()
     assert checked > 0.5 * len(x)   # most samples lie in a prism that may stop the walk
+
+
+def test_other_shapes_near_a_prism_forbid_its_stop():
+    """A box of another shape over part of the mesh makes the prisms near it never stop the
+    walk there; a box far away changes nothing."""
+    m = torus(12, 8)
+    h, a, spread, stop = analysed(m)
+    far = [(np.array([50.0, 50.0, 50.0]), np.array([51.0, 51.0, 51.0]))]
+    s2, t2 = sheets.sheet_spreads(a, h.patch, far)
+    assert np.array_equal(s2, spread) and np.array_equal(t2, stop)
+    box = [(np.array([1.5, -0.5, -2.0]), np.array([4.0, 0.5, 2.0]))]
+    s3, t3 = sheets.sheet_spreads(a, h.patch, box)
+    centre, radius = a["ball"][:, :3], a["ball"][:, 3]
+    near = np.linalg.norm(centre - np.clip(centre, *box[0]), axis=1) <= radius
+    assert near.any() and (~near).any()
+    assert np.all(s3[near] == np.pi / 2) and np.all(t3[near] == np.pi / 2)
+    assert np.array_equal(s3[~near], spread[~near]) and np.array_equal(t3[~near], stop[~near])
