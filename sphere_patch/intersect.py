@@ -79,8 +79,8 @@ class PatchSet:
     the patch, INVALID on a boundary); ``guess[12q ..]`` the plane through the surface points
     at its sub-triangle's corners and the affine map from space to the patch's (b1, b2) of
     the projection onto it (Newton's start, :func:`guess_maps`; rows Q + f hold patch f's
-    level set T(s_mid)); ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball holding it and
-    ``cone[4q ..]`` the axis of the surface normals around it and the sine of their spread
+    level set T(s_mid)); ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball
+    holding it and ``cone[4q ..]`` the axis of the surface normals around it and the sine of their spread
     inside the prism, ``sin_spread[q]`` that of their spread in the ball, which decide whether
     a hit found through it ends the walk (:mod:`sphere_patch.sheets`); ``prism_local[q]``:
     its patch's k (high 16 bits) and its index among that patch's prisms;
