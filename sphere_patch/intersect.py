@@ -70,9 +70,8 @@ class PatchSet:
     """What the kernel needs to know about the patches in a scene.
 
     Per patch: ``table`` (every patch's constants), ``diameter`` (its size, for the
-    acceptance tolerance), ``s_mid`` (its mean offset, for Newton's start when the patch is
-    reached without crossing one of its prisms) and ``neighbor[3f + e]`` (the patch across
-    edge e, corners e and e+1, of patch f; INVALID on boundaries).
+    acceptance tolerance) and ``neighbor[3f + e]`` (the patch across edge e, corners e and
+    e+1, of patch f; INVALID on boundaries).
 
     Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch): ``prism_patch[q]``, the patch;
     ``wall_patch[3q + a]``, the patch across its wall a (INTERNAL where the wall lies inside
@@ -91,7 +90,6 @@ class PatchSet:
 
     table: object
     diameter: object
-    s_mid: object
     neighbor: object
     prism_patch: object
     wall_patch: object
@@ -580,10 +578,10 @@ class Hit:
 
 def patch_arrays(patch_mesh, hulls):
     """Host-side (NumPy) arrays of the kernel for one PatchMesh and its prisms: per patch
-    ``diameter`` (of the union of its prisms), ``s_mid`` and ``neighbor`` (F, 3) (INVALID on
-    boundaries) and ``patch_guess`` (F, 12); per prism ``wall_patch`` (Q, 3), ``prism_guess``
-    (Q, 12) (:func:`guess_maps`), ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3)
-    and ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
+    ``diameter`` (of the union of its prisms), ``neighbor`` (F, 3) (INVALID on boundaries)
+    and ``patch_guess`` (F, 12) (:func:`guess_maps` of its level set at its mean offset); per
+    prism ``wall_patch`` (Q, 3), ``prism_guess`` (Q, 12), ``prism_diameter`` (Q,), ``ball``
+    (Q, 4), the normal cones ``cone_axis`` (Q, 3) and ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
     (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
     from . import sheets
     from .creases import position_interior_edges
@@ -597,8 +595,8 @@ def patch_arrays(patch_mesh, hulls):
     diameter = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), 0.0)
     s_mid = np.zeros(F)
     s_mid[hulls.patch] = hulls.s_mean
-    corners = patch_mesh.faces
-    level_set = patch_mesh.vertices[corners] + s_mid[:, None, None] * patch_mesh.normals[corners]
+    fv = patch_mesh.faces
+    level_set = patch_mesh.vertices[fv] + s_mid[:, None, None] * patch_mesh.normals[fv]
     # neighbour[f, e]: the face across edge (e, e+1) of face f
     # matched by position: across a sharp edge (split vertices) the surface goes on, too
     neighbor = np.full((F, 3), INVALID, dtype=np.uint32)
@@ -622,7 +620,7 @@ def patch_arrays(patch_mesh, hulls):
     else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
         axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
         planes, convex = np.zeros((Q, 8, 4)), np.zeros(Q, dtype=bool)
-    return {"diameter": diameter, "s_mid": s_mid, "neighbor": neighbor,
+    return {"diameter": diameter, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
             "patch_guess": guess_maps(level_set, np.broadcast_to(np.eye(3), (F, 3, 3))),
@@ -677,7 +675,7 @@ def build_patch_set(table, a, prism_patch, hulls, reach, Float, blockers=()) -> 
     sin_of = lambda angle: np.where(angle < np.pi / 2, np.sin(angle), 2.0)
     flat = lambda key, T: T(np.asarray(a[key]).ravel())
     return PatchSet(table=table,
-                    diameter=flat("diameter", Float), s_mid=flat("s_mid", Float),
+                    diameter=flat("diameter", Float),
                     neighbor=flat("neighbor", mi.UInt32),
                     prism_patch=mi.UInt32(np.asarray(prism_patch, dtype=np.uint32)),
                     wall_patch=flat("wall_patch", mi.UInt32),
