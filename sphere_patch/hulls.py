@@ -277,6 +277,40 @@ def _on_edges(bary):
     return np.stack([bary[:, (e + 2) % 3] <= 0.0 for e in range(3)], axis=1)
 
 
+def _prism_faces(corners, flat, face_normal):
+    """(Q, 8, 3) triangles of each prism as indices into its 6 ``corners`` (Q, 6, 3), wound
+    outwards: the two caps, then per sub-triangle edge (i, j) the quad B_i B_j T_j T_i split
+    along its outer diagonal, the one whose midpoint lies further out across the edge (away
+    from the opposite corner of the flat sub-triangle ``flat`` (Q, 3, 3), within the plane of
+    ``face_normal`` (Q, 3)), so that the two triangles hold the bilinear wall."""
+    walls = []
+    for i in range(3):   # the three edges of every prism at once
+        j, kk = (i + 1) % 3, (i + 2) % 3
+        out = np.cross(flat[:, j] - flat[:, i], face_normal)
+        out *= np.sign(np.einsum("pk,pk->p", out, flat[:, i] - flat[:, kk]))[:, None]
+        m1 = 0.5 * (corners[:, i] + corners[:, 3 + j])         # diagonal B_i - T_j
+        m2 = 0.5 * (corners[:, 3 + i] + corners[:, j])         # diagonal T_i - B_j
+        use1 = np.einsum("pk,pk->p", m1 - m2, out) >= 0
+        Bi, Bj, Ti, Tj = i, j, 3 + i, 3 + j
+        walls += [np.where(use1[:, None], [Bi, Bj, Tj], [Bi, Bj, Ti]),
+                  np.where(use1[:, None], [Bi, Tj, Ti], [Bj, Tj, Ti])]
+    Q = len(corners)
+    return np.concatenate([np.broadcast_to(_CAPS, (Q, 2, 3)), np.stack(walls, axis=1)],
+                          axis=1).astype(np.int8)
+
+
+def _wall_edges(corners_b):
+    """(T, 3) int8: the patch edge (e joins corners e and e+1) under wall a (sub-edge a ->
+    a+1) of each sub-triangle, where both its ends have no weight on corner e+2; else -1."""
+    zero = corners_b <= 0.0                                    # (T, 3 corners, 3 weights)
+    wall_edge = -np.ones((len(corners_b), 3), dtype=np.int8)
+    for a in range(3):
+        both = zero[:, a] & zero[:, (a + 1) % 3]
+        for e in range(3):
+            wall_edge[both[:, (e + 2) % 3], a] = e
+    return wall_edge
+
+
 def _deviations(patch_mesh, fids, h, k, samples):
     """Per sub-triangle of the patches ``fids`` (offsets h on the grid of ``k * samples``
     steps): its corners' barycentrics (T, 3, 3), the patches' corners P and normals N
@@ -364,34 +398,13 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     bottom, top = both[:, :G], both[:, G:]
     corners = np.concatenate([bottom[:, tris], top[:, tris]], axis=2)   # (F, T, 6, 3)
 
-    # Walls of the prism polyhedra: for edge (i, j), quad B_i B_j T_j T_i split along its
-    # outer diagonal (the one whose midpoint lies further out across the edge, within the
-    # face plane), so each prism is convex where its quads are nearly planar.
+    # each prism as a closed polyhedron (convex where its wall quads are nearly planar)
     pf = np.einsum("tai,fik->ftak", corners_b, P).reshape(-1, 3, 3)   # flat sub-corners
     cq = corners.reshape(-1, 6, 3)
-    fnq = np.repeat(fn, T, axis=0)
-    walls = []
-    for i in range(3):
-        j, kk = (i + 1) % 3, (i + 2) % 3
-        o = np.cross(pf[:, j] - pf[:, i], fnq)
-        o *= np.sign(np.einsum("pk,pk->p", o, pf[:, i] - pf[:, kk]))[:, None]
-        use1 = np.einsum("pk,pk->p", 0.5 * (cq[:, i] + cq[:, 3 + j]) - 0.5 * (cq[:, 3 + i] + cq[:, j]), o) >= 0
-        Bi, Bj, Ti, Tj = i, j, 3 + i, 3 + j
-        walls += [np.where(use1[:, None], [Bi, Bj, Tj], [Bi, Bj, Ti]),
-                  np.where(use1[:, None], [Bi, Tj, Ti], [Bj, Tj, Ti])]
     Q = F * T
-    prism_faces = np.concatenate([np.broadcast_to(_CAPS, (Q, 2, 3)), np.stack(walls, axis=1)],
-                                 axis=1).astype(np.int8)                       # (Q, 8, 3)
+    prism_faces = _prism_faces(cq, pf, np.repeat(fn, T, axis=0))       # (Q, 8, 3)
     diameter = np.max(np.linalg.norm(cq[:, :, None] - cq[:, None, :], axis=-1), axis=(1, 2))
-
-    # wall a (sub-edge a -> a+1) lies on patch edge e (corners e, e+1) where both its ends
-    # have no weight on corner e+2
-    zero = corners_b <= 0.0                                    # (T, 3 corners, 3 weights)
-    wall_edge = -np.ones((T, 3), dtype=np.int8)
-    for a in range(3):
-        both_zero = zero[:, a] & zero[:, (a + 1) % 3]
-        for e in range(3):
-            wall_edge[both_zero[:, (e + 2) % 3], a] = e
+    wall_edge = _wall_edges(corners_b)
 
     # What Embree traces: per patch the boundary of the union of its prisms, the two cap
     # sheets (sub-triangles sharing grid points, so they meet without gaps) and the walls
@@ -449,41 +462,16 @@ def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
     ulps = 4.0 * 2.0 ** -24 * np.abs(centre).max(axis=2)
     growth = np.maximum(HULL_GROWTH, ulps / np.maximum(radius, 1e-300))
     corners = centre + (1.0 + growth[:, :, None]) * (corners - centre)
-    bottom, top = corners[:, :3], corners[:, 3:]
 
-    # Walls: for edge (i, j), quad B_i B_j T_j T_i. Outer diagonal = the one whose midpoint
-    # lies further from the opposite corner, measured across the edge within the face plane.
-    Pq = pf.reshape(-1, 3, 3)
-    fn = np.repeat(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), T, axis=0)
-    walls = []
-    for i in range(3):   # the three edges of every prism at once
-        j, kk = (i + 1) % 3, (i + 2) % 3
-        e = Pq[:, j] - Pq[:, i]
-        out = np.cross(e, fn)                                  # in-plane, away from corner kk
-        out *= np.sign(np.einsum("pk,pk->p", out, Pq[:, i] - Pq[:, kk]))[:, None]
-        m1 = 0.5 * (bottom[:, i] + top[:, j])                  # diagonal B_i - T_j
-        m2 = 0.5 * (top[:, i] + bottom[:, j])                  # diagonal T_i - B_j
-        use1 = np.einsum("pk,pk->p", m1 - m2, out) >= 0
-        Bi, Bj, Ti, Tj = i, j, 3 + i, 3 + j
-        t1 = np.where(use1[:, None], [Bi, Bj, Tj], [Bi, Bj, Ti])
-        t2 = np.where(use1[:, None], [Bi, Tj, Ti], [Bj, Tj, Ti])
-        walls += [t1, t2]
     Q = len(corners)
-    local = np.concatenate([np.broadcast_to(_CAPS, (Q, 2, 3)), np.stack(walls, axis=1)], axis=1)
+    local = _prism_faces(corners, pf.reshape(-1, 3, 3),
+                         np.repeat(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), T, axis=0))
     faces = (local + 6 * np.arange(Q)[:, None, None]).reshape(-1, 3)
     diameter = np.max(np.linalg.norm(corners[:, :, None] - corners[:, None, :], axis=-1), axis=(1, 2))
-
-    # wall a (sub-edge a -> a+1) lies on patch edge e (corners e, e+1) where both its ends
-    # have no weight on corner e+2
-    zero = corners_b <= 0.0                                    # (T, 3 corners, 3 weights)
-    wall_edge = -np.ones((T, 3), dtype=np.int8)
-    for a in range(3):
-        both = zero[:, a] & zero[:, (a + 1) % 3]               # (T, 3): weight w zero at both
-        for e in range(3):
-            wall_edge[both[:, (e + 2) % 3], a] = e
+    wall_edge = _wall_edges(corners_b)
     return Hulls(vertices=corners.reshape(-1, 3), faces=faces.astype(np.int64),
                  face_prism=np.repeat(np.arange(Q), 8), face_kind=np.tile(np.arange(8, dtype=np.int8), Q),
-                 corners=corners, prism_faces=local.astype(np.int8),
+                 corners=corners, prism_faces=local,
                  patch=np.repeat(fids, T),
                  corner_bary=np.broadcast_to(corners_b, (len(fids), T, 3, 3)).reshape(-1, 3, 3).copy(),
                  surface_corners=surf.reshape(-1, 3, 3),

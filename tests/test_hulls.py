@@ -37,7 +37,7 @@ def torus(n_ring, n_tube, major=2.0, minor=1.0):
 
 def shells(hulls, faces):
     """(len(faces), n, 3, 3): the shell of each of these patches, the triangles Embree traces
-    for it (patches of one level k have the same number)."""
+    for it (callers pass patches with the same number of them)."""
     tri = hulls.vertices[hulls.faces]
     patch = hulls.patch[hulls.face_prism]
     order = np.argsort(patch, kind="stable")
