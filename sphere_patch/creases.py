@@ -201,22 +201,20 @@ class SharpTable:
     """Dr.Jit table of a construction with sharp edges: the base table and per-face flags."""
 
     base: object
-    sharp: list          # 3 Float arrays (1.0 where edge e of the face is sharp)
+    sharp: object        # PackedRows: per face 1.0 where edge e is sharp (e = 0, 1, 2)
     count: int
 
     @classmethod
     def make(cls, base_class, table, Float):
         base_np = {k: v for k, v in table.items() if not k.startswith("_")}
+        from .surface import PackedRows
+
         return cls(base=base_class.from_numpy(base_np, Float),
-                   sharp=[Float(np.ascontiguousarray(table["_sharp"][:, e])) for e in range(3)],
+                   sharp=PackedRows.from_blocks([table["_sharp"]], Float),
                    count=len(table["_sharp"]))
 
     def fetch(self, face, active=True):
-        import drjit as dr
-
-        Float = type(self.sharp[0])
-        return SharpPatch(self.base.fetch(face, active),
-                          [dr.gather(Float, s, face, active) for s in self.sharp])
+        return SharpPatch(self.base.fetch(face, active), self.sharp.fetch(face, active))
 
 
 class SharpPatch:

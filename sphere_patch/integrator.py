@@ -36,6 +36,7 @@ import numpy as np
 
 from . import sheets
 from .intersect import INTERNAL, INVALID, Origin, PatchSet, build_patch_set, patch_arrays, trace
+from .surface import pooled
 
 
 def mis_weight(pdf_a, pdf_b):
@@ -97,8 +98,8 @@ def scene_geometry(scene, shape_class):
                          hull_list, max(s.hulls.diameter.max() for s in shapes), mi.Float,
                          blockers)
     return SceneGeometry(ps=ps, shapes=shapes,
-                         patch_shape=mi.UInt32(np.concatenate(shape_idx)),
-                         corner_uv=mi.Float(np.concatenate(uvs).ravel()))
+                         patch_shape=pooled(mi.UInt32(np.concatenate(shape_idx))),
+                         corner_uv=pooled(mi.Float(np.concatenate(uvs).ravel())))
 
 
 def make_integrator_class(shape_class):

@@ -30,7 +30,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .surface import array_types, surface_normal
+from .surface import PackedRows, array_types, pooled, surface_normal
 
 #: Newton iterations per candidate (the loop stops earlier when converged; see the benchmark
 #: for the count actually needed).
@@ -63,6 +63,12 @@ STEP_EPS = 2.0 ** -20
 INVALID = 0xFFFFFFFF
 #: ``wall_patch`` of a wall between two prisms of the same patch.
 INTERNAL = 0xFFFFFFFE
+#: Layout of a prism's record in ``PatchSet.prisms`` (one packet of four values each):
+#: Newton's guess map (plane, then the affine maps x -> b1, x -> b2), the normal cone (axis,
+#: sin stop), the ball (centre, radius), the clearance (thresholds W, sin alpha), then
+#: (diameter, sin spread, k << 16 | local index, patch) and the patches across its three
+#: walls (the last two packets' integers stored bit for bit).
+PLANE, MAP1, MAP2, CONE, BALL, CLEAR, INFO, WALLS = range(8)
 
 
 @dataclasses.dataclass
@@ -71,36 +77,29 @@ class PatchSet:
 
     Per patch: ``table`` (every patch's constants), ``diameter`` (its size, for the
     acceptance tolerance) and ``neighbor[3f + e]`` (the patch across edge e, corners e and
-    e+1, of patch f; INVALID on boundaries).
+    e+1, of patch f; INVALID on boundaries); ``patch_first[f]`` and ``patch_level[f]``: the
+    first prism of patch f and its k.
 
-    Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch): ``prism_patch[q]``, the patch;
-    ``wall_patch[3q + a]``, the patch across its wall a (INTERNAL where the wall lies inside
-    the patch, INVALID on a boundary); ``guess[12q ..]`` the plane through the surface points
-    at its sub-triangle's corners and the affine map from space to the patch's (b1, b2) of
-    the projection onto it (Newton's start, :func:`guess_maps`; rows Q + f hold patch f's
-    level set T(s_mid)); ``prism_diameter[q]``; ``ball[4q ..]`` centre and radius of a ball
-    holding it and ``cone[4q ..]`` the axis of the surface normals around it and the sine of their spread
-    inside the prism, ``sin_spread[q]`` that of their spread in the ball, which decide whether
-    a hit found through it ends the walk (:mod:`sphere_patch.sheets`); ``prism_local[q]``:
-    its patch's k (high 16 bits) and its index among that patch's prisms;
-    ``patch_first[f]`` and ``patch_level[f]``: the first prism of patch f and its k.
-    Per triangle of the hull meshes: ``face_prism`` and ``face_kind`` (which face of its
-    prism). ``hulls`` lists ``(mi.ShapePtr, first triangle)`` for each hull mesh in the scene;
-    ``reach`` is the largest prism diameter."""
+    Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch), one record of ``prisms``
+    (:class:`~sphere_patch.surface.PackedRows`, packets named by :data:`PLANE` ..
+    :data:`WALLS`): the plane through the surface points at its sub-triangle's corners and
+    the affine map from space to the patch's (b1, b2) of the projection onto it (Newton's
+    start, :func:`guess_maps`; rows Q + f hold patch f's level set T(s_mid) instead); the
+    axis of the surface normals around it and the sine of their spread inside it, the
+    centre and radius of a ball holding it, its clearance thresholds and own cone, and the
+    sine of the spread in the ball, which decide whether a hit found through it ends the
+    walk (:mod:`sphere_patch.sheets`); its diameter, its patch's k (high 16 bits) and its
+    index among that patch's prisms, its patch, and the patch across each wall a (INTERNAL
+    where the wall lies inside the patch, INVALID on a boundary).
+    Per triangle of the hull meshes: ``face_code``, its prism << 3 | which face of that
+    prism it is. ``hulls`` lists ``(mi.ShapePtr, first triangle)`` for each hull mesh in the
+    scene; ``reach`` is the largest prism diameter."""
 
     table: object
     diameter: object
     neighbor: object
-    prism_patch: object
-    wall_patch: object
-    guess: object
-    prism_diameter: object
-    ball: object
-    cone: object
-    sin_spread: object
-    prism_local: object
-    face_prism: object
-    face_kind: object
+    prisms: object
+    face_code: object
     patch_first: object
     patch_level: object
     hulls: list
@@ -116,8 +115,16 @@ class PatchSet:
             mine = pi.is_valid() & (pi.shape == ptr)
             is_hull |= mine
             face = dr.select(mine, first + pi.prim_index, face)
-        return (is_hull, dr.gather(mi.UInt32, self.face_prism, face, is_hull),
-                dr.gather(mi.UInt32, self.face_kind, face, is_hull))
+        code = dr.gather(mi.UInt32, self.face_code, face, is_hull)
+        return is_hull, code >> 3, code & 7
+
+    def record(self, prism, packet, active=True):
+        """One packet of prism records (a ``mi.Vector4f``)."""
+        return mi.Vector4f(self.prisms.packet(prism, packet, active))
+
+
+def _bits(x):
+    return dr.reinterpret_array(mi.UInt32, x)
 
 
 def _frame(d):
@@ -131,7 +138,7 @@ def _frame(d):
             Array3(b, sign + d.y * d.y * a, -d.y))
 
 
-def _initial_guesses(ps, patch, candidate, prism, from_prism, o, d, t_entry, active):
+def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_entry, active):
     """Two starting points for Newton, whether the ray is oblique to the patch, the size of
     the prism (or patch) and the map from ray parameter to barycentrics.
 
@@ -149,9 +156,9 @@ def _initial_guesses(ps, patch, candidate, prism, from_prism, o, d, t_entry, act
     Array4 = _array4(Float)
     Array3 = type(o)
     row = dr.select(from_prism, prism, ps.prism_count + candidate)
-    plane = dr.gather(Array4, ps.guess, row * 3, active)       # unit normal, offset
-    m1 = dr.gather(Array4, ps.guess, row * 3 + 1, active)      # b1 = m1.xyz . x + m1.w
-    m2 = dr.gather(Array4, ps.guess, row * 3 + 2, active)
+    plane = Array4(ps.record(row, PLANE, active))     # unit normal, offset
+    m1 = Array4(ps.record(row, MAP1, active))         # b1 = m1.xyz . x + m1.w
+    m2 = Array4(ps.record(row, MAP2, active))
     nrm = Array3(plane.x, plane.y, plane.z)
     dn = dr.dot(d, nrm)
     cos = dr.abs(dn)
@@ -163,8 +170,8 @@ def _initial_guesses(ps, patch, candidate, prism, from_prism, o, d, t_entry, act
         return _clamp(dr.dot(Array3(m1.x, m1.y, m1.z), x) + m1.w,
                       dr.dot(Array3(m2.x, m2.y, m2.z), x) + m2.w, 0.0)
 
-    far = dr.gather(Float, ps.prism_diameter, prism, from_prism)
-    far = dr.select(from_prism, far, dr.gather(Float, ps.diameter, candidate, active))
+    far = dr.select(from_prism, Float(prism_diameter),
+                    dr.gather(Float, ps.diameter, candidate, active & ~from_prism))
     return (bary(dr.select(steep, t_plane, t_entry)),
             bary(dr.select(steep, t_entry, t_entry + 0.5 * far)), cos < 0.5, far, bary)
 
@@ -305,21 +312,40 @@ class TraceResult:
     dr2: object
 
 
-def _final(ps, prism, b1, b2, point, d, active):
+@dr.syntax
+def _final(ps, prism, b1, b2, point, x_c, d, active):
     """Whether a hit at ``point`` (barycentrics b1, b2 of the patch of ``prism``) of a ray of
-    direction d, whose walk has seen every crossing up to one of that prism, is the nearest:
-    the hit is on the prism's own piece of surface and the ray meets the sheet through the
-    prism only once, or the hit is in the prism's ball and the ray meets the sheet there only
-    once (:mod:`sphere_patch.sheets`)."""
+    direction d, whose walk has seen every crossing up to one of that prism at ``x_c``, is the
+    nearest: the hit is on the prism's own piece of surface and the ray meets the sheet
+    through the prism only once (steep against the normals of every patch whose prisms come
+    near, or, where the segment from x_c stays clear of those prisms, against the prism's own
+    normals), or the hit is in the prism's ball and the ray meets the sheet there only once
+    (:mod:`sphere_patch.sheets`)."""
     dv = mi.Vector3f(d)
-    code = dr.gather(mi.UInt32, ps.prism_local, prism, active)
-    cone = dr.gather(mi.Vector4f, ps.cone, prism, active)       # axis, sin(stop)
-    ball = dr.gather(mi.Vector4f, ps.ball, prism, active)
-    sin_spread = dr.gather(mi.Float, ps.sin_spread, prism, active)
+    cone = ps.record(prism, CONE, active)          # axis, sin(stop)
+    ball = ps.record(prism, BALL, active)
+    info = ps.record(prism, INFO, active)
+    code = _bits(info.z)
     steep = dr.abs(dr.dot(dv, mi.Vector3f(cone.x, cone.y, cone.z)))
     own = sub_triangle(b1, b2, code >> 16) == (code & 0xFFFF)
-    return active & ((own & (steep > cone.w)) |
-                     ((steep > sin_spread) & _in_ball(mi.Point3f(point), ball)))
+    near = own & (steep <= cone.w)
+    clear = mi.Bool(False)
+    if near:
+        w = ps.record(prism, CLEAR, near)          # thresholds W, sin(alpha)
+        m1 = ps.record(prism, MAP1, near)
+        m2 = ps.record(prism, MAP2, near)
+
+        def mapped(x):
+            c1 = dr.dot(mi.Vector3f(m1.x, m1.y, m1.z), x) + m1.w
+            c2 = dr.dot(mi.Vector3f(m2.x, m2.y, m2.z), x) + m2.w
+            return c1, c2, 1.0 - c1 - c2
+
+        e1, e2, e3 = mapped(mi.Vector3f(x_c))
+        h1, h2, h3 = mapped(mi.Vector3f(point))
+        clear = near & (steep > w.w) & (dr.minimum(e1, h1) > w.x) & \
+            (dr.minimum(e2, h2) > w.y) & (dr.minimum(e3, h3) > w.z)
+    return active & ((own & (steep > cone.w)) | clear |
+                     ((steep > info.y) & _in_ball(mi.Point3f(point), ball)))
 
 
 def _in_ball(x, ball):
@@ -376,11 +402,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         level = dr.gather(mi.UInt32, ps.patch_level, origin.patch, leaving)
         q0 = dr.gather(mi.UInt32, ps.patch_first, origin.patch, leaving) + \
             sub_triangle(origin.b1, origin.b2, level)
-        cone = dr.gather(mi.Vector4f, ps.cone, q0, leaving)
-        ball = dr.gather(mi.Vector4f, ps.ball, q0, leaving)
+        cone = ps.record(q0, CONE, leaving)
+        ball = ps.record(q0, BALL, leaving)
         once = leaving & _in_ball(mi.Point3f(o), ball) & (
             dr.abs(dr.dot(mi.Vector3f(d), mi.Vector3f(cone.x, cone.y, cone.z))) >
-            dr.gather(mi.Float, ps.sin_spread, q0, leaving))
+            ps.record(q0, INFO, leaving).y)
         oc = mi.Point3f(ball.x, ball.y, ball.z) - mi.Point3f(o)
         tc = dr.dot(oc, mi.Vector3f(d))
         t_exit = tc + dr.safe_sqrt(ball.w * ball.w - (dr.squared_norm(oc) - tc * tc))
@@ -422,13 +448,17 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
         is_hull, prism, local = ps.classify(pi)
         is_hull &= hit
+        info = ps.record(prism, INFO, is_hull)      # diameter, sin spread, local code, patch
         # Past the best hit (the walk goes on to `reach` to see the exits of prisms holding
         # the origin) only a prism entered before it can hold a nearer one: its entry lies
         # less than its diameter before this crossing.
-        is_useful = is_hull & (t_c - dr.gather(Float, ps.prism_diameter, prism, is_hull) < best_t)
+        is_useful = is_hull & (t_c - Float(info.x) < best_t)
         wall = is_useful & (local >= 2)
-        wall_neighbor = dr.gather(mi.UInt32, ps.wall_patch, prism * 3 + (local - 2) // 2, wall)
-        crossed = dr.gather(mi.UInt32, ps.prism_patch, prism, is_hull)
+        across_wall = ps.record(prism, WALLS, wall)
+        side = (local - 2) // 2
+        wall_neighbor = _bits(dr.select(side == 0, across_wall.x,
+                                        dr.select(side == 1, across_wall.y, across_wall.z)))
+        crossed = _bits(info.w)
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         # The patch just tested is not tested again where the walk only leaves the prism it
         # was tested from, or passes into the next prism of the same patch; a ray that comes
@@ -444,7 +474,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             diameter = dr.gather(Float, ps.diameter, candidate, test)
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique, far, to_bary = _initial_guesses(
-                ps, patch, candidate, prism, test & ~use_pending, o, d, t_in, test)
+                ps, candidate, prism, test & ~use_pending, info.x, o, d, t_in, test)
             res = newton_patch(patch, o, d, e1, e2, first[0], first[1], diameter, test,
                                iterations)
             newton_its += res.iterations
@@ -489,7 +519,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # patch through which the ray meets the sheet only once (:mod:`sphere_patch.sheets`).
         check = is_useful & ~use_pending & (t_c >= t_reach) & (best_patch == crossed)
         if check:
-            stop = _final(ps, prism, best_b1, best_b2, best_p, d, check)
+            stop = _final(ps, prism, best_b1, best_b2, best_p, o + t_c * d, d, check)
         if dr.hint(others, mode="scalar"):
             if hit & ~is_hull & (t_c < best_t):
                 # An ordinary shape: opaque, so nothing behind it matters.
@@ -670,26 +700,38 @@ def build_patch_set(table, a, prism_patch, hulls, reach, Float, blockers=()) -> 
     :func:`sphere_patch.sheets.sheet_spreads`)."""
     from .sheets import sheet_spreads
 
-    spread, stop = sheet_spreads(a, prism_patch, blockers)
+    spread, stop, clear = sheet_spreads(a, prism_patch, blockers)
     # where the walk never stops (spread pi/2): 2, which no |cos| exceeds, even rounded
     sin_of = lambda angle: np.where(angle < np.pi / 2, np.sin(angle), 2.0)
     flat = lambda key, T: T(np.asarray(a[key]).ravel())
+    Q, F = len(prism_patch), len(a["diameter"])
+    rec = np.zeros((Q + F, 4 * (WALLS + 1)), np.float32)
+    guess = np.concatenate([a["prism_guess"], a["patch_guess"]])
+    rec[:, 4 * PLANE:4 * MAP2 + 4] = guess
+    rec[:Q, 4 * CONE:4 * CONE + 3] = a["cone_axis"]
+    rec[:Q, 4 * CONE + 3] = sin_of(stop)
+    rec[:Q, 4 * BALL:4 * BALL + 4] = a["ball"]
+    rec[:Q, 4 * CLEAR:4 * CLEAR + 3] = clear[:, :3]
+    rec[:Q, 4 * CLEAR + 3] = sin_of(clear[:, 3])
+    rec[:Q, 4 * INFO] = a["prism_diameter"]
+    rec[:Q, 4 * INFO + 1] = sin_of(spread)
+    bits = rec.view(np.uint32)
+    bits[:Q, 4 * INFO + 2] = (a["prism_level"].astype(np.uint32) << 16) | \
+        a["prism_local"].astype(np.uint32)
+    bits[:Q, 4 * INFO + 3] = np.asarray(prism_patch, dtype=np.uint32)
+    bits[:Q, 4 * WALLS:4 * WALLS + 3] = np.asarray(a["wall_patch"], np.uint32).reshape(Q, 3)
+    prisms = PackedRows.from_rows(rec, mi.Float)
+    face_prism = np.asarray(a["face_prism"], np.uint64)
+    if len(face_prism) and face_prism.max() >= 2 ** 29:
+        raise ValueError(f"{face_prism.max() + 1} prisms: more than the kernel's 2^29")
+    face_code = (face_prism << 3) | np.asarray(a["face_kind"], np.uint64)
     return PatchSet(table=table,
-                    diameter=flat("diameter", Float),
-                    neighbor=flat("neighbor", mi.UInt32),
-                    prism_patch=mi.UInt32(np.asarray(prism_patch, dtype=np.uint32)),
-                    wall_patch=flat("wall_patch", mi.UInt32),
-                    guess=Float(np.concatenate([a["prism_guess"], a["patch_guess"]]).ravel()),
-                    prism_count=len(prism_patch),
-                    prism_diameter=flat("prism_diameter", Float),
-                    ball=flat("ball", mi.Float),
-                    cone=mi.Float(np.concatenate([a["cone_axis"], sin_of(stop)[:, None]], 1).ravel()),
-                    sin_spread=mi.Float(sin_of(spread)),
-                    prism_local=mi.UInt32((a["prism_level"].astype(np.uint32) << 16) |
-                                          a["prism_local"].astype(np.uint32)),
-                    face_prism=flat("face_prism", mi.UInt32), face_kind=flat("face_kind", mi.UInt32),
-                    patch_first=flat("patch_first", mi.UInt32),
-                    patch_level=flat("patch_level", mi.UInt32),
+                    diameter=pooled(flat("diameter", Float)),
+                    neighbor=pooled(flat("neighbor", mi.UInt32)),
+                    prisms=prisms, face_code=pooled(mi.UInt32(face_code.astype(np.uint32))),
+                    prism_count=Q,
+                    patch_first=pooled(flat("patch_first", mi.UInt32)),
+                    patch_level=pooled(flat("patch_level", mi.UInt32)),
                     hulls=hulls, reach=float(reach))
 
 

@@ -4,23 +4,37 @@ of the surface around them (NumPy, once per scene).
 The walk over prism crossings (:func:`sphere_patch.intersect.trace`) normally goes on past a
 hit until no nearer one is possible, which costs one more Embree query per ray. It may stop
 at a hit x_h once it has seen every crossing up to one at t_c and can show that the surface
-has no point on the segment between the ray points at t_c and t_h. Two ways, both resting on
+has no point on the segment between the ray points at t_c and t_h. Three ways, all resting on
 one fact: a connected sheet of surface whose true normals all lie within an angle Delta of an
 axis a is a graph over the plane normal to a, and a line that makes an angle of more than
 Delta with that plane crosses it at most once (along the line, the height above the plane
 grows faster than the sheet's).
 
-*Own prism* (the common case). Let the crossing at t_c be of prism q (a convex one,
-:func:`prism_planes`) and x_h lie on q's own piece of surface, which q holds up to the
-second-order gap of its walls between prisms of a patch: the segment lies in q grown by
-that gap (:data:`SEPARATION_MARGIN` bounds it). The surface there is q's own piece, its
-continuation across those walls, and the pieces of other patches whose prisms come that
-near (:func:`_separated`). Call q *isolated* when those patches all share a vertex with q's patch
-(its *vertex star*) and no other shape of the scene comes near: the surface in q is then one
-sheet, and its normals lie within ``stop_q = max(alpha_q, max_p angle(axis_q, axis_p) +
-alpha_p)`` of axis_q, over the other-patch prisms p that overlap q, where (axis, alpha) are
-normal cones sampled on each sub-triangle grown by :data:`CONE_GROW` (which holds the
-same-patch overlaps). So ``|d . axis_q| > sin(stop_q)`` makes x_h the nearest hit.
+*Own prism* (the common case). Let the crossing at t_c be of prism q and x_h lie on q's own
+piece of surface, which q holds up to the second-order gap of its walls between prisms of a
+patch: the segment lies in the convex hull of q's corners grown by that gap
+(:data:`SEPARATION_MARGIN` bounds it). Its walls are quads split in two, not quite planar,
+so q need not be convex; where the hull reaches out of q by more than :data:`CONVEX_TOL` of
+q's size, q does not stop the walk. H_q, q's face half-spaces pushed out until they hold
+every corner (:func:`prism_planes`), holds that hull and serves the separation tests. The
+surface there is q's own piece, its continuation across those walls, and the pieces of
+other patches whose prisms come that near (:func:`_separated`). Call q *isolated* when those
+patches all share a vertex with q's patch (its *vertex star*) and no other shape of the
+scene comes near: the surface in q is then one sheet, and its normals lie within
+``stop_q = max(alpha_q, max_p angle(axis_q, axis_p) + alpha_p)`` of axis_q, over the
+other-patch prisms p that overlap q, where (axis, alpha) are normal cones sampled on each
+sub-triangle grown by :data:`CONE_GROW` (which holds the same-patch overlaps). So
+``|d . axis_q| > sin(stop_q)`` makes x_h the nearest hit.
+
+*Clear of the neighbours* (the own-prism case for rays too oblique for stop_q). Across a
+patch edge the paper's surface has a kink, so stop_q of the prisms along an edge takes in
+the neighbour's tilted normals, though the neighbour's surface only reaches a sliver of q.
+Where the segment provably misses every other-patch prism p that comes near q, only q's
+own sheet can cross it, and ``|d . axis_q| > sin(alpha_q)`` suffices. The proof is a
+threshold per barycentric: q's guess map x -> b (affine: the projection onto the plane of
+its sub-triangle's surface corners, :func:`sphere_patch.intersect.guess_maps`) sends p's
+corners, hence all of p, to b_i <= W_i for the i that keeps p farthest; a segment whose
+two ends map to b_i > W_i for every i then misses p (``clear_q``).
 
 *Ball* (for hits off the crossed prism's own piece, and for rays leaving the surface). Take
 a ball holding q (centre c_q, radius r_q: :func:`prism_balls`) and the prisms whose balls
@@ -42,9 +56,12 @@ NORMAL_STEPS = 3
 #: (clipped to its patch), which holds the parts of its same-patch neighbours' surface that
 #: enter its prism (the prisms overlap by HULL_GROWTH and the mitred offsets, far less).
 CONE_GROW = 0.05
-#: A prism is convex when no corner lies outside one of its face planes by more than this
-#: fraction of its size.
-CONVEX_TOL = 1e-9
+#: A prism counts as nearly convex when no corner lies outside one of its face planes by more
+#: than this fraction of its size (a quarter of the separation margin: its hull H_q then
+#: stays within reach of the cone widening, CONE_WIDEN and CONE_PAD, which covers q's
+#: same-patch neighbours' surface near its walls). Twisted wall quads of shared-corner
+#: prisms reach 0.4 % on the 12x8 torus.
+CONVEX_TOL = 0.005
 #: Two prisms count as apart when a face plane of one has the other more than this fraction
 #: of the first one's diameter outside it.
 SEPARATION_MARGIN = 0.02
@@ -60,6 +77,9 @@ MAX_SPREAD = np.radians(70.0)
 MAX_PRISMS = 1_000_000
 #: Prisms per batch of normal evaluations.
 BATCH = 50_000
+#: The clearance thresholds are raised by this much (barycentric units) to cover the
+#: float32 rounding of the kernel's guess map.
+CLEAR_PAD = 1e-4
 
 
 def prism_balls(hulls):
@@ -131,43 +151,60 @@ def _meeting_balls(centre, radius):
 
 
 def prism_planes(hulls):
-    """Planes (Q, 8, 4) of the prisms' triangles (outward unit normal, offset) and whether each
-    prism is convex (every corner on the inner side of every face plane, to
-    :data:`CONVEX_TOL`). Degenerate triangles get a zero plane, which separates nothing."""
-    Q = len(hulls.patch)
+    """Planes (Q, 8, 4) bounding the convex hull H_q of each prism (outward unit normals of
+    its triangles, offsets pushed out until every corner is on the inner side) and whether
+    each prism is nearly convex (no corner outside the plane of one of its triangles by more
+    than :data:`CONVEX_TOL` of its size). Degenerate triangles get a zero plane, which
+    separates nothing."""
     tri = hulls.prism_triangles()
     n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
     n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
-    offset = np.einsum("qfk,qfk->qf", n, tri[:, :, 0])
     corners = hulls.corners
-    side = np.einsum("qfk,qck->qfc", n, corners) - offset[:, :, None]
+    side = np.einsum("qfk,qck->qfc", n, corners)
+    offset = side.max(axis=2)       # each plane through the farthest corner: H_q holds q
+    excess = offset - np.einsum("qfk,qfk->qf", n, tri[:, :, 0])
     size = np.linalg.norm(corners.max(axis=1) - corners.min(axis=1), axis=1)
-    convex = (side <= CONVEX_TOL * size[:, None, None]).all(axis=(1, 2))
+    convex = (excess <= CONVEX_TOL * size[:, None]).all(axis=1)
     return np.concatenate([n, offset[:, :, None]], axis=2), convex
 
 
 def _separated(planes, corners, margin, i, j):
-    """Whether a face plane of prism i has every corner of prism j more than ``margin[i]``
-    outside it: then, i being convex, j lies apart from i grown by that margin (j lies in the
-    hull of its corners)."""
+    """Whether a plane of H_i (:func:`prism_planes`) has every corner of prism j more than
+    ``margin`` (one per pair) outside it: then the hull of j's corners, which holds j, lies
+    apart from H_i grown by that margin."""
     side = np.matmul(planes[i, :, :3], corners[j].transpose(0, 2, 1)) - planes[i, :, 3:]
-    return (side > margin[i, None, None]).all(axis=2).any(axis=1)
+    return (side > margin[:, None, None]).all(axis=2).any(axis=1)
+
+
+def _mapped_max(guess, q, corners):
+    """(P, 3): the largest patch barycentrics, under prism q's guess map (the affine map
+    x -> b of :func:`sphere_patch.intersect.guess_maps`, rows ``guess[q]``), of the corners
+    (P, 6, 3) of other prisms."""
+    g = guess[q]
+    b1 = np.einsum("pck,pk->pc", corners, g[:, 4:7]) + g[:, 7:8]
+    b2 = np.einsum("pck,pk->pc", corners, g[:, 8:11]) + g[:, 11:12]
+    return np.stack([b1, b2, 1.0 - b1 - b2], axis=2).max(axis=1)
 
 
 def sheet_spreads(a, prism_patch, blockers=()):
-    """Per prism q, ``(spread_q, stop_q)`` in radians (see the module docstring): the normal
-    spread in q's ball and in q itself, each pi/2 (never stop) where q is not isolated in
-    that sense or the spread exceeds :data:`MAX_SPREAD`. ``a`` holds the arrays of
-    :func:`sphere_patch.intersect.patch_arrays` (``ball``, ``cone_axis``, ``cone_half``,
-    ``stars``, ``planes``, ``convex``, ``corners``; one mesh's or a scene's concatenated),
-    ``prism_patch`` patch ids unique across the scene, ``blockers`` (lo, hi) boxes of the
-    scene's other shapes."""
+    """Per prism q, ``(spread_q, stop_q, clear_q)`` (see the module docstring): the normal
+    spread in q's ball and in q itself, in radians, each pi/2 (never stop) where q is not
+    isolated in that sense or the spread exceeds :data:`MAX_SPREAD`, and ``clear_q`` (Q, 4):
+    thresholds W (3) on the patch barycentrics of q's guess map and alpha_q (pi/2 where q
+    does not stop the walk). A segment in q whose two ends both map to b_i > W_i (i = 1..3)
+    meets no other patch's prism that comes near q, so there only q's own cone alpha_q
+    counts. ``a`` holds the arrays of :func:`sphere_patch.intersect.patch_arrays` (``ball``,
+    ``cone_axis``, ``cone_half``, ``stars``, ``planes``, ``convex``, ``corners``,
+    ``prism_guess``; one mesh's or a scene's concatenated), ``prism_patch`` patch ids unique
+    across the scene, ``blockers`` (lo, hi) boxes of the scene's other shapes."""
     centre, radius = a["ball"][:, :3], a["ball"][:, 3]
     axis, half, stars = a["cone_axis"], a["cone_half"], np.sort(a["stars"])
     Q = len(centre)
     never = np.full(Q, np.pi / 2)
+    clear = np.full((Q, 4), -np.inf)
     if Q == 0 or Q > MAX_PRISMS:   # (the scene's prisms together)
-        return never, never
+        clear[:, 3] = never
+        return never, never, clear
     planes, corners, convex = a["planes"], a["corners"], a["convex"]
     # q's own piece may leave q by the second-order gap between its flat walls and the
     # curved guide surfaces between prisms of a patch, far less than this
@@ -188,17 +225,26 @@ def sheet_spreads(a, prism_patch, blockers=()):
             angle = np.arccos(np.clip(np.einsum("pk,pk->p", axis[i], axis[j]), -1.0, 1.0)) + half[j]
             np.logical_and.at(isolated, i, in_star)
             np.maximum.at(spread, i, angle)
-            # other patches' prisms that may overlap q = i: not separated by a face plane
-            # of a convex one (same-patch overlaps are in q's grown cone)
+            # other patches' prisms that may come within the margin of q = i: not separated
+            # by a plane of H_q or of H_p (same-patch overlaps are in q's grown cone). The
+            # larger margin of the two, so that the test is symmetric.
             other = np.flatnonzero(prism_patch[i] != prism_patch[j])
             io, jo = i[other], j[other]
             # boxes apart (the cheap test first), else a face plane apart
             other = other[np.all((box_lo[io] <= box_hi[jo]) & (box_lo[jo] <= box_hi[io]), axis=1)]
-            sep = _separated(planes, corners, margin, i[other], j[other])
-            rest = other[~sep & convex[j[other]]]
-            sep[~sep & convex[j[other]]] = _separated(planes, corners, margin, j[rest], i[rest])
+            io, jo = i[other], j[other]
+            gap = np.maximum(margin[io], margin[jo])
+            sep = _separated(planes, corners, gap, io, jo)
+            sep[~sep] = _separated(planes, corners, gap[~sep], jo[~sep], io[~sep])
             meets = other[~sep]
             np.logical_and.at(alone, i[meets], in_star[meets])
             np.maximum.at(stop, i[meets], angle[meets])
+            # the barycentric that best keeps q's map of that prism away: its largest value
+            # over the prism's corners bounds it over the prism (the map is affine)
+            top = _mapped_max(a["prism_guess"], i[meets], corners[j[meets]])
+            axis_b = np.argmin(top, axis=1)
+            np.maximum.at(clear[:, :3], (i[meets], axis_b), top[np.arange(len(meets)), axis_b])
+    clear[:, :3] += CLEAR_PAD
+    clear[:, 3] = np.where(alone & (half < MAX_SPREAD), half, never)
     return (np.where(isolated & (spread < MAX_SPREAD), spread, never),
-            np.where(alone & (stop < MAX_SPREAD), stop, never))
+            np.where(alone & (stop < MAX_SPREAD), stop, never), clear)

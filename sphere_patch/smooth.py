@@ -487,45 +487,30 @@ class SmoothPatch:
 
 @dataclasses.dataclass
 class SmoothTable:
-    """The ``smooth`` per-face table as flat Dr.Jit arrays, ready for gathers."""
+    """The ``smooth`` per-face table as one packed Dr.Jit array
+    (:class:`~sphere_patch.surface.PackedRows`), ready for gathers."""
 
-    p: list        # 3 flat Float arrays of length 3F (xyz of corner i)
-    n: list
-    A: list        # 3 x 6 Float arrays of length F
-    H: list        # 3 Float arrays of length F
-    inv_ee: list   # 3 Float arrays of length F
-    rho: list      # [edge][end] Float arrays of length F
-    v: list        # [edge][end] flat Float arrays of length 3F
+    rows: object
     count: int
 
     @classmethod
     def from_numpy(cls, table, Float):
-        vec = lambda a, i: Float(np.ascontiguousarray(a[:, i, :]).ravel())
-        col = lambda a: Float(np.ascontiguousarray(a))
-        return cls(p=[vec(table["p"], i) for i in range(3)],
-                   n=[vec(table["n"], i) for i in range(3)],
-                   A=[[col(table["A"][:, i, c]) for c in range(6)] for i in range(3)],
-                   H=[col(table["H"][:, i]) for i in range(3)],
-                   inv_ee=[col(table["inv_ee"][:, i]) for i in range(3)],
-                   rho=[[col(table["rho"][:, i, e]) for e in range(2)] for i in range(3)],
-                   v=[[Float(np.ascontiguousarray(table["v"][:, i, e, :]).ravel())
-                       for e in range(2)] for i in range(3)],
-                   count=len(table["inv_ee"]))
+        rows = _surface.PackedRows.from_blocks(
+            [table["p"], table["n"], table["A"], table["H"], table["inv_ee"], table["rho"],
+             table["v"]], Float)
+        return cls(rows=rows, count=rows.count)
 
     def fetch(self, face, active=True):
         """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`SmoothPatch`."""
-        import drjit as dr
-
-        Float = type(self.inv_ee[0])
+        Float = type(self.rows.data)
         _, Array3, _, _ = _surface.array_types(Float)
-        g = lambda a: dr.gather(Float, a, face, active)
-        g3 = lambda a: dr.gather(Array3, a, face, active)
-        return SmoothPatch(p=[g3(x) for x in self.p], n=[g3(x) for x in self.n],
-                           A=[[g(x) for x in row] for row in self.A],
-                           H=[g(x) for x in self.H],
-                           inv_ee=[g(x) for x in self.inv_ee],
-                           rho=[[g(x) for x in row] for row in self.rho],
-                           v=[[g3(x) for x in row] for row in self.v])
+        p, n, A, H, inv_ee, rho, v = _surface.split_values(self.rows.fetch(face, active),
+                                                     9, 9, 18, 3, 3, 6, 18)
+        vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
+        return SmoothPatch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
+                           A=[A[6 * i:6 * i + 6] for i in range(3)], H=H, inv_ee=inv_ee,
+                           rho=[rho[2 * i:2 * i + 2] for i in range(3)],
+                           v=[[vec(v, 2 * i + e) for e in range(2)] for i in range(3)])
 
 
 _surface.CONSTRUCTIONS[METHOD_NAME] = (smooth_table, SmoothTable)

@@ -100,53 +100,116 @@ def array_types(Float):
     return Float, getattr(mod, "Array3f64" if is64 else "Array3f"), mod.UInt32, mod.Bool
 
 
+def pooled(x):
+    """A copy of the Dr.Jit array ``x`` written by a kernel, so that it lives in Dr.Jit's own
+    memory pool. Arrays built from NumPy are copied into ordinary heap memory; on the LLVM
+    backend the pool's large blocks are backed by huge pages (``AnonHugePages`` in
+    ``/proc/self/smaps``), and the kernel's random gathers into its tables ran 15-30 %
+    faster there (the intersection benchmark on the torus: same data, the two kinds of
+    memory, same process). A gather copies the bits exactly."""
+    import drjit as dr
+
+    UInt32 = sys.modules[type(x).__module__].UInt32
+    out = dr.zeros(type(x), dr.width(x))
+    dr.eval(out)
+    dr.scatter(out, x, dr.arange(UInt32, dr.width(x)))
+    dr.eval(out)
+    return out
+
+
+@dataclasses.dataclass
+class PackedRows:
+    """Per-row constants packed into one flat Dr.Jit array, gathered four values at a time.
+
+    A kernel reads every constant of the patch (or prism) it tests, so one row each (padded
+    to a multiple of four values) lets Dr.Jit fetch it with packet gathers of four consecutive
+    values: on the LLVM backend about three times faster than one gather per value from a
+    separate array per field, and a row shares a few cache lines instead of touching one
+    line in each of many arrays.
+
+    Build with :meth:`from_blocks` from NumPy arrays with one row each (any trailing shape,
+    flattened per row), or :meth:`from_rows`; :meth:`fetch` returns the values of the rows
+    asked for as a list of Float arrays, in the order of the blocks' flattened columns, and
+    :meth:`packet` one packet of four."""
+
+    data: object
+    width: int      # values per row
+    packets: int    # packets of four per row (the stride)
+    count: int
+
+    @classmethod
+    def from_blocks(cls, blocks, Float):
+        cols = np.concatenate([np.asarray(b, np.float64).reshape(len(b), -1) for b in blocks],
+                              axis=1)
+        return cls.from_rows(cols, Float)
+
+    @classmethod
+    def from_rows(cls, rows, Float):
+        """From a (count, m) NumPy array; a float32 one keeps its bits (integers stored in
+        it with ``view`` survive)."""
+        import drjit as dr
+
+        rows = np.asarray(rows)
+        dtype = np.float64 if dr.type_v(Float) == dr.VarType.Float64 else np.float32
+        packets = -(-rows.shape[1] // 4)
+        padded = np.zeros((len(rows), 4 * packets), dtype)
+        padded[:, :rows.shape[1]] = rows if rows.dtype == dtype else rows.astype(dtype)
+        return cls(data=pooled(Float(padded.ravel())), width=rows.shape[1], packets=packets,
+                   count=len(rows))
+
+    def packet(self, row, j, active=True):
+        """Values 4j .. 4j+3 of the rows ``row`` (an Array4 of the table's precision)."""
+        import drjit as dr
+
+        mod = sys.modules[type(self.data).__module__]
+        Array4 = getattr(mod, "Array4f64" if dr.type_v(self.data) == dr.VarType.Float64
+                         else "Array4f")
+        return dr.gather(Array4, self.data, row * self.packets + j, active)
+
+    def fetch(self, row, active=True):
+        values = []
+        for j in range(self.packets):
+            v = self.packet(row, j, active)
+            values += [v.x, v.y, v.z, v.w]
+        return values[:self.width]
+
+
+def split_values(values, *sizes):
+    """Split a flat list (a :meth:`PackedRows.fetch`) into consecutive pieces of the given
+    sizes."""
+    out, at = [], 0
+    for n in sizes:
+        out.append(values[at:at + n])
+        at += n
+    return out
+
+
 @dataclasses.dataclass
 class PatchTable:
-    """The per-face table as flat Dr.Jit arrays (structure of arrays), ready for gathers.
+    """The per-face table as one packed Dr.Jit array (:class:`PackedRows`), ready for gathers.
 
     Build it once per mesh and array type with :meth:`from_numpy`; kernels gather the rows
     they need with :meth:`fetch`."""
 
-    p: list       # 3 flat Float arrays of length 3F (xyz of corner i per face)
-    n: list
-    k_ij: list    # 3 Float arrays of length F
-    k_ik: list
-    twice_area: object
-    ac: list
-    aa: list
-    alpha: list
+    rows: PackedRows
     count: int
 
     @classmethod
     def from_numpy(cls, table, Float):
-        def vec(a, i):   # corner i of an (F, 3, 3) field, flattened xyz-interleaved
-            return Float(np.ascontiguousarray(a[:, i, :]).ravel())
-
-        def col(a, i):
-            return Float(np.ascontiguousarray(a[:, i]))
-
-        return cls(p=[vec(table["p"], i) for i in range(3)],
-                   n=[vec(table["n"], i) for i in range(3)],
-                   k_ij=[col(table["k_ij"], i) for i in range(3)],
-                   k_ik=[col(table["k_ik"], i) for i in range(3)],
-                   twice_area=Float(table["twice_area"]),
-                   ac=[col(table["ac"], i) for i in range(3)],
-                   aa=[col(table["aa"], i) for i in range(3)],
-                   alpha=[col(table["alpha"], i) for i in range(3)],
-                   count=len(table["twice_area"]))
+        rows = PackedRows.from_blocks([table["p"], table["n"], table["k_ij"], table["k_ik"],
+                                       table["twice_area"], table["ac"], table["aa"],
+                                       table["alpha"]], Float)
+        return cls(rows=rows, count=rows.count)
 
     def fetch(self, face, active=True):
         """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`Patch`."""
-        import drjit as dr
-
-        Float = type(self.twice_area)
+        Float = type(self.rows.data)
         _, Array3, _, _ = array_types(Float)
-        g = lambda a: dr.gather(Float, a, face, active)
-        g3 = lambda a: dr.gather(Array3, a, face, active)
-        return Patch(p=[g3(x) for x in self.p], n=[g3(x) for x in self.n],
-                     k_ij=[g(x) for x in self.k_ij], k_ik=[g(x) for x in self.k_ik],
-                     twice_area=g(self.twice_area), ac=[g(x) for x in self.ac],
-                     aa=[g(x) for x in self.aa], alpha=[g(x) for x in self.alpha])
+        p, n, k_ij, k_ik, area, ac, aa, alpha = split_values(self.rows.fetch(face, active),
+                                                      9, 9, 3, 3, 1, 3, 3, 3)
+        vec = lambda v, i: Array3(v[3 * i], v[3 * i + 1], v[3 * i + 2])
+        return Patch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
+                     k_ij=k_ij, k_ik=k_ik, twice_area=area[0], ac=ac, aa=aa, alpha=alpha)
 
 
 @dataclasses.dataclass

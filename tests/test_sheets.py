@@ -3,7 +3,10 @@
 Where the analysis lets a prism q end the walk on a hit of its own piece of surface (its
 ``stop`` spread is below pi/2), every surface point inside q, grown by the separation margin,
 must belong to q's vertex star and have its true normal within ``stop_q`` of q's axis; where
-it lets q's ball end it, the same must hold in the ball with ``spread_q``. A wrong spread or
+it lets q's ball end it, the same must hold in the ball with ``spread_q``. Where it lets q
+stop on its own cone alpha_q for segments clear of other patches, every point of q's patch
+there must have its normal within alpha_q, and every point of another patch there must lie
+where q's guess map gives it a barycentric below its clearance threshold. A wrong spread or
 a missed neighbour would let the walk stop before a nearer hit.
 """
 
@@ -24,8 +27,8 @@ def analysed(m):
 
     h = build_hulls(m)
     a = patch_arrays(m, h)
-    spread, stop = sheets.sheet_spreads(a, h.patch)
-    return h, a, spread, stop
+    spread, stop, clear = sheets.sheet_spreads(a, h.patch)
+    return h, a, spread, stop, clear
 
 
 def samples(m, steps):
@@ -40,14 +43,16 @@ def samples(m, steps):
 @pytest.mark.parametrize("name", ["spot", "torus"])
 def test_stop_spreads_bound_the_normals_they_claim(name, request):
     m = torus(12, 8) if name == "torus" else request.getfixturevalue(name)
-    h, a, spread, stop = analysed(m)
+    h, a, spread, stop, clear = analysed(m)
     assert np.mean(stop < np.pi / 2) > 0.5   # the analysis does let most prisms stop
+    # and most prisms next to other patches have a clearance bound
+    assert np.mean(np.isfinite(clear[:, :3]).any(axis=1)) > 0.3
     face, x, n = samples(m, 16)
     centre, radius = a["ball"][:, :3], a["ball"][:, 3]
     stars = np.sort(a["stars"])
     margin = sheets.SEPARATION_MARGIN * a["prism_diameter"]
     tree = cKDTree(x)
-    checked = 0
+    checked = cleared = 0
     for q0 in range(0, len(radius), 20000):   # batches of prisms
         q = np.arange(q0, min(q0 + 20000, len(radius)))
         near = tree.query_ball_point(centre[q], radius[q])
@@ -69,21 +74,35 @@ def test_stop_spreads_bound_the_normals_they_claim(name, request):
         assert np.all(in_star[inside]), name
         assert np.all(angle[inside] <= stop[qq][inside] + 1e-9), name
         checked += inside.sum()
+        # the clearance claims: own patch within alpha_q, other patches behind a threshold
+        g = a["prism_guess"][qq]
+        b1 = np.einsum("pk,pk->p", x[pts], g[:, 4:7]) + g[:, 7]
+        b2 = np.einsum("pk,pk->p", x[pts], g[:, 8:11]) + g[:, 11]
+        mapped = np.stack([b1, b2, 1.0 - b1 - b2], axis=1)
+        near = np.all(side <= margin[qq, None], axis=1) & (clear[qq, 3] < np.pi / 2)
+        mine = near & (face[pts] == h.patch[qq])
+        assert np.all(angle[mine] <= clear[qq, 3][mine] + 1e-9), name
+        theirs = near & (face[pts] != h.patch[qq])
+        behind = np.any(mapped <= clear[qq, :3] - sheets.CLEAR_PAD, axis=1)
+        assert np.all(behind[theirs]), name
+        cleared += theirs.sum()
     assert checked > 0.5 * len(x)   # most samples lie in a prism that may stop the walk
+    assert cleared > 0
 
 
 def test_other_shapes_near_a_prism_forbid_its_stop():
     """A box of another shape over part of the mesh makes the prisms near it never stop the
     walk there; a box far away changes nothing."""
     m = torus(12, 8)
-    h, a, spread, stop = analysed(m)
+    h, a, spread, stop, clear = analysed(m)
     far = [(np.array([50.0, 50.0, 50.0]), np.array([51.0, 51.0, 51.0]))]
-    s2, t2 = sheets.sheet_spreads(a, h.patch, far)
-    assert np.array_equal(s2, spread) and np.array_equal(t2, stop)
+    s2, t2, c2 = sheets.sheet_spreads(a, h.patch, far)
+    assert np.array_equal(s2, spread) and np.array_equal(t2, stop) and np.array_equal(c2, clear)
     box = [(np.array([1.5, -0.5, -2.0]), np.array([4.0, 0.5, 2.0]))]
-    s3, t3 = sheets.sheet_spreads(a, h.patch, box)
+    s3, t3, c3 = sheets.sheet_spreads(a, h.patch, box)
     centre, radius = a["ball"][:, :3], a["ball"][:, 3]
     near = np.linalg.norm(centre - np.clip(centre, *box[0]), axis=1) <= radius
     assert near.any() and (~near).any()
     assert np.all(s3[near] == np.pi / 2) and np.all(t3[near] == np.pi / 2)
+    assert np.all(c3[near, 3] == np.pi / 2)
     assert np.array_equal(s3[~near], spread[~near]) and np.array_equal(t3[~near], stop[~near])
