@@ -6,6 +6,11 @@ warm-up (so JIT compilation is excluded; it is reported separately). Prints rays
 ratios. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_intersect.py [--rays 4194304] [--variant llvm_ad_rgb]
+                                                [--heap]
+
+``--heap`` copies the kernel's packed tables back into arrays built from NumPy (ordinary heap
+memory instead of Dr.Jit's pool, see ``sphere_patch.surface.pooled``), to see what the pool
+is worth; where the heap puts them varies, so it prints the prism records' address.
 """
 
 from __future__ import annotations
@@ -67,7 +72,24 @@ def best_time(fn, repeat):
     return min(times)
 
 
-def bench_case(mi, dr, name, m, n, repeat, rng):
+def on_heap(mi, tracer):
+    """The tracer's packed tables copied into arrays built from NumPy (heap memory)."""
+    import dataclasses
+
+    ps = tracer.patchset
+    # (np.array: a real copy; a view of Dr.Jit's memory would be taken back as it is)
+    heap = lambda rows: dataclasses.replace(
+        rows, data=type(rows.data)(np.array(rows.data.numpy())))
+    table = ps.table
+    if hasattr(table, "rows"):
+        table = dataclasses.replace(table, rows=heap(table.rows))
+    tracer.patchset = dataclasses.replace(ps, prisms=heap(ps.prisms), table=table)
+    address = np.from_dlpack(tracer.patchset.prisms.data).ctypes.data
+    print(f"(--heap: prism records at address {address:#x}, {address % 64} bytes past a "
+          f"64-byte boundary)")
+
+
+def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
     from sphere_patch.intersect import Tracer, trace, INVALID
 
     lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
@@ -78,6 +100,8 @@ def bench_case(mi, dr, name, m, n, repeat, rng):
     t0 = time.perf_counter()
     tracer = Tracer(m, double=False)
     build = time.perf_counter() - t0
+    if heap:
+        on_heap(mi, tracer)
     control = native_scene(mi, m.vertices, m.faces[m.valid])
     tess8 = m.tessellate(8)
     fine = native_scene(mi, tess8.vertices, tess8.faces)
@@ -172,6 +196,8 @@ def main():
     ap.add_argument("--rays", type=int, default=2 ** 22)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--heap", action="store_true",
+                    help="kernel tables in heap memory instead of Dr.Jit's pool")
     args = ap.parse_args()
     import drjit as dr
     import mitsuba as mi
@@ -182,9 +208,10 @@ def main():
           f"variant {args.variant}; drjit {dr.__version__}, mitsuba {mi.__version__}")
     rng = np.random.default_rng(0)
     spot = sp.PatchMesh.load(os.path.join(ROOT, "scenes", "meshes", "spot.obj"))
-    bench_case(mi, dr, "spot.obj", spot, args.rays, args.repeat, rng)
+    bench_case(mi, dr, "spot.obj", spot, args.rays, args.repeat, rng, args.heap)
     v, f, n = torus_mesh()
-    bench_case(mi, dr, "torus 12x8", sp.PatchMesh(v, f, n), args.rays, args.repeat, rng)
+    bench_case(mi, dr, "torus 12x8", sp.PatchMesh(v, f, n), args.rays, args.repeat, rng,
+               args.heap)
     bench_build(mi, spot)
 
 

@@ -77,8 +77,8 @@ MAX_SPREAD = np.radians(70.0)
 MAX_PRISMS = 1_000_000
 #: Prisms per batch of normal evaluations.
 BATCH = 50_000
-#: The clearance thresholds are raised by this much (barycentric units) to cover the
-#: float32 rounding of the kernel's guess map.
+#: The clearance thresholds are raised by this much (barycentric units) on top of a bound
+#: on the float32 rounding of the kernel's guess map.
 CLEAR_PAD = 1e-4
 
 
@@ -244,7 +244,12 @@ def sheet_spreads(a, prism_patch, blockers=()):
             top = _mapped_max(a["prism_guess"], i[meets], corners[j[meets]])
             axis_b = np.argmin(top, axis=1)
             np.maximum.at(clear[:, :3], (i[meets], axis_b), top[np.arange(len(meets)), axis_b])
-    clear[:, :3] += CLEAR_PAD
+    # the kernel evaluates the maps in float32: pad by a bound on their rounding there
+    g = a["prism_guess"]
+    reach = np.abs(corners).max(axis=(1, 2))
+    err = [16 * 2.0 ** -24 * (np.abs(g[:, c:c + 3]).sum(axis=1) * reach + np.abs(g[:, c + 3]))
+           for c in (4, 8)]
+    clear[:, :3] += CLEAR_PAD + np.stack([err[0], err[1], err[0] + err[1]], axis=1)
     clear[:, 3] = np.where(alone & (half < MAX_SPREAD), half, never)
     return (np.where(isolated & (spread < MAX_SPREAD), spread, never),
             np.where(alone & (stop < MAX_SPREAD), stop, never), clear)

@@ -103,10 +103,11 @@ def array_types(Float):
 def pooled(x):
     """A copy of the Dr.Jit array ``x`` written by a kernel, so that it lives in Dr.Jit's own
     memory pool. Arrays built from NumPy are copied into ordinary heap memory; on the LLVM
-    backend the pool's large blocks are backed by huge pages (``AnonHugePages`` in
-    ``/proc/self/smaps``), and the kernel's random gathers into its tables ran 15-30 %
-    faster there (the intersection benchmark on the torus: same data, the two kinds of
-    memory, same process). A gather copies the bits exactly."""
+    backend the pool gives large blocks 2 MB aligned and backed by huge pages
+    (``AnonHugePages`` in ``/proc/self/smaps``), and the kernel's random gathers into its
+    tables are faster there and do not depend on where the heap put them
+    (``scripts/bench_intersect.py --heap``: spot 0.46x of the tessellation's throughput with
+    the tables in the heap, 0.58x in the pool). The scatter copies the bits exactly."""
     import drjit as dr
 
     UInt32 = sys.modules[type(x).__module__].UInt32
@@ -124,8 +125,8 @@ class PackedRows:
     A kernel reads every constant of the patch (or prism) it tests, so one row each (padded
     to a multiple of four values) lets Dr.Jit fetch it with packet gathers of four consecutive
     values: on the LLVM backend about three times faster than one gather per value from a
-    separate array per field, and a row shares a few cache lines instead of touching one
-    line in each of many arrays.
+    separate array per field (a scratch microbenchmark of 32 values), and a row shares a few
+    cache lines instead of touching one line in each of many arrays.
 
     Build with :meth:`from_blocks` from NumPy arrays with one row each (any trailing shape,
     flattened per row), or :meth:`from_rows`; :meth:`fetch` returns the values of the rows
