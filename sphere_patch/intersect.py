@@ -149,9 +149,9 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
     next to the root. A patch reached otherwise (across an edge from its neighbour) starts
     likewise on the offset triangle T(s_mid) (corners p_i + s_mid n_i, the guide field's
     level set at the patch's mean offset), whose points have guide coordinates (b, s_mid)
-    exactly. Both maps are precomputed (:func:`guess_maps`): one gather of 12 numbers. The
-    second guess (for a retry at grazing incidence, where the 2-D Newton map folds) maps the
-    ray point half a prism diameter past the entry."""
+    exactly. Both maps are precomputed (:func:`guess_maps`): three packets of the prism's
+    record. The second guess (for a retry at grazing incidence, where the 2-D Newton map
+    folds) maps the ray point half a prism diameter past the entry."""
     Float = type(t_entry)
     Array4 = _array4(Float)
     Array3 = type(o)
