@@ -106,8 +106,9 @@ def pooled(x):
     backend the pool gives large blocks 2 MB aligned and backed by huge pages
     (``AnonHugePages`` in ``/proc/self/smaps``), and the kernel's random gathers into its
     tables are faster there and do not depend on where the heap put them
-    (``scripts/bench_intersect.py --heap``: spot 0.46x of the tessellation's throughput with
-    the tables in the heap, 0.58x in the pool). The scatter copies the bits exactly."""
+    (``scripts/bench_intersect.py --heap``: spot 0.46x to 0.48x of the tessellation's
+    throughput with the tables in the heap, 0.58x in the pool; the torus 0.32x to 0.43x
+    against 0.41x to 0.43x). The scatter copies the bits exactly."""
     import drjit as dr
 
     UInt32 = sys.modules[type(x).__module__].UInt32
