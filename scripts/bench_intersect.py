@@ -72,7 +72,7 @@ def best_time(fn, repeat):
     return min(times)
 
 
-def on_heap(mi, tracer):
+def on_heap(tracer):
     """The tracer's packed tables copied into arrays built from NumPy (heap memory)."""
     import dataclasses
 
@@ -80,9 +80,7 @@ def on_heap(mi, tracer):
     # (np.array: a real copy; a view of Dr.Jit's memory would be taken back as it is)
     heap = lambda rows: dataclasses.replace(
         rows, data=type(rows.data)(np.array(rows.data.numpy())))
-    table = ps.table
-    if hasattr(table, "rows"):
-        table = dataclasses.replace(table, rows=heap(table.rows))
+    table = dataclasses.replace(ps.table, rows=heap(ps.table.rows))
     tracer.patchset = dataclasses.replace(ps, prisms=heap(ps.prisms), table=table)
     address = np.from_dlpack(tracer.patchset.prisms.data).ctypes.data
     print(f"(--heap: prism records at address {address:#x}, {address % 64} bytes past a "
@@ -101,7 +99,7 @@ def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
     tracer = Tracer(m, double=False)
     build = time.perf_counter() - t0
     if heap:
-        on_heap(mi, tracer)
+        on_heap(tracer)
     control = native_scene(mi, m.vertices, m.faces[m.valid])
     tess8 = m.tessellate(8)
     fine = native_scene(mi, tess8.vertices, tess8.faces)

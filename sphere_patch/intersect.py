@@ -24,13 +24,12 @@ Two pieces, both free of Python-level state so that they compile into the caller
 from __future__ import annotations
 
 import dataclasses
-import sys
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .surface import PackedRows, array_types, pooled, surface_normal
+from .surface import PackedRows, array4_type, array_types, pooled, surface_normal
 
 #: Newton iterations per candidate (the loop stops earlier when converged; see the benchmark
 #: for the count actually needed).
@@ -153,7 +152,7 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
     record. The second guess (for a retry at grazing incidence, where the 2-D Newton map
     folds) maps the ray point half a prism diameter past the entry."""
     Float = type(t_entry)
-    Array4 = _array4(Float)
+    Array4 = array4_type(Float)
     Array3 = type(o)
     row = dr.select(from_prism, prism, ps.prism_count + candidate)
     plane = Array4(ps.record(row, PLANE, active))     # unit normal, offset
@@ -174,11 +173,6 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
                     dr.gather(Float, ps.diameter, candidate, active & ~from_prism))
     return (bary(dr.select(steep, t_plane, t_entry)),
             bary(dr.select(steep, t_entry, t_entry + 0.5 * far)), cos < 0.5, far, bary)
-
-
-def _array4(Float):
-    mod = sys.modules[Float.__module__]
-    return getattr(mod, "Array4f64" if dr.type_v(Float) == dr.VarType.Float64 else "Array4f")
 
 
 def _clamp(b1, b2, margin):

@@ -100,6 +100,14 @@ def array_types(Float):
     return Float, getattr(mod, "Array3f64" if is64 else "Array3f"), mod.UInt32, mod.Bool
 
 
+def array4_type(Float):
+    """The Array4 type of the Dr.Jit backend and precision of ``Float``."""
+    import drjit as dr
+
+    mod = sys.modules[Float.__module__]
+    return getattr(mod, "Array4f64" if dr.type_v(Float) == dr.VarType.Float64 else "Array4f")
+
+
 def pooled(x):
     """A copy of the Dr.Jit array ``x`` written by a kernel, so that it lives in Dr.Jit's own
     memory pool. Arrays built from NumPy are copied into ordinary heap memory; on the LLVM
@@ -155,7 +163,7 @@ class PackedRows:
         dtype = np.float64 if dr.type_v(Float) == dr.VarType.Float64 else np.float32
         packets = -(-rows.shape[1] // 4)
         padded = np.zeros((len(rows), 4 * packets), dtype)
-        padded[:, :rows.shape[1]] = rows if rows.dtype == dtype else rows.astype(dtype)
+        padded[:, :rows.shape[1]] = rows
         return cls(data=pooled(Float(padded.ravel())), width=rows.shape[1], packets=packets,
                    count=len(rows))
 
@@ -163,10 +171,8 @@ class PackedRows:
         """Values 4j .. 4j+3 of the rows ``row`` (an Array4 of the table's precision)."""
         import drjit as dr
 
-        mod = sys.modules[type(self.data).__module__]
-        Array4 = getattr(mod, "Array4f64" if dr.type_v(self.data) == dr.VarType.Float64
-                         else "Array4f")
-        return dr.gather(Array4, self.data, row * self.packets + j, active)
+        return dr.gather(array4_type(type(self.data)), self.data, row * self.packets + j,
+                         active)
 
     def fetch(self, row, active=True):
         values = []
