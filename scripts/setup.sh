@@ -8,18 +8,6 @@ cd "$root"
 
 as_root() { if [ "$(id -u)" = 0 ]; then "$@"; elif command -v sudo >/dev/null 2>&1; then sudo "$@"; else return 1; fi; }
 
-have_llvm() {
-  # Any libLLVM of major version >= 16 in the places sphere_patch/_llvm.py searches.
-  local f v
-  for f in /usr/lib/*-linux-gnu/libLLVM*.so* /usr/lib/llvm-*/lib/libLLVM*.so* /usr/lib64/libLLVM*.so* /usr/lib/libLLVM*.so* /usr/local/lib/libLLVM*.so*; do
-    [ -e "$f" ] || continue
-    v=$(basename "$f" | sed -nE 's/^libLLVM[-.]?(so\.)?([0-9]+).*/\2/p')
-    [ -n "$v" ] || v=$(echo "$f" | sed -nE 's#.*/llvm-([0-9]+)/.*#\1#p')
-    if [ -n "$v" ] && [ "$v" -ge 16 ]; then return 0; fi
-  done
-  [ -n "${DRJIT_LIBLLVM_PATH:-}" ] && [ -e "$DRJIT_LIBLLVM_PATH" ]
-}
-
 apt_install() {  # apt_install PKG...: install as root (or via sudo), updating lists once if needed
   if ! as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null 2>&1; then
     as_root apt-get update -qq >/dev/null 2>&1 || true
@@ -27,30 +15,8 @@ apt_install() {  # apt_install PKG...: install as root (or via sudo), updating l
   fi
 }
 
-if [ "$(uname -s)" = Linux ] && ! have_llvm; then
-  if ! command -v apt-get >/dev/null 2>&1; then
-    echo "sphere-patch: Dr.Jit's CPU backend needs libLLVM 16 or newer; install it with your" >&2
-    echo "package manager, or set DRJIT_LIBLLVM_PATH to its libLLVM.so." >&2
-    exit 1
-  fi
-  if [ "$(id -u)" != 0 ] && ! sudo -n true 2>/dev/null; then
-    echo "sphere-patch: Dr.Jit's CPU backend needs libLLVM 16 or newer. Run as root:" >&2
-    echo "    apt-get update && apt-get install -y libllvm19" >&2
-    exit 1
-  fi
-  echo "==> installing libLLVM (apt)"
-  as_root apt-get update -qq >/dev/null 2>&1 || true
-  pkg=""
-  for v in 20 19 18 17 16; do
-    if apt-cache policy "libllvm$v" 2>/dev/null | grep -q 'Candidate: [0-9]'; then pkg="libllvm$v"; break; fi
-  done
-  if [ -z "$pkg" ]; then
-    echo "sphere-patch: no libllvm16..20 package in this distribution's apt sources." >&2
-    echo "Install LLVM 16+ (e.g. from apt.llvm.org) and set DRJIT_LIBLLVM_PATH." >&2
-    exit 1
-  fi
-  apt_install "$pkg"
-fi
+# A libLLVM >= 16 for Dr.Jit (apt, as root); see setup_llvm.sh.
+bash "$root/scripts/setup_llvm.sh"
 
 if [ ! -x .venv/bin/python ]; then
   echo "==> creating .venv"
