@@ -130,6 +130,13 @@ class Hulls:
     s_mean: np.ndarray
     subdivisions: np.ndarray
 
+    def translated(self, offset) -> "Hulls":
+        """The same prisms moved by ``offset`` (3,) (every position field shifted)."""
+        offset = np.asarray(offset, np.float64)
+        return dataclasses.replace(self, vertices=self.vertices + offset,
+                                   corners=self.corners + offset,
+                                   surface_corners=self.surface_corners + offset)
+
     @property
     def nbytes(self) -> int:
         return sum(getattr(self, f.name).nbytes for f in dataclasses.fields(self))

@@ -35,7 +35,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import sheets
-from .intersect import INTERNAL, INVALID, Origin, PatchSet, build_patch_set, patch_arrays, trace
+from .intersect import (INTERNAL, INVALID, Origin, PatchSet, build_patch_set, hull_scene,
+                        local_frame_origin, patch_arrays, trace)
 from .surface import pooled
 
 
@@ -65,9 +66,17 @@ def scene_geometry(scene, shape_class):
         from .shape import SceneError
         raise SceneError(f"all spherepatch shapes of a scene must use one method; got {sorted(methods)}")
     tables, hull_list, per_shape, prism_patch, shape_idx, uvs = [], [], [], [], [], []
-    patch_off = prism_off = face_off = 0
+    patch_off = prism_off = 0
+    # The prisms and tables in a frame centred on the smooth shapes when they lie far from
+    # the origin (PatchSet.frame_origin).
+    frame = local_frame_origin(np.concatenate([s.patch_mesh.vertices for s in shapes]))
     for k, s in enumerate(shapes):
         pm, h = s.patch_mesh, s.hulls
+        if frame.any():
+            pm = pm.translated(-frame)
+        if (s.hulls_origin != frame).any():
+            h = h.translated(s.hulls_origin - frame)
+        hull_list.append(h)
         per = patch_arrays(pm, h)
         # patch ids become rows of the scene's concatenated table
         for key in ("neighbor", "wall_patch"):
@@ -77,8 +86,6 @@ def scene_geometry(scene, shape_class):
         per["face_prism"] = per["face_prism"] + prism_off
         per_shape.append(per)
         tables.append(pm.table)
-        hull_list.append((mi.ShapePtr(s), face_off))
-        face_off += len(h.faces)
         prism_patch.append(h.patch + patch_off)
         shape_idx.append(np.full(pm.face_count, k, np.uint32))
         uv = pm.prepared.corner_uv
@@ -92,11 +99,11 @@ def scene_geometry(scene, shape_class):
     arrays = {key: np.concatenate([per[key] for per in per_shape]) for key in per_shape[0]}
     prism_patch = np.concatenate(prism_patch)
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
-    blockers = [(np.array(s.bbox().min), np.array(s.bbox().max)) for s in scene.shapes()
-                if not isinstance(s, shape_class)]
+    blockers = [(np.array(s.bbox().min) - frame, np.array(s.bbox().max) - frame)
+                for s in scene.shapes() if not isinstance(s, shape_class)]
     ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch,
-                         hull_list, max(s.hulls.diameter.max() for s in shapes), mi.Float,
-                         blockers)
+                         hull_scene(hull_list), max(s.hulls.diameter.max() for s in shapes),
+                         mi.Float, blockers, frame, shape_count=len(shapes))
     return SceneGeometry(ps=ps, shapes=shapes,
                          patch_shape=pooled(mi.UInt32(np.concatenate(shape_idx))),
                          corner_uv=pooled(mi.Float(np.concatenate(uvs).ravel())))

@@ -57,7 +57,9 @@ MAX_HOPS = 2
 MAX_STEPS = 64
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (1 + max|x|): a few
 #: float32 ulps, so Embree does not report the same triangle again but nearby crossings are
-#: still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes).
+#: still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken in
+#: the frame of the prisms (PatchSet.frame_origin): in world coordinates far from the origin
+#: the step would skip whole prisms (a unit sphere at 1e5: steps of 0.1).
 STEP_EPS = 2.0 ** -20
 INVALID = 0xFFFFFFFF
 #: ``wall_patch`` of a wall between two prisms of the same patch.
@@ -92,7 +94,18 @@ class PatchSet:
     where the wall lies inside the patch, INVALID on a boundary).
     Per triangle of the hull meshes: ``face_code``, its prism << 3 | which face of that
     prism it is. ``hulls`` lists ``(mi.ShapePtr, first triangle)`` for each hull mesh in the
-    scene; ``reach`` is the largest prism diameter."""
+    scene; ``reach`` is the largest prism diameter.
+
+    ``scene`` is a Mitsuba scene of its own holding only the hull meshes: its Embree queries
+    find the prism crossings. The ``spherepatch`` shapes of the world scene hold no
+    triangles that a ray can meet (:mod:`sphere_patch.shape`), so a query of the world
+    scene meets its other shapes only; ``shape_count`` is how many of the world scene's
+    shapes are smooth ones (a world scene with more holds other shapes).
+
+    ``frame_origin`` (3,) float64: the world position of the origin of the frame in which
+    the hull meshes and the tables are given (:func:`local_frame_origin`; zero for a scene
+    near the origin). Rays are moved into that frame before anything else, so the float32
+    walk and solve have the spacing of the patches' own size wherever they sit."""
 
     table: object
     diameter: object
@@ -104,6 +117,9 @@ class PatchSet:
     hulls: list
     reach: float
     prism_count: int
+    scene: object = None
+    shape_count: int = 1
+    frame_origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     def classify(self, pi):
         """(is_hull, prism, face kind) of a preliminary intersection (see
@@ -258,14 +274,16 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
                           dr.select(b2 <= b3, mi.UInt32(2), mi.UInt32(0)))
-    # Report a point of the patch itself: clamp the last few ulps outside back in (at most
-    # EDGE_TOLERANCE for a hit, so the tangents move it there to second order, ~1e-10).
+    # Report the root itself, which lies on the ray, with its barycentrics clamped into the
+    # patch (a hit lies at most EDGE_TOLERANCE outside, on the patch's smooth extension, which
+    # parts from the neighbour only to second order). Moving the point to the clamped
+    # barycentrics instead would move it along the surface, off the ray, by up to
+    # EDGE_TOLERANCE times the patch's size: to first order.
     c1, c2 = _clamp(b1, b2, 0.0)
-    r_in = r + t1 * (c1 - b1) + t2 * (c2 - b2)
     hit = converged & inside
-    return NewtonResult(hit=hit, t=dr.select(inside, dr.dot(r_in - o, d), t), b1=c1, b2=c2,
+    return NewtonResult(hit=hit, t=t, b1=c1, b2=c2,
                         iterations=it, across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
-                        exit_edge=exit_edge, point=r_in, dr1=t1, dr2=t2)
+                        exit_edge=exit_edge, point=r, dr1=t1, dr2=t2)
 
 
 @dataclasses.dataclass
@@ -375,9 +393,10 @@ class Origin:
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
           iterations: int = NEWTON_ITERATIONS, any_hit: bool = False,
           origin: Origin = None) -> TraceResult:
-    """Nearest hit within [tmin, tmax) of ray (o, d), d unit, among the smooth patches and the
-    other shapes of ``scene`` (whose hull meshes ``ps`` describes). With ``any_hit`` the
-    walk stops at the first hit found (for visibility tests).
+    """Nearest hit within [tmin, tmax) of ray (o, d), d unit (world coordinates), among the
+    smooth patches of ``ps`` and the other shapes of the world ``scene`` (None, or a scene
+    without other shapes: patches only). With ``any_hit`` the walk stops at the first hit
+    found (for visibility tests).
 
     A ray leaving the surface may say where from (``origin``). Where it leaves steeply enough
     that it cannot meet the sheet of surface in the ball of its origin's prism again
@@ -385,9 +404,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
 
     The precision of ``o`` and ``d`` (and of ``ps.table``) is the precision of the Newton
     solve: ``mi.Point3f`` when rendering, float64 arrays for exact answers in
-    :meth:`PatchMesh.intersect`; Embree always sees the float32 ray."""
+    :meth:`PatchMesh.intersect`; Embree always sees the float32 ray (in the prisms' frame)."""
     Float = type(o.x)
     e1, e2 = _frame(d)
+    # o in the frame of the prisms and tables (PatchSet.frame_origin), for all but the
+    # world scene's other shapes
+    shifted = bool(ps.frame_origin.any())
+    o_w = o                            # the world ray's origin (for the other shapes)
+    o = o - type(o)(*map(float, ps.frame_origin)) if shifted else o
     active = mi.Bool(active)
     tmin = Float(tmin)
     t_cur = Float(tmin)
@@ -415,9 +439,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     best_p = dr.zeros(Array3, dr.width(best_t))
     best_dr1 = dr.zeros(Array3, dr.width(best_t))
     best_dr2 = dr.zeros(Array3, dr.width(best_t))
+    # Shapes other than the smooth ones are opaque: the nearest of them bounds the walk.
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
-    # shapes other than the hull meshes: opaque candidates too
-    others = len(scene.shapes()) > len(ps.hulls)
+    if dr.hint(scene is not None and len(scene.shapes()) > ps.shape_count, mode="scalar"):
+        world = mi.Ray3f(mi.Point3f(o_w + tmin * d), mi.Vector3f(d))
+        world.maxt = mi.Float(Float(tmax) - tmin)
+        other_pi = scene.ray_intersect_preliminary(world, coherent=False, active=active)
+        other_pi.t = mi.Float(tmin + Float(other_pi.t))
+        best_t = dr.select(other_pi.is_valid(), Float(other_pi.t), best_t)
     last = mi.UInt32(INVALID)          # the patch tested last, and the prism it was tested from
     last_prism = mi.UInt32(INVALID)
     hops = mi.UInt32(0)
@@ -427,6 +456,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     steps = mi.UInt32(0)
     newton_its = mi.UInt32(0)
     walking = mi.Bool(active)
+    if dr.hint(any_hit, mode="scalar"):
+        walking &= ~other_pi.is_valid()
     while walking:
         # Either test the neighbour queued by the last wall crossing, or find the next
         # crossing. Neighbouring prisms can share a wall exactly (coplanar normals along an
@@ -437,7 +468,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         tracing = walking & ~use_pending
         ray = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d))
         ray.maxt = mi.Float(dr.maximum(best_t, t_reach) - t_cur)   # (3rd positional arg: time)
-        pi = scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
+        pi = ps.scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
         hit = tracing & pi.is_valid()
         t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
         is_hull, prism, local = ps.classify(pi)
@@ -514,13 +545,6 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         check = is_useful & ~use_pending & (t_c >= t_reach) & (best_patch == crossed)
         if check:
             stop = _final(ps, prism, best_b1, best_b2, best_p, o + t_c * d, d, check)
-        if dr.hint(others, mode="scalar"):
-            if hit & ~is_hull & (t_c < best_t):
-                # An ordinary shape: opaque, so nothing behind it matters.
-                best_t = t_c
-                best_patch = mi.UInt32(INVALID)
-                other_pi = pi
-                other_pi.t = mi.Float(t_c)
         # A patch just tested is not tested again at its next crossing, unless Newton found
         # the root behind tmin (a ray leaving the patch finds its origin): another start,
         # from a crossing further on, can find a second root of the same patch.
@@ -538,9 +562,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS) & ~stop
         if dr.hint(any_hit, mode="scalar"):
             # Shadow rays: any blocker will do, the nearest is not needed.
-            walking &= (best_patch == INVALID) & ~other_pi.is_valid()
+            walking &= best_patch == INVALID
     other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
     best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
+    if shifted:
+        best_p = best_p + type(best_p)(*map(float, ps.frame_origin))
     return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,
                        crossings=crossings, newton_iterations=newton_its, steps=steps,
                        point=best_p,
@@ -558,15 +584,27 @@ def surface_at(ps: PatchSet, patch_id, b1, b2, active=True):
 # NumPy-facing intersection (PatchMesh.intersect)
 
 
-def hull_mesh(name, hulls):
-    """An ``mi.Mesh`` whose triangles are the prisms' (what Embree traces as candidates)."""
-    mesh = mi.Mesh(name, len(hulls.vertices), len(hulls.faces), has_vertex_normals=False,
+def hull_mesh(name, vertices, faces):
+    """An ``mi.Mesh`` of the prisms' triangles (what Embree traces as candidates)."""
+    mesh = mi.Mesh(name, len(vertices), len(faces), has_vertex_normals=False,
                    has_vertex_texcoords=False)
     params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(hulls.vertices.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(hulls.faces.astype(np.uint32).ravel())
+    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
     params.update()
     return mesh
+
+
+def hull_scene(hull_list):
+    """A Mitsuba scene of its own holding the triangles of all ``hull_list`` (a list of
+    :class:`~sphere_patch.hulls.Hulls`, in one frame) as one mesh, triangles numbered in
+    list order: where the walk's Embree queries go. Apart from the world scene, so the
+    prisms can sit in a frame of their own (:func:`local_frame_origin`)."""
+    starts = np.cumsum([0] + [len(h.vertices) for h in hull_list])
+    vertices = np.concatenate([h.vertices for h in hull_list])
+    faces = np.concatenate([h.faces + start for h, start in zip(hull_list, starts)])
+    return mi.load_dict({"type": "scene",
+                         "hulls": hull_mesh("spherepatch_hulls", vertices, faces)})
 
 
 def ensure_variant():
@@ -686,12 +724,16 @@ def guess_maps(corners, bary):
     return np.concatenate(rows, axis=1)
 
 
-def build_patch_set(table, a, prism_patch, hulls, reach, Float, blockers=()) -> PatchSet:
+def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=(),
+                    frame_origin=None, shape_count=1) -> PatchSet:
     """A :class:`PatchSet` from the Dr.Jit ``table``, the arrays ``a`` of
     :func:`patch_arrays` (of one mesh, or of a scene's meshes concatenated), the prisms'
-    patches (unique ids across the scene), the hull meshes and ``reach``; ``Float`` is the
-    precision of the table, ``blockers`` the (lo, hi) boxes of the scene's other shapes (for
-    :func:`sphere_patch.sheets.sheet_spreads`)."""
+    patches (unique ids across the scene), the scene holding the one hull mesh of all of
+    them (:func:`hull_scene`) and ``reach``; ``Float`` is the precision of the table,
+    ``blockers`` the (lo, hi) boxes of the world scene's other shapes (for
+    :func:`sphere_patch.sheets.sheet_spreads`), all in the frame whose origin lies at
+    ``frame_origin`` (default: the world origin), and ``shape_count`` the number of smooth
+    shapes in the world scene (see :class:`PatchSet`)."""
     from .sheets import sheet_spreads
 
     spread, stop, clear = sheet_spreads(a, prism_patch, blockers)
@@ -726,32 +768,63 @@ def build_patch_set(table, a, prism_patch, hulls, reach, Float, blockers=()) -> 
                     prism_count=Q,
                     patch_first=pooled(flat("patch_first", mi.UInt32)),
                     patch_level=pooled(flat("patch_level", mi.UInt32)),
-                    hulls=hulls, reach=float(reach))
+                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
+                    scene=hull_scene, shape_count=shape_count,
+                    frame_origin=np.zeros(3) if frame_origin is None
+                    else np.asarray(frame_origin, np.float64))
 
 
-def patch_set(patch_mesh, hulls, hull_shapes, Float=None) -> PatchSet:
-    """The kernel's view of one PatchMesh whose prisms are the triangles of ``hull_shapes``
-    (alone in their scene); ``Float`` (default ``mi.Float``) is the precision of the table."""
+def patch_set(patch_mesh, hulls, scene, Float=None) -> PatchSet:
+    """The kernel's view of one PatchMesh whose prisms ``hulls`` the :func:`hull_scene`
+    ``scene`` holds; ``Float`` (default ``mi.Float``) is the precision of the table."""
     Float = Float or mi.Float
     a = patch_arrays(patch_mesh, hulls)
-    return build_patch_set(patch_mesh.dr_table(Float), a, hulls.patch, hull_shapes,
+    return build_patch_set(patch_mesh.dr_table(Float), a, hulls.patch, scene,
                            hulls.diameter.max(), Float)
 
 
+def local_frame_origin(vertices) -> np.ndarray:
+    """Where :class:`Tracer` puts the origin of the frame it traces in: the centre of the
+    bounding box when the mesh lies farther from the world origin than its own size (its
+    largest coordinate above its bounding-box diagonal), else the world origin itself.
+
+    Embree's float32 traversal and the kernel's float32 records (guess planes, balls) round
+    positions to the float32 spacing of their magnitude: a unit sphere at 1e5 sees steps of
+    0.008, so its prisms and early stops are off by about 1 % of its size. In a frame centred
+    on the mesh the spacing is that of the mesh's own size, wherever the mesh sits. Meshes
+    near the origin gain nothing from the shift and are traced where they are, bit for bit as
+    before."""
+    v = np.asarray(vertices, np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    if np.abs(v).max() > np.linalg.norm(hi - lo):
+        return centre
+    return np.zeros(3)
+
+
 class Tracer:
-    """A Mitsuba scene holding the prisms of one PatchMesh, and the kernel's PatchSet."""
+    """A Mitsuba scene holding the prisms of one PatchMesh, and the kernel's PatchSet.
+
+    Rays are traced in a frame centred on the mesh when it lies far from the world origin
+    (:func:`local_frame_origin`): origins are shifted in float64 before anything is rounded
+    to float32, and hit points shifted back, so the result does not depend on where the mesh
+    sits. ``hulls``, when given, are in the mesh's (world) coordinates."""
 
     def __init__(self, patch_mesh, hulls=None, double=True):
         from .hulls import build_hulls
 
         self.variant = ensure_variant()
+        #: (3,) float64, the world position of the traced frame's origin
+        self.frame_origin = local_frame_origin(patch_mesh.vertices)
+        if self.frame_origin.any():
+            patch_mesh = patch_mesh.translated(-self.frame_origin)
+            hulls = hulls.translated(-self.frame_origin) if hulls is not None else None
         self.hulls = hulls if hulls is not None else build_hulls(patch_mesh)
-        self.mesh = hull_mesh("spherepatch_hulls", self.hulls)
-        self.scene = mi.load_dict({"type": "scene", "hulls": self.mesh})
+        self.scene = hull_scene([self.hulls])
+        self.mesh = self.scene.shapes()[0]
         self.Float = dr.float64_array_t(mi.Float) if double else mi.Float
         self.Array3 = dr.float64_array_t(mi.Point3f) if double else mi.Point3f
-        self.patchset = patch_set(patch_mesh, self.hulls, [(mi.ShapePtr(self.mesh), 0)],
-                                  self.Float)
+        self.patchset = patch_set(patch_mesh, self.hulls, self.scene, self.Float)
 
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, iterations=NEWTON_ITERATIONS):
         o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
@@ -761,7 +834,7 @@ class Tracer:
         length = np.linalg.norm(d, axis=1)
         ok = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (length > 0)
         du = np.where(ok[:, None], d / np.where(length > 0, length, 1)[:, None], [0, 0, 1])
-        o = np.where(ok[:, None], o, 0.0)
+        o = np.where(ok[:, None], o - self.frame_origin, 0.0)
         scale = np.where(ok, length, 1.0)
         tmin_a = np.broadcast_to(np.asarray(tmin, float), len(o)) * scale
         tmax_a = np.broadcast_to(np.asarray(tmax, float), len(o)) * scale
@@ -773,17 +846,18 @@ class Tracer:
                        normal=empty, crossings=np.zeros(0, np.uint32),
                        newton_iterations=np.zeros(0, np.uint32))
         F, A3 = self.Float, self.Array3
-        res = trace(self.scene, self.patchset, A3(o.T), A3(du.T), F(tmin_a), F(tmax_a),
+        res = trace(None, self.patchset, A3(o.T), A3(du.T), F(tmin_a), F(tmax_a),
                     mi.Bool(ok), iterations)
         hit = res.patch != INVALID
-        r, nrm, _, _ = surface_at(self.patchset, res.patch, res.b1, res.b2, hit)
+        _, nrm, _, _ = surface_at(self.patchset, res.patch, res.b1, res.b2, hit)
+        r = res.point      # the root, on the ray (in the traced frame)
         dr.eval(res.t, res.patch, res.b1, res.b2, r, nrm, res.crossings, res.newton_iterations)
         mask = hit.numpy()
         face = np.where(mask, res.patch.numpy().astype(np.int64), -1)
         b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
         bary = np.where(mask[:, None], np.stack([b1, b2, np.maximum(1.0 - b1 - b2, 0.0)], axis=1), 0.0)
         t = np.where(mask, res.t.numpy().astype(np.float64) / scale, np.inf)
-        point = np.where(mask[:, None], r.numpy().T.astype(np.float64), np.nan)
+        point = np.where(mask[:, None], r.numpy().T.astype(np.float64) + self.frame_origin, np.nan)
         normal = np.where(mask[:, None], nrm.numpy().T.astype(np.float64), np.nan)
         return Hit(t=t, face=face, bary=bary, point=point, normal=normal,
                    crossings=res.crossings.numpy(), newton_iterations=res.newton_iterations.numpy())

@@ -393,7 +393,7 @@ def repair_guides(vertices, faces, normals, valid, given, min_cos):
 
 
 #: A mesh whose extent is below this fraction of its largest coordinate (2^-12: under 2048
-#: float32 steps across) is warned about: its float32 bounding prisms are coarse.
+#: float32 steps across) is warned about: Mitsuba's world coordinates are float32.
 FLOAT32_MIN_SPAN = 2.0 ** -12
 
 #: Corners with n . N at or below this (about 89.4 degrees) fold the guide field: repaired.
@@ -464,9 +464,11 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
     if extent < FLOAT32_MIN_SPAN * far:
         _warn(source, repairs, f"the mesh spans {extent:.3g} at distance {far:.3g} from the "
                                f"origin: {extent / (far * 2.0 ** -23):.0f} float32 steps. "
-                               "Evaluation is float64 and unaffected, but Mitsuba traces the "
-                               "bounding prisms in float32, so rays may slip through "
-                               "(pinholes); move the scene near the origin")
+                               "Evaluation is float64, and rays are traced in a frame "
+                               "centred on the mesh, but a Mitsuba scene rounds cameras, "
+                               "lights, other shapes and hit points to float32 in world "
+                               "coordinates; move the scene near the origin for full "
+                               "precision")
 
     if repair:
         pos = _creases.position_ids(vertices)

@@ -80,6 +80,15 @@ class PatchMesh:
         return (f"PatchMesh({p.source!r}, {len(p.vertices)} vertices, {len(p.faces)} faces, "
                 f"normals={p.normal_source})")
 
+    def translated(self, offset) -> "PatchMesh":
+        """The same surface moved by ``offset`` (3,): the mesh is not prepared or repaired
+        again, only its vertices move (the construction commutes with translation)."""
+        import dataclasses
+
+        prep = dataclasses.replace(self.prepared,
+                                   vertices=self.prepared.vertices + np.asarray(offset, np.float64))
+        return PatchMesh(None, None, method=self.method, _prepared=prep)
+
     # -- Dr.Jit tables -------------------------------------------------------------------
     def dr_table(self, Float):
         """The per-face table as Dr.Jit arrays of type ``Float`` (cached per type)."""

@@ -44,7 +44,10 @@ def load_scene(path, variant="llvm_ad_rgb", spp=None, resolution=None, **params)
         raise SpherePatchError(f"{path}: the scene declares no <default> for {missing}; "
                                "add e.g. <default name=\"spp\" value=\"64\"/> to override it")
     try:
-        return mi.load_file(os.fspath(path), **kwargs)
+        # Serially: Mitsuba's parallel loading constructs Python shapes, whose Dr.Jit kernels
+        # build the prisms, on worker threads beside the other plugins, which has crashed
+        # (seen once in the test suite, a segfault in a worker's kernel launch).
+        return mi.load_file(os.fspath(path), parallel=False, **kwargs)
     except Exception as exc:
         raise SpherePatchError(f"{path}: {exc}") from exc
 

@@ -1,14 +1,17 @@
 """The ``spherepatch`` Mitsuba shape: a mesh file turned into smooth patches.
 
 Mitsuba 3.9.1 cannot take a shape whose intersection is defined in Python, but it can take a
-Python subclass of ``mi.Mesh``. So the shape *is* a mesh, and its triangles are the bounding
-prisms of the patches (:mod:`sphere_patch.hulls`): Embree finds which patches a ray may meet,
-and the ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
+Python subclass of ``mi.Mesh``. So the shape *is* a mesh, of no area: the eight corners of the
+box around its bounding prisms (:mod:`sphere_patch.hulls`), which give Mitsuba the shape's
+bounds, and one degenerate triangle. The prisms themselves go to a Mitsuba scene of their own
+(:func:`sphere_patch.intersect.hull_scene`, in a frame centred on the shapes when they lie far
+from the origin), where Embree finds which patches a ray may meet, and the
+``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
 surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
 
-Any other integrator would see only the prisms. They carry a pass-through BSDF
-(``spherepatch_proxy``), so proxy geometry is never shaded as if it were the surface, and
-``mi.render`` warns once, at render time, that the surface is invisible to that integrator.
+Any other integrator sees nothing of the shape (no surface, no shadow), and ``mi.render``
+warns, at render time, that the surface is invisible to that integrator. The mesh carries a
+pass-through BSDF (``spherepatch_proxy``), so nothing of it is ever shaded as a surface.
 
 Properties (XML or ``mi.load_dict``):
 
@@ -99,10 +102,19 @@ def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file"
     return PatchMesh(None, None, method=method, _prepared=prep2)
 
 
+def _float32_out(x, towards):
+    """``x`` (float64 array) rounded to float32 away from the box it bounds (towards
+    ``towards``), so the float32 box still holds what the float64 one did."""
+    x32 = x.astype(np.float32)
+    inside = (x32 > x) if towards < 0 else (x32 < x)
+    return np.where(inside, np.nextafter(x32, np.float32(towards)), x32)
+
+
 def make_classes(mi):
     """The shape and proxy-BSDF classes for the current Mitsuba variant (Python subclasses bind
     to one variant's base classes)."""
     from .hulls import build_hulls
+    from .intersect import local_frame_origin
 
     class ProxyBSDF(mi.BSDF):
         """Pass-through BSDF of the bounding prisms, seen only by integrators other than
@@ -181,7 +193,11 @@ def make_classes(mi):
             self.patch_mesh = world_patch_mesh(
                 filename, to_world, bool(props.get("flip_normals", False)), normals, method,
                 crease_angle, sharp_boundaries)
-            self.hulls = build_hulls(self.patch_mesh)
+            # The prisms are built and traced in a frame centred on the shape when it lies
+            # far from the origin (float32 spacing of its own size; intersect.PatchSet).
+            self.hulls_origin = local_frame_origin(self.patch_mesh.vertices)
+            self.hulls = build_hulls(self.patch_mesh.translated(-self.hulls_origin)
+                                     if self.hulls_origin.any() else self.patch_mesh)
             self.user_bsdf = bsdf
             self.filename = filename
             for key in props.keys():
@@ -189,11 +205,18 @@ def make_classes(mi):
 
             inner = mi.Properties()
             inner["bsdf"] = mi.load_dict({"type": "spherepatch_proxy"})
-            super().__init__(f"spherepatch:{os.path.basename(filename)}",
-                             len(self.hulls.vertices), len(self.hulls.faces), inner)
+            # What the world scene holds of the shape: the corners of its prisms' bounding
+            # box, and one degenerate triangle that no ray meets. Mitsuba takes the shape's
+            # bounds from them (emitters that cover the scene use those); our integrators
+            # find the prisms in a scene of their own (intersect.hull_scene).
+            lo = self.hulls.vertices.min(axis=0) + self.hulls_origin
+            hi = self.hulls.vertices.max(axis=0) + self.hulls_origin
+            lo, hi = _float32_out(lo, -np.inf), _float32_out(hi, np.inf)
+            corners = np.array([[(lo, hi)[(c >> a) & 1][a] for a in range(3)] for c in range(8)])
+            super().__init__(f"spherepatch:{os.path.basename(filename)}", 8, 1, inner)
             params = mi.traverse(self)
-            params["vertex_positions"] = mi.Float(self.hulls.vertices.astype(np.float32).ravel())
-            params["faces"] = mi.UInt32(self.hulls.faces.astype(np.uint32).ravel())
+            params["vertex_positions"] = mi.Float(corners.astype(np.float32).ravel())
+            params["faces"] = mi.UInt32([0, 0, 0])
             params.update()
 
         def to_string(self):

@@ -339,8 +339,87 @@ def test_hostile_geometry_is_repaired_with_a_warning(case):
         assert np.all(np.einsum("fk,fk->f", fn, m.vertices[m.faces].mean(axis=1)) > 0)
     if case == "normals_against":
         assert np.allclose(m.normals, icosphere(2)[2])
-    if case == "far":
-        assert hit.mask.mean() > 0.99               # float32 prisms: rare slips, no NaN
+    # case "far": the hits themselves are checked in test_far_from_the_origin_*
+
+
+def _rays_at_surface(m, rays, seed):
+    """Rays from a sphere of twice the diagonal around ``m``, each aimed at a random point of
+    its surface: (origins, unit directions, distances to the target)."""
+    rng = np.random.default_rng(seed)
+    c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    D = m.prepared.bbox_diagonal
+    target = m.evaluate(rng.integers(0, m.face_count, rays), random_bary(rng, rays))
+    o = rng.normal(size=(rays, 3))
+    o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = target - o
+    L = np.linalg.norm(d, axis=1)
+    return o, d / L[:, None], L
+
+
+def test_far_from_the_origin_the_numpy_api_gives_the_hits_it_gives_at_the_origin():
+    """A unit icosphere at 1e5 (a float32 spacing of 0.008 there) is traced in a frame centred
+    on it: every ray hits, where the same rays moved to the origin hit, to the float64
+    rounding of the shift. Bound: the shift rounds positions by 1e5 * 2^-53 ~ 1e-11, which
+    moves a hit along its ray by that over |cos| (ray against surface normal); 1e-10 / |cos|
+    allows 10x."""
+    v, f, n = icosphere(2)
+    far, near = sp.PatchMesh(v + 1e5, f, n), sp.PatchMesh(v, f, n)
+    o, d, L = _rays_at_surface(near, 200000, seed=3)
+    a, b = far.intersect(o + 1e5, d), near.intersect(o, d)
+    assert a.mask.all() and b.mask.all()              # no slip, grazing rays included
+    cos = np.abs(np.einsum("ij,ij->i", b.normal, d))
+    # none beyond its target (aimed at r_s in float64: 1e-10 / |cos| as above)
+    assert np.all((a.t - L) * cos <= 1e-10) and np.all((b.t - L) * cos <= 1e-10)
+    assert np.all(np.abs(a.t - b.t) * cos <= 1e-10)
+    assert np.all(np.linalg.norm(a.point - 1e5 - b.point, axis=1) * cos <= 1e-10)
+    # the hit point lies on its ray (the root itself, not moved to clamped barycentrics)
+    for hit, origin in ((a, o + 1e5), (b, o)):
+        off_ray = hit.point - (origin + hit.t[:, None] * d)
+        assert np.abs(off_ray).max() <= 1e-9
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e3, 1e5])
+def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_path):
+    """The float32 kernel of the renderer on a unit icosphere shape placed at ``offset`` (the
+    prisms and tables in a frame centred on it), against the exact (float64) trace of the
+    same float32 rays: no ray that meets the surface transversally (|cos| >= 0.05) misses it
+    or hits beyond it. A grazing ray may: the float32 surface point is off by a few float32
+    spacings of the local coordinates (here ~1e-6), and a ray that dips less than that below
+    the surface can pass over it; such a ray meets a unit sphere at |cos| <= sqrt(2 * 1e-6)
+    ~ 1.4e-3, so every slip must have |cos| below 0.01 (7x margin)."""
+    import drjit as dr
+    import mitsuba as mi
+    import trimesh
+
+    from sphere_patch.integrator import scene_geometry
+    from sphere_patch.intersect import INVALID, trace
+    from sphere_patch.plugins import shape_class
+
+    mi.set_variant("llvm_ad_rgb")
+    sp.plugins.register()
+    v, f, n = icosphere(2)
+    path = str(tmp_path / "ico.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path)
+    scene = mi.load_dict({"type": "scene", "obj": {
+        "type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
+        "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
+    geo = scene_geometry(scene, shape_class())
+    m = scene.shapes()[0].patch_mesh
+    o, d, _ = _rays_at_surface(m, 100000, seed=5)
+    o32, d32 = o.astype(np.float32), d.astype(np.float32)
+    exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
+    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    hit, t = (res.patch != INVALID).numpy(), res.t.numpy().astype(np.float64)
+    scale = np.linalg.norm(d32.astype(np.float64), axis=1)        # exact.t is in units of d32
+    cos = np.abs(np.einsum("ij,ij->i", np.nan_to_num(exact.normal), d32 / scale[:, None]))
+    # Beyond the exact hit by more than float32 rounding allows: 4 float32 spacings of the
+    # largest local coordinate on the way (origins 2 diagonals out) across the surface,
+    # i.e. that over |cos| along the ray.
+    delta = 4 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+    slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
+    assert exact.mask.sum() > 0.95 * len(o)
+    assert np.count_nonzero(slip & (cos >= 0.05)) == 0
+    assert np.all(cos[slip] < 0.01), np.sort(cos[slip])[-5:]
 
 
 @pytest.mark.parametrize("bad, match", [("zero", "zero-length normals"),
