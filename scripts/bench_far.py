@@ -30,7 +30,7 @@ import numpy as np
 
 import sphere_patch as sp
 
-CASES = [(1.0, 0.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (1e-4, 1e5)]
+CASES = [(1.0, 0.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (1e-4, 0.0), (1e-4, 1e5)]
 
 
 def icosphere(radius):
@@ -49,19 +49,20 @@ def rays_at_surface(m, rays, seed):
     k = rays // 4                               # a quarter of the targets on edges
     b[np.arange(k), rng.integers(0, 3, k)] = 0.0
     b[:k] /= b[:k].sum(axis=1, keepdims=True)
-    target = m.evaluate(rng.integers(0, m.face_count, rays), b)
+    faces = rng.integers(0, m.face_count, rays)
+    target = m.evaluate(faces, b)
     o = rng.normal(size=(rays, 3))
     o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
     d = target - o
     L = np.linalg.norm(d, axis=1)
-    return o, d / L[:, None], L
+    d /= L[:, None]
+    return o, d, L, np.abs(np.einsum("ij,ij->i", m.normal(faces, b), d))
 
 
 def api_slips(v, f, n, offset, rays):
     m = sp.PatchMesh(v + offset, f, n)
-    o, d, L = rays_at_surface(m, rays, seed=11)
+    o, d, L, cos = rays_at_surface(m, rays, seed=11)         # |cos| at the target
     hit = m.intersect(o, d)
-    cos = np.abs(np.einsum("ij,ij->i", np.nan_to_num(hit.normal), d))
     tol = 1e-9 * m.prepared.bbox_diagonal + 64 * np.spacing(offset + m.prepared.bbox_diagonal)
     slip = ~hit.mask | (hit.t > L + tol / np.maximum(cos, 1e-12))
     return (slip & (cos >= 0.05)).sum(), (slip & (cos < 0.05)).sum()
@@ -83,7 +84,7 @@ def kernel_slips(v, f, n, offset, rays, tmp):
         "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
     geo = scene_geometry(scene, shape_class())
     m = scene.shapes()[0].patch_mesh
-    o, d, _ = rays_at_surface(m, rays, seed=11)
+    o, d, _, _ = rays_at_surface(m, rays, seed=11)
     o32, d32 = o.astype(np.float32), d.astype(np.float32)
     exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
     res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
@@ -91,7 +92,8 @@ def kernel_slips(v, f, n, offset, rays, tmp):
     scale = np.linalg.norm(d32.astype(np.float64), axis=1)
     cos = np.abs(np.einsum("ij,ij->i", np.nan_to_num(exact.normal), d32 / scale[:, None]))
     delta = 4 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
-    slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
+    with np.errstate(invalid="ignore"):                          # inf - inf where missed
+        slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
     return (slip & (cos >= 0.05)).sum(), (slip & (cos < 0.05)).sum(), exact.mask.sum()
 
 

@@ -55,11 +55,13 @@ ACROSS_MARGIN = 0.05
 MAX_HOPS = 2
 #: Upper bound on the steps of the candidate walk per ray (termination guarantee).
 MAX_STEPS = 64
-#: The walk continues past a prism crossing at x from t + STEP_EPS * (1 + max|x|): a few
-#: float32 ulps, so Embree does not report the same triangle again but nearby crossings are
-#: still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken in
-#: the frame of the prisms (PatchSet.frame_origin): in world coordinates far from the origin
-#: the step would skip whole prisms (a unit sphere at 1e5: steps of 0.1).
+#: The walk continues past a prism crossing at x from t + STEP_EPS * (extent + max|x|): a
+#: few float32 ulps, so Embree does not report the same triangle again but nearby crossings
+#: are still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken
+#: in the frame of the prisms (PatchSet.frame_origin): in world coordinates far from the
+#: origin the step would skip whole prisms (a unit sphere at 1e5: steps of 0.1). extent, the
+#: largest coordinate of the prisms in that frame, makes the step scale with the scene (an
+#: absolute 1 instead skipped the prisms of a mesh 1e-4 across).
 STEP_EPS = 2.0 ** -20
 INVALID = 0xFFFFFFFF
 #: ``wall_patch`` of a wall between two prisms of the same patch.
@@ -94,7 +96,8 @@ class PatchSet:
     where the wall lies inside the patch, INVALID on a boundary).
     Per triangle of the hull meshes: ``face_code``, its prism << 3 | which face of that
     prism it is. ``hulls`` lists ``(mi.ShapePtr, first triangle)`` for each hull mesh in the
-    scene; ``reach`` is the largest prism diameter.
+    scene; ``reach`` is the largest prism diameter, ``extent`` the largest coordinate of the
+    prisms (the scale of the walk's steps).
 
     ``scene`` is a Mitsuba scene of its own holding only the hull meshes: its Embree queries
     find the prism crossings. The ``spherepatch`` shapes of the world scene hold no
@@ -119,6 +122,7 @@ class PatchSet:
     prism_count: int
     scene: object = None
     shape_count: int = 1
+    extent: float = 1.0
     frame_origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     def classify(self, pi):
@@ -513,12 +517,16 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 if res2.hit | ~res.across:
                     res = res2
             # A grazing ray can meet a patch twice inside its shell, and Newton from near the
-            # entry can land on the farther root: look again from halfway to it.
+            # entry can land on the farther root: look again from halfway to it. And where
+            # the root found lies before the crossing, the ray may have entered the shell
+            # unseen (Embree can let a grazing ray slip through a cap sheet at an edge
+            # between its triangles, float32): look again from half a prism before it.
             farther = test & res.hit & oblique & (res.t - t_in > 0.5 * far)
-            if farther:
-                mid = to_bary(t_in + 0.5 * (res.t - t_in))
-                res3 = newton_patch(patch, o, d, e1, e2, mid[0], mid[1], diameter, farther,
-                                    iterations)
+            nearer = test & res.hit & oblique & (res.t < t_in)
+            if farther | nearer:
+                mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
+                res3 = newton_patch(patch, o, d, e1, e2, mid[0], mid[1], diameter,
+                                    farther | nearer, iterations)
                 newton_its += res3.iterations
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3
@@ -556,7 +564,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         pending = dr.select(across != INVALID, across, dr.select(queued, wall_neighbor, INVALID))
         t_pending = t_c
         x_c = o + t_c * d
-        t_cur = dr.select(hit, t_c + (1.0 + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
+        t_cur = dr.select(hit, t_c + (ps.extent + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
         crossings += dr.select(hit, 1, 0)
         steps += 1
         walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS) & ~stop
@@ -770,8 +778,16 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     patch_level=pooled(flat("patch_level", mi.UInt32)),
                     hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
                     scene=hull_scene, shape_count=shape_count,
+                    extent=_extent(hull_scene),
                     frame_origin=np.zeros(3) if frame_origin is None
                     else np.asarray(frame_origin, np.float64))
+
+
+def _extent(scene):
+    """Largest coordinate (absolute) of the bounding box of ``scene``: the scale of the
+    walk's steps (:data:`STEP_EPS`)."""
+    box = scene.bbox()
+    return float(max(max(abs(box.min[i]), abs(box.max[i])) for i in range(3)))
 
 
 def patch_set(patch_mesh, hulls, scene, Float=None) -> PatchSet:

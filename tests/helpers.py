@@ -4,6 +4,15 @@ import numpy as np
 
 from sphere_patch.mesh import interior_edges
 
+#: The float64 API may miss only rays that are tangent to the surface at their target. A ray
+#: meeting a surface of curvature radius R at |cos| = c dips c^2 R / 2 below it, and Newton
+#: takes a point within 0.01 sqrt(eps) ~ 1.5e-10 patch diameters of the ray for a root
+#: (intersect.newton_patch): a dip smaller than that may be taken for a near miss, which for
+#: R = the patch diameter means c < sqrt(3e-10) = 1.7e-5. Allowed: below 1e-4 (R down to
+#: 1/36 of the patch). On the CPU a count of such rays is no bound (Embree's float32
+#: traversal differs between CPUs); this is.
+TANGENT_COS = 1e-4
+
 
 def vertex_samples(face_count):
     """(face_ids, bary) for the three corners of every face."""

@@ -6,7 +6,7 @@ import pytest
 import sphere_patch as sp
 
 from conftest import icosphere
-from helpers import edge_pairs, random_bary, vertex_samples
+from helpers import TANGENT_COS, edge_pairs, random_bary, vertex_samples
 
 
 def sphere_hits(o, d, radius=1.0):
@@ -119,21 +119,19 @@ def test_first_hit_matches_dense_tessellation(spot):
     off = steep & (np.abs(hit.t - t_tess) > err_bound / 0.2 + 1e-5)
     # Where they differ, Embree slipped through the tessellation between two of its
     # triangles (it is not watertight at float32): our hit is nearer, and the tessellation
-    # is there, as a ray started just before our hit point shows. It must stay rare.
-    assert off.sum() <= 1e-4 * n
+    # is there, as a ray started just before our hit point shows. (How often Embree slips
+    # depends on the CPU, 6e-5 of these rays on one Xeon: each one is checked, not counted.)
     assert np.all(hit.t[off] < t_tess[off])
     back = 1e-2
     o2 = o[off] + (hit.t[off, None] - back) * d[off]
     si2 = scene.ray_intersect(mi.Ray3f(mi.Point3f(o2.T.astype(np.float32)),
                                        mi.Vector3f(d[off].T.astype(np.float32))))
     assert np.all(np.abs(si2.t.numpy() - back) <= err_bound / 0.2 + 1e-5)
-    # and we never return a hit behind a nearer tessellated surface crossed at cos >= 0.1;
-    # below that (rays grazing a silhouette, where the nearer root is nearly double and the
-    # Newton map folds) the nearer root can be missed, in at most 1 ray in 10^5
+    # and we never return a hit behind a nearer tessellated surface, but for rays tangent
+    # to it (TANGENT_COS: a nearly double root within Newton's tolerance)
     both = hit.mask & np.isfinite(t_tess)
     late = both & (hit.t > t_tess + err_bound / np.maximum(cos, 1e-3) + 1e-5)
-    assert np.count_nonzero(late & (cos >= 0.1)) == 0
-    assert np.count_nonzero(late) <= 1e-5 * n
+    assert np.all(cos[late] < TANGENT_COS)
     # misses where the tessellation hits happen only at grazing incidence
     assert np.all(cos[np.isfinite(t_tess) & ~hit.mask] < 0.2)
 
@@ -164,12 +162,10 @@ def test_watertight_no_pinholes(name, request, spot):
     hit = m.intersect(o, d)
     slack = 1e-6 * m.prepared.bbox_diagonal
     pinholes = ~hit.mask | (hit.t > t_target + slack)
-    # Rays that only graze the surface at their target (|cos| < 0.05: they touch rather than
-    # cross it, or skim a ridge first) are counted separately: the README reports them.
-    transversal = np.abs(np.einsum("ij,ij->i", d, inward)) >= 0.05
-    assert transversal.sum() > 0.95 * len(d)
-    assert np.count_nonzero(pinholes & transversal) == 0
-    assert np.count_nonzero(pinholes) <= 3
+    # Only rays tangent to the surface at their target may pass (TANGENT_COS).
+    cos = np.abs(np.einsum("ij,ij->i", d, inward))
+    assert np.count_nonzero(cos >= 0.05) > 0.95 * len(d)
+    assert np.all(cos[pinholes] < TANGENT_COS)
 
 
 def test_rays_leaving_the_surface_do_not_return(ico, spot):
@@ -282,9 +278,11 @@ def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
     differ = (hit != (f1 != INVALID)) | (hit & (np.abs(np.where(hit, t0 - t1, 0.0)) >
                                                 1e-5 * m.prepared.bbox_diagonal))
     # Only a ray that touches the surface tangentially (a near miss that float32 accepts)
-    # may end differently: t is ill-conditioned there.
+    # may end differently: t is ill-conditioned there. In float32 Newton takes a point within
+    # 0.01 sqrt(2^-23) ~ 3.5e-6 patch diameters of the ray for a root, which a ray dipping
+    # c^2 R / 2 below a surface of curvature radius R reaches for c < 2.6e-3 at R = the
+    # patch diameter; allowed: c < 0.05 (R down to 1/370 of it). Checked per ray, not counted.
     k = np.flatnonzero(differ & hit)
     bary = np.stack([b1[k], b2[k], 1.0 - b1[k] - b2[k]], axis=1)
     cos = np.abs(np.einsum("ij,ij->i", m.normal(f0[k].astype(np.int64), bary), d[k]))
     assert np.all(cos < 0.05) and np.count_nonzero(differ & ~hit) == 0, cos
-    assert np.count_nonzero(differ) <= 1e-4 * len(d)

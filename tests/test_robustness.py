@@ -14,7 +14,7 @@ import sphere_patch as sp
 from sphere_patch.creases import position_ids, position_interior_edges, unit_face_normals
 
 from conftest import icosphere, mesh_path
-from helpers import random_bary, vertex_samples
+from helpers import TANGENT_COS, random_bary, vertex_samples
 
 
 # ---- helpers ---------------------------------------------------------------------------
@@ -64,7 +64,7 @@ def pinholes(m, n=10 ** 6, seed=4):
     included): rays from outside at vertices, at edge points and at points just inside. Near a
     sharp edge "just inside" is at most 0.1 x the distance to the edge (a point 1e-3 of the
     diagonal below one face of a convex crease can lie above the other face).
-    Returns (transversal pinholes, all pinholes)."""
+    Returns |cos| (ray against surface normal at the target) of every pinhole."""
     rng = np.random.default_rng(seed)
     fv, bv = vertex_samples(m.face_count)
     f0, b0, _, _ = position_edge_pairs(m, steps=7)
@@ -94,9 +94,9 @@ def pinholes(m, n=10 ** 6, seed=4):
     t_target = np.einsum("ij,ij->i", targets - o, d)
     hit = m.intersect(o, d)
     holes = ~hit.mask | (hit.t > t_target + 1e-6 * D)
-    transversal = np.abs(np.einsum("ij,ij->i", d, inward)) >= 0.05
-    assert transversal.sum() > 0.95 * len(d)
-    return int(np.count_nonzero(holes & transversal)), int(np.count_nonzero(holes))
+    cos = np.abs(np.einsum("ij,ij->i", d, inward))
+    assert np.count_nonzero(cos >= 0.05) > 0.95 * len(d)     # most rays cross transversally
+    return cos[holes]
 
 
 @pytest.fixture(scope="module")
@@ -135,8 +135,7 @@ def test_real_files_load_build_intersect_render(name, crease):
 
 
 def test_fandisk_has_no_pinholes(fandisk):
-    transversal, total = pinholes(fandisk)
-    assert transversal == 0 and total <= 3
+    assert np.all(pinholes(fandisk) < TANGENT_COS)
 
 
 # ---- item 2: sharp edges --------------------------------------------------------------
@@ -327,11 +326,11 @@ def test_hostile_geometry_is_repaired_with_a_warning(case):
     else:
         assert any(__import__("re").search(match, s) for s in messages), messages
         assert any(__import__("re").search(match, s) for s in m.prepared.repairs)
-    hit = finite_everywhere(m)
+    finite_everywhere(m)
     if case in ("winding", "normals_against", "duplicate", "tiny", "degenerate"):
-        # every ray aims at the surface; the clean icosphere misses 1 of these 4000 too
-        # (a ray grazing its silhouette)
-        assert np.count_nonzero(~hit.mask) <= 2
+        # every ray aims at the surface: only a tangent one may miss it
+        o, d, _, cos = _rays_at_surface(m, 4000, seed=0)
+        assert np.all(cos[~m.intersect(o, d).mask] < TANGENT_COS)
     if case == "winding":
         ref = sp.PatchMesh(*icosphere(2)[:2])
         np.testing.assert_allclose(m.normals, ref.normals, atol=1e-12)
@@ -344,38 +343,46 @@ def test_hostile_geometry_is_repaired_with_a_warning(case):
 
 def _rays_at_surface(m, rays, seed):
     """Rays from a sphere of twice the diagonal around ``m``, each aimed at a random point of
-    its surface: (origins, unit directions, distances to the target)."""
+    a valid face (a quarter on edges): (origins, unit directions, distances to the target,
+    |cos| between ray and surface normal at the target)."""
     rng = np.random.default_rng(seed)
     c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
     D = m.prepared.bbox_diagonal
-    target = m.evaluate(rng.integers(0, m.face_count, rays), random_bary(rng, rays))
+    faces, bary = rng.choice(np.flatnonzero(m.valid), rays), random_bary(rng, rays)
+    target = m.evaluate(faces, bary)
     o = rng.normal(size=(rays, 3))
     o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
     d = target - o
     L = np.linalg.norm(d, axis=1)
-    return o, d / L[:, None], L
+    d /= L[:, None]
+    return o, d, L, np.abs(np.einsum("ij,ij->i", m.normal(faces, bary), d))
 
 
-def test_far_from_the_origin_the_numpy_api_gives_the_hits_it_gives_at_the_origin():
-    """A unit icosphere at 1e5 (a float32 spacing of 0.008 there) is traced in a frame centred
-    on it: every ray hits, where the same rays moved to the origin hit, to the float64
-    rounding of the shift. Bound: the shift rounds positions by 1e5 * 2^-53 ~ 1e-11, which
-    moves a hit along its ray by that over |cos| (ray against surface normal); 1e-10 / |cos|
-    allows 10x."""
-    v, f, n = icosphere(2)
+@pytest.mark.parametrize("radius", [1.0, 1e-4])
+def test_far_from_the_origin_the_numpy_api_gives_the_hits_it_gives_at_the_origin(radius):
+    """An icosphere at 1e5 (a float32 spacing of 0.008 there) is traced in a frame centred on
+    it: every ray hits, where the same rays moved to the origin hit, to the float64 rounding
+    of the shift. Bound: the shift rounds positions by 1e5 * 2^-53 ~ 1e-11, which moves a hit
+    along its ray by that over |cos| (ray against surface normal); 1e-10 / |cos| allows 10x.
+    The small sphere (1e-4) checks that nothing in the walk has an absolute scale. A ray moved
+    by delta = 1e-10 may pass over a sphere of radius R that it met at |cos| < sqrt(2 delta/R)
+    (it dipped less than delta below the surface): only such rays may miss far away."""
+    v, f, n = icosphere(2, radius)
     far, near = sp.PatchMesh(v + 1e5, f, n), sp.PatchMesh(v, f, n)
-    o, d, L = _rays_at_surface(near, 200000, seed=3)
+    o, d, L, _ = _rays_at_surface(near, 200000, seed=3)
     a, b = far.intersect(o + 1e5, d), near.intersect(o, d)
-    assert a.mask.all() and b.mask.all()              # no slip, grazing rays included
+    assert b.mask.all()                               # no slip at the origin, grazing included
     cos = np.abs(np.einsum("ij,ij->i", b.normal, d))
+    assert np.all(cos[~a.mask] < np.sqrt(2 * 1e-10 / radius))
+    k = a.mask
     # none beyond its target (aimed at r_s in float64: 1e-10 / |cos| as above)
-    assert np.all((a.t - L) * cos <= 1e-10) and np.all((b.t - L) * cos <= 1e-10)
-    assert np.all(np.abs(a.t - b.t) * cos <= 1e-10)
-    assert np.all(np.linalg.norm(a.point - 1e5 - b.point, axis=1) * cos <= 1e-10)
+    assert np.all((a.t[k] - L[k]) * cos[k] <= 1e-10) and np.all((b.t - L) * cos <= 1e-10)
+    assert np.all(np.abs(a.t[k] - b.t[k]) * cos[k] <= 1e-10)
+    assert np.all(np.linalg.norm(a.point[k] - 1e5 - b.point[k], axis=1) * cos[k] <= 1e-10)
     # the hit point lies on its ray (the root itself, not moved to clamped barycentrics)
     for hit, origin in ((a, o + 1e5), (b, o)):
         off_ray = hit.point - (origin + hit.t[:, None] * d)
-        assert np.abs(off_ray).max() <= 1e-9
+        assert np.abs(off_ray[hit.mask]).max() <= 1e-9 * radius
 
 
 @pytest.mark.parametrize("offset", [0.0, 1e3, 1e5])
@@ -405,7 +412,7 @@ def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_pat
         "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
     geo = scene_geometry(scene, shape_class())
     m = scene.shapes()[0].patch_mesh
-    o, d, _ = _rays_at_surface(m, 100000, seed=5)
+    o, d, _, _ = _rays_at_surface(m, 100000, seed=5)
     o32, d32 = o.astype(np.float32), d.astype(np.float32)
     exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
     res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
