@@ -29,6 +29,7 @@ import warnings
 import numpy as np
 
 import sphere_patch as sp
+from sphere_patch.probes import kernel_slips, rays_at_surface
 
 CASES = [(1.0, 0.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (1e-4, 0.0), (1e-4, 1e5)]
 
@@ -41,24 +42,6 @@ def icosphere(radius):
     return v, np.asarray(ico.faces), v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
-def rays_at_surface(m, rays, seed):
-    rng = np.random.default_rng(seed)
-    c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
-    D = m.prepared.bbox_diagonal
-    b = rng.dirichlet([1.0, 1.0, 1.0], rays)
-    k = rays // 4                               # a quarter of the targets on edges
-    b[np.arange(k), rng.integers(0, 3, k)] = 0.0
-    b[:k] /= b[:k].sum(axis=1, keepdims=True)
-    faces = rng.integers(0, m.face_count, rays)
-    target = m.evaluate(faces, b)
-    o = rng.normal(size=(rays, 3))
-    o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = target - o
-    L = np.linalg.norm(d, axis=1)
-    d /= L[:, None]
-    return o, d, L, np.abs(np.einsum("ij,ij->i", m.normal(faces, b), d))
-
-
 def api_slips(v, f, n, offset, rays):
     m = sp.PatchMesh(v + offset, f, n)
     o, d, L, cos = rays_at_surface(m, rays, seed=11)         # |cos| at the target
@@ -68,33 +51,18 @@ def api_slips(v, f, n, offset, rays):
     return (slip & (cos >= 0.05)).sum(), (slip & (cos < 0.05)).sum()
 
 
-def kernel_slips(v, f, n, offset, rays, tmp):
-    import drjit as dr
+def kernel(v, f, n, offset, rays, tmp):
     import mitsuba as mi
     import trimesh
-
-    from sphere_patch.integrator import scene_geometry
-    from sphere_patch.intersect import INVALID, trace
-    from sphere_patch.plugins import shape_class
 
     path = os.path.join(tmp, "ico.ply")
     trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path)
     scene = mi.load_dict({"type": "scene", "obj": {
         "type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
         "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
-    geo = scene_geometry(scene, shape_class())
-    m = scene.shapes()[0].patch_mesh
-    o, d, _, _ = rays_at_surface(m, rays, seed=11)
-    o32, d32 = o.astype(np.float32), d.astype(np.float32)
-    exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
-    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
-    hit, t = (res.patch != INVALID).numpy(), res.t.numpy().astype(np.float64)
-    scale = np.linalg.norm(d32.astype(np.float64), axis=1)
-    cos = np.abs(np.einsum("ij,ij->i", np.nan_to_num(exact.normal), d32 / scale[:, None]))
-    delta = 4 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
-    with np.errstate(invalid="ignore"):                          # inf - inf where missed
-        slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
-    return (slip & (cos >= 0.05)).sum(), (slip & (cos < 0.05)).sum(), exact.mask.sum()
+    o, d, _, _ = rays_at_surface(scene.shapes()[0].patch_mesh, rays, seed=11)
+    slip, cos, meets = kernel_slips(scene, o, d)
+    return (slip & (cos >= 0.05)).sum(), (slip & (cos < 0.05)).sum(), meets.sum()
 
 
 def render_means(tmp, offsets=(0.0, 1e3, 1e4, 1e5), spp=64):
@@ -151,7 +119,7 @@ def main(argv=None):
         for radius, offset in CASES:
             v, f, n = icosphere(radius)
             a = api_slips(v, f, n, offset, args.rays)
-            k = kernel_slips(v, f, n, offset, args.rays, tmp)
+            k = kernel(v, f, n, offset, args.rays, tmp)
             print(f"| radius {radius:g} | {offset:g} | {a[0]} / {a[1]} | {k[0]} / {k[1]} | {k[2]} |",
                   flush=True)
         means = render_means(tmp)

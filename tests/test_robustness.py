@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import sphere_patch as sp
 from sphere_patch.creases import position_ids, position_interior_edges, unit_face_normals
+from sphere_patch.probes import kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path
 from helpers import TANGENT_COS, random_bary, vertex_samples
@@ -329,7 +330,7 @@ def test_hostile_geometry_is_repaired_with_a_warning(case):
     finite_everywhere(m)
     if case in ("winding", "normals_against", "duplicate", "tiny", "degenerate"):
         # every ray aims at the surface: only a tangent one may miss it
-        o, d, _, cos = _rays_at_surface(m, 4000, seed=0)
+        o, d, _, cos = rays_at_surface(m, 4000, seed=0)
         assert np.all(cos[~m.intersect(o, d).mask] < TANGENT_COS)
     if case == "winding":
         ref = sp.PatchMesh(*icosphere(2)[:2])
@@ -339,23 +340,6 @@ def test_hostile_geometry_is_repaired_with_a_warning(case):
     if case == "normals_against":
         assert np.allclose(m.normals, icosphere(2)[2])
     # case "far": the hits themselves are checked in test_far_from_the_origin_*
-
-
-def _rays_at_surface(m, rays, seed):
-    """Rays from a sphere of twice the diagonal around ``m``, each aimed at a random point of
-    a valid face (a quarter on edges): (origins, unit directions, distances to the target,
-    |cos| between ray and surface normal at the target)."""
-    rng = np.random.default_rng(seed)
-    c = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
-    D = m.prepared.bbox_diagonal
-    faces, bary = rng.choice(np.flatnonzero(m.valid), rays), random_bary(rng, rays)
-    target = m.evaluate(faces, bary)
-    o = rng.normal(size=(rays, 3))
-    o = c + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = target - o
-    L = np.linalg.norm(d, axis=1)
-    d /= L[:, None]
-    return o, d, L, np.abs(np.einsum("ij,ij->i", m.normal(faces, bary), d))
 
 
 @pytest.mark.parametrize("radius", [1.0, 1e-4])
@@ -369,7 +353,7 @@ def test_far_from_the_origin_the_numpy_api_gives_the_hits_it_gives_at_the_origin
     (it dipped less than delta below the surface): only such rays may miss far away."""
     v, f, n = icosphere(2, radius)
     far, near = sp.PatchMesh(v + 1e5, f, n), sp.PatchMesh(v, f, n)
-    o, d, L, _ = _rays_at_surface(near, 200000, seed=3)
+    o, d, L, _ = rays_at_surface(near, 200000, seed=3)
     a, b = far.intersect(o + 1e5, d), near.intersect(o, d)
     assert b.mask.all()                               # no slip at the origin, grazing included
     cos = np.abs(np.einsum("ij,ij->i", b.normal, d))
@@ -394,13 +378,8 @@ def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_pat
     spacings of the local coordinates (here ~1e-6), and a ray that dips less than that below
     the surface can pass over it; such a ray meets a unit sphere at |cos| <= sqrt(2 * 1e-6)
     ~ 1.4e-3, so every slip must have |cos| below 0.01 (7x margin)."""
-    import drjit as dr
     import mitsuba as mi
     import trimesh
-
-    from sphere_patch.integrator import scene_geometry
-    from sphere_patch.intersect import INVALID, trace
-    from sphere_patch.plugins import shape_class
 
     mi.set_variant("llvm_ad_rgb")
     sp.plugins.register()
@@ -410,21 +389,9 @@ def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_pat
     scene = mi.load_dict({"type": "scene", "obj": {
         "type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
         "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
-    geo = scene_geometry(scene, shape_class())
-    m = scene.shapes()[0].patch_mesh
-    o, d, _, _ = _rays_at_surface(m, 100000, seed=5)
-    o32, d32 = o.astype(np.float32), d.astype(np.float32)
-    exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
-    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
-    hit, t = (res.patch != INVALID).numpy(), res.t.numpy().astype(np.float64)
-    scale = np.linalg.norm(d32.astype(np.float64), axis=1)        # exact.t is in units of d32
-    cos = np.abs(np.einsum("ij,ij->i", np.nan_to_num(exact.normal), d32 / scale[:, None]))
-    # Beyond the exact hit by more than float32 rounding allows: 4 float32 spacings of the
-    # largest local coordinate on the way (origins 2 diagonals out) across the surface,
-    # i.e. that over |cos| along the ray.
-    delta = 4 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
-    slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
-    assert exact.mask.sum() > 0.95 * len(o)
+    o, d, _, _ = rays_at_surface(scene.shapes()[0].patch_mesh, 100000, seed=5)
+    slip, cos, meets = kernel_slips(scene, o, d)      # criterion: sphere_patch.probes
+    assert meets.sum() > 0.95 * len(o)
     assert np.count_nonzero(slip & (cos >= 0.05)) == 0
     assert np.all(cos[slip] < 0.01), np.sort(cos[slip])[-5:]
 
