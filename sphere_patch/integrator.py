@@ -118,7 +118,8 @@ def make_integrator_class(shape_class):
             super().__init__(props)
             self.max_depth = int(props.get("max_depth", -1))
             self.rr_depth = int(props.get("rr_depth", 5))
-            self.hide_emitters = bool(props.get("hide_emitters", False))
+            # (not self.hide_emitters: that is the C++ base class's property)
+            self.hide = bool(props.get("hide_emitters", False))
             self.shading = str(props.get("shading", "true"))
             if self.max_depth < -1:
                 raise ValueError("spherepatch_path: max_depth must be -1 or >= 0")
@@ -242,9 +243,8 @@ def make_integrator_class(shape_class):
                 ds = mi.DirectionSample3f(scene, si=si, ref=si_prev)
                 em_pdf = scene.pdf_emitter_direction(si_prev, ds, ~bsdf_delta_prev)
                 mis = mis_weight(bsdf_pdf_prev, em_pdf)
-                visible = active
-                if dr.hint(self.hide_emitters, mode="scalar"):
-                    visible &= depth > 0
+                # (not `visible = active; visible &= ...`: &= would change `active` in place)
+                visible = active & (depth > 0) if self.hide else active
                 L += dr.select(visible, beta * mis * ds.emitter.eval(si, visible), 0.0)
 
                 active_next = active & si.is_valid() & (depth + 1 < max_depth)
@@ -282,6 +282,11 @@ def make_integrator_class(shape_class):
                 depth[si.is_valid()] += 1
                 active = active_next
 
-            return L, (depth != 0), []
+            # Valid (alpha 1) where the path met something, and everywhere when a visible
+            # environment emitter stands behind, as in Mitsuba's path.
+            valid = depth != 0
+            if scene.environment() is not None and not self.hide:
+                valid = mi.Bool(True)
+            return L, valid, []
 
     return SpherePatchPathIntegrator

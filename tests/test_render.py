@@ -43,18 +43,19 @@ def block_t(a, b, block=8):
     return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
 
 
-def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=None):
+def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=None,
+                 hide_emitters=False, pixel_format="rgb"):
     if kind == "patch":
         obj = {"type": "spherepatch", "filename": path, "bsdf": bsdf}
     else:
         obj = {"type": "sphere", "radius": radius, "bsdf": bsdf}
     return mi.load_dict({
         "type": "scene",
-        "integrator": {"type": integrator, "max_depth": 6},
+        "integrator": {"type": integrator, "max_depth": 6, "hide_emitters": hide_emitters},
         "sensor": {"type": "perspective", "fov": 32,
                    "to_world": mi.ScalarTransform4f().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
                    "film": {"type": "hdrfilm", "width": 64, "height": 48,
-                            "rfilter": {"type": "box"}},
+                            "pixel_format": pixel_format, "rfilter": {"type": "box"}},
                    "sampler": {"type": "independent"}},
         "obj": obj,
         "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
@@ -101,6 +102,29 @@ def test_icosphere_renders_as_the_analytic_sphere(bsdf, ico_file):
     if bsdf["type"] == "diffuse":
         bigger = passes(sphere_scene("sphere", bsdf, "path", radius=1.02), 4, 2000)
         assert np.abs(block_t(bigger, ref)).max() > T_LIMIT
+
+
+@pytest.mark.parametrize("hide", [False, True], ids=["shown", "hidden"])
+def test_hide_emitters_and_alpha_as_in_path(hide, ico_file):
+    """hide_emitters and the alpha channel as in Mitsuba's path, on the icosphere against the
+    analytic sphere: the colour per block within noise, the environment seen directly black
+    when hidden, and alpha 1 everywhere while the environment is visible, else the coverage
+    of what the camera rays meet (per block within noise). Power: an image black or lit as
+    if nothing were hidden, or alpha 0 on the sky, fails (the colour of the sky pixels alone
+    moves blocks by far more than 6 standard errors)."""
+    bsdf = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.3, 0.2]}}
+    ref = passes(sphere_scene("sphere", bsdf, "path", hide_emitters=hide, pixel_format="rgba"),
+                 4, 0)
+    ours = passes(sphere_scene("patch", bsdf, path=ico_file, hide_emitters=hide,
+                               pixel_format="rgba"), 4, 1000)
+    assert ours.shape[-1] == 4                                  # RGBA film
+    assert np.abs(block_t(ours[..., :3], ref[..., :3])).max() < T_LIMIT
+    sky = ref[..., 3].mean(axis=0) == 0 if hide else None       # pixels that see only sky
+    if hide:
+        assert sky.sum() > 100 and np.all(ours.mean(axis=0)[sky][:, :3] == 0)
+        assert np.abs(block_t(ours[..., 3:], ref[..., 3:])).max() < T_LIMIT
+    else:
+        assert np.all(ours[..., 3] == 1) and np.all(ref[..., 3] == 1)
 
 
 @pytest.mark.parametrize("scene_file", sorted(glob.glob(os.path.join(ROOT, "scenes", "*.xml"))),
