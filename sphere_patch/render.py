@@ -1,12 +1,17 @@
 """``sphere-patch render``: render a Mitsuba scene to EXR (with metadata) and a tonemapped PNG.
 
 Scenes in ``scenes/`` declare ``$spp``, ``$resx`` and ``$resy`` defaults, which ``--spp`` and
-``--resolution`` override. Rendering runs in passes (different seeds, averaged) so that a
-progress bar can follow it; the first pass includes Dr.Jit's kernel compilation.
+``--resolution`` override. Rendering runs in passes (seeds ``seed + k``), which a progress bar
+follows, which run as tasks in this process or on a Dask cluster (:mod:`sphere_patch.tasks`),
+which are saved as they finish so that an interrupted run resumes (:class:`PassStore`), and
+whose images are merged exactly, in pass order (:class:`PassSum`); the first pass includes
+Dr.Jit's kernel compilation.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import re
 import time
@@ -52,26 +57,248 @@ def load_scene(path, variant="llvm_ad_rgb", spp=None, resolution=None, **params)
         raise SpherePatchError(f"{path}: {exc}") from exc
 
 
-def render_passes(scene, spp, passes, progress=True):
-    """Average of ``passes`` renders of ``spp // passes`` samples each (seeds 0, 1, ...).
-    Returns (image (H, W, C) float32, seconds, seconds of the first pass)."""
+@dataclasses.dataclass(frozen=True)
+class SceneSpec:
+    """Everything that says how a scene is loaded, so that every process loads it the same
+    way: picklable (it travels with each task) and hashable (the key of the per-process
+    scene cache, :func:`sphere_patch.tasks.cached`)."""
+
+    path: str                       # absolute, as the workers must read it
+    variant: str = "llvm_ad_rgb"
+    spp: int | None = None
+    resolution: tuple | None = None
+    params: tuple = ()              # sorted (name, value) pairs of scene parameters
+
+    @classmethod
+    def of(cls, path, variant="llvm_ad_rgb", spp=None, resolution=None, **params):
+        """The spec of :func:`load_scene`'s arguments (None-valued parameters dropped)."""
+        return cls(os.path.abspath(path), variant, None if spp is None else int(spp),
+                   None if resolution is None else tuple(int(x) for x in resolution),
+                   tuple(sorted((k, str(v)) for k, v in params.items() if v is not None)))
+
+    def load(self):
+        """The loaded scene, once per process."""
+        from .tasks import cached
+
+        return cached(("scene", self), lambda: load_scene(
+            self.path, self.variant, self.spp, self.resolution, **dict(self.params)))
+
+
+@dataclasses.dataclass(frozen=True)
+class PassPlan:
+    """``passes`` passes of ``spp_pass`` samples each; pass k uses seed ``seed + k``."""
+
+    spp_pass: int
+    passes: int
+    seed: int = 0
+
+    @classmethod
+    def of(cls, spp, passes, seed=0):
+        """About ``spp`` samples in ``passes`` passes: ``spp // passes`` each (at least 1),
+        as many passes of that as fit in ``spp``."""
+        spp_pass = max(1, int(spp) // int(passes))
+        return cls(spp_pass, max(1, int(spp) // spp_pass), int(seed))
+
+    @property
+    def spp(self):
+        return self.spp_pass * self.passes
+
+
+def render_pass(scene, spp, seed):
+    """One pass: Mitsuba's image of ``spp`` samples per pixel with ``seed``, float32
+    (H, W, C). The film divides by its filter weights, so the image is the pass's mean;
+    a pass's partial sum is this image with weight ``spp``."""
     import mitsuba as mi
 
-    spp_pass = max(1, spp // passes)
-    passes = max(1, spp // spp_pass)
-    acc = None
-    it = range(passes)
-    if progress:
-        from tqdm import tqdm
-        it = tqdm(it, desc="rendering", unit="pass")
+    return np.array(mi.render(scene, spp=int(spp), seed=int(seed)), dtype=np.float32)
+
+
+def pass_task(spec, spp, seed):
+    """Task: one pass of the scene ``spec`` -> (image, seconds, including the scene load of
+    a process's first task)."""
+    t0 = time.perf_counter()
+    image = render_pass(spec.load(), spp, seed)
+    return image, time.perf_counter() - t0
+
+
+def scene_spp_task(spec):
+    """Task: the samples per pixel the scene's sampler asks for."""
+    return int(spec.load().sensors()[0].sampler().sample_count())
+
+
+class PassSum:
+    """The exact merge of ``passes`` equal-weight passes: the float64 sum of their images
+    taken in pass order, whatever order they arrive in (a pass that arrives early waits
+    until those before it are in), divided by their number and rounded to float32 once.
+    Every way of running the passes (one process, tasks on any number of workers, resumed
+    from saved passes) therefore gives the same bits as long as the passes are the same."""
+
+    def __init__(self, passes):
+        self.passes = int(passes)
+        self.sum = None
+        self._next = 0
+        self._waiting = {}
+
+    def add(self, k, image):
+        """Pass ``k``'s image (float32 (H, W, C))."""
+        if not 0 <= k < self.passes or k < self._next or k in self._waiting:
+            raise ValueError(f"pass {k} is out of range or merged twice")
+        if self.sum is not None and image.shape != self.sum.shape:
+            raise SpherePatchError(f"pass {k} has shape {image.shape}, the others "
+                                   f"{self.sum.shape}")
+        self._waiting[k] = image
+        while self._next in self._waiting:
+            img = np.asarray(self._waiting.pop(self._next), dtype=np.float64)
+            self.sum = img if self.sum is None else self.sum + img
+            self._next += 1
+
+    @property
+    def count(self):
+        """Passes added so far."""
+        return self._next + len(self._waiting)
+
+    def mean(self):
+        """The merged image, float32; every pass must be in."""
+        if self._next != self.passes:
+            raise ValueError(f"{self.passes - self.count} of {self.passes} passes missing")
+        return (self.sum / self.passes).astype(np.float32)
+
+
+def merge(images):
+    """The :class:`PassSum` mean of a sequence of pass images, in their order."""
+    total = PassSum(len(images))
+    for k, image in enumerate(images):
+        total.add(k, image)
+    return total.mean()
+
+
+class PassStore:
+    """Finished passes saved next to the output, so that an interrupted run resumes from
+    them: the folder ``OUT.passes/`` holds ``state.json`` (which render the passes belong
+    to, :func:`render_state`) and ``pass_00007.npy`` (pass 7's float32 image, bit for bit),
+    each file written whole or not at all (a temporary name, then a rename)."""
+
+    def __init__(self, output, state):
+        self.dir = os.fspath(output) + ".passes"
+        self.state = state
+
+    def _pass_path(self, k):
+        return os.path.join(self.dir, f"pass_{k:05d}.npy")
+
+    def _saved_state(self):
+        """The state the folder was written for; None when there is no folder."""
+        if not os.path.isdir(self.dir):
+            if os.path.exists(self.dir):
+                raise SpherePatchError(f"{self.dir} exists and is not a folder of saved passes")
+            return None
+        try:
+            with open(os.path.join(self.dir, "state.json"), encoding="utf-8") as f:
+                return json.load(f)
+        except (OSError, ValueError) as exc:
+            raise SpherePatchError(f"{self.dir} exists but has no readable state.json, so it "
+                                   "is not sphere-patch's saved passes; move it away") from exc
+
+    def open(self, fresh=False, say=print):
+        """The passes saved for this render, {k: image}; starts a new folder when there is
+        none, when it was written for another render (``say`` tells which setting differs)
+        or when ``fresh``."""
+        saved = self._saved_state()
+        found = {}
+        if saved is not None and not fresh and saved != self.state:
+            diff = [f"{k}: {saved.get(k)!r} then, {v!r} now" for k, v in self.state.items()
+                    if saved.get(k) != v]
+            say(f"{self.dir}: the saved passes are for another render ({'; '.join(diff)}); "
+                "starting fresh")
+        elif saved is not None and not fresh:
+            for k in range(self.state["passes"]):
+                try:
+                    found[k] = np.load(self._pass_path(k))
+                except (OSError, ValueError):     # not rendered yet
+                    continue
+        if saved is not None and not found:
+            self.remove()
+        if not os.path.isdir(self.dir):
+            os.makedirs(self.dir)
+            self._write(os.path.join(self.dir, "state.json"),
+                        lambda f: f.write(json.dumps(self.state, indent=1).encode()))
+        return found
+
+    def save(self, k, image):
+        """Save pass ``k``."""
+        self._write(self._pass_path(k), lambda f: np.save(f, np.asarray(image, np.float32)))
+
+    @staticmethod
+    def _write(path, write):
+        tmp = path + ".tmp"
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+
+    def remove(self):
+        """Delete the folder's own files and the folder (nothing else in it is touched)."""
+        for name in os.listdir(self.dir):
+            if name == "state.json" or re.fullmatch(r"pass_\d{5}\.npy(\.tmp)?", name):
+                os.remove(os.path.join(self.dir, name))
+        os.rmdir(self.dir)
+
+
+def file_sha256(path):
+    """SHA-256 of a file's bytes."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def render_state(spec, plan):
+    """What the saved passes of a render must match to be resumed: the scene (path and the
+    SHA-256 of its file, which holds its default resolution and samples), the variant, the
+    overrides (resolution, parameters) and the plan (samples per pass, passes, first seed).
+    The files the scene names (meshes, textures) are not hashed."""
+    try:
+        digest = file_sha256(spec.path)
+    except OSError as exc:
+        raise SpherePatchError(f"{spec.path}: cannot read scene ({exc.strerror})") from exc
+    return {"scene": spec.path, "scene_sha256": digest, "variant": spec.variant,
+            "resolution": list(spec.resolution) if spec.resolution else None,
+            "params": dict(spec.params), "spp_pass": plan.spp_pass, "passes": plan.passes,
+            "seed": plan.seed}
+
+
+def render_passes(runner, spec, plan, store=None, fresh=False, progress=True, on_pass=None):
+    """Render the passes of ``plan`` on ``runner`` (:mod:`sphere_patch.tasks`) and merge
+    them exactly (:class:`PassSum`). With a :class:`PassStore`, passes saved by an earlier
+    run are read instead of rendered, and each new pass is saved as it arrives.
+    ``on_pass(k)`` runs after pass k is merged and saved.
+
+    Returns (image float32 (H, W, C), seconds of this run's passes, seconds of its first
+    task (scene load on a worker and kernel compilation included), passes rendered now)."""
+    from .tasks import Progress
+
+    found = store.open(fresh) if store is not None else {}
+    total = PassSum(plan.passes)
+    for k, image in sorted(found.items()):
+        total.add(k, image)
+    if found:
+        print(f"{store.dir}: resuming from {len(found)} saved passes of {plan.passes}")
+    bar = Progress(plan.passes, len(found), enabled=progress)
+    todo = [k for k in range(plan.passes) if k not in found]
     t0 = time.perf_counter()
     first = None
-    for k in it:
-        img = np.array(mi.render(scene, spp=spp_pass, seed=k), dtype=np.float64)
-        if first is None:
-            first = time.perf_counter() - t0
-        acc = img if acc is None else acc + img
-    return (acc / passes).astype(np.float32), time.perf_counter() - t0, first, spp_pass * passes
+    try:
+        calls = [(spec, plan.spp_pass, plan.seed + k) for k in todo]
+        for i, (image, seconds) in runner.run(pass_task, calls):
+            k = todo[i]
+            if store is not None:
+                store.save(k, image)
+            total.add(k, image)
+            first = seconds if first is None else first
+            bar.advance(1, image.shape[0] * image.shape[1] * plan.spp_pass)
+            if on_pass is not None:
+                on_pass(k)
+    finally:
+        bar.close()
+    return total.mean(), time.perf_counter() - t0, first or 0.0, len(todo)
 
 
 def write_exr(path, image, metadata):
@@ -96,25 +323,48 @@ def tonemap_png(path, image):
 
 
 def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_rgb",
-                passes=8, progress=True, **params):
-    scene = load_scene(scene_path, variant, spp, resolution, **params)
-    sensor = scene.sensors()[0]
-    spp_total = int(spp) if spp is not None else int(sensor.sampler().sample_count())
-    image, seconds, first, spp_done = render_passes(scene, spp_total, min(passes, spp_total),
-                                                    progress)
+                passes=8, progress=True, runner=None, seed=0, fresh=False, on_pass=None,
+                **params):
+    """Render an XML scene to ``output`` (EXR with metadata) and a PNG beside it, in
+    ``passes`` passes (seeds ``seed``, ``seed + 1``, ...) on ``runner`` (default: this
+    process), resuming from the passes saved in ``output + ".passes/"`` by an interrupted
+    run of the same render unless ``fresh``; the folder is removed once the EXR is written.
+    Returns the image."""
+    from .tasks import LocalRunner, check_count, open_runner
+
+    check_count("--spp", spp)
+    check_count("--passes", passes)
+    if runner is None:
+        with open_runner() as runner:
+            return render_file(scene_path, output, spp, resolution, variant, passes, progress,
+                               runner, seed, fresh, on_pass, **params)
+    spec = SceneSpec.of(scene_path, variant, spp, resolution, **params)
+    if isinstance(runner, LocalRunner):
+        spec.load()   # before the clock starts: the passes' time is the render's, as it was
+    spp_total = int(spp) if spp is not None else runner.call(scene_spp_task, spec)
+    plan = PassPlan.of(spp_total, min(passes, spp_total), seed)
+    store = PassStore(output, render_state(spec, plan))
+    image, seconds, first, rendered = render_passes(runner, spec, plan, store, fresh, progress,
+                                                    on_pass)
     if not np.all(np.isfinite(image)):
         bad = int(np.count_nonzero(~np.isfinite(image).all(axis=2)))
         raise SpherePatchError(f"{scene_path}: {bad} pixels are NaN or Inf")
     h, w = image.shape[:2]
-    meta = {"scene": os.path.abspath(scene_path), "spp": spp_done, "render_seconds": f"{seconds:.3f}",
-            "variant": variant, "renderer": "sphere-patch spherepatch_path"}
+    meta = {"scene": spec.path, "spp": plan.spp, "render_seconds": f"{seconds:.3f}",
+            "variant": variant, "seed": plan.seed, "passes": plan.passes,
+            "renderer": "sphere-patch spherepatch_path"}
     os.makedirs(os.path.dirname(os.path.abspath(output)) or ".", exist_ok=True)
     write_exr(output, image, meta)
     png = os.path.splitext(output)[0] + ".png"
     tonemap_png(png, image)
-    rate = w * h * spp_done / seconds
-    print(f"{scene_path}: {w}x{h}, {spp_done} spp in {seconds:.2f} s (first pass, with JIT "
-          f"compilation: {first:.2f} s); {rate / 1e6:.3f} M samples/s")
+    store.remove()
+    if rendered:
+        rate = w * h * plan.spp_pass * rendered / seconds
+        print(f"{scene_path}: {w}x{h}, {plan.spp} spp ({rendered} of {plan.passes} passes "
+              f"rendered now) in {seconds:.2f} s (first pass, with JIT compilation: "
+              f"{first:.2f} s); {rate / 1e6:.3f} M samples/s")
+    else:
+        print(f"{scene_path}: {w}x{h}, {plan.spp} spp, every pass read from the saved ones")
     print(f"wrote {output} and {png}")
     return image
 
@@ -130,19 +380,32 @@ def parse_resolution(text):
 
 
 def _cmd(args):
+    from .tasks import runner_from_args
+
     res = parse_resolution(args.resolution)
-    render_file(args.scene, args.output, args.spp, res, args.variant, args.passes,
-                shading=args.shading, method=args.method)
+    with runner_from_args(args) as runner:
+        render_file(args.scene, args.output, args.spp, res, args.variant, args.passes,
+                    runner=runner, seed=args.seed, fresh=args.fresh,
+                    shading=args.shading, method=args.method)
 
 
 def register(sub):
+    from .tasks import add_options
+
     p = sub.add_parser("render", help="render a Mitsuba scene (with spherepatch shapes) to EXR + PNG")
     p.add_argument("scene", help="Mitsuba XML scene")
     p.add_argument("-o", "--output", required=True, help="output .exr (a .png is written beside it)")
     p.add_argument("--spp", type=int, help="samples per pixel (overrides the scene's $spp)")
     p.add_argument("--resolution", help="WxH (overrides the scene's $resx, $resy)")
     p.add_argument("--variant", default="llvm_ad_rgb", help="Mitsuba variant (default llvm_ad_rgb)")
-    p.add_argument("--passes", type=int, default=8, help="render passes (progress granularity)")
+    p.add_argument("--passes", type=int, default=8,
+                   help="render passes (default 8): the units of progress, of the tasks on a "
+                        "cluster and of resuming")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the first pass; pass k uses SEED + k (default 0)")
+    p.add_argument("--fresh", action="store_true",
+                   help="ignore the passes an interrupted run saved in OUTPUT.passes/")
     p.add_argument("--shading", choices=("true", "vertex"), help="shading normal on spherepatch shapes")
     p.add_argument("--method", help="surface construction of spherepatch shapes (e.g. paper)")
+    add_options(p)
     p.set_defaults(func=_cmd)

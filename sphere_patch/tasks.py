@@ -1,0 +1,178 @@
+"""Where render tasks run: in this process, or on a Dask cluster (:mod:`sphere_patch.cluster`).
+
+A *task* is a module-level function of picklable arguments (a scene's path and options,
+seeds, ...) that loads what it needs through :func:`cached` and returns NumPy arrays. The
+same task functions run in both places, so a render on a cluster computes what the single
+process computes, and the caller merges the results the same way (``render.PassSum``).
+
+A runner has two methods: ``call(fn, *args)`` runs one task and returns its result, and
+``run(fn, calls)`` runs ``fn(*args)`` for every tuple in ``calls`` and yields
+``(index into calls, result)`` as they finish. :func:`open_runner` makes the one that the
+command-line options ask for; :func:`add_options` adds those options to a parser.
+
+**Reproducibility.** Mitsuba's film adds each sample into the pixels its reconstruction
+filter covers from whichever Dr.Jit thread traced it, so with more than one Dr.Jit thread
+the order of the float32 additions, and with it the last bit of some pixels, changes from
+run to run (Mitsuba's own ``path`` on the Cornell box with the default gaussian filter: 247
+of 4096 pixels differ between two identical renders on 2 threads, none on 1 thread or with
+the box filter). A pass is therefore bit-reproducible, in any process, when its process
+renders with one Dr.Jit thread (``threads=1``); that is what the exactness tests use.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import os
+import time
+
+from .errors import SpherePatchError
+
+#: Objects :func:`cached` keeps per process (the most recently used).
+CACHE_SIZE = 4
+
+_CACHE: collections.OrderedDict = collections.OrderedDict()
+
+
+def cached(key, build):
+    """The object ``build()`` made for ``key`` in this process, built on first use.
+
+    A worker keeps the scenes it loaded, so that the tasks which follow on it skip the load
+    (seconds, the prisms are built then) and reuse its compiled kernels; beyond
+    :data:`CACHE_SIZE` entries the least recently used is dropped, which bounds the memory
+    of a long sweep. ``key`` must be hashable and say everything ``build`` depends on."""
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    value = build()
+    _CACHE[key] = value
+    while len(_CACHE) > CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return value
+
+
+def clear_cache():
+    """Drop everything :func:`cached` holds in this process."""
+    _CACHE.clear()
+
+
+def cpu_count():
+    """Cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:        # not Linux
+        return os.cpu_count() or 1
+
+
+def set_threads(threads):
+    """Make Dr.Jit's CPU backend use ``threads`` threads in this process (None: leave its
+    default, one per core). Imports sphere_patch first, which points Dr.Jit at a usable
+    libLLVM before Dr.Jit is loaded."""
+    import sphere_patch  # noqa: F401
+
+    if threads is not None:
+        import drjit as dr
+        dr.set_thread_count(int(threads))
+
+
+def check_count(option, value, minimum=1):
+    """Refuse a count below ``minimum`` with an error naming the option."""
+    if value is not None and int(value) < minimum:
+        raise SpherePatchError(f"{option} must be at least {minimum}, got {value}")
+
+
+class LocalRunner:
+    """Runs every task here, one after another (the single-process path)."""
+
+    in_process = True
+
+    def __init__(self, threads=None):
+        set_threads(threads)
+
+    def call(self, fn, *args):
+        return fn(*args)
+
+    def run(self, fn, calls):
+        for i, args in enumerate(calls):
+            yield i, fn(*args)
+
+
+@contextlib.contextmanager
+def open_runner(workers=None, scheduler=None, threads=None):
+    """The runner that the options ask for, closed (cluster shut down, this process's cache
+    dropped) on exit.
+
+    - neither: :class:`LocalRunner` (``threads``: Dr.Jit threads of this process);
+    - ``workers=K``: a Dask cluster of K worker processes on this machine
+      (``distributed.LocalCluster``, nothing to start beforehand); each worker renders with
+      ``threads`` Dr.Jit threads, by default this machine's cores // K;
+    - ``scheduler=ADDRESS``: the running Dask cluster at that address; its workers keep
+      Dr.Jit's default (all their cores) unless ``threads`` is given."""
+    check_count("--workers", workers)
+    check_count("--threads", threads)
+    if workers is not None and scheduler:
+        raise SpherePatchError("--workers and --scheduler exclude each other: --workers starts "
+                               "a cluster on this machine, --scheduler uses a running one")
+    try:
+        if workers is None and not scheduler:
+            yield LocalRunner(threads)
+            return
+        from . import cluster
+        if scheduler:
+            with cluster.connect(scheduler, threads) as runner:
+                yield runner
+        else:
+            with cluster.local(int(workers), threads) as runner:
+                yield runner
+    finally:
+        clear_cache()
+
+
+def add_options(parser):
+    """The options of :func:`open_runner` (``--workers``, ``--scheduler``, ``--threads``)."""
+    g = parser.add_argument_group("where the tasks run (default: in this process)")
+    g.add_argument("--workers", type=int, metavar="K",
+                   help="run the tasks on a Dask cluster of K worker processes on this machine")
+    g.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the tasks on the running Dask cluster at ADDRESS "
+                        "(e.g. tcp://10.0.0.5:8786); see the README for Slurm")
+    g.add_argument("--threads", type=int, metavar="N",
+                   help="Dr.Jit CPU threads per process (default: all cores here, cores // K "
+                        "per worker with --workers); 1 makes every pass bit-reproducible")
+
+
+def runner_from_args(args):
+    """:func:`open_runner` for the options of :func:`add_options`."""
+    return open_runner(args.workers, args.scheduler, args.threads)
+
+
+class Progress:
+    """One progress bar over all the passes of a run: passes done out of all (those resumed
+    from disk included) and the samples per second of the passes rendered in this run.
+    ``enabled=False`` draws nothing; :meth:`write` then prints."""
+
+    def __init__(self, total, done=0, desc="rendering", enabled=True):
+        self.bar = None
+        self.samples = 0
+        self.t0 = time.perf_counter()
+        if enabled:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, initial=done, desc=desc, unit="pass")
+
+    def advance(self, passes, samples):
+        """``passes`` more passes done, of ``samples`` samples in all."""
+        self.samples += samples
+        if self.bar is not None:
+            rate = self.samples / max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.set_postfix_str(f"{rate / 1e6:.3f} M samples/s", refresh=False)
+            self.bar.update(passes)
+
+    def write(self, message):
+        if self.bar is not None:
+            self.bar.write(message)
+        else:
+            print(message)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
