@@ -2,12 +2,15 @@
 
     .venv/bin/python scripts/figures.py                 # all cases (several minutes on 2 cores)
     .venv/bin/python scripts/figures.py --cases torus,spot --resolution 160x120 --spp 16
+    .venv/bin/python scripts/figures.py --workers 2          # panels as tasks on a local Dask cluster
 
 For each case it runs the pipeline of ``sphere-patch compare`` (sphere_patch/compare.py) into
 ``out/compare/<case>/`` (EXRs, full-size PNGs, summary.json), then copies its figures into
 ``docs/gallery/`` as palette PNGs (small enough to commit, under ~300 KB each) and writes
 ``docs/gallery/summary.json`` (every number) and ``docs/gallery/summary.md`` (the per-case
-lines that the README quotes)."""
+lines that the README quotes). With ``--workers K`` or ``--scheduler ADDRESS`` the panels of
+each case run as tasks on a Dask cluster (one cluster for the whole run); the cases follow one
+another."""
 
 import argparse
 import json
@@ -17,6 +20,8 @@ import time
 
 import sphere_patch  # noqa: F401  (before mitsuba)
 from sphere_patch.compare import compare, summary_lines
+from sphere_patch.errors import SpherePatchError
+from sphere_patch.tasks import add_options, runner_from_args
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CASES = {            # name -> (source, extra arguments)
@@ -75,7 +80,18 @@ def main(argv=None):
     ap.add_argument("--passes", type=int, default=4)
     ap.add_argument("--out", default=os.path.join(ROOT, "out", "compare"))
     ap.add_argument("--gallery", default=os.path.join(ROOT, "docs", "gallery"))
+    add_options(ap)
     args = ap.parse_args(argv)
+    try:
+        with runner_from_args(args) as runner:
+            run(args, argv, runner)
+    except SpherePatchError as exc:
+        sys.exit(f"figures.py: error: {exc}")
+
+
+def run(args, argv, runner):
+    """Every case of ``args.cases`` through the compare pipeline on ``runner``, then the
+    gallery files."""
     w, h = (int(x) for x in args.resolution.split("x"))
     os.makedirs(args.gallery, exist_ok=True)
     summary_path = os.path.join(args.gallery, "summary.json")
@@ -87,7 +103,7 @@ def main(argv=None):
         source, extra = CASES[name]
         out = os.path.join(args.out, name)
         s = compare(os.path.join(ROOT, source), out, resolution=(w, h), spp=args.spp,
-                    passes=args.passes, shadow_light=True, **extra)
+                    passes=args.passes, shadow_light=True, runner=runner, **extra)
         s["source"] = source
         print("\n".join(summary_lines(s)), flush=True)
         for fig in FIGURES:

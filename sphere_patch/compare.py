@@ -26,6 +26,8 @@ bar) and ``summary.json`` (the measured numbers, see :func:`measure`).
 
 Each panel is rendered in ``passes`` independent passes (disjoint seeds per panel), so every
 difference can be tested against its own noise (block t statistics, as in the render tests).
+A panel, its passes and its coverage, is one task (:func:`panel_task`), run in this process or
+on a Dask cluster (``--workers``, ``--scheduler``; :mod:`sphere_patch.tasks`).
 Silhouettes are measured without noise: object coverage from camera rays (``ss x ss`` per
 pixel) against each panel's geometry (Embree for meshes and Mitsuba's shapes, the Newton
 kernel for the smooth surfaces).
@@ -182,6 +184,28 @@ def load_case(path, resolution=None, spp=None, up="y"):
     if str(path).lower().endswith(".xml"):
         return scene_case(path, resolution, spp)
     return mesh_case(path, resolution or (320, 240), up)
+
+
+@dataclasses.dataclass(frozen=True)
+class CaseSpec:
+    """How a case is loaded (:func:`load_case`, then :func:`add_shadow_light` if asked), so
+    that every process builds the same one: picklable (it travels with each panel task) and
+    hashable (the key of the per-process cache, :func:`sphere_patch.tasks.cached`)."""
+
+    source: str                     # absolute, as the workers must read it
+    resolution: tuple | None = None
+    spp: int | None = None
+    up: str = "y"
+    shadow_light: bool = False
+
+    def load(self):
+        """The case, once per process."""
+        from .tasks import cached
+
+        def build():
+            case = load_case(self.source, self.resolution, self.spp, self.up)
+            return add_shadow_light(case) if self.shadow_light else case
+        return cached(("case", self), build)
 
 
 # ----------------------------------------------------------------------------------------
@@ -357,19 +381,34 @@ def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     d.update(case.background)
     d.update(objs)
     scene = mi.load_dict(d)
+    from .render import render_pass
+
     spp_pass = max(1, int(spp) // int(passes))
     t0 = time.perf_counter()
     stack = []
     with _QuietProxy():
         for k in range(int(passes)):
-            img = np.array(mi.render(scene, spp=spp_pass, seed=seed0 + k), dtype=np.float32)
-            stack.append(img[:, :, :3])
+            stack.append(render_pass(scene, spp_pass, seed0 + k)[:, :, :3])
     info["seconds"] = round(time.perf_counter() - t0, 3)
     info["spp"] = spp_pass * int(passes)
     stack = np.stack(stack)
     if not np.all(np.isfinite(stack)):
         raise SpherePatchError(f"{case.name}/{panel}: the render has NaN or Inf pixels")
     return stack, info
+
+
+def panel_task(spec, panel, spp, passes, seed0, segments, ss):
+    """Task: one panel of the case ``spec``, rendered (:func:`render_panel`) and its object
+    coverage measured (:func:`coverage`, ``ss x ss`` rays per pixel) ->
+    (pass stack, info, coverage)."""
+    mi = _mi()
+    case = spec.load()
+    with tempfile.TemporaryDirectory(prefix="sphere_patch_compare_") as tmp:
+        stack, info = render_panel(mi, case, panel, spp, passes, seed0, tmp, segments)
+        t0 = time.perf_counter()
+        cov = coverage(mi, case, panel, camera_rays(mi, case.sensor, ss), tmp, segments)
+    info["coverage_seconds"] = round(time.perf_counter() - t0, 3)
+    return stack, info, cov
 
 
 # ----------------------------------------------------------------------------------------
@@ -629,14 +668,28 @@ def difference_figure(path, panels, means, base_key, labels, title):
 
 
 def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, passes=4,
-            ss=3, segments=None, up="y", crop=None, zoom=3, shadow_light=False, progress=print):
+            ss=3, segments=None, up="y", crop=None, zoom=3, shadow_light=False, progress=True,
+            runner=None):
     """Render every panel of ``source`` (XML scene or mesh file) into ``out_dir`` and write
-    the figures and ``summary.json``. Returns the summary dict."""
+    the figures and ``summary.json``. The panels are tasks (:func:`panel_task`) on
+    ``runner`` (:mod:`sphere_patch.tasks`; default: this process), followed by one progress
+    bar over all their passes and a line per finished panel (``progress=None``: neither).
+    Returns the summary dict."""
+    from .render import merge, write_exr
+    from .tasks import Progress, check_count, open_runner
+
+    check_count("--spp", spp)
+    check_count("--passes", passes, 2)      # the noise estimates need two passes
+
+    if runner is None:
+        with open_runner() as runner:
+            return compare(source, out_dir, panels, resolution, spp, passes, ss, segments, up,
+                           crop, zoom, shadow_light, progress, runner)
     mi = _mi()
     os.makedirs(out_dir, exist_ok=True)
-    case = load_case(source, resolution, spp, up)
-    if shadow_light:
-        add_shadow_light(case)
+    spec = CaseSpec(os.path.abspath(source), None if resolution is None else tuple(resolution),
+                    spp, up, bool(shadow_light))
+    case = spec.load()
     panels = [p for p in panels if p in PANELS]
     unknown = sorted(set(panels) - set(PANELS))
     if unknown:
@@ -645,30 +698,30 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
         panels = [p for p in panels if p != "reference"]
     if not panels:
         raise SpherePatchError("no panels to render")
-    from .render import write_exr
 
-    stacks, infos, covs = {}, {}, {}
+    stacks, infos, covs, means = {}, {}, {}, {}
     t_all = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="sphere_patch_compare_") as tmp:
-        rays = camera_rays(mi, case.sensor, ss)
-        for i, panel in enumerate(panels):
-            stack, info = render_panel(mi, case, panel, spp, passes, 100_000 * (i + 1), tmp, segments)
-            stacks[panel], infos[panel] = stack, info
-            mean = stack.mean(0)
-            write_exr(os.path.join(out_dir, f"{panel}.exr"), mean,
+    bar = Progress(len(panels) * int(passes), desc=case.name, enabled=bool(progress))
+    calls = [(spec, p, spp, passes, 100_000 * (i + 1), segments, ss) for i, p in enumerate(panels)]
+    try:
+        for i, (stack, info, cov) in runner.run(panel_task, calls):
+            panel = panels[i]
+            stacks[panel], infos[panel], covs[panel] = stack, info, cov
+            means[panel] = merge(stack)
+            write_exr(os.path.join(out_dir, f"{panel}.exr"), means[panel],
                       {"panel": panel, "label": PANELS[panel][0], "source": case.source,
                        "spp": info["spp"], "passes": passes})
-            t0 = time.perf_counter()
-            covs[panel] = coverage(mi, case, panel, rays, tmp, segments)
-            info["coverage_seconds"] = round(time.perf_counter() - t0, 3)
+            h, w = stack.shape[1:3]
+            bar.advance(len(stack), h * w * info["spp"])
             if progress:
-                progress(f"{case.name}: {panel:<13} {info['seconds']:7.2f} s render "
-                         f"({info['spp']} spp), {info['coverage_seconds']:.2f} s coverage")
+                bar.write(f"{case.name}: {panel:<13} {info['seconds']:7.2f} s render "
+                          f"({info['spp']} spp), {info['coverage_seconds']:.2f} s coverage")
+    finally:
+        bar.close()
 
     labels = {p: PANELS[p][0] for p in panels}
     if "reference" in panels:
         labels["reference"] = case.reference.label
-    means = {p: stacks[p].mean(0) for p in panels}
     H, W = means[panels[0]].shape[:2]
     base = "reference" if "reference" in panels else None
     diff_base = base or ("smooth_true" if "smooth_true" in panels else panels[-1])
@@ -734,20 +787,24 @@ def summary_lines(summary):
 
 def _cmd(args):
     from .render import parse_resolution
+    from .tasks import runner_from_args
 
     res = parse_resolution(args.resolution)
     panels = tuple(args.panels.split(",")) if args.panels else DEFAULT_PANELS
     bad = sorted(set(panels) - set(PANELS))
     if bad:
         raise SpherePatchError(f"unknown panels {bad}; choose from {','.join(PANELS)}")
-    s = compare(args.source, args.output, panels, res, args.spp, args.passes, args.ss,
-                args.segments, args.up, shadow_light=args.shadow_light)
+    with runner_from_args(args) as runner:
+        s = compare(args.source, args.output, panels, res, args.spp, args.passes, args.ss,
+                    args.segments, args.up, shadow_light=args.shadow_light, runner=runner)
     print("\n".join(summary_lines(s)))
     print(f"wrote {args.output}/: " + ", ".join(f"{p}.exr" for p in s["panels"]) +
           ", side_by_side.png, crop_silhouette.png, crop_shadow.png, difference.png, summary.json")
 
 
 def register(sub):
+    from .tasks import add_options
+
     p = sub.add_parser("compare", help="render the smooth surface beside flat, vertex-normal, "
                                        "Phong, PN and the exact surface")
     p.add_argument("source", metavar="MESH_OR_SCENE",
@@ -766,4 +823,5 @@ def register(sub):
     p.add_argument("--shadow-light", action="store_true",
                    help="add a small area light beside the camera so that a cast shadow is "
                         "visible (the same in every panel)")
+    add_options(p)
     p.set_defaults(func=_cmd)
