@@ -330,7 +330,7 @@ def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_
     process), resuming from the passes saved in ``output + ".passes/"`` by an interrupted
     run of the same render unless ``fresh``; the folder is removed once the EXR is written.
     Returns the image."""
-    from .tasks import LocalRunner, check_count, open_runner
+    from .tasks import check_count, open_runner
 
     check_count("--spp", spp)
     check_count("--passes", passes)
@@ -339,7 +339,7 @@ def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_
             return render_file(scene_path, output, spp, resolution, variant, passes, progress,
                                runner, seed, fresh, on_pass, **params)
     spec = SceneSpec.of(scene_path, variant, spp, resolution, **params)
-    if isinstance(runner, LocalRunner):
+    if runner.in_process:
         spec.load()   # before the clock starts: the passes' time is the render's, as it was
     spp_total = int(spp) if spp is not None else runner.call(scene_spp_task, spec)
     plan = PassPlan.of(spp_total, min(passes, spp_total), seed)

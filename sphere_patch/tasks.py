@@ -65,14 +65,17 @@ def cpu_count():
 
 
 def set_threads(threads):
-    """Make Dr.Jit's CPU backend use ``threads`` threads in this process (None: leave its
-    default, one per core). Imports sphere_patch first, which points Dr.Jit at a usable
-    libLLVM before Dr.Jit is loaded."""
+    """Make Dr.Jit's CPU backend use ``threads`` threads in this process (None: leave it as
+    it is) and return the count it had (None when ``threads`` is None). Imports sphere_patch
+    first, which points Dr.Jit at a usable libLLVM before Dr.Jit is loaded."""
     import sphere_patch  # noqa: F401
 
-    if threads is not None:
-        import drjit as dr
-        dr.set_thread_count(int(threads))
+    if threads is None:
+        return None
+    import drjit as dr
+    previous = dr.thread_count()
+    dr.set_thread_count(int(threads))
+    return previous
 
 
 def check_count(option, value, minimum=1):
@@ -85,9 +88,6 @@ class LocalRunner:
     """Runs every task here, one after another (the single-process path)."""
 
     in_process = True
-
-    def __init__(self, threads=None):
-        set_threads(threads)
 
     def call(self, fn, *args):
         return fn(*args)
@@ -115,7 +115,11 @@ def open_runner(workers=None, scheduler=None, threads=None):
                                "a cluster on this machine, --scheduler uses a running one")
     try:
         if workers is None and not scheduler:
-            yield LocalRunner(threads)
+            previous = set_threads(threads)
+            try:
+                yield LocalRunner()
+            finally:                 # an API caller's process gets its threads back
+                set_threads(previous)
             return
         from . import cluster
         if scheduler:
