@@ -103,7 +103,8 @@ def run(args, argv, runner):
         source, extra = CASES[name]
         out = os.path.join(args.out, name)
         s = compare(os.path.join(ROOT, source), out, resolution=(w, h), spp=args.spp,
-                    passes=args.passes, shadow_light=True, runner=runner, **extra)
+                    passes=args.passes, shadow_light=True, runner=runner, ship=args.ship,
+                    **extra)
         s["source"] = source
         print("\n".join(summary_lines(s)), flush=True)
         for fig in FIGURES:

@@ -64,6 +64,11 @@ class DaskRunner:
                                    f"{exc}); every worker needs sphere_patch installed in its "
                                    "Python environment") from exc
 
+    def share(self, obj):
+        """``obj`` scattered to every worker once; tasks that take the returned future get
+        ``obj`` itself (a worker that joins later fetches it from the others)."""
+        return self.client.scatter(obj, broadcast=True)
+
     def call(self, fn, *args):
         return _result(self.client.submit(fn, *args, pure=False))
 

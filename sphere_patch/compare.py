@@ -198,9 +198,13 @@ class CaseSpec:
     up: str = "y"
     shadow_light: bool = False
 
-    def load(self):
-        """The case, once per process."""
-        from .tasks import cached
+    def load(self, shipped=None):
+        """The case, once per process; from this process's copy of ``shipped``
+        (:func:`sphere_patch.tasks.ship`) when given."""
+        from .tasks import cached, unpack
+
+        if shipped is not None:
+            return dataclasses.replace(self, source=unpack(shipped)).load()
 
         def build():
             case = load_case(self.source, self.resolution, self.spp, self.up)
@@ -397,12 +401,12 @@ def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     return stack, info
 
 
-def panel_task(spec, panel, spp, passes, seed0, segments, ss):
-    """Task: one panel of the case ``spec``, rendered (:func:`render_panel`) and its object
-    coverage measured (:func:`coverage`, ``ss x ss`` rays per pixel) ->
-    (pass stack, info, coverage)."""
+def panel_task(spec, panel, spp, passes, seed0, segments, ss, shipped=None):
+    """Task: one panel of the case ``spec`` (read from ``shipped`` when given), rendered
+    (:func:`render_panel`) and its object coverage measured (:func:`coverage`, ``ss x ss``
+    rays per pixel) -> (pass stack, info, coverage)."""
     mi = _mi()
-    case = spec.load()
+    case = spec.load(shipped)
     with tempfile.TemporaryDirectory(prefix="sphere_patch_compare_") as tmp:
         stack, info = render_panel(mi, case, panel, spp, passes, seed0, tmp, segments)
         t0 = time.perf_counter()
@@ -669,14 +673,15 @@ def difference_figure(path, panels, means, base_key, labels, title):
 
 def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, passes=4,
             ss=3, segments=None, up="y", crop=None, zoom=3, shadow_light=False, progress=True,
-            runner=None):
+            runner=None, ship=False):
     """Render every panel of ``source`` (XML scene or mesh file) into ``out_dir`` and write
     the figures and ``summary.json``. The panels are tasks (:func:`panel_task`) on
     ``runner`` (:mod:`sphere_patch.tasks`; default: this process), followed by one progress
-    bar over all their passes and a line per finished panel (``progress=None``: neither).
+    bar over all their passes and a line per finished panel (``progress=None``: neither);
+    ``ship``: send the source's files with the tasks (:func:`sphere_patch.tasks.ship`).
     Returns the summary dict."""
     from .render import merge, write_exr
-    from .tasks import Progress, check_count, open_runner
+    from .tasks import Progress, check_count, open_runner, ship as ship_files
 
     check_count("--spp", spp)
     check_count("--passes", passes, 2)      # the noise estimates need two passes
@@ -684,7 +689,7 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
     if runner is None:
         with open_runner() as runner:
             return compare(source, out_dir, panels, resolution, spp, passes, ss, segments, up,
-                           crop, zoom, shadow_light, progress, runner)
+                           crop, zoom, shadow_light, progress, runner, ship)
     mi = _mi()
     os.makedirs(out_dir, exist_ok=True)
     spec = CaseSpec(os.path.abspath(source), None if resolution is None else tuple(resolution),
@@ -702,7 +707,9 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
     stacks, infos, covs, means = {}, {}, {}, {}
     t_all = time.perf_counter()
     bar = Progress(len(panels) * int(passes), desc=case.name, enabled=bool(progress))
-    calls = [(spec, p, spp, passes, 100_000 * (i + 1), segments, ss) for i, p in enumerate(panels)]
+    shipped = runner.share(ship_files(spec.source)) if ship else None
+    calls = [(spec, p, spp, passes, 100_000 * (i + 1), segments, ss, shipped)
+             for i, p in enumerate(panels)]
     try:
         for i, (stack, info, cov) in runner.run(panel_task, calls):
             panel = panels[i]
@@ -796,7 +803,8 @@ def _cmd(args):
         raise SpherePatchError(f"unknown panels {bad}; choose from {','.join(PANELS)}")
     with runner_from_args(args) as runner:
         s = compare(args.source, args.output, panels, res, args.spp, args.passes, args.ss,
-                    args.segments, args.up, shadow_light=args.shadow_light, runner=runner)
+                    args.segments, args.up, shadow_light=args.shadow_light, runner=runner,
+                    ship=args.ship)
     print("\n".join(summary_lines(s)))
     print(f"wrote {args.output}/: " + ", ".join(f"{p}.exr" for p in s["panels"]) +
           ", side_by_side.png, crop_silhouette.png, crop_shadow.png, difference.png, summary.json")

@@ -76,10 +76,13 @@ class SceneSpec:
                    None if resolution is None else tuple(int(x) for x in resolution),
                    tuple(sorted((k, str(v)) for k, v in params.items() if v is not None)))
 
-    def load(self):
-        """The loaded scene, once per process."""
-        from .tasks import cached
+    def load(self, shipped=None):
+        """The loaded scene, once per process; from this process's copy of ``shipped``
+        (:func:`sphere_patch.tasks.ship`) when given."""
+        from .tasks import cached, unpack
 
+        if shipped is not None:
+            return dataclasses.replace(self, path=unpack(shipped)).load()
         return cached(("scene", self), lambda: load_scene(
             self.path, self.variant, self.spp, self.resolution, **dict(self.params)))
 
@@ -113,17 +116,17 @@ def render_pass(scene, spp, seed):
     return np.array(mi.render(scene, spp=int(spp), seed=int(seed)), dtype=np.float32)
 
 
-def pass_task(spec, spp, seed):
-    """Task: one pass of the scene ``spec`` -> (image, seconds, including the scene load of
-    a process's first task)."""
+def pass_task(spec, spp, seed, shipped=None):
+    """Task: one pass of the scene ``spec`` (read from ``shipped`` when given) -> (image,
+    seconds, including the scene load of a process's first task)."""
     t0 = time.perf_counter()
-    image = render_pass(spec.load(), spp, seed)
+    image = render_pass(spec.load(shipped), spp, seed)
     return image, time.perf_counter() - t0
 
 
-def scene_spp_task(spec):
+def scene_spp_task(spec, shipped=None):
     """Task: the samples per pixel the scene's sampler asks for."""
-    return int(spec.load().sensors()[0].sampler().sample_count())
+    return int(spec.load(shipped).sensors()[0].sampler().sample_count())
 
 
 class PassSum:
@@ -265,9 +268,10 @@ def render_state(spec, plan):
             "seed": plan.seed}
 
 
-def render_passes(runner, spec, plan, store=None, fresh=False, progress=True, on_pass=None):
-    """Render the passes of ``plan`` on ``runner`` (:mod:`sphere_patch.tasks`) and merge
-    them exactly (:class:`PassSum`). With a :class:`PassStore`, passes saved by an earlier
+def render_passes(runner, spec, plan, store=None, fresh=False, progress=True, on_pass=None,
+                  shipped=None):
+    """Render the passes of ``plan`` on ``runner`` (:mod:`sphere_patch.tasks`; the scene
+    read from ``shipped`` when given) and merge them exactly (:class:`PassSum`). With a :class:`PassStore`, passes saved by an earlier
     run are read instead of rendered, and each new pass is saved as it arrives.
     ``on_pass(k)`` runs after pass k is merged and saved.
 
@@ -286,7 +290,7 @@ def render_passes(runner, spec, plan, store=None, fresh=False, progress=True, on
     t0 = time.perf_counter()
     first = None
     try:
-        calls = [(spec, plan.spp_pass, plan.seed + k) for k in todo]
+        calls = [(spec, plan.spp_pass, plan.seed + k, shipped) for k in todo]
         for i, (image, seconds) in runner.run(pass_task, calls):
             k = todo[i]
             if store is not None:
@@ -324,28 +328,30 @@ def tonemap_png(path, image):
 
 def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_rgb",
                 passes=8, progress=True, runner=None, seed=0, fresh=False, on_pass=None,
-                **params):
+                ship=False, **params):
     """Render an XML scene to ``output`` (EXR with metadata) and a PNG beside it, in
     ``passes`` passes (seeds ``seed``, ``seed + 1``, ...) on ``runner`` (default: this
     process), resuming from the passes saved in ``output + ".passes/"`` by an interrupted
     run of the same render unless ``fresh``; the folder is removed once the EXR is written.
+    ``ship``: send the scene's files with the tasks (:func:`sphere_patch.tasks.ship`).
     Returns the image."""
-    from .tasks import check_count, open_runner
+    from .tasks import check_count, open_runner, ship as ship_files
 
     check_count("--spp", spp)
     check_count("--passes", passes)
     if runner is None:
         with open_runner() as runner:
             return render_file(scene_path, output, spp, resolution, variant, passes, progress,
-                               runner, seed, fresh, on_pass, **params)
+                               runner, seed, fresh, on_pass, ship, **params)
     spec = SceneSpec.of(scene_path, variant, spp, resolution, **params)
+    shipped = runner.share(ship_files(spec.path)) if ship else None
     if runner.in_process:
-        spec.load()   # before the clock starts: the passes' time is the render's, as it was
-    spp_total = int(spp) if spp is not None else runner.call(scene_spp_task, spec)
+        spec.load(shipped)   # before the clock starts: the passes' time is the render's
+    spp_total = int(spp) if spp is not None else runner.call(scene_spp_task, spec, shipped)
     plan = PassPlan.of(spp_total, min(passes, spp_total), seed)
     store = PassStore(output, render_state(spec, plan))
     image, seconds, first, rendered = render_passes(runner, spec, plan, store, fresh, progress,
-                                                    on_pass)
+                                                    on_pass, shipped)
     if not np.all(np.isfinite(image)):
         bad = int(np.count_nonzero(~np.isfinite(image).all(axis=2)))
         raise SpherePatchError(f"{scene_path}: {bad} pixels are NaN or Inf")
@@ -385,7 +391,7 @@ def _cmd(args):
     res = parse_resolution(args.resolution)
     with runner_from_args(args) as runner:
         render_file(args.scene, args.output, args.spp, res, args.variant, args.passes,
-                    runner=runner, seed=args.seed, fresh=args.fresh,
+                    runner=runner, seed=args.seed, fresh=args.fresh, ship=args.ship,
                     shading=args.shading, method=args.method)
 
 

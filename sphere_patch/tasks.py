@@ -5,9 +5,10 @@ seeds, ...) that loads what it needs through :func:`cached` and returns NumPy ar
 same task functions run in both places, so a render on a cluster computes what the single
 process computes, and the caller merges the results the same way (``render.PassSum``).
 
-A runner has two methods: ``call(fn, *args)`` runs one task and returns its result, and
+A runner has three methods: ``call(fn, *args)`` runs one task and returns its result,
 ``run(fn, calls)`` runs ``fn(*args)`` for every tuple in ``calls`` and yields
-``(index into calls, result)`` as they finish. :func:`open_runner` makes the one that the
+``(index into calls, result)`` as they finish, and ``share(obj)`` turns a large argument that
+many tasks take (a :class:`Shipped` scene) into one that travels to each worker once. :func:`open_runner` makes the one that the
 command-line options ask for; :func:`add_options` adds those options to a parser.
 
 **Reproducibility.** Mitsuba's film adds each sample into the pixels its reconstruction
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import os
 import time
 
@@ -54,6 +56,82 @@ def cached(key, build):
 def clear_cache():
     """Drop everything :func:`cached` holds in this process."""
     _CACHE.clear()
+
+
+@dataclasses.dataclass(frozen=True)
+class Shipped:
+    """A source file (an XML scene or a mesh) and the files a scene names, as bytes, for
+    workers that cannot read them by path: ``files`` holds (path relative to the common
+    folder of them all, bytes), ``source`` the source's own relative path, ``digest`` a
+    SHA-256 over everything (the key of the unpacked copy on each worker)."""
+
+    source: str
+    files: tuple
+    digest: str
+
+
+def _named_files(xml_path):
+    """The files an XML scene names (``filename`` parameters, ``<include>``s, recursively),
+    absolute; refuses names it cannot ship (parameters, absolute paths)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(xml_path).getroot()
+    except (OSError, ET.ParseError) as exc:
+        raise SpherePatchError(f"--ship: cannot read {xml_path} ({exc})") from exc
+    here = os.path.dirname(xml_path)
+    found = []
+    for el in root.iter():
+        name = el.get("filename") if el.tag == "include" else (
+            el.get("value") if el.get("name") == "filename" else None)
+        if name is None:
+            continue
+        if "$" in name or os.path.isabs(name):
+            raise SpherePatchError(f"--ship: {xml_path} names the file {name!r}; only literal "
+                                   "paths relative to the scene can be shipped")
+        path = os.path.normpath(os.path.join(here, name))
+        found.append(path)
+        if el.tag == "include":
+            found += _named_files(path)
+    return found
+
+
+def ship(path):
+    """:class:`Shipped` of ``path``: the file, and for an XML scene every file it names."""
+    import hashlib
+
+    path = os.path.abspath(path)
+    paths = [path] + (_named_files(path) if path.lower().endswith(".xml") else [])
+    base = os.path.commonpath([os.path.dirname(p) for p in paths])
+    files, digest = [], hashlib.sha256()
+    for p in dict.fromkeys(paths):
+        try:
+            with open(p, "rb") as f:
+                data = f.read()
+        except OSError as exc:
+            raise SpherePatchError(f"--ship: cannot read {p} ({exc.strerror})") from exc
+        rel = os.path.relpath(p, base)
+        files.append((rel, data))
+        digest.update(rel.encode() + b"\0" + hashlib.sha256(data).digest())
+    return Shipped(os.path.relpath(path, base), tuple(files), digest.hexdigest())
+
+
+def unpack(shipped):
+    """The path of the shipped source in this process's copy of the files (written to a
+    temporary folder on first use, removed when the process exits)."""
+    def build():
+        import atexit
+        import shutil
+        import tempfile
+
+        folder = tempfile.mkdtemp(prefix="sphere_patch_shipped_")
+        atexit.register(shutil.rmtree, folder, True)
+        for rel, data in shipped.files:
+            os.makedirs(os.path.dirname(os.path.join(folder, rel)), exist_ok=True)
+            with open(os.path.join(folder, rel), "wb") as f:
+                f.write(data)
+        return os.path.join(folder, shipped.source)
+    return cached(("shipped", shipped.digest), build)
 
 
 def cpu_count():
@@ -88,6 +166,10 @@ class LocalRunner:
     """Runs every task here, one after another (the single-process path)."""
 
     in_process = True
+
+    def share(self, obj):
+        """``obj`` as a task argument (a :class:`Shipped`)."""
+        return obj
 
     def call(self, fn, *args):
         return fn(*args)
@@ -140,6 +222,9 @@ def add_options(parser):
     g.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the tasks on the running Dask cluster at ADDRESS "
                         "(e.g. tcp://10.0.0.5:8786); see the README for Slurm")
+    g.add_argument("--ship", action="store_true",
+                   help="send the scene (or mesh) file and the files it names to the workers "
+                        "with the tasks, for workers that cannot read them by path")
     g.add_argument("--threads", type=int, metavar="N",
                    help="Dr.Jit CPU threads per process (default: all cores here, cores // K "
                         "per worker with --workers); 1 makes every pass bit-reproducible")

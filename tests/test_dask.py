@@ -206,6 +206,38 @@ def test_an_unreachable_scheduler_is_a_clear_error():
             pass
 
 
+def test_a_shipped_scene_renders_where_its_files_are_gone(runner, tmp_path):
+    """--ship: the scene and its mesh travel with the tasks; the workers render them from
+    their own copies, bit for bit as the original files render here."""
+    import shutil
+
+    from sphere_patch.render import SceneSpec, pass_task
+    from sphere_patch.tasks import ship
+
+    folder = tmp_path / "scene"
+    (folder / "meshes").mkdir(parents=True)
+    shutil.copy(SCENE, folder / "ico.xml")
+    shutil.copy(os.path.join(ROOT, "scenes", "meshes", "icosphere.ply"), folder / "meshes")
+    shipped = ship(folder / "ico.xml")
+    assert sorted(rel for rel, _ in shipped.files) == ["ico.xml", "meshes/icosphere.ply"]
+    shutil.rmtree(folder)                              # nobody can read it by path now
+    gone = SceneSpec.of(folder / "ico.xml", spp=SPP, resolution=RES)
+    image, _ = runner.call(pass_task, gone, 4, 7, runner.share(shipped))
+    with open_runner(threads=1) as here:
+        want, _ = here.call(pass_task, SceneSpec.of(SCENE, spp=SPP, resolution=RES), 4, 7)
+    assert np.array_equal(image, want)
+
+
+def test_ship_refuses_file_names_it_cannot_follow(tmp_path):
+    from sphere_patch.tasks import ship
+
+    xml = tmp_path / "s.xml"
+    xml.write_text('<scene version="3.0.0"><default name="m" value="a.obj"/><shape type="obj">'
+                   '<string name="filename" value="$m"/></shape></scene>')
+    with pytest.raises(sp.SpherePatchError, match="only literal paths relative to the scene"):
+        ship(xml)
+
+
 class KillFirstPass(WorkerPlugin):
     """On every worker: logs each pass task that starts executing (key and pid) to ``log``;
     the first of them, cluster-wide, also announces itself in ``marker`` so that the test

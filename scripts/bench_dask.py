@@ -1,0 +1,98 @@
+"""Passes on a local Dask cluster against one process, on this machine.
+
+Renders ``scenes/default.xml`` (spot, 480x360) at --spp samples in --passes passes with
+``sphere-patch render`` three ways, each a fresh command timed from start to exit (Python
+start-up, scene loads, cluster start and kernel loading from Dr.Jit's cache on disk
+included):
+
+1. ``plain``: the passes in the command's own process (Dr.Jit: one thread per core);
+2. ``--workers 1``: one Dask worker process (Dr.Jit: one thread per core);
+3. ``--workers 2``: two worker processes (Dr.Jit: cores // 2 threads each).
+
+A first round of all three, not counted, fills Dr.Jit's kernel cache; then --repeat rounds,
+the configurations interleaved so that a change in the machine's load hits them alike.
+Reported: each run's wall time and the time of its passes (the ``render_seconds`` the command
+prints), medians, and the ratios of the medians. Not a test: run it by hand.
+
+    .venv/bin/python scripts/bench_dask.py [--spp 256] [--repeat 3] [--out docs/bench/bench_dask.txt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCENE = os.path.join(ROOT, "scenes", "default.xml")
+CONFIGS = {"plain": [], "--workers 1": ["--workers", "1"], "--workers 2": ["--workers", "2"]}
+
+
+def run(extra, spp, passes, out):
+    """One ``sphere-patch render`` command: (wall seconds, seconds of its passes)."""
+    cmd = [sys.executable, "-m", "sphere_patch.cli", "render", SCENE, "-o", out, "--spp",
+           str(spp), "--passes", str(passes), "--fresh"] + extra
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed:\n{r.stdout}\n{r.stderr}")
+    m = re.search(r"rendered now\) in ([0-9.]+) s", r.stdout)
+    return wall, float(m.group(1))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spp", type=int, default=256)
+    ap.add_argument("--passes", type=int, default=8)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "bench", "bench_dask.txt"))
+    args = ap.parse_args(argv)
+    import distributed
+    import drjit
+    import mitsuba
+
+    cores = len(os.sched_getaffinity(0))
+    times = {name: [] for name in CONFIGS}
+    with tempfile.TemporaryDirectory() as tmp:
+        for rnd in range(args.repeat + 1):
+            for name, extra in CONFIGS.items():
+                wall, passes = run(extra, args.spp, args.passes, os.path.join(tmp, "b.exr"))
+                print(f"round {rnd}{' (warm-up, not counted)' if rnd == 0 else ''}: {name:<12} "
+                      f"{wall:6.2f} s wall, {passes:6.2f} s passes", flush=True)
+                if rnd:
+                    times[name].append((wall, passes))
+    med = {n: (statistics.median(w for w, _ in t), statistics.median(p for _, p in t))
+           for n, t in times.items()}
+    lines = [f"scenes/default.xml, 480x360, {args.spp} spp in {args.passes} passes, "
+             f"{cores} cores; drjit {drjit.__version__}, mitsuba {mitsuba.__version__}, "
+             f"distributed {distributed.__version__}; {args.repeat} rounds after a warm-up",
+             "command: .venv/bin/python scripts/bench_dask.py " + " ".join(argv or sys.argv[1:]),
+             "| run | wall s (each round) | passes s (each round) | wall s, median | passes s, median |",
+             "|---|---|---|---|---|"]
+    for n, t in times.items():
+        lines.append(f"| {n} | {', '.join(f'{w:.1f}' for w, _ in t)} | "
+                     f"{', '.join(f'{p:.1f}' for _, p in t)} | {med[n][0]:.1f} | {med[n][1]:.1f} |")
+    w1, w2, plain = med["--workers 1"], med["--workers 2"], med["plain"]
+    lines += ["",
+              f"wall time --workers 2 / --workers 1: {w2[0] / w1[0]:.2f} "
+              f"(passes alone: {w2[1] / w1[1]:.2f})",
+              f"wall time --workers 2 / plain:       {w2[0] / plain[0]:.2f} "
+              f"(passes alone: {w2[1] / plain[1]:.2f})",
+              f"wall time --workers 1 / plain:       {w1[0] / plain[0]:.2f} "
+              f"(passes alone: {w1[1] / plain[1]:.2f})"]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        f.write(text)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
