@@ -94,6 +94,9 @@ def main(argv=None) -> int:
     except SpherePatchError as exc:
         print(f"sphere-patch: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("sphere-patch: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -26,15 +26,24 @@ from .tasks import cpu_count, set_threads
 class DrJitSetup(WorkerPlugin):
     """Prepares every worker, those that join later or restart after a crash included,
     before its first task: imports sphere_patch (which points Dr.Jit at a usable libLLVM
-    before Dr.Jit is loaded) and sets Dr.Jit's thread count (None: its default)."""
+    before Dr.Jit is loaded) and sets Dr.Jit's thread count (None: its default). With
+    ``ignore_sigint`` the worker ignores SIGINT: a Ctrl-C in the terminal reaches the whole
+    process group, and the workers of a local cluster should stop when the client shuts
+    the cluster down, not print their own tracebacks."""
 
     name = "sphere-patch-drjit-setup"
 
-    def __init__(self, threads=None):
+    def __init__(self, threads=None, ignore_sigint=False):
         self.threads = threads
+        self.ignore_sigint = ignore_sigint
 
     def setup(self, worker):
         set_threads(self.threads)
+        if self.ignore_sigint:
+            import signal
+            import threading
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _result(future):
@@ -51,14 +60,14 @@ def _result(future):
 
 class DaskRunner:
     """Runs tasks on the cluster of a ``distributed.Client``; ``threads``: Dr.Jit threads
-    per worker (None: each worker's default)."""
+    per worker (None: each worker's default); ``ignore_sigint``: see :class:`DrJitSetup`."""
 
     in_process = False
 
-    def __init__(self, client, threads=None):
+    def __init__(self, client, threads=None, ignore_sigint=False):
         self.client = client
         try:
-            client.register_plugin(DrJitSetup(threads))
+            client.register_plugin(DrJitSetup(threads, ignore_sigint))
         except Exception as exc:       # a worker that cannot import sphere_patch, ...
             raise SpherePatchError(f"cannot prepare the Dask workers ({type(exc).__name__}: "
                                    f"{exc}); every worker needs sphere_patch installed in its "
@@ -99,7 +108,7 @@ def local(workers, threads=None):
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                       dashboard_address=None, silence_logs=logging.ERROR) as cluster, \
             Client(cluster) as client:
-        yield DaskRunner(client, threads)
+        yield DaskRunner(client, threads, ignore_sigint=True)
 
 
 @contextlib.contextmanager

@@ -300,6 +300,11 @@ def render_passes(runner, spec, plan, store=None, fresh=False, progress=True, on
             bar.advance(1, image.shape[0] * image.shape[1] * plan.spp_pass)
             if on_pass is not None:
                 on_pass(k)
+    except KeyboardInterrupt:
+        if store is not None:
+            bar.write(f"interrupted: {total.count} of {plan.passes} passes are saved in "
+                      f"{store.dir}; the same command resumes from them")
+        raise
     finally:
         bar.close()
     return total.mean(), time.perf_counter() - t0, first or 0.0, len(todo)
