@@ -11,8 +11,8 @@ included):
 
 A first round of all three, not counted, fills Dr.Jit's kernel cache; then --repeat rounds,
 the configurations interleaved so that a change in the machine's load hits them alike.
-Reported: each run's wall time and the time of its passes (the ``render_seconds`` the command
-prints), medians, and the ratios of the medians. Not a test: run it by hand.
+Reported: each run's wall time and the time of its passes (the time the command prints for
+them), medians, the ratios of the medians, and the machine's load average before the runs. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_dask.py [--spp 256] [--repeat 3] [--out docs/bench/bench_dask.txt]
 """
@@ -59,19 +59,25 @@ def main(argv=None):
 
     cores = len(os.sched_getaffinity(0))
     times = {name: [] for name in CONFIGS}
+    loads = []     # the machine's 1-minute load average before each counted run
     with tempfile.TemporaryDirectory() as tmp:
         for rnd in range(args.repeat + 1):
             for name, extra in CONFIGS.items():
+                load = os.getloadavg()[0]
                 wall, passes = run(extra, args.spp, args.passes, os.path.join(tmp, "b.exr"))
                 print(f"round {rnd}{' (warm-up, not counted)' if rnd == 0 else ''}: {name:<12} "
-                      f"{wall:6.2f} s wall, {passes:6.2f} s passes", flush=True)
+                      f"{wall:6.2f} s wall, {passes:6.2f} s passes (load average before: "
+                      f"{load:.2f})", flush=True)
                 if rnd:
                     times[name].append((wall, passes))
+                    loads.append(load)
     med = {n: (statistics.median(w for w, _ in t), statistics.median(p for _, p in t))
            for n, t in times.items()}
     lines = [f"scenes/default.xml, 480x360, {args.spp} spp in {args.passes} passes, "
              f"{cores} cores; drjit {drjit.__version__}, mitsuba {mitsuba.__version__}, "
-             f"distributed {distributed.__version__}; {args.repeat} rounds after a warm-up",
+             f"distributed {distributed.__version__}; {args.repeat} rounds after a warm-up; "
+             f"1-minute load average before the counted runs {min(loads):.2f} to "
+             f"{max(loads):.2f} (the machine is shared)",
              "command: .venv/bin/python scripts/bench_dask.py " + " ".join(argv or sys.argv[1:]),
              "| run | wall s (each round) | passes s (each round) | wall s, median | passes s, median |",
              "|---|---|---|---|---|"]

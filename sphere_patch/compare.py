@@ -380,13 +380,13 @@ class _QuietProxy:
 
 def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     """``(pass stack (P, H, W, 3) float32, info)``."""
+    from .render import render_pass
+
     objs, integrator, info = panel_objects(mi, case, panel, tmpdir, segments)
     d = {"type": "scene", "integrator": integrator, "sensor": case.sensor}
     d.update(case.background)
     d.update(objs)
     scene = mi.load_dict(d)
-    from .render import render_pass
-
     spp_pass = max(1, int(spp) // int(passes))
     t0 = time.perf_counter()
     stack = []
