@@ -11,8 +11,10 @@ included):
 
 A first round of all three, not counted, fills Dr.Jit's kernel cache; then --repeat rounds,
 the configurations interleaved so that a change in the machine's load hits them alike.
-Reported: each run's wall time and the time of its passes (the time the command prints for
-them), medians, the ratios of the medians, and the machine's load average before the runs. Not a test: run it by hand.
+Reported: each run's wall time, the time of its passes (the time the command prints for them)
+and the CPU time of its processes, their medians, the ratios of the medians, and the
+machine's load average before the runs (others' work on a shared machine stretches the wall
+times; the CPU times show the work each way takes). Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_dask.py [--spp 256] [--repeat 3] [--out docs/bench/bench_dask.txt]
 """
@@ -22,6 +24,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import statistics
 import subprocess
 import sys
@@ -33,17 +36,25 @@ SCENE = os.path.join(ROOT, "scenes", "default.xml")
 CONFIGS = {"plain": [], "--workers 1": ["--workers", "1"], "--workers 2": ["--workers", "2"]}
 
 
+def cpu_seconds():
+    """User + system CPU seconds of this process's finished children and their children
+    (the workers of a local cluster are the command's children, reaped before it exits)."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def run(extra, spp, passes, out):
-    """One ``sphere-patch render`` command: (wall seconds, seconds of its passes)."""
+    """One ``sphere-patch render`` command: (wall seconds, seconds of its passes, CPU
+    seconds of its processes)."""
     cmd = [sys.executable, "-m", "sphere_patch.cli", "render", SCENE, "-o", out, "--spp",
            str(spp), "--passes", str(passes), "--fresh"] + extra
-    t0 = time.perf_counter()
+    cpu0, t0 = cpu_seconds(), time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - cpu0
     if r.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed:\n{r.stdout}\n{r.stderr}")
     m = re.search(r"rendered now\) in ([0-9.]+) s", r.stdout)
-    return wall, float(m.group(1))
+    return wall, float(m.group(1)), cpu
 
 
 def main(argv=None):
@@ -64,34 +75,31 @@ def main(argv=None):
         for rnd in range(args.repeat + 1):
             for name, extra in CONFIGS.items():
                 load = os.getloadavg()[0]
-                wall, passes = run(extra, args.spp, args.passes, os.path.join(tmp, "b.exr"))
+                wall, passes, cpu = run(extra, args.spp, args.passes, os.path.join(tmp, "b.exr"))
                 print(f"round {rnd}{' (warm-up, not counted)' if rnd == 0 else ''}: {name:<12} "
-                      f"{wall:6.2f} s wall, {passes:6.2f} s passes (load average before: "
-                      f"{load:.2f})", flush=True)
+                      f"{wall:6.2f} s wall, {passes:6.2f} s passes, {cpu:6.2f} CPU s (load "
+                      f"average before: {load:.2f})", flush=True)
                 if rnd:
-                    times[name].append((wall, passes))
+                    times[name].append((wall, passes, cpu))
                     loads.append(load)
-    med = {n: (statistics.median(w for w, _ in t), statistics.median(p for _, p in t))
-           for n, t in times.items()}
+    med = {n: [statistics.median(x[i] for x in t) for i in range(3)] for n, t in times.items()}
     lines = [f"scenes/default.xml, 480x360, {args.spp} spp in {args.passes} passes, "
              f"{cores} cores; drjit {drjit.__version__}, mitsuba {mitsuba.__version__}, "
              f"distributed {distributed.__version__}; {args.repeat} rounds after a warm-up; "
              f"1-minute load average before the counted runs {min(loads):.2f} to "
              f"{max(loads):.2f} (the machine is shared)",
              "command: .venv/bin/python scripts/bench_dask.py " + " ".join(argv or sys.argv[1:]),
-             "| run | wall s (each round) | passes s (each round) | wall s, median | passes s, median |",
-             "|---|---|---|---|---|"]
+             "| run | wall s (each round) | passes s (each round) | CPU s (each round) "
+             "| wall s, median | passes s, median | CPU s, median |",
+             "|---|---|---|---|---|---|---|"]
     for n, t in times.items():
-        lines.append(f"| {n} | {', '.join(f'{w:.1f}' for w, _ in t)} | "
-                     f"{', '.join(f'{p:.1f}' for _, p in t)} | {med[n][0]:.1f} | {med[n][1]:.1f} |")
-    w1, w2, plain = med["--workers 1"], med["--workers 2"], med["plain"]
-    lines += ["",
-              f"wall time --workers 2 / --workers 1: {w2[0] / w1[0]:.2f} "
-              f"(passes alone: {w2[1] / w1[1]:.2f})",
-              f"wall time --workers 2 / plain:       {w2[0] / plain[0]:.2f} "
-              f"(passes alone: {w2[1] / plain[1]:.2f})",
-              f"wall time --workers 1 / plain:       {w1[0] / plain[0]:.2f} "
-              f"(passes alone: {w1[1] / plain[1]:.2f})"]
+        each = [", ".join(f"{x[i]:.1f}" for x in t) for i in range(3)]
+        lines.append(f"| {n} | {' | '.join(each)} | "
+                     + " | ".join(f"{m:.1f}" for m in med[n]) + " |")
+    lines.append("")
+    for a, b in (("--workers 2", "--workers 1"), ("--workers 2", "plain"), ("--workers 1", "plain")):
+        lines.append(f"{a} / {b}: wall {med[a][0] / med[b][0]:.2f}, passes "
+                     f"{med[a][1] / med[b][1]:.2f}, CPU {med[a][2] / med[b][2]:.2f}")
     text = "\n".join(lines) + "\n"
     print(text)
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
