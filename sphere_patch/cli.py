@@ -12,6 +12,8 @@ import os
 import sys
 import time
 
+import numpy as np
+
 #: Modules that contribute subcommands, in the order they appear in ``--help``.
 COMMANDS = ("sphere_patch.cli", "sphere_patch.accuracy", "sphere_patch.render",
             "sphere_patch.compare")
@@ -44,13 +46,32 @@ def _tessellate(args):
     from .patchmesh import PatchMesh
 
     t0 = time.perf_counter()
-    m = PatchMesh.load(args.mesh, normals=args.normals)
-    out = m.tessellate(args.segments, progress=True)
+    m = PatchMesh.load(args.mesh, normals=args.normals, crease_angle=args.crease_angle)
+    max_error = args.max_error
+    if args.max_error_rel is not None:
+        max_error = args.max_error_rel * float(np.linalg.norm(np.ptp(m.vertices, axis=0)))
+    if max_error is None:
+        out = m.tessellate(args.segments or 4)
+    else:
+        out = m.tessellate(max_error=max_error)
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     out.export(args.output)
     dt = time.perf_counter() - t0
+    levels = out.metadata["levels"][m.valid]
+    bound = out.metadata["error_bound"]
     print(f"{args.mesh}: {m.face_count} patches -> {len(out.faces)} triangles, "
-          f"{len(out.vertices)} vertices; wrote {args.output} in {dt:.2f} s")
+          f"{len(out.vertices)} vertices; segments per patch edge {levels.min()} to "
+          f"{levels.max()}" + (f"; error at most {bound:.3g} (max_error {max_error:.3g})"
+                               if bound is not None else "")
+          + f"; wrote {args.output} in {dt:.2f} s")
+
+
+def _positive(text):
+    """argparse type: a positive finite number."""
+    x = float(text)
+    if not np.isfinite(x) or x <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return x
 
 
 def register(sub):
@@ -63,8 +84,17 @@ def register(sub):
     p.add_argument("mesh", help="mesh file (any format trimesh reads)")
     p.add_argument("-o", "--output", required=True,
                    help="output mesh; the format follows the extension (what trimesh writes)")
-    p.add_argument("--segments", type=int, default=4, help="segments per patch edge (default 4)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--segments", type=int, choices=range(1, 1025), metavar="N",
+                      help="uniform: segments per patch edge (the default, 4)")
+    size.add_argument("--max-error", type=_positive, metavar="E",
+                      help="error-bounded: every triangle within E (mesh units) of the surface, "
+                           "as few segments per patch as that needs")
+    size.add_argument("--max-error-rel", type=_positive, metavar="R",
+                      help="error-bounded, E = R times the bounding-box diagonal")
     p.add_argument("--normals", choices=("file", "gouraud"), default="file")
+    p.add_argument("--crease-angle", type=float, metavar="DEG",
+                   help="sharp, crack-free edges where faces meet at more than DEG degrees")
     p.set_defaults(func=_tessellate)
 
 

@@ -330,26 +330,6 @@ def panel_objects(mi, case, panel, tmpdir, segments=None):
     return objs, integrator, info
 
 
-class _QuietProxy:
-    """Mitsuba traces every registered BSDF into its virtual-call tables, so a plain ``path``
-    render in a process that ever loaded a spherepatch shape calls the proxy BSDF and would
-    warn although its scene has none. The panels built here never put a spherepatch shape
-    under another integrator, so the warning is silenced while they render."""
-
-    def __enter__(self):
-        import mitsuba as mi
-
-        from . import shape
-        self.key = mi.variant()
-        self.had = self.key in shape._WARNED
-        shape._WARNED.add(self.key)
-
-    def __exit__(self, *exc):
-        from . import shape
-        if not self.had:
-            shape._WARNED.discard(self.key)
-
-
 def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     """``(pass stack (P, H, W, 3) float32, info)``."""
     objs, integrator, info = panel_objects(mi, case, panel, tmpdir, segments)
@@ -360,10 +340,9 @@ def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     spp_pass = max(1, int(spp) // int(passes))
     t0 = time.perf_counter()
     stack = []
-    with _QuietProxy():
-        for k in range(int(passes)):
-            img = np.array(mi.render(scene, spp=spp_pass, seed=seed0 + k), dtype=np.float32)
-            stack.append(img[:, :, :3])
+    for k in range(int(passes)):
+        img = np.array(mi.render(scene, spp=spp_pass, seed=seed0 + k), dtype=np.float32)
+        stack.append(img[:, :, :3])
     info["seconds"] = round(time.perf_counter() - t0, 3)
     info["spp"] = spp_pass * int(passes)
     stack = np.stack(stack)

@@ -57,8 +57,10 @@ class SceneGeometry:
 
 
 def scene_geometry(scene, shape_class):
-    """Collect the ``spherepatch`` shapes of ``scene`` into one :class:`PatchSet`."""
-    shapes = [s for s in scene.shapes() if isinstance(s, shape_class)]
+    """Collect the exact-mode ``spherepatch`` shapes of ``scene`` into one :class:`PatchSet`
+    (tessellated ones are ordinary meshes, traced by Embree like every other shape)."""
+    every = list(scene.shapes())
+    shapes = [s for s in every if isinstance(s, shape_class) and s.mode == "exact"]
     if not shapes:
         return None
     methods = {s.patch_mesh.method for s in shapes}
@@ -100,7 +102,7 @@ def scene_geometry(scene, shape_class):
     prism_patch = np.concatenate(prism_patch)
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
     blockers = [(np.array(s.bbox().min) - frame, np.array(s.bbox().max) - frame)
-                for s in scene.shapes() if not isinstance(s, shape_class)]
+                for s in every if not any(s is t for t in shapes)]
     ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch,
                          hull_scene(hull_list), max(s.hulls.diameter.max() for s in shapes),
                          mi.Float, blockers, frame, shape_count=len(shapes))

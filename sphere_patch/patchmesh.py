@@ -144,14 +144,29 @@ class PatchMesh:
         return dr1.numpy().T.copy(), dr2.numpy().T.copy()
 
     # -- tessellation --------------------------------------------------------------------
-    def tessellate(self, segments: int, progress: bool = False):
-        """The smooth surface as a triangle mesh: every valid patch cut into ``segments**2``
-        triangles on a regular barycentric grid. Grid points on shared edges and vertices are
-        merged, so a closed input gives a closed output. Returns a ``trimesh.Trimesh`` with
-        the surface normals as vertex normals."""
+    def tessellate(self, segments=None, *, max_error=None):
+        """The smooth surface as a triangle mesh (a ``trimesh.Trimesh``, the surface normals
+        as vertex normals), crack-free: points shared by patches are shared vertices, so a
+        closed input gives a closed output. Exactly one of:
+
+        ``segments``
+            every patch cut into ``segments**2`` triangles on a regular barycentric grid;
+        ``max_error``
+            per patch as few segments as keep every triangle within ``max_error`` (mesh
+            units) of the surface, edges shared by patches of different levels matched
+            (:func:`sphere_patch.tessellate.adaptive_levels`; the sampled bound is in
+            ``metadata["error_bound"]``, the level of each patch in ``metadata["levels"]``).
+        """
+        import trimesh
+
         from .tessellate import tessellate
 
-        return tessellate(self, segments, progress=progress)
+        if segments is None and max_error is None:
+            raise ValueError("give segments or max_error")
+        t = tessellate(self, segments=segments, max_error=max_error)
+        meta = {"levels": t.plan.levels, "max_error": t.max_error, "error_bound": t.error_bound}
+        return trimesh.Trimesh(t.vertices, t.faces, vertex_normals=t.normals, process=False,
+                               metadata=meta)
 
     # -- ray intersection ----------------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf):

@@ -9,9 +9,14 @@ from the origin), where Embree finds which patches a ray may meet, and the
 ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
 surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
 
-Any other integrator sees nothing of the shape (no surface, no shadow), and ``mi.render``
-warns, at render time, that the surface is invisible to that integrator. The mesh carries a
-pass-through BSDF (``spherepatch_proxy``), so nothing of it is ever shaded as a surface.
+Any other integrator sees nothing of the shape (no surface, no shadow), so ``mi.render``
+refuses to render a scene with such a shape through one. The mesh carries a pass-through BSDF
+(``spherepatch_proxy``), so nothing of it is ever shaded as a surface.
+
+With ``mode="tessellated"`` the shape is instead an ordinary Mitsuba mesh of the smooth
+surface (:func:`sphere_patch.tessellate.adaptive_levels`): within ``max_error`` of it
+everywhere, exact surface normals as vertex normals, the file's UVs, the user's BSDF. Every
+integrator, instancing and ``mi.traverse`` see it as any mesh, and ``spherepatch_path`` too.
 
 Properties (XML or ``mi.load_dict``):
 
@@ -23,6 +28,10 @@ normals          string    "file" (use the file's normals, else Gouraud) or "gou
 method           string    surface construction (default "paper")
 crease_angle     float     degrees: sharper edges stay sharp and crack-free (default: none)
 sharp_boundaries boolean   straight boundary curves, so touching meshes meet (default: false)
+mode             string    "exact" (traced by spherepatch_path, default) or "tessellated"
+max_error        float     tessellated: largest distance mesh - surface, scene units
+max_error_rel    float     tessellated: the same as a fraction of the bounding-box diagonal
+                           (one of the two, not both)
 bsdf             BSDF      nested or referenced; required
 ================ ========= =====================================================
 """
@@ -31,37 +40,37 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import warnings
 
 import numpy as np
 
 from .errors import SpherePatchError
 
-_WARNED = set()
+WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes in exact mode, which only "
+                    "the 'spherepatch_path' integrator renders; {name} sees through them (they "
+                    "would be missing from the image). Use <integrator type=\"spherepatch_path\"/>,"
+                    " or give the shapes <string name=\"mode\" value=\"tessellated\"/> and a "
+                    "max_error (or max_error_rel) to render them as meshes with any integrator.")
 
-WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes, which only the "
-                    "'spherepatch_path' integrator renders; {name} sees through them (they are "
-                    "missing from the image). Use <integrator type=\"spherepatch_path\"/>.")
+
+def is_exact(shape):
+    """True for a ``spherepatch`` shape in exact mode (its surface traced by our integrator);
+    tessellated ones are ordinary meshes."""
+    return type(shape).__name__ == "SpherePatchShape" and shape.mode == "exact"
 
 
 def check_integrator(scene, integrator=None):
-    """Warn (once per integrator type) when a scene with ``spherepatch`` shapes is rendered by
-    an integrator that cannot see them. Called by the ``mi.render`` wrapper installed by
-    :func:`sphere_patch.plugins.install` (Dr.Jit traces every BSDF instance when it records a
-    virtual call, so the proxy BSDF itself cannot tell whether a render really uses it)."""
-    import mitsuba as mi
-
+    """Refuse (:class:`SceneError`) to render a scene with exact-mode ``spherepatch`` shapes
+    through an integrator that cannot see them. Called by the ``mi.render`` wrapper installed
+    by :func:`sphere_patch.plugins.install` (Dr.Jit traces every BSDF instance when it records
+    a virtual call, so the proxy BSDF itself cannot tell whether a render really uses it)."""
     integrator = integrator or scene.integrator()
     if integrator is None or type(integrator).__name__ == "SpherePatchPathIntegrator":
         return
-    if not any(type(s).__name__ == "SpherePatchShape" for s in scene.shapes()):
+    if not any(is_exact(s) for s in scene.shapes()):
         return
-    name = integrator.class_().name() if hasattr(integrator, "class_") else type(integrator).__name__
-    if name not in _WARNED:
-        _WARNED.add(name)
-        msg = WRONG_INTEGRATOR.format(name=f"the {name!r} integrator")
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)
-        mi.Log(mi.LogLevel.Warn, msg)
+    # its own description names it (PathIntegrator[...]); the Python type is a base class
+    name = str(integrator).split("[", 1)[0].strip() or type(integrator).__name__
+    raise SceneError(WRONG_INTEGRATOR.format(name=f"the {name!r} integrator"))
 
 
 class SceneError(SpherePatchError, ValueError):
@@ -108,6 +117,97 @@ def _float32_out(x, towards):
     x32 = x.astype(np.float32)
     inside = (x32 > x) if towards < 0 else (x32 < x)
     return np.where(inside, np.nextafter(x32, np.float32(towards)), x32)
+
+
+#: Values of the shape's ``mode`` property.
+MODES = ("exact", "tessellated")
+
+
+def _positive(props, name, where):
+    """The float property ``name``, or None where it is not given; a clear error unless it
+    is a positive finite number."""
+    value = props.get(name, None)
+    if value is None:
+        return None
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = float("nan")
+    if not np.isfinite(x) or x <= 0:
+        raise SceneError(f"{where}: {name} must be a positive number, got {value!r}")
+    return x
+
+
+def tessellation_options(props, where):
+    """``(mode, (max_error, max_error_rel))`` of a shape's properties (the pair only for
+    ``mode="tessellated"``, exactly one of them given), with a clear error for a bad mode,
+    a missing, bad or conflicting bound, or a bound given in exact mode."""
+    mode = str(props.get("mode", "exact"))
+    if mode not in MODES:
+        raise SceneError(f"{where}: mode must be 'exact' or 'tessellated', got {mode!r}")
+    absolute = _positive(props, "max_error", where)
+    relative = _positive(props, "max_error_rel", where)
+    if mode == "exact":
+        if absolute is not None or relative is not None:
+            raise SceneError(f"{where}: max_error and max_error_rel apply only with "
+                             "<string name=\"mode\" value=\"tessellated\"/>; the mode is "
+                             "'exact' (the surface itself, no error)")
+        return mode, None
+    if (absolute is None) == (relative is None):
+        raise SceneError(f"{where}: mode='tessellated' needs exactly one of max_error (the "
+                         "largest distance between mesh and surface, in scene units) and "
+                         "max_error_rel (the same as a fraction of the bounding-box diagonal)"
+                         f"; got {'both' if absolute is not None else 'neither'}")
+    if relative is not None and relative >= 1:
+        raise SceneError(f"{where}: max_error_rel is a fraction of the bounding-box diagonal "
+                         f"and must be below 1, got {relative!r}")
+    return mode, (absolute, relative)
+
+
+def float32_slack(vertices, diag):
+    """How far rounding to float32 can move a vertex of a surface near the mesh
+    ``vertices``: half a float32 spacing per coordinate, at the largest coordinate of the
+    mesh's box grown by its diagonal ``diag`` (the surface stays well within that)."""
+    extent = np.abs(vertices).max() + diag
+    return float(np.sqrt(3.0) * 2.0 ** -24 * extent)
+
+
+def tessellated_arrays(patch_mesh, max_error, max_error_rel, where):
+    """The Mitsuba mesh of a tessellated shape: ``(positions, normals, uv or None, faces,
+    info)``, float32/uint32 arrays of shape (V, 3), (V, 3), (V, 2), (T, 3).
+
+    The surface is tessellated to ``max_error`` (or ``max_error_rel`` of the bounding-box
+    diagonal) less the float32 rounding of the vertices (:func:`float32_slack`), so that the
+    mesh Mitsuba stores keeps the bound; ``info`` records it: ``max_error``, ``error_bound``
+    (the tessellation's bound plus the largest rounding actually made), ``triangles``,
+    ``levels`` (the fewest and most segments per patch edge)."""
+    from .errors import MeshError
+    from .tessellate import split_by_uv, tessellate
+
+    pm = patch_mesh
+    diag = float(np.linalg.norm(np.ptp(pm.vertices, axis=0)))
+    bound = max_error if max_error is not None else max_error_rel * diag
+    name = "max_error" if max_error is not None else "max_error_rel"
+    slack = float32_slack(pm.vertices, diag)
+    if slack > 0.5 * bound:
+        raise SceneError(f"{where}: {name} asks for {bound:.3g} (scene units), below what "
+                         f"float32 vertex positions hold this far from the origin (rounding "
+                         f"moves them by up to {slack:.3g}): give at least {2 * slack:.3g}")
+    try:
+        tess = tessellate(pm, max_error=bound - slack)
+    except MeshError as exc:
+        raise SceneError(f"{where}: {name}: {exc.problem}") from exc
+    if pm.prepared.corner_uv is not None:
+        v, n, uv, faces = split_by_uv(tess, pm.prepared.corner_uv)
+    else:
+        v, n, uv, faces = tess.vertices, tess.normals, None, tess.faces
+    v32 = v.astype(np.float32)
+    rounding = float(np.linalg.norm(v32 - v, axis=1).max(initial=0.0))
+    info = {"max_error": bound, "error_bound": tess.error_bound + rounding,
+            "triangles": len(faces), "levels": (int(tess.plan.levels[pm.valid].min()),
+                                                int(tess.plan.levels.max()))}
+    return (v32, n.astype(np.float32), None if uv is None else uv.astype(np.float32),
+            faces.astype(np.uint32), info)
 
 
 def make_classes(mi):
@@ -178,12 +278,16 @@ def make_classes(mi):
                     raise SceneError(f"{where}: crease_angle must be a number of degrees in "
                                      f"[0, 180], got {props.get('crease_angle')!r}")
             sharp_boundaries = bool(props.get("sharp_boundaries", False))
-            bsdf = None
+            self.mode, error = tessellation_options(props, where)
+            bsdf = emitter = None
             for name, obj in props.objects():
                 if isinstance(obj, mi.Emitter):
-                    raise SceneError(f"{where}: an emitter on a spherepatch shape is not "
-                                     "supported (area lights on the smooth surface have no "
-                                     "sampling routine yet); use a mesh or analytic emitter")
+                    if self.mode == "exact":
+                        raise SceneError(f"{where}: an emitter on a spherepatch shape in exact "
+                                         "mode is not supported (area lights on the smooth "
+                                         "surface have no sampling routine yet); use "
+                                         "mode=\"tessellated\", a mesh or an analytic emitter")
+                    emitter = obj
                 if isinstance(obj, mi.BSDF):
                     bsdf = obj
             if bsdf is None:
@@ -193,16 +297,23 @@ def make_classes(mi):
             self.patch_mesh = world_patch_mesh(
                 filename, to_world, bool(props.get("flip_normals", False)), normals, method,
                 crease_angle, sharp_boundaries)
+            self.user_bsdf = bsdf
+            self.filename = filename
+            for key in props.keys():
+                props.mark_queried(key)
+            name = f"spherepatch:{os.path.basename(filename)}"
+            if self.mode == "tessellated":
+                self._init_tessellated(name, error, emitter, where)
+            else:
+                self._init_exact(name)
+
+        def _init_exact(self, name):
+            """The exact mode's world mesh: bounds only; the prisms in a scene of their own."""
             # The prisms are built and traced in a frame centred on the shape when it lies
             # far from the origin (float32 spacing of its own size; intersect.PatchSet).
             self.hulls_origin = local_frame_origin(self.patch_mesh.vertices)
             self.hulls = build_hulls(self.patch_mesh.translated(-self.hulls_origin)
                                      if self.hulls_origin.any() else self.patch_mesh)
-            self.user_bsdf = bsdf
-            self.filename = filename
-            for key in props.keys():
-                props.mark_queried(key)
-
             inner = mi.Properties()
             inner["bsdf"] = mi.load_dict({"type": "spherepatch_proxy"})
             # What the world scene holds of the shape: the corners of its prisms' bounding
@@ -213,15 +324,41 @@ def make_classes(mi):
             hi = self.hulls.vertices.max(axis=0) + self.hulls_origin
             lo, hi = _float32_out(lo, -np.inf), _float32_out(hi, np.inf)
             corners = np.array([[(lo, hi)[(c >> a) & 1][a] for a in range(3)] for c in range(8)])
-            super().__init__(f"spherepatch:{os.path.basename(filename)}", 8, 1, inner)
+            super().__init__(name, 8, 1, inner)
             params = mi.traverse(self)
             params["vertex_positions"] = mi.Float(corners.astype(np.float32).ravel())
             params["faces"] = mi.UInt32([0, 0, 0])
             params.update()
 
+        def _init_tessellated(self, name, error, emitter, where):
+            """The tessellated mode's world mesh: the surface itself, with the user's BSDF
+            (and emitter)."""
+            self.hulls = self.hulls_origin = None
+            v, n, uv, faces, self.tessellation = tessellated_arrays(self.patch_mesh, *error,
+                                                                    where)
+            inner = mi.Properties()
+            inner["bsdf"] = self.user_bsdf
+            if emitter is not None:
+                inner["emitter"] = emitter
+            super().__init__(name, len(v), len(faces), inner, has_vertex_normals=True,
+                             has_vertex_texcoords=uv is not None)
+            params = mi.traverse(self)
+            params["vertex_positions"] = mi.Float(v.ravel())
+            params["vertex_normals"] = mi.Float(n.ravel())
+            if uv is not None:
+                params["vertex_texcoords"] = mi.Float(uv.ravel())
+            params["faces"] = mi.UInt32(faces.ravel())
+            params.update()
+
         def to_string(self):
-            return (f"SpherePatchShape[filename={self.filename!r}, "
-                    f"patches={self.patch_mesh.face_count}, method={self.patch_mesh.method}]")
+            extra = ""
+            if self.mode == "tessellated":
+                t = self.tessellation
+                extra = (f", triangles={t['triangles']}, max_error={t['max_error']:.3g}, "
+                         f"error_bound={t['error_bound']:.3g}")
+            return (f"SpherePatchShape[filename={self.filename!r}, mode={self.mode}, "
+                    f"patches={self.patch_mesh.face_count}, method={self.patch_mesh.method}"
+                    f"{extra}]")
 
     return SpherePatchShape, ProxyBSDF
 

@@ -133,12 +133,13 @@ def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
     assert left[0] > 3 * left[2] and right[2] > 3 * right[0]
 
 
-def test_other_integrators_warn_and_do_not_show_the_proxy(ico_file):
-    bsdf = {"type": "diffuse"}
-    scene = sphere_scene("patch", bsdf, "path", path=ico_file)
-    with pytest.warns(RuntimeWarning, match="spherepatch_path"):
-        from sphere_patch import shape as _shape
-        _shape._WARNED.clear()
+def test_other_integrators_are_refused_naming_both_remedies(ico_file):
+    """In exact mode another integrator would see nothing of the shape: mi.render refuses,
+    naming spherepatch_path and the tessellated mode."""
+    scene = sphere_scene("patch", {"type": "diffuse"}, "path", path=ico_file)
+    with pytest.raises(sp.SpherePatchError, match="spherepatch_path.*mode.*tessellated"):
+        mi.render(scene, spp=1)
+    with pytest.raises(sp.SpherePatchError, match="'PathIntegrator'"):
         mi.render(scene, spp=1)
 
 
