@@ -33,6 +33,9 @@ max_error        float     tessellated: largest distance mesh - surface, scene u
 max_error_rel    float     tessellated: the same as a fraction of the bounding-box diagonal
                            (one of the two, not both)
 bsdf             BSDF      nested or referenced; required
+emitter          emitter   tessellated mode only (an area light on the mesh)
+interior,        medium    tessellated mode only (media, for volpath)
+exterior
 ================ ========= =====================================================
 """
 
@@ -280,7 +283,14 @@ def make_classes(mi):
             sharp_boundaries = bool(props.get("sharp_boundaries", False))
             self.mode, error = tessellation_options(props, where)
             bsdf = emitter = None
+            media = {}
             for name, obj in props.objects():
+                if isinstance(obj, mi.Medium):
+                    if self.mode == "exact":
+                        raise SceneError(f"{where}: media ({name!r}) need mode=\"tessellated\" "
+                                         "and a volumetric integrator (volpath); "
+                                         "spherepatch_path renders no media")
+                    media[name] = obj
                 if isinstance(obj, mi.Emitter):
                     if self.mode == "exact":
                         raise SceneError(f"{where}: an emitter on a spherepatch shape in exact "
@@ -303,9 +313,11 @@ def make_classes(mi):
                 props.mark_queried(key)
             name = f"spherepatch:{os.path.basename(filename)}"
             if self.mode == "tessellated":
-                self._init_tessellated(name, error, emitter, where)
+                self._init_tessellated(name, error, emitter, media, where)
             else:
                 self._init_exact(name)
+            if props.id():   # the scene's name for it (mi.traverse keys, references)
+                self.set_id(props.id())
 
         def _init_exact(self, name):
             """The exact mode's world mesh: bounds only; the prisms in a scene of their own."""
@@ -330,9 +342,9 @@ def make_classes(mi):
             params["faces"] = mi.UInt32([0, 0, 0])
             params.update()
 
-        def _init_tessellated(self, name, error, emitter, where):
+        def _init_tessellated(self, name, error, emitter, media, where):
             """The tessellated mode's world mesh: the surface itself, with the user's BSDF
-            (and emitter)."""
+            (and emitter, and interior/exterior media)."""
             self.hulls = self.hulls_origin = None
             v, n, uv, faces, self.tessellation = tessellated_arrays(self.patch_mesh, *error,
                                                                     where)
@@ -340,6 +352,8 @@ def make_classes(mi):
             inner["bsdf"] = self.user_bsdf
             if emitter is not None:
                 inner["emitter"] = emitter
+            for key, medium in media.items():
+                inner[key] = medium
             super().__init__(name, len(v), len(faces), inner, has_vertex_normals=True,
                              has_vertex_texcoords=uv is not None)
             params = mi.traverse(self)

@@ -1,4 +1,4 @@
-"""Sampling helpers shared by the tests."""
+"""Sampling and image-comparison helpers shared by the tests."""
 
 import numpy as np
 
@@ -51,3 +51,30 @@ def sphere_errors(m, radius, seed):
     rel = np.abs(np.linalg.norm(r, axis=1) - radius) / radius
     cos = np.einsum("ij,ij->i", m.normal(fid, b), r / np.linalg.norm(r, axis=1, keepdims=True))
     return rel, cos
+
+
+#: Independent passes per image in the render comparisons, and the block |t| limit: the
+#: difference of two renders is tested per block of pixels against the pass-to-pass
+#: standard error (Student t with PASSES - 1 degrees of freedom; |t| > 6 over ~100 blocks
+#: has a false-alarm probability below 1%).
+PASSES = 16
+T_LIMIT = 6.0
+
+
+def passes(scene, spp, seed0=0, n=PASSES):
+    """(n, H, W, C) stack of n renders of ``scene`` with seeds seed0, seed0 + 1, ..."""
+    import mitsuba as mi
+
+    return np.stack([np.array(mi.render(scene, spp=spp, seed=seed0 + k)) for k in range(n)])
+
+
+def block_t(a, b, block=8):
+    """Per-block t statistics of mean(a) - mean(b); a, b are (P, H, W, C) pass stacks."""
+    P, H, W, C = a.shape
+    def blocks(x):
+        x = x[:, :H - H % block, :W - W % block].mean(axis=-1)
+        return x.reshape(P, H // block, block, W // block, block).mean(axis=(2, 4))
+    ba, bb = blocks(a), blocks(b)
+    diff = ba.mean(0) - bb.mean(0)
+    se = np.sqrt(ba.var(0, ddof=1) / P + bb.var(0, ddof=1) / P)
+    return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)

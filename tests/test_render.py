@@ -15,32 +15,15 @@ import sphere_patch as sp
 from sphere_patch.render import load_scene
 
 from conftest import ROOT, icosphere
+from helpers import T_LIMIT, block_t, passes
 
 mi = pytest.importorskip("mitsuba")
-PASSES = 16
-T_LIMIT = 6.0
 
 
 @pytest.fixture(autouse=True, scope="module")
 def variant():
     mi.set_variant("llvm_ad_rgb")
     sp.register()
-
-
-def passes(scene, spp, seed0=0, n=PASSES):
-    return np.stack([np.array(mi.render(scene, spp=spp, seed=seed0 + k)) for k in range(n)])
-
-
-def block_t(a, b, block=8):
-    """Per-block t statistics of mean(a) - mean(b); a, b are (P, H, W, C) pass stacks."""
-    P, H, W, C = a.shape
-    def blocks(x):
-        x = x[:, :H - H % block, :W - W % block].mean(axis=-1)
-        return x.reshape(P, H // block, block, W // block, block).mean(axis=(2, 4))
-    ba, bb = blocks(a), blocks(b)
-    diff = ba.mean(0) - bb.mean(0)
-    se = np.sqrt(ba.var(0, ddof=1) / P + bb.var(0, ddof=1) / P)
-    return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
 
 
 def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=None):
