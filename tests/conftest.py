@@ -31,3 +31,14 @@ def spot():
 @pytest.fixture(scope="session")
 def teapot():
     return sphere_patch.PatchMesh.load(mesh_path("teapot.obj"))
+
+
+@pytest.fixture(scope="session")
+def ico_file(tmp_path_factory):
+    """A PLY of the 320-face icosphere with exact (radial) normals."""
+    import trimesh
+
+    v, f, n = icosphere(2)
+    path = str(tmp_path_factory.mktemp("ico") / "ico.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    return path

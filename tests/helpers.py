@@ -78,3 +78,27 @@ def block_t(a, b, block=8):
     diff = ba.mean(0) - bb.mean(0)
     se = np.sqrt(ba.var(0, ddof=1) / P + bb.var(0, ddof=1) / P)
     return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
+
+
+def studio_scene(obj, integrator, floor=True):
+    """The sphere tests' scene around ``obj`` (a unit sphere's size at the origin): camera,
+    a floor touching it from below (unless ``floor`` is false), an area light and a sky;
+    64 x 48 pixels, box filter."""
+    import mitsuba as mi
+
+    T = mi.ScalarTransform4f
+    d = {"type": "scene", "integrator": integrator,
+         "sensor": {"type": "perspective", "fov": 32,
+                    "to_world": T().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
+                    "film": {"type": "hdrfilm", "width": 64, "height": 48,
+                             "rfilter": {"type": "box"}},
+                    "sampler": {"type": "independent"}},
+         "obj": obj,
+         "light": {"type": "rectangle",
+                   "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [9, 9, 9]}},
+                   "to_world": T().look_at([2, -2, 4], [0, 0, 0], [0, 0, 1])},
+         "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}}}
+    if floor:
+        d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                      "to_world": T().translate([0, 0, -1]).scale(5)}
+    return mi.load_dict(d)

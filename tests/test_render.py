@@ -14,8 +14,8 @@ import pytest
 import sphere_patch as sp
 from sphere_patch.render import load_scene
 
-from conftest import ROOT, icosphere
-from helpers import T_LIMIT, block_t, passes
+from conftest import ROOT
+from helpers import T_LIMIT, block_t, passes, studio_scene
 
 mi = pytest.importorskip("mitsuba")
 
@@ -31,30 +31,7 @@ def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=Non
         obj = {"type": "spherepatch", "filename": path, "bsdf": bsdf}
     else:
         obj = {"type": "sphere", "radius": radius, "bsdf": bsdf}
-    return mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": integrator, "max_depth": 6},
-        "sensor": {"type": "perspective", "fov": 32,
-                   "to_world": mi.ScalarTransform4f().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
-                   "film": {"type": "hdrfilm", "width": 64, "height": 48,
-                            "rfilter": {"type": "box"}},
-                   "sampler": {"type": "independent"}},
-        "obj": obj,
-        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
-                  "to_world": mi.ScalarTransform4f().translate([0, 0, -1]).scale(5)},
-        "light": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [9, 9, 9]}},
-                  "to_world": mi.ScalarTransform4f().look_at([2, -2, 4], [0, 0, 0], [0, 0, 1])},
-        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}},
-    })
-
-
-@pytest.fixture(scope="module")
-def ico_file(tmp_path_factory):
-    import trimesh
-    v, f, n = icosphere(2)
-    path = str(tmp_path_factory.mktemp("ico") / "ico.ply")
-    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
-    return path
+    return studio_scene(obj, {"type": integrator, "max_depth": 6})
 
 
 def test_matches_mitsuba_path_on_the_cornell_box():

@@ -23,7 +23,7 @@ import sphere_patch as sp
 from sphere_patch import tessellate as tz
 
 from conftest import icosphere, mesh_path
-from helpers import T_LIMIT, block_t, passes
+from helpers import T_LIMIT, block_t, passes, studio_scene
 
 mi = pytest.importorskip("mitsuba")
 
@@ -298,14 +298,6 @@ def test_cli_tessellate_max_error(tmp_path):
 # the Mitsuba shape in tessellated mode
 
 
-@pytest.fixture(scope="module")
-def ico_file(tmp_path_factory):
-    v, f, n = icosphere(2)
-    path = str(tmp_path_factory.mktemp("ico") / "ico.ply")
-    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
-    return path
-
-
 T = lambda: mi.ScalarTransform4f()   # noqa: E731
 #: Relative error of the icosphere renders: 3.5e-4 in a unit sphere's units, 0.01 pixel.
 REL = 1e-4
@@ -314,24 +306,6 @@ REL = 1e-4
 def tess_obj(path, bsdf, **extra):
     return {"type": "spherepatch", "filename": path, "mode": "tessellated",
             "max_error_rel": REL, "bsdf": bsdf, **extra}
-
-
-def sphere_scene(obj, integrator, floor=True):
-    d = {"type": "scene", "integrator": integrator,
-         "sensor": {"type": "perspective", "fov": 32,
-                    "to_world": T().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
-                    "film": {"type": "hdrfilm", "width": 64, "height": 48,
-                             "rfilter": {"type": "box"}},
-                    "sampler": {"type": "independent"}},
-         "obj": obj,
-         "light": {"type": "rectangle",
-                   "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [9, 9, 9]}},
-                   "to_world": T().look_at([2, -2, 4], [0, 0, 0], [0, 0, 1])},
-         "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}}}
-    if floor:
-        d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
-                      "to_world": T().translate([0, 0, -1]).scale(5)}
-    return mi.load_dict(d)
 
 
 GLASS = {"type": "dielectric", "int_ior": 1.5}
@@ -349,15 +323,15 @@ def test_tessellated_icosphere_renders_as_the_analytic_sphere(case, ico_file):
     else:
         bsdf, extra = GLASS, {"interior": ABSORBING}
         integrator = {"type": "volpath", "max_depth": 8}
-    ref = passes(sphere_scene({"type": "sphere", "bsdf": bsdf, **extra}, integrator), 4, 0)
-    ours = passes(sphere_scene(tess_obj(ico_file, bsdf, **extra), integrator), 4, 1000)
+    ref = passes(studio_scene({"type": "sphere", "bsdf": bsdf, **extra}, integrator), 4, 0)
+    ours = passes(studio_scene(tess_obj(ico_file, bsdf, **extra), integrator), 4, 1000)
     assert np.all(np.isfinite(ours))
     assert np.abs(block_t(ours, ref)).max() < T_LIMIT
-    bigger = passes(sphere_scene({"type": "sphere", "radius": 1.02, "bsdf": bsdf, **extra},
+    bigger = passes(studio_scene({"type": "sphere", "radius": 1.02, "bsdf": bsdf, **extra},
                                  integrator), 4, 2000)
     assert np.abs(block_t(bigger, ref)).max() > T_LIMIT
     if case != "path-diffuse":   # the medium is seen: without it the glass is told apart
-        clear = passes(sphere_scene(tess_obj(ico_file, bsdf), integrator), 4, 3000)
+        clear = passes(studio_scene(tess_obj(ico_file, bsdf), integrator), 4, 3000)
         assert np.abs(block_t(clear, ref)).max() > T_LIMIT
 
 
@@ -373,9 +347,9 @@ def test_aov_depth_within_the_error_bound(ico_file):
     other hits) are left out."""
     aov = {"type": "aov", "aovs": "dd:depth"}
     R = 1.0
-    ours_scene = sphere_scene(tess_obj(ico_file, {"type": "diffuse"}), aov, floor=False)
+    ours_scene = studio_scene(tess_obj(ico_file, {"type": "diffuse"}), aov, floor=False)
     e = next(s for s in ours_scene.shapes() if hasattr(s, "tessellation")).tessellation["max_error"]
-    ref = np.array(mi.render(sphere_scene({"type": "sphere", "bsdf": {"type": "diffuse"}}, aov,
+    ref = np.array(mi.render(studio_scene({"type": "sphere", "bsdf": {"type": "diffuse"}}, aov,
                                           floor=False), spp=1, seed=5))[..., 0]
     ours = np.array(mi.render(ours_scene, spp=1, seed=5))[..., 0]
     c = np.linalg.norm([0, -4, 1.5])
@@ -403,7 +377,7 @@ def test_every_integrator_instancing_traverse_and_emitters(ico_file):
     bsdf = {"type": "diffuse"}
     for integrator in ({"type": "direct"}, {"type": "ptracer", "max_depth": 4},
                        {"type": "prb", "max_depth": 4}, {"type": "aov", "aovs": "nn:sh_normal"}):
-        img = np.array(mi.render(sphere_scene(tess_obj(ico_file, bsdf), integrator), spp=2))
+        img = np.array(mi.render(studio_scene(tess_obj(ico_file, bsdf), integrator), spp=2))
         assert np.all(np.isfinite(img)) and np.abs(img).max() > 0, integrator
     group = mi.load_dict({
         "type": "scene", "integrator": {"type": "path"},
@@ -421,7 +395,7 @@ def test_every_integrator_instancing_traverse_and_emitters(ico_file):
     left, mid, right = img[12, 12], img[12, 24], img[12, 36]
     assert left[0] > 3 * left[1] and right[0] > 3 * right[1] and mid[0] == pytest.approx(mid[1])
     # (a reflectance of its own: Mitsuba merges the BSDF with the floor's identical one)
-    scene = sphere_scene(tess_obj(ico_file, {"type": "diffuse", "reflectance": 0.7}),
+    scene = studio_scene(tess_obj(ico_file, {"type": "diffuse", "reflectance": 0.7}),
                          {"type": "path"})
     params = mi.traverse(scene)
     assert {"obj.vertex_positions", "obj.bsdf.reflectance.value"} <= set(params.keys())
@@ -493,8 +467,8 @@ def test_mixed_scene_with_spherepatch_path(ico_file):
     left, right = img[8:16, 8:16].mean(axis=(0, 1)), img[8:16, 32:40].mean(axis=(0, 1))
     assert left[0] > 3 * left[2] and right[2] > 3 * right[0]
     # only tessellated shapes: spherepatch_path is Mitsuba's path tracer on them
-    only = sphere_scene(tess_obj(ico_file, red), {"type": "spherepatch_path", "max_depth": 6})
-    ref = sphere_scene(tess_obj(ico_file, red), {"type": "path", "max_depth": 6})
+    only = studio_scene(tess_obj(ico_file, red), {"type": "spherepatch_path", "max_depth": 6})
+    ref = studio_scene(tess_obj(ico_file, red), {"type": "path", "max_depth": 6})
     assert np.abs(block_t(passes(only, 4, 0, n=8), passes(ref, 4, 500, n=8))).max() < T_LIMIT
 
 
