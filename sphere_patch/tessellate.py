@@ -266,6 +266,13 @@ def _slots(faces, fids, sharp, pos):
     return v_id, v_first_lo, p_id, np.where(sh, pa < pb, v_first_lo)
 
 
+def _position_ids(vertices):
+    """Position id per vertex (bit-identical coordinates share one)."""
+    from .creases import position_ids
+
+    return position_ids(vertices)
+
+
 def _edge_segments(p_id, fids, levels, F):
     """(F, 3) segments of every edge slot: the largest level among the patches that share the
     edge (``p_id`` (F', 3) the edge ids of the valid faces ``fids``); 0 on dropped faces."""
@@ -289,9 +296,7 @@ def plan(faces, valid, levels, sharp=None, vertices=None) -> Plan:
     if vertices is None:
         pos, sharp = np.arange(V), None
     else:
-        from .creases import position_ids
-
-        pos = position_ids(vertices)
+        pos = _position_ids(vertices)
     v_id, v_first_lo, p_id, p_first_lo = _slots(faces, fids, sharp, pos)
     segs = _edge_segments(p_id, fids, levels, len(faces))
     S = MAX_LEVEL + 1
@@ -414,16 +419,34 @@ def _ladder(x):
     return np.where(i < len(LEVELS), LEVELS[np.minimum(i, len(LEVELS) - 1)], MAX_LEVEL + 1)
 
 
-def _patch_errors(patch_mesh, fids, n):
-    """(len(fids),) the sampled error of each patch's regular grid of ``n`` segments."""
-    w = grid_weights(n) / n
-    _, tris = barycentric_grid(n)
-    G, T = len(w), len(tris)
-    pts = _evaluate(patch_mesh.evaluate, np.repeat(fids, G), np.tile(w, (len(fids), 1)))
-    pts = pts.reshape(len(fids), G, 3)[:, tris]                     # (f, T, 3, 3)
-    err = triangle_errors(patch_mesh, np.repeat(fids, T), np.tile(w[tris], (len(fids), 1, 1)),
-                          pts.reshape(-1, 3, 3))
-    return err.reshape(len(fids), T).max(axis=1)
+def _patch_errors(patch_mesh, fids, patterns):
+    """(len(fids),) the largest sampled error over the triangles of each patch ``fids`` cut
+    on its pattern ``patterns`` (len(fids), 4) (level and edge segments, :func:`template`),
+    its points evaluated on the patch itself. Where a neighbour shares them, the final mesh
+    takes them from one side; the surface is crack-free, so that moves them by rounding."""
+    if len(fids) == 0:
+        return np.zeros(0)
+    combos, combo_of = np.unique(patterns, axis=0, return_inverse=True)
+    face, bary, tri_face, tri_bary, tri_local, owner = [], [], [], [], [], []
+    base = 0
+    for c, pattern in enumerate(combos):           # a few hundred patterns at most: gather
+        rows = np.flatnonzero(combo_of.ravel() == c)
+        f = fids[rows]
+        tp = template(*map(int, pattern))
+        G, T = len(tp.bary), len(tp.tris)
+        face.append(np.repeat(f, G))
+        bary.append(np.tile(tp.bary, (len(f), 1)))
+        tri_face.append(np.repeat(f, T))
+        tri_bary.append(np.tile(tp.bary[tp.tris], (len(f), 1, 1)))
+        tri_local.append((base + G * np.arange(len(f))[:, None, None] + tp.tris).reshape(-1, 3))
+        owner.append(np.repeat(rows, T))
+        base += len(f) * G
+    pts = _evaluate(patch_mesh.evaluate, np.concatenate(face), np.concatenate(bary))
+    err = triangle_errors(patch_mesh, np.concatenate(tri_face), np.concatenate(tri_bary),
+                          pts[np.concatenate(tri_local)])
+    out = np.zeros(len(fids))
+    np.maximum.at(out, np.concatenate(owner), err)
+    return out
 
 
 def _predict(error, n, target):
@@ -479,27 +502,25 @@ def adaptive_levels(patch_mesh, max_error, max_triangles=MAX_TRIANGLES):
     F = pm.face_count
     levels = np.ones(F, np.int64)
     if len(fids):
-        levels[fids] = _predict(_patch_errors(pm, fids, BASE_LEVEL), BASE_LEVEL, target)
+        base = np.full((len(fids), 4), BASE_LEVEL)
+        levels[fids] = _predict(_patch_errors(pm, fids, base), BASE_LEVEL, target)
+    p_id = _slots(pm.faces, fids, pm.sharp, _position_ids(pm.vertices))[2]
     known = np.full((F, 4), -1, np.int64)            # the pattern each patch was verified with
     err = np.zeros(F)                                # and its largest sampled error there
     first = np.zeros((F, 2))                         # (level, error) when first verified
     for _ in range(MAX_ROUNDS):
         _check_levels(pm, levels, err, first, max_error, max_triangles)
-        p = plan(pm.faces, pm.valid, levels, pm.sharp, pm.vertices)
-        positions = _evaluate(pm.evaluate, p.point_face, p.point_bary)
-        pattern = np.column_stack([p.levels, p.edge_segments])
+        pattern = np.column_stack([levels, _edge_segments(p_id, fids, levels, F)])
         changed = (pattern != known).any(axis=1) & pm.valid
-        sel = changed[p.tri_face]
-        if sel.any():
-            tri_pts = positions[p.vertex_point[p.triangles[sel]]]
-            e = triangle_errors(pm, p.tri_face[sel], p.tri_bary[sel], tri_pts)
-            err[changed] = 0.0
-            np.maximum.at(err, p.tri_face[sel], e)
-            known[changed] = pattern[changed]
-            new = changed & (first[:, 0] == 0)
-            first[new] = np.column_stack([p.levels[new], err[new]])
+        ids = np.flatnonzero(changed)
+        err[ids] = _patch_errors(pm, ids, pattern[ids])
+        known[ids] = pattern[ids]
+        new = changed & (first[:, 0] == 0)
+        first[new] = np.column_stack([levels[new], err[new]])
         bad = pm.valid & (err > target)
         if not bad.any():
+            p = plan(pm.faces, pm.valid, levels, pm.sharp, pm.vertices)
+            positions = _evaluate(pm.evaluate, p.point_face, p.point_bary)
             return p, positions, float(err.max(initial=0.0))
         stalled = bad & (levels >= 4 * first[:, 0]) & (err > first[:, 1] / 4)
         if stalled.any():
