@@ -54,7 +54,8 @@ def _checked(render):
 
 def install():
     """Register for the current variant and for every variant set later, and make
-    ``mi.render`` warn when a scene with spherepatch shapes meets another integrator."""
+    ``mi.render`` refuse a scene with exact-mode spherepatch shapes under another integrator
+    (:func:`sphere_patch.shape.check_integrator`)."""
     import mitsuba as mi
 
     mi.detail.add_variant_callback(_on_variant_change)

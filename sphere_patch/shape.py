@@ -221,7 +221,7 @@ def make_classes(mi):
 
     class ProxyBSDF(mi.BSDF):
         """Pass-through BSDF of the bounding prisms, seen only by integrators other than
-        ``spherepatch_path``: rays go through (the render warns, see check_integrator)."""
+        ``spherepatch_path``: rays go through (``mi.render`` refuses such renders, see check_integrator)."""
 
         def __init__(self, props):
             mi.BSDF.__init__(self, props)

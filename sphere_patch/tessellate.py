@@ -5,11 +5,12 @@ Every patch is cut on its own barycentric pattern (a *template*) chosen by its l
 edges (edge e joins corners e and e+1):
 
 * ``m_e == n`` on all three edges: the regular grid of :func:`barycentric_grid`;
-* otherwise, for ``n >= 3``: the grid points of level n strictly inside the patch (a regular
-  grid of level n - 3 on a smaller, parallel triangle), and a ring of one row between it and
-  the boundary, each of its three trapezoids zipped between the inner side (n - 2 points)
-  and the edge (m_e + 1 points); a zipper between two point rows on parallel lines gives
-  only positively oriented triangles;
+* otherwise (edges with more segments, ``m_e >= n``), for ``n >= 3``: the grid points of
+  level n strictly inside the patch (a regular grid of level n - 3 on a smaller, parallel
+  triangle), and a ring of one row between it and the boundary: at each corner the regular
+  grid's two triangles, along each edge the inner side (n - 2 points) zipped to the edge's
+  points (a zipper between two rows of points on parallel lines gives only positively
+  oriented triangles); with ``m_e == n`` everywhere this is the regular grid again;
 * for ``n <= 2``: a fan from the patch's centroid to the boundary points.
 
 An edge shared by two patches gets one count, the larger of their levels, and its points
