@@ -221,10 +221,10 @@ class Plan:
         normals) at one position.
     occ_face, occ_bary, occ_vertex : (K,), (K, 3), (K,)
         Every (patch, point) incidence, and its vertex (normals are averaged over them).
-    triangles : (T, 3)
-        Vertex indices, counter-clockwise like the faces.
-    tri_face, tri_bary : (T,), (T, 3, 3)
-        Each triangle's patch and its corners' barycentric coordinates in that patch.
+    triangles, tri_occ : (T, 3), (T, 3)
+        Vertex indices, counter-clockwise like the faces, and the corners' incidences (whence
+        the properties ``tri_face`` (T,), each triangle's patch, and ``tri_bary`` (T, 3, 3),
+        its corners' barycentric coordinates in that patch).
     levels, edge_segments : (F,), (F, 3)
         n of each patch and m_e of its edges (0 for dropped faces).
     """
@@ -237,10 +237,17 @@ class Plan:
     occ_bary: np.ndarray
     occ_vertex: np.ndarray
     triangles: np.ndarray
-    tri_face: np.ndarray
-    tri_bary: np.ndarray
+    tri_occ: np.ndarray
     levels: np.ndarray
     edge_segments: np.ndarray
+
+    @property
+    def tri_face(self):
+        return self.occ_face[self.tri_occ[:, 0]]
+
+    @property
+    def tri_bary(self):
+        return self.occ_bary[self.tri_occ]
 
 
 def _edge_ids(lo, hi):
@@ -306,7 +313,7 @@ def plan(faces, valid, levels, sharp=None, vertices=None) -> Plan:
     combos, combo_of = np.unique(np.column_stack([levels[fids], segs[fids]]), axis=0,
                                  return_inverse=True)
     combo_of = combo_of.ravel()
-    occ_f, occ_b, pkeys, vkeys, tris, tri_f, tri_local = [], [], [], [], [], [], []
+    occ_f, occ_b, pkeys, vkeys, tris = [], [], [], [], []
     base = 0
     for c, (n, m0, m1, m2) in enumerate(combos):     # a few hundred patterns at most
         rows = np.flatnonzero(combo_of == c)         # rows into fids
@@ -336,20 +343,30 @@ def plan(faces, valid, levels, sharp=None, vertices=None) -> Plan:
         pkeys.append(pk.ravel())
         vkeys.append(vk.ravel())
         tris.append((base + G * np.arange(len(f))[:, None, None] + tp.tris[None]).reshape(-1, 3))
-        tri_f.append(np.repeat(f, len(tp.tris)))
-        tri_local.append(np.tile(tp.bary[tp.tris], (len(f), 1, 1)))
         base += len(f) * G
-    cat = lambda parts, shape: (np.concatenate(parts) if parts else np.zeros(shape))
-    occ_f = cat(occ_f, (0,)).astype(np.int64)
+    def cat(parts, shape, dtype=None):
+        """Concatenate the per-pattern parts, emptying the list (the parts are freed)."""
+        out = np.concatenate(parts) if parts else np.zeros(shape)
+        parts.clear()
+        return out if dtype is None else out.astype(dtype, copy=False)
+
+    # indices as int32 where they fit (they are most of the memory of a large plan)
+    index = np.int32 if base < 2 ** 31 else np.int64
+    occ_f = cat(occ_f, (0,), np.int64)
     occ_b = cat(occ_b, (0, 3))
-    tris = cat(tris, (0, 3)).astype(np.int64)
-    _, p_first, point_of = np.unique(cat(pkeys, (0,)), return_index=True, return_inverse=True)
+    tris = cat(tris, (0, 3), index)
     _, v_first, vertex_of = np.unique(cat(vkeys, (0,)), return_index=True, return_inverse=True)
-    point_of, vertex_of = point_of.ravel(), vertex_of.ravel()
+    vertex_of = vertex_of.ravel().astype(index)
+    if sharp is None and (pos == np.arange(V)).all():   # no two vertices at one position:
+        pkeys.clear()                                   # positions are the vertices
+        p_first, point_of = v_first, vertex_of
+    else:
+        _, p_first, point_of = np.unique(cat(pkeys, (0,)), return_index=True,
+                                         return_inverse=True)
+        point_of = point_of.ravel().astype(index)
     return Plan(point_face=occ_f[p_first], point_bary=occ_b[p_first],
                 vertex_point=point_of[v_first], vertex_occ=v_first, occ_face=occ_f, occ_bary=occ_b,
-                occ_vertex=vertex_of, triangles=vertex_of[tris],
-                tri_face=cat(tri_f, (0,)).astype(np.int64), tri_bary=cat(tri_local, (0, 3, 3)),
+                occ_vertex=vertex_of, triangles=vertex_of[tris], tri_occ=tris,
                 levels=np.where(valid, levels, 0), edge_segments=segs)
 
 
@@ -382,12 +399,18 @@ def vertex_normals(patch_mesh, p: Plan):
     normals there. Where the surface is tangent-continuous (inside a patch, at its corners,
     ``method="smooth"``, spheres) that is the exact normal; on the edges of the paper's
     patches, whose normals jump, it is the mean of the two sides."""
-    n = _evaluate(patch_mesh.normal, p.occ_face, p.occ_bary)
-    acc = np.zeros((len(p.vertex_point), 3))
-    np.add.at(acc, p.occ_vertex, n)
-    length = np.linalg.norm(acc, axis=1, keepdims=True)
-    # opposite normals cancel only at folds of a non-orientable input: keep one side's
-    return np.where(length > 1e-6, acc / np.maximum(length, 1e-300), n[p.vertex_occ])
+    n = _evaluate(patch_mesh.normal, p.occ_face[p.vertex_occ], p.occ_bary[p.vertex_occ])
+    V = len(n)
+    shared = np.flatnonzero(np.bincount(p.occ_vertex, minlength=V)[p.occ_vertex] > 1)
+    if len(shared):   # vertices on patch edges: the mean over their incidences
+        ns = _evaluate(patch_mesh.normal, p.occ_face[shared], p.occ_bary[shared])
+        vertex, slot = np.unique(p.occ_vertex[shared], return_inverse=True)
+        acc = np.stack([np.bincount(slot.ravel(), ns[:, k], len(vertex)) for k in range(3)], 1)
+        length = np.linalg.norm(acc, axis=1, keepdims=True)
+        # opposite normals cancel only at folds of a non-orientable input: keep one side's
+        ok = length[:, 0] > 1e-6
+        n[vertex[ok]] = acc[ok] / length[ok]
+    return n
 
 
 def _sample_weights(steps=SAMPLE_STEPS):
