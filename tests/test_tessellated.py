@@ -500,3 +500,28 @@ def test_torn_surface_refused_at_load():
     d["crease_angle"] = 30
     scene = mi.load_dict({"type": "scene", "s": d})
     assert scene.shapes()[0].tessellation["error_bound"] <= scene.shapes()[0].tessellation["max_error"]
+
+
+def test_xml_and_flip_normals(ico_file):
+    """The properties as an XML scene gives them; flip_normals turns the mesh inside out like
+    the exact surface (Mitsuba's diffuse BSDF is one-sided: from outside the flipped sphere
+    reflects nothing)."""
+    xml = f"""<scene version="3.0.0">
+        <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+        <sensor type="perspective"><float name="fov" value="30"/>
+            <transform name="to_world"><lookat origin="0,-5,0" target="0,0,0" up="0,0,1"/></transform>
+            <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="32"/>
+                <rfilter type="box"/></film></sensor>
+        <shape type="spherepatch" id="ball">
+            <string name="filename" value="{ico_file}"/>
+            <string name="mode" value="tessellated"/>
+            <float name="max_error_rel" value="1e-3"/>
+            <boolean name="flip_normals" value="$flip"/>
+            <bsdf type="diffuse"/>
+        </shape>
+        <emitter type="constant"/>
+    </scene>"""
+    centre = (slice(12, 20), slice(12, 20))
+    front = np.array(mi.render(mi.load_string(xml, flip="false"), spp=8))
+    back = np.array(mi.render(mi.load_string(xml, flip="true"), spp=8))
+    assert front[centre].mean() > 0.3 and back[centre].max() < 1e-6
