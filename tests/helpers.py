@@ -1,4 +1,4 @@
-"""Sampling helpers shared by the tests."""
+"""Sampling and image-comparison helpers shared by the tests."""
 
 import numpy as np
 
@@ -60,3 +60,54 @@ def sphere_errors(m, radius, seed):
     rel = np.abs(np.linalg.norm(r, axis=1) - radius) / radius
     cos = np.einsum("ij,ij->i", m.normal(fid, b), r / np.linalg.norm(r, axis=1, keepdims=True))
     return rel, cos
+
+
+#: Independent passes per image in the render comparisons, and the block |t| limit: the
+#: difference of two renders is tested per block of pixels against the pass-to-pass
+#: standard error (Student t with PASSES - 1 degrees of freedom; |t| > 6 over ~100 blocks
+#: has a false-alarm probability below 1%).
+PASSES = 16
+T_LIMIT = 6.0
+
+
+def passes(scene, spp, seed0=0, n=PASSES):
+    """(n, H, W, C) stack of n renders of ``scene`` with seeds seed0, seed0 + 1, ..."""
+    import mitsuba as mi
+
+    return np.stack([np.array(mi.render(scene, spp=spp, seed=seed0 + k)) for k in range(n)])
+
+
+def block_t(a, b, block=8):
+    """Per-block t statistics of mean(a) - mean(b); a, b are (P, H, W, C) pass stacks."""
+    P, H, W, C = a.shape
+    def blocks(x):
+        x = x[:, :H - H % block, :W - W % block].mean(axis=-1)
+        return x.reshape(P, H // block, block, W // block, block).mean(axis=(2, 4))
+    ba, bb = blocks(a), blocks(b)
+    diff = ba.mean(0) - bb.mean(0)
+    se = np.sqrt(ba.var(0, ddof=1) / P + bb.var(0, ddof=1) / P)
+    return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
+
+
+def studio_scene(obj, integrator, floor=True, pixel_format="rgb"):
+    """The sphere tests' scene around ``obj`` (a unit sphere's size at the origin): camera,
+    a floor touching it from below (unless ``floor`` is false), an area light and a sky;
+    64 x 48 pixels (``pixel_format`` channels), box filter."""
+    import mitsuba as mi
+
+    T = mi.ScalarTransform4f
+    d = {"type": "scene", "integrator": integrator,
+         "sensor": {"type": "perspective", "fov": 32,
+                    "to_world": T().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
+                    "film": {"type": "hdrfilm", "width": 64, "height": 48,
+                             "pixel_format": pixel_format, "rfilter": {"type": "box"}},
+                    "sampler": {"type": "independent"}},
+         "obj": obj,
+         "light": {"type": "rectangle",
+                   "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [9, 9, 9]}},
+                   "to_world": T().look_at([2, -2, 4], [0, 0, 0], [0, 0, 1])},
+         "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}}}
+    if floor:
+        d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
+                      "to_world": T().translate([0, 0, -1]).scale(5)}
+    return mi.load_dict(d)

@@ -14,11 +14,10 @@ import pytest
 import sphere_patch as sp
 from sphere_patch.render import load_scene
 
-from conftest import ROOT, icosphere
+from conftest import ROOT
+from helpers import T_LIMIT, block_t, passes, studio_scene
 
 mi = pytest.importorskip("mitsuba")
-PASSES = 16
-T_LIMIT = 6.0
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -27,52 +26,14 @@ def variant():
     sp.register()
 
 
-def passes(scene, spp, seed0=0, n=PASSES):
-    return np.stack([np.array(mi.render(scene, spp=spp, seed=seed0 + k)) for k in range(n)])
-
-
-def block_t(a, b, block=8):
-    """Per-block t statistics of mean(a) - mean(b); a, b are (P, H, W, C) pass stacks."""
-    P, H, W, C = a.shape
-    def blocks(x):
-        x = x[:, :H - H % block, :W - W % block].mean(axis=-1)
-        return x.reshape(P, H // block, block, W // block, block).mean(axis=(2, 4))
-    ba, bb = blocks(a), blocks(b)
-    diff = ba.mean(0) - bb.mean(0)
-    se = np.sqrt(ba.var(0, ddof=1) / P + bb.var(0, ddof=1) / P)
-    return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
-
-
 def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=None,
                  hide_emitters=False, pixel_format="rgb"):
     if kind == "patch":
         obj = {"type": "spherepatch", "filename": path, "bsdf": bsdf}
     else:
         obj = {"type": "sphere", "radius": radius, "bsdf": bsdf}
-    return mi.load_dict({
-        "type": "scene",
-        "integrator": {"type": integrator, "max_depth": 6, "hide_emitters": hide_emitters},
-        "sensor": {"type": "perspective", "fov": 32,
-                   "to_world": mi.ScalarTransform4f().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
-                   "film": {"type": "hdrfilm", "width": 64, "height": 48,
-                            "pixel_format": pixel_format, "rfilter": {"type": "box"}},
-                   "sampler": {"type": "independent"}},
-        "obj": obj,
-        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"},
-                  "to_world": mi.ScalarTransform4f().translate([0, 0, -1]).scale(5)},
-        "light": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [9, 9, 9]}},
-                  "to_world": mi.ScalarTransform4f().look_at([2, -2, 4], [0, 0, 0], [0, 0, 1])},
-        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}},
-    })
-
-
-@pytest.fixture(scope="module")
-def ico_file(tmp_path_factory):
-    import trimesh
-    v, f, n = icosphere(2)
-    path = str(tmp_path_factory.mktemp("ico") / "ico.ply")
-    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
-    return path
+    return studio_scene(obj, {"type": integrator, "max_depth": 6,
+                              "hide_emitters": hide_emitters}, pixel_format=pixel_format)
 
 
 def test_matches_mitsuba_path_on_the_cornell_box():
@@ -157,12 +118,13 @@ def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
     assert left[0] > 3 * left[2] and right[2] > 3 * right[0]
 
 
-def test_other_integrators_warn_and_do_not_show_the_proxy(ico_file):
-    bsdf = {"type": "diffuse"}
-    scene = sphere_scene("patch", bsdf, "path", path=ico_file)
-    with pytest.warns(RuntimeWarning, match="spherepatch_path"):
-        from sphere_patch import shape as _shape
-        _shape._WARNED.clear()
+def test_other_integrators_are_refused_naming_both_remedies(ico_file):
+    """In exact mode another integrator would see nothing of the shape: mi.render refuses,
+    naming spherepatch_path and the tessellated mode."""
+    scene = sphere_scene("patch", {"type": "diffuse"}, "path", path=ico_file)
+    with pytest.raises(sp.SpherePatchError, match="spherepatch_path.*mode.*tessellated"):
+        mi.render(scene, spp=1)
+    with pytest.raises(sp.SpherePatchError, match="'PathIntegrator'"):
         mi.render(scene, spp=1)
 
 
