@@ -370,9 +370,8 @@ def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     spp_pass = max(1, int(spp) // int(passes))
     t0 = time.perf_counter()
     stack = []
-    with _QuietProxy():
-        for k in range(int(passes)):
-            stack.append(render_pass(scene, spp_pass, seed0 + k)[:, :, :3])
+    for k in range(int(passes)):
+        stack.append(render_pass(scene, spp_pass, seed0 + k)[:, :, :3])
     info["seconds"] = round(time.perf_counter() - t0, 3)
     info["spp"] = spp_pass * int(passes)
     stack = np.stack(stack)
