@@ -8,8 +8,9 @@ process computes, and the caller merges the results the same way (``render.PassS
 A runner has three methods: ``call(fn, *args)`` runs one task and returns its result,
 ``run(fn, calls)`` runs ``fn(*args)`` for every tuple in ``calls`` and yields
 ``(index into calls, result)`` as they finish, and ``share(obj)`` turns a large argument that
-many tasks take (a :class:`Shipped` scene) into one that travels to each worker once. :func:`open_runner` makes the one that the
-command-line options ask for; :func:`add_options` adds those options to a parser.
+many tasks take (a :class:`Shipped` scene) into one that travels to each worker once.
+:func:`open_runner` makes the runner that the command-line options ask for;
+:func:`add_options` adds those options to a parser.
 
 **Reproducibility.** Mitsuba's film adds each sample into the pixels its reconstruction
 filter covers from whichever Dr.Jit thread traced it, so with more than one Dr.Jit thread
