@@ -1,0 +1,84 @@
+"""The preprocessing cache (sphere_patch.cache): hits return what was built, and nothing
+stale or broken is ever returned."""
+
+import os
+import warnings
+
+import numpy as np
+import pytest
+
+from sphere_patch import cache
+
+
+@pytest.fixture
+def store(tmp_path, monkeypatch):
+    monkeypatch.setenv("SPHERE_PATCH_CACHE", str(tmp_path / "c"))
+    return tmp_path / "c"
+
+
+class Builder:
+    def __init__(self, value):
+        self.calls, self.value = 0, value
+
+    def __call__(self):
+        self.calls += 1
+        return {"x": self.value.copy(), "n": np.arange(3, dtype=np.uint32)}
+
+
+def test_hit_returns_what_was_built(store):
+    b = Builder(np.linspace(0, 1, 7))
+    first = cache.cached("t", {"a": np.ones(3), "k": 2}, b)
+    again = cache.cached("t", {"a": np.ones(3), "k": 2}, b)
+    assert b.calls == 1
+    for k in first:
+        assert again[k].dtype == first[k].dtype and np.array_equal(again[k], first[k])
+
+
+@pytest.mark.parametrize("other", [{"a": np.ones(3), "k": 3},                   # a value
+                                   {"a": np.ones(3, np.float32), "k": 2},       # a dtype
+                                   {"a": np.ones((3, 1)), "k": 2},              # a shape
+                                   {"a": np.r_[1.0, 1.0, np.nextafter(1.0, 2.0)], "k": 2}])
+def test_any_change_of_the_inputs_builds_again(store, other):
+    b = Builder(np.zeros(2))
+    cache.cached("t", {"a": np.ones(3), "k": 2}, b)
+    cache.cached("t", other, b)
+    assert b.calls == 2
+
+
+def test_a_change_of_the_code_builds_again(store, monkeypatch):
+    b = Builder(np.zeros(2))
+    cache.cached("t", {"k": 1}, b)
+    monkeypatch.setattr(cache, "code_version", lambda: "another version of the package")
+    cache.cached("t", {"k": 1}, b)
+    assert b.calls == 2
+
+
+def test_broken_entry_is_rebuilt(store):
+    b = Builder(np.arange(4.0))
+    cache.cached("t", {"k": 1}, b)
+    (entry,) = list(store.iterdir())
+    entry.write_bytes(entry.read_bytes()[:40])          # truncated, as by a killed writer
+    out = cache.cached("t", {"k": 1}, b)
+    assert b.calls == 2 and np.array_equal(out["x"], np.arange(4.0))
+    assert np.array_equal(cache.cached("t", {"k": 1}, b)["x"], np.arange(4.0)) and b.calls == 2
+
+
+def test_off_and_unwritable(tmp_path, monkeypatch):
+    b = Builder(np.ones(2))
+    monkeypatch.setenv("SPHERE_PATCH_CACHE", "off")
+    cache.cached("t", {"k": 1}, b)
+    cache.cached("t", {"k": 1}, b)
+    assert b.calls == 2
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("SPHERE_PATCH_CACHE", str(blocker / "c"))
+    monkeypatch.setattr(cache, "_warned_unwritable", False)
+    with pytest.warns(UserWarning, match="cannot write the preprocessing cache"):
+        out = cache.cached("t", {"k": 1}, b)
+    assert np.array_equal(out["x"], np.ones(2)) and b.calls == 3
+
+
+def test_object_fields_are_refused(store):
+    with pytest.raises(TypeError, match="'o' is not a numeric array"):
+        cache.cached("t", {"k": 1}, lambda: {"o": np.array([None, 1], dtype=object)})
+    assert not list(store.glob("*.npz"))
