@@ -74,8 +74,12 @@ def main(argv=None):
     ico = icosphere_file(tmp)
     spot = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
 
-    # 1. the float64 API against the analytic sphere
-    m = sp.PatchMesh.load(ico)
+    # 1. the float64 API against the analytic sphere (from float64 arrays: the PLY's float32
+    # rounding would move the surface off the unit sphere by ~6e-8)
+    import trimesh
+    v = np.asarray(trimesh.creation.icosphere(subdivisions=2).vertices, dtype=np.float64)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    m = sp.PatchMesh(v, trimesh.creation.icosphere(subdivisions=2).faces, v)
     o, d, L, cos = rays_at_surface(m, a.rays, seed=1)
     hit = m.intersect(o, d)
     b = np.einsum("ij,ij->i", o, d)                     # |o + t d| = 1, nearest root
