@@ -134,9 +134,11 @@ def make_integrator_class(shape_class):
             self._geometry = {}
 
         def geometry(self, scene):
+            # rebuilt when a shape's surface changed (params.update(): shape.version)
+            versions = tuple(s.version for s in scene.shapes() if isinstance(s, shape_class))
             key = id(scene)
-            if key not in self._geometry:
-                self._geometry[key] = (scene, scene_geometry(scene, shape_class))
+            if key not in self._geometry or self._geometry[key][2] != versions:
+                self._geometry[key] = (scene, scene_geometry(scene, shape_class), versions)
             return self._geometry[key][1]
 
         def aov_names(self):

@@ -21,7 +21,9 @@ def register(variant=None):
     from .shape import make_classes, make_scalar_refusal
 
     if variant.startswith("scalar"):
-        mi.register_shape("spherepatch", make_scalar_refusal(mi))
+        # both plugins, so that whichever a scene names first says what to do
+        mi.register_shape("spherepatch", make_scalar_refusal(mi, "spherepatch"))
+        mi.register_integrator("spherepatch_path", make_scalar_refusal(mi, "spherepatch_path"))
         _REGISTERED[variant] = None
         return None
     from .integrator import make_integrator_class
@@ -30,9 +32,23 @@ def register(variant=None):
     integrator_cls = make_integrator_class(shape_cls)
     mi.register_bsdf("spherepatch_proxy", lambda props: proxy_cls(props))
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
-    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
+    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(checked(props)))
     _REGISTERED[variant] = (shape_cls, proxy_cls, integrator_cls)
     return _REGISTERED[variant]
+
+
+#: The integrator's typed properties (the constructor reads them; see properties.check)
+INTEGRATOR_PROPERTIES = {"max_depth": "integer", "rr_depth": "integer",
+                         "hide_emitters": "boolean", "shading": "string"}
+
+
+def checked(props):
+    """The integrator's ``props``, once their types are checked as Mitsuba's ``path`` checks
+    its own (``max_depth="six"``: the property, the expected type and what was given)."""
+    from .properties import check
+
+    check(props, INTEGRATOR_PROPERTIES, "spherepatch_path")
+    return props
 
 
 def _on_variant_change(old, new):

@@ -42,10 +42,12 @@ exterior
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 
 import numpy as np
 
+from . import properties
 from .errors import SpherePatchError
 
 WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes in exact mode, which only "
@@ -93,11 +95,18 @@ def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file"
     vertices and normals are transformed by ``to_world`` (so the patches are built on the
     placed mesh; the construction commutes with rigid motions and uniform scaling)."""
     from . import mesh as _mesh
-    from .patchmesh import PatchMesh
 
     prep = _mesh.load(filename, normals=normals, crease_angle=crease_angle,
                       sharp_boundaries=sharp_boundaries)
-    M = _transform_matrix(to_world)
+    return placed_patch_mesh(prep, to_world, flip_normals, method)
+
+
+def placed_patch_mesh(prep, to_world=None, flip_normals=False, method="paper"):
+    """The :class:`~sphere_patch.PatchMesh` of the prepared mesh ``prep`` (object space)
+    placed by ``to_world`` (a Mitsuba transform, a (4, 4) matrix or None)."""
+    from .patchmesh import PatchMesh
+
+    M = to_world if isinstance(to_world, np.ndarray) else _transform_matrix(to_world)
     v = prep.vertices @ M[:3, :3].T + M[:3, 3]
     n = prep.normals @ np.linalg.inv(M[:3, :3])          # inverse transpose, row vectors
     n /= np.linalg.norm(n, axis=1, keepdims=True)
@@ -112,6 +121,16 @@ def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file"
         corner_uv = None if corner_uv is None else corner_uv[:, [0, 2, 1]]
     prep2 = dataclasses.replace(prep, vertices=v, faces=faces, normals=n, corner_uv=corner_uv)
     return PatchMesh(None, None, method=method, _prepared=prep2)
+
+
+class _Held:
+    """A dict of Mitsuba values kept out of Dr.Jit's sight (see the shape's ``_control``)."""
+
+    def __init__(self, values):
+        self._values = values
+
+    def __getitem__(self, key):
+        return self._values[key]
 
 
 def _float32_out(x, towards):
@@ -129,15 +148,11 @@ MODES = ("exact", "tessellated")
 def _positive(props, name, where):
     """The float property ``name``, or None where it is not given; a clear error unless it
     is a positive finite number."""
-    value = props.get(name, None)
-    if value is None:
+    x = properties.get(props, name, "float", None, where)
+    if x is None:
         return None
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        x = float("nan")
     if not np.isfinite(x) or x <= 0:
-        raise SceneError(f"{where}: {name} must be a positive number, got {value!r}")
+        raise SceneError(f"{where}: {name} must be a positive number, got {x!r}")
     return x
 
 
@@ -145,7 +160,7 @@ def tessellation_options(props, where):
     """``(mode, (max_error, max_error_rel))`` of a shape's properties (the pair only for
     ``mode="tessellated"``, exactly one of them given), with a clear error for a bad mode,
     a missing, bad or conflicting bound, or a bound given in exact mode."""
-    mode = str(props.get("mode", "exact"))
+    mode = properties.get(props, "mode", "string", "exact", where)
     if mode not in MODES:
         raise SceneError(f"{where}: mode must be 'exact' or 'tessellated', got {mode!r}")
     absolute = _positive(props, "max_error", where)
@@ -216,6 +231,7 @@ def tessellated_arrays(patch_mesh, max_error, max_error_rel, where):
 def make_classes(mi):
     """The shape and proxy-BSDF classes for the current Mitsuba variant (Python subclasses bind
     to one variant's base classes)."""
+    from . import mesh as _mesh
     from .hulls import build_hulls
     from .intersect import local_frame_origin
 
@@ -255,32 +271,25 @@ def make_classes(mi):
         """See the module docstring."""
 
         def __init__(self, props):
-            filename = props.get("filename", None)
             where = f"spherepatch{' ' + repr(props.id()) if props.id() else ''}"
+            get = functools.partial(properties.get, props, where=where)
+            filename = get("filename", "string", "")
             if not filename:
                 raise SceneError(f"{where}: the 'filename' property is required")
-            filename = str(filename)
             if not os.path.isabs(filename):
-                resolver = mi.file_resolver()
-                filename = str(resolver.resolve(filename))
-            normals = str(props.get("normals", "file"))
+                filename = str(mi.file_resolver().resolve(filename))
+            normals = get("normals", "string", "file")
             if normals not in ("file", "gouraud"):
                 raise SceneError(f"{where}: normals must be 'file' or 'gouraud', got {normals!r}")
-            method = str(props.get("method", "paper"))
+            method = get("method", "string", "paper")
             from .surface import CONSTRUCTIONS
             if method not in CONSTRUCTIONS:
                 raise SceneError(f"{where}: unknown method {method!r}; choose from "
                                  f"{sorted(CONSTRUCTIONS)}")
-            crease_angle = props.get("crease_angle", None)
-            if crease_angle is not None:
-                try:
-                    crease_angle = float(crease_angle)
-                except (TypeError, ValueError):
-                    crease_angle = None
-                if crease_angle is None or not 0.0 <= crease_angle <= 180.0:
-                    raise SceneError(f"{where}: crease_angle must be a number of degrees in "
-                                     f"[0, 180], got {props.get('crease_angle')!r}")
-            sharp_boundaries = bool(props.get("sharp_boundaries", False))
+            crease_angle = get("crease_angle", "float", None)
+            if crease_angle is not None and not 0.0 <= crease_angle <= 180.0:
+                raise SceneError(f"{where}: crease_angle must be a number of degrees in "
+                                 f"[0, 180], got {crease_angle!r}")
             self.mode, error = tessellation_options(props, where)
             bsdf = emitter = None
             media = {}
@@ -291,26 +300,48 @@ def make_classes(mi):
                                          "and a volumetric integrator (volpath); "
                                          "spherepatch_path renders no media")
                     media[name] = obj
-                if isinstance(obj, mi.Emitter):
+                elif isinstance(obj, mi.Emitter):
                     if self.mode == "exact":
                         raise SceneError(f"{where}: an emitter on a spherepatch shape in exact "
                                          "mode is not supported (area lights on the smooth "
                                          "surface have no sampling routine yet); use "
                                          "mode=\"tessellated\", a mesh or an analytic emitter")
                     emitter = obj
-                if isinstance(obj, mi.BSDF):
+                elif isinstance(obj, mi.BSDF):
                     bsdf = obj
-            if bsdf is None:
-                raise SceneError(f"{where}: a nested or referenced <bsdf> is required "
-                                 f"({filename})")
-            to_world = props.get("to_world", None)
-            self.patch_mesh = world_patch_mesh(
-                filename, to_world, bool(props.get("flip_normals", False)), normals, method,
-                crease_angle, sharp_boundaries)
+                else:
+                    continue   # left unqueried: Mitsuba reports it as unreferenced
+                props.mark_queried(name)
+            if bsdf is None:   # as every Mitsuba shape: a diffuse BSDF of reflectance 0.5
+                bsdf = mi.load_dict({"type": "diffuse"})
             self.user_bsdf = bsdf
             self.filename = filename
-            for key in props.keys():
-                props.mark_queried(key)
+            self.where = where
+            # What a rebuild needs (parameters_changed): the file's arrays as read, before
+            # welding, in the file's space (the control mesh mi.traverse exposes), and how
+            # they were prepared and placed.
+            self._prepare = dict(normals=normals, crease_angle=crease_angle,
+                                 sharp_boundaries=get("sharp_boundaries", "boolean", False))
+            self._flip = get("flip_normals", "boolean", False)
+            self._method = method
+            v, f, n, uv = _mesh.read_mesh_file(filename)
+            self._file_faces, self._file_uv = f, uv
+            # (in a holder Dr.Jit does not look into: Dr.Jit traverses the attributes of
+            # Python plugins for the JIT arrays a loop or call captures, and these arrays of
+            # the control mesh's size would then be taken for loop state)
+            self._control = _Held({
+                "vertex_positions": mi.Float(np.asarray(v, np.float32).ravel()),
+                "vertex_normals": mi.Float(np.asarray(n, np.float32).ravel()
+                                           if n is not None else np.zeros(0, np.float32)),
+                "to_world": mi.Transform4f(_transform_matrix(get("to_world", "transform",
+                                                                  None)).tolist()),
+                "faces": mi.UInt32(np.asarray(f, np.uint32).ravel())})
+            #: bumped whenever the smooth surface is rebuilt, so that the integrator's cache
+            #: of the scene's patches (keyed on it) is rebuilt too
+            self.version = 0
+            self._native = False    # traverse/parameters_changed act on the Mesh's buffers
+            self._error, self._emitter, self._media = error, emitter, media
+            self.patch_mesh = self._placed(v, n)
             name = f"spherepatch:{os.path.basename(filename)}"
             if self.mode == "tessellated":
                 self._init_tessellated(name, error, emitter, media, where)
@@ -319,28 +350,56 @@ def make_classes(mi):
             if props.id():   # the scene's name for it (mi.traverse keys, references)
                 self.set_id(props.id())
 
-        def _init_exact(self, name):
-            """The exact mode's world mesh: bounds only; the prisms in a scene of their own."""
+        def _placed(self, v, n):
+            """The world-space :class:`PatchMesh` of the control mesh ``(v, n)`` (float64
+            arrays in the file's space; ``n`` None: Gouraud normals), prepared as a fresh
+            load of a file with those arrays would be."""
+            if self._prepare["normals"] == "gouraud":
+                n = None
+            prep = _mesh.prepare(v, self._file_faces, n, self._file_uv, source=self.filename,
+                                 normal_source="file" if n is not None else None,
+                                 crease_angle=self._prepare["crease_angle"],
+                                 sharp_boundaries=self._prepare["sharp_boundaries"])
+            M = np.array(self._control["to_world"].matrix, np.float64).reshape(4, 4)
+            return placed_patch_mesh(prep, M, self._flip, self._method)
+
+        def _corners(self):
+            """The corners of the box around the prisms, as float32 that still bound them."""
+            lo = self.hulls.vertices.min(axis=0) + self.hulls_origin
+            hi = self.hulls.vertices.max(axis=0) + self.hulls_origin
+            lo, hi = _float32_out(lo, -np.inf), _float32_out(hi, np.inf)
+            return np.array([[(lo, hi)[(c >> a) & 1][a] for a in range(3)] for c in range(8)])
+
+        def _build_hulls(self):
             # The prisms are built and traced in a frame centred on the shape when it lies
             # far from the origin (float32 spacing of its own size; intersect.PatchSet).
             self.hulls_origin = local_frame_origin(self.patch_mesh.vertices)
             self.hulls = build_hulls(self.patch_mesh.translated(-self.hulls_origin)
                                      if self.hulls_origin.any() else self.patch_mesh)
+
+        def _init_exact(self, name):
+            """The exact mode's world mesh: bounds only; the prisms in a scene of their own."""
+            self._build_hulls()
             inner = mi.Properties()
             inner["bsdf"] = mi.load_dict({"type": "spherepatch_proxy"})
             # What the world scene holds of the shape: the corners of its prisms' bounding
             # box, and one degenerate triangle that no ray meets. Mitsuba takes the shape's
             # bounds from them (emitters that cover the scene use those); our integrators
             # find the prisms in a scene of their own (intersect.hull_scene).
-            lo = self.hulls.vertices.min(axis=0) + self.hulls_origin
-            hi = self.hulls.vertices.max(axis=0) + self.hulls_origin
-            lo, hi = _float32_out(lo, -np.inf), _float32_out(hi, np.inf)
-            corners = np.array([[(lo, hi)[(c >> a) & 1][a] for a in range(3)] for c in range(8)])
             super().__init__(name, 8, 1, inner)
-            params = mi.traverse(self)
-            params["vertex_positions"] = mi.Float(corners.astype(np.float32).ravel())
-            params["faces"] = mi.UInt32([0, 0, 0])
-            params.update()
+            self._set_buffers(vertex_positions=self._corners().astype(np.float32).ravel(),
+                              faces=np.zeros(3, np.uint32))
+
+        def _set_buffers(self, **arrays):
+            """Write the Mesh's own buffers (Mitsuba's traverse of the mesh, not ours)."""
+            self._native = True
+            try:
+                params = mi.traverse(self)
+                for key, value in arrays.items():
+                    params[key] = (mi.UInt32 if key == "faces" else mi.Float)(value)
+                params.update()
+            finally:
+                self._native = False
 
         def _init_tessellated(self, name, error, emitter, media, where):
             """The tessellated mode's world mesh: the surface itself, with the user's BSDF
@@ -356,13 +415,66 @@ def make_classes(mi):
                 inner[key] = medium
             super().__init__(name, len(v), len(faces), inner, has_vertex_normals=True,
                              has_vertex_texcoords=uv is not None)
-            params = mi.traverse(self)
-            params["vertex_positions"] = mi.Float(v.ravel())
-            params["vertex_normals"] = mi.Float(n.ravel())
+            arrays = {"vertex_positions": v.ravel(), "vertex_normals": n.ravel(),
+                      "faces": faces.ravel()}
             if uv is not None:
-                params["vertex_texcoords"] = mi.Float(uv.ravel())
-            params["faces"] = mi.UInt32(faces.ravel())
-            params.update()
+                arrays["vertex_texcoords"] = uv.ravel()
+            self._set_buffers(**arrays)
+
+        # ---- mi.traverse: the shape as a Mitsuba user sees it --------------------------
+        def traverse(self, callback):
+            """Like a native mesh: ``bsdf`` (its parameters), ``to_world``, the control
+            mesh's ``vertex_positions`` and ``vertex_normals`` (float32, x y z per vertex, in
+            the file's space before ``to_world``; normals empty where the file has none and
+            the surface uses Gouraud normals) and ``faces`` (read-only). Not the prisms."""
+            if self._native:
+                return super().traverse(callback)
+            flags = mi.ParamFlags
+            callback.put("bsdf", self.user_bsdf, flags.Differentiable)
+            callback.put("to_world", self._control["to_world"], flags.NonDifferentiable)
+            for key in ("vertex_positions", "vertex_normals"):
+                callback.put(key, self._control[key], flags.NonDifferentiable)
+            callback.put("faces", self._control["faces"], flags.ReadOnly)
+
+        def parameters_changed(self, keys=()):
+            """Rebuild the smooth surface (patches, prisms or tessellation, bounds) after
+            ``to_world``, ``vertex_positions`` or ``vertex_normals`` changed; a BSDF change
+            needs nothing here (the BSDF updates itself)."""
+            if self._native:
+                return super().parameters_changed(keys)
+            keys = set(keys)
+            if keys and not keys & {"to_world", "vertex_positions", "vertex_normals"}:
+                return
+            v = np.array(self._control["vertex_positions"], np.float64)
+            n = np.array(self._control["vertex_normals"], np.float64)
+            count = len(self._file_faces) and int(self._file_faces.max()) + 1
+            if v.size % 3 or v.size // 3 < count:
+                raise SceneError(f"{self.where}: vertex_positions holds {v.size} values; the "
+                                 f"control mesh's faces need {count} vertices x 3")
+            if n.size not in (0, v.size):
+                raise SceneError(f"{self.where}: vertex_normals holds {n.size} values; give "
+                                 f"one normal per vertex ({v.size}) or none (Gouraud)")
+            v = v.reshape(-1, 3)
+            n = n.reshape(-1, 3) if n.size else None
+            self.patch_mesh = self._placed(v, n)
+            if self.mode == "tessellated":
+                v, n, uv, faces, self.tessellation = tessellated_arrays(
+                    self.patch_mesh, *self._error, self.where)
+                if len(v) != self.vertex_count() or len(faces) != self.face_count():
+                    raise SceneError(
+                        f"{self.where}: the changed control mesh tessellates to {len(faces)} "
+                        f"triangles, {len(v)} vertices, where the loaded mesh has "
+                        f"{self.face_count()}, {self.vertex_count()} (a Mitsuba mesh cannot "
+                        "change its size after loading); load the scene again instead")
+                arrays = {"vertex_positions": v.ravel(), "vertex_normals": n.ravel(),
+                          "faces": faces.ravel()}
+                if uv is not None:
+                    arrays["vertex_texcoords"] = uv.ravel()
+                self._set_buffers(**arrays)
+            else:
+                self._build_hulls()
+                self._set_buffers(vertex_positions=self._corners().astype(np.float32).ravel())
+            self.version += 1
 
         def to_string(self):
             extra = ""
@@ -377,11 +489,12 @@ def make_classes(mi):
     return SpherePatchShape, ProxyBSDF
 
 
-def make_scalar_refusal(mi):
-    """For scalar variants: a shape plugin that explains which variants work."""
+def make_scalar_refusal(mi, plugin):
+    """For scalar variants: a ``plugin`` (shape or integrator) that explains which variants
+    work."""
 
     def refuse(props):
-        raise SceneError(f"spherepatch: the Mitsuba variant {mi.variant()!r} is scalar; "
+        raise SceneError(f"{plugin}: the Mitsuba variant {mi.variant()!r} is scalar; "
                          "sphere_patch needs a vectorized variant (llvm_ad_rgb, cuda_ad_rgb, ...):"
                          " call mi.set_variant('llvm_ad_rgb') before loading the scene")
     return refuse
