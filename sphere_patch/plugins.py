@@ -68,15 +68,34 @@ def _checked(render):
     return render_checked
 
 
+def _checked_load(load):
+    def load_checked(*args, **kwargs):
+        from .shape import check_instancing
+
+        return check_instancing(load(*args, **kwargs))
+
+    load_checked.__doc__ = load.__doc__
+    load_checked.__wrapped__ = load
+    return load_checked
+
+
+#: The scene loaders whose scenes are checked for instanced exact-mode shapes
+LOADERS = ("load_file", "load_dict", "load_string")
+
+
 def install():
-    """Register for the current variant and for every variant set later, and make
+    """Register for the current variant and for every variant set later, make
     ``mi.render`` refuse a scene with exact-mode spherepatch shapes under another integrator
-    (:func:`sphere_patch.shape.check_integrator`)."""
+    (:func:`sphere_patch.shape.check_integrator`), and make Mitsuba's loaders refuse one
+    with such a shape in a shapegroup (:func:`sphere_patch.shape.check_instancing`)."""
     import mitsuba as mi
 
     mi.detail.add_variant_callback(_on_variant_change)
     if not hasattr(mi.render, "__wrapped__"):
         mi.render = _checked(mi.render)
+    for name in LOADERS:   # exact-mode spherepatch shapes in shapegroups: refused at load
+        if not hasattr(getattr(mi, name), "__wrapped__"):
+            setattr(mi, name, _checked_load(getattr(mi, name)))
     if mi.variant() is not None:
         register()
 

@@ -78,6 +78,31 @@ def check_integrator(scene, integrator=None):
     raise SceneError(WRONG_INTEGRATOR.format(name=f"the {name!r} integrator"))
 
 
+INSTANCED = ("sphere_patch: {where} is an exact-mode 'spherepatch' shape inside a shapegroup "
+             "'{group}'; instances of it cannot be traced as the smooth surface (Mitsuba "
+             "3.9.1 hands our integrator only the Instance, not the shapes in its group, so "
+             "it would see none of them). Give the shape <string name=\"mode\" "
+             "value=\"tessellated\"/> and a max_error (or max_error_rel): a tessellated "
+             "shape is a Mitsuba mesh, which shapegroups and instances take; or use one "
+             "spherepatch shape per placement, each with its own to_world.")
+
+
+def check_instancing(scene):
+    """Refuse (:class:`SceneError`) a scene holding an exact-mode ``spherepatch`` shape in a
+    ``shapegroup``. Called when a scene is loaded (the loaders wrapped by
+    :func:`sphere_patch.plugins.install`). The scene's ``shapes()`` lists only the instances
+    of a group; the group's own shapes are found by traversing the scene graph."""
+    import mitsuba as mi
+
+    if not isinstance(scene, mi.Scene):
+        return scene
+    for node, (parent, _) in mi.traverse(scene).hierarchy.items():
+        if is_exact(node) and parent is not None and parent.class_name().startswith("ShapeGroup"):
+            raise SceneError(INSTANCED.format(where=repr(node.id() or node.filename),
+                                              group=parent.id()))
+    return scene
+
+
 class SceneError(SpherePatchError, ValueError):
     """A ``spherepatch`` shape or the scene around it is misconfigured."""
 
