@@ -51,7 +51,7 @@ def get(props, name, kind, default=_REQUIRED, where="plugin"):
     ``default`` when it is absent (a :class:`PropertyError` when there is no default). A
     property of another type is a :class:`PropertyError` in Mitsuba's words, naming the
     plugin (``where``), the property and both types."""
-    if not props.has_property(name):
+    if not name in props:
         if default is _REQUIRED:
             raise PropertyError(f'{where}: the property "{name}" is required (a {kind})')
         return default
@@ -83,5 +83,5 @@ def check(props, kinds, where):
     """Check the types of the properties named in ``kinds`` ({name: kind}) that ``props``
     holds, without marking them queried (for a plugin whose constructor then reads them)."""
     for name, kind in kinds.items():
-        if props.has_property(name):
+        if name in props:
             _check_one(props, name, kind, where)

@@ -1,7 +1,7 @@
 """``sphere-patch render``: render a Mitsuba scene to EXR (with metadata) and a tonemapped PNG.
 
-Scenes in ``scenes/`` declare ``$spp``, ``$resx`` and ``$resy`` defaults, which ``--spp`` and
-``--resolution`` override. Rendering runs in passes (seeds ``seed + k``), which a progress bar
+``--spp`` and ``--resolution`` override the scene's sampler and film, declared as ``$spp``,
+``$resx``, ``$resy`` defaults or not (:func:`load_scene`). Rendering runs in passes (seeds ``seed + k``), which a progress bar
 follows, which run as tasks in this process or on a Dask cluster (:mod:`sphere_patch.tasks`),
 which are saved as they finish so that an interrupted run resumes (:class:`PassStore`), and
 whose images are merged exactly, in pass order (:class:`PassSum`); the first pass includes
@@ -31,7 +31,13 @@ def scene_parameters(path):
 
 
 def load_scene(path, variant="llvm_ad_rgb", spp=None, resolution=None, **params):
-    """Load an XML scene with sphere_patch's plugins, overriding declared defaults."""
+    """Load an XML scene with sphere_patch's plugins, overriding declared defaults.
+
+    ``spp`` and ``resolution`` override the scene's sensor whether or not the scene declares
+    ``$spp``/``$resx``/``$resy``: a declared default is overridden at parse time; otherwise the
+    loaded films get the resolution through ``mi.traverse`` (:func:`set_resolution`), and the
+    samples per pixel are what every pass asks ``mi.render`` for (:func:`render_pass`), which
+    takes precedence over the sampler's count. Other ``params`` must be declared defaults."""
     import mitsuba as mi
 
     from . import plugins
@@ -40,21 +46,50 @@ def load_scene(path, variant="llvm_ad_rgb", spp=None, resolution=None, **params)
     plugins.register()
     declared = scene_parameters(path)
     kwargs = {k: str(v) for k, v in params.items() if v is not None}
-    if spp is not None:
-        kwargs["spp"] = str(int(spp))
-    if resolution is not None:
-        kwargs["resx"], kwargs["resy"] = str(resolution[0]), str(resolution[1])
     missing = sorted(set(kwargs) - declared)
     if missing:
         raise SpherePatchError(f"{path}: the scene declares no <default> for {missing}; "
-                               "add e.g. <default name=\"spp\" value=\"64\"/> to override it")
+                               "add e.g. <default name=\"shading\" value=\"true\"/> to "
+                               "override it")
+    if spp is not None and "spp" in declared:
+        kwargs["spp"] = str(int(spp))
+    by_default = resolution is not None and {"resx", "resy"} <= declared
+    if by_default:
+        kwargs["resx"], kwargs["resy"] = str(resolution[0]), str(resolution[1])
     try:
         # Serially: Mitsuba's parallel loading constructs Python shapes, whose Dr.Jit kernels
         # build the prisms, on worker threads beside the other plugins, which has crashed
         # (seen once in the test suite, a segfault in a worker's kernel launch).
-        return mi.load_file(os.fspath(path), parallel=False, **kwargs)
+        scene = mi.load_file(os.fspath(path), parallel=False, **kwargs)
     except Exception as exc:
         raise SpherePatchError(f"{path}: {exc}") from exc
+    if resolution is not None and not by_default:
+        set_resolution(scene, resolution, path)
+    return scene
+
+
+def set_resolution(scene, resolution, where):
+    """Give every film of the loaded ``scene`` the size ``resolution`` (W, H), through
+    ``mi.traverse`` (its sensors then recompute their aspect ratio). This works on whatever
+    the parser built (references, includes, any film plugin with a ``size``), where editing
+    the XML text would have to follow them. A film with a crop window is refused: which
+    part of the new size it should crop is not clear."""
+    import mitsuba as mi
+
+    params = mi.traverse(scene)
+    films = [k[:-len(".size")] for k in params.keys() if k.endswith("film.size")]
+    if not films:
+        raise SpherePatchError(f"{where}: --resolution: the scene has no film with a size")
+    for film in films:
+        size = list(params[film + ".size"])
+        crop = list(params[film + ".crop_size"]) if film + ".crop_size" in params else size
+        if crop != size:
+            raise SpherePatchError(f"{where}: --resolution: the film {film!r} has a crop "
+                                   f"window ({crop[0]}x{crop[1]} of {size[0]}x{size[1]}); "
+                                   "remove the crop or set the size in the scene")
+        params[film + ".size"] = [int(resolution[0]), int(resolution[1])]
+        params[film + ".crop_size"] = [int(resolution[0]), int(resolution[1])]
+    params.update()
 
 
 @dataclasses.dataclass(frozen=True)

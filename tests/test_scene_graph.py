@@ -1,0 +1,251 @@
+"""The spherepatch shape in Mitsuba's scene graph, as a Mitsuba user meets it: typed and
+checked properties, the default BSDF, scalar variants, ``mi.traverse`` and
+``params.update()``, shapegroups, and the command line's sensor overrides.
+
+Images compared here are rendered with the same seed and sample count, so the same sample
+paths are traced: a scene changed through ``params.update()`` and the same scene loaded
+fresh with the changed values give equal images (both build the surface from the same
+float32 values, through the same code), while a stale scene differs by far more."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import sphere_patch as sp
+from sphere_patch.properties import PropertyError
+from sphere_patch.render import load_scene, render_pass
+from sphere_patch.shape import SceneError
+
+from conftest import icosphere, mesh_path
+from helpers import studio_scene
+
+mi = pytest.importorskip("mitsuba")
+
+
+def T():
+    return mi.ScalarTransform4f()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def variant():
+    mi.set_variant("llvm_ad_rgb")
+    sp.register()
+
+
+@pytest.fixture(scope="module")
+def ico80(tmp_path_factory):
+    """An 80-face icosphere with exact normals (PLY)."""
+    v, f, n = icosphere(1)
+    path = str(tmp_path_factory.mktemp("ico80") / "ico80.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    return path
+
+
+def load_error(d):
+    with pytest.raises(Exception) as info:
+        mi.load_dict(d)
+    return str(info.value)
+
+
+# ---- properties -----------------------------------------------------------------------
+@pytest.mark.parametrize("name, value, expected", [
+    ("flip_normals", "false", "boolean"), ("sharp_boundaries", 1, "boolean"),
+    ("crease_angle", "30", "float"), ("normals", True, "string"), ("to_world", 1.0, "transform"),
+])
+def test_a_property_of_the_wrong_type_is_named(name, value, expected):
+    """As Mitsuba's obj shape says for <string name="flip_normals" value="false"/> (which
+    Python's bool() would have taken for True)."""
+    native = load_error({"type": "obj", "filename": mesh_path("spot.obj"), "flip_normals": "false"})
+    assert 'The property "flip_normals" has the wrong type (expected boolean, got string)' in native
+    msg = load_error({"type": "spherepatch", "filename": mesh_path("spot.obj"), name: value})
+    assert f'the property "{name}" has the wrong type (expected {expected}' in msg
+
+
+def test_unreferenced_properties_fail_as_in_mitsuba():
+    native = load_error({"type": "obj", "filename": mesh_path("spot.obj"), "radius": 1.0})
+    ours = load_error({"type": "spherepatch", "filename": mesh_path("spot.obj"), "radius": 1.0})
+    for msg in (native, ours):
+        assert "unreferenced property" in msg and '"radius"' in msg
+    msg = load_error({"type": "spherepatch_path", "maxdepth": 6})
+    assert "unreferenced property" in msg and '"maxdepth"' in msg
+
+
+def test_integrator_properties_are_typed():
+    msg = load_error({"type": "spherepatch_path", "max_depth": "six"})
+    assert 'spherepatch_path: the property "max_depth" has the wrong type (expected integer, ' \
+           'got string "six")' in msg and "invalid literal" not in msg
+    msg = load_error({"type": "spherepatch_path", "hide_emitters": "true"})
+    assert '"hide_emitters" has the wrong type (expected boolean' in msg
+
+
+def test_default_bsdf_is_mitsubas_diffuse(ico80):
+    """Without a BSDF the shape renders as with Mitsuba's default (diffuse, 0.5), the same
+    paths with the same seed; a different reflectance does not."""
+    def image(bsdf):
+        obj = {"type": "spherepatch", "filename": ico80}
+        if bsdf is not None:
+            obj["bsdf"] = bsdf
+        return render_pass(studio_scene(obj, {"type": "spherepatch_path", "max_depth": 3}), 2, 5)
+    none = image(None)
+    assert np.array_equal(none, image({"type": "diffuse"}))
+    assert np.abs(none - image({"type": "diffuse", "reflectance": 0.3})).max() > 0.05
+    shape = mi.load_dict({"type": "spherepatch", "filename": ico80})
+    assert "reflectance.value" in "".join(mi.traverse(shape).keys())
+
+
+@pytest.mark.parametrize("first", ["integrator", "shape"])
+def test_scalar_variant_is_refused_whichever_plugin_comes_first(first, ico80):
+    scene = {"type": "scene"}
+    parts = {"integrator": {"type": "spherepatch_path"},
+             "shape": {"type": "spherepatch", "filename": ico80}}
+    scene[first] = parts[first]
+    try:
+        mi.set_variant("scalar_rgb")
+        sp.register()
+        msg = load_error(scene)
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+    plugin = "spherepatch_path" if first == "integrator" else "spherepatch"
+    assert f"{plugin}: the Mitsuba variant 'scalar_rgb' is scalar" in msg
+    assert "mi.set_variant('llvm_ad_rgb')" in msg and "not found" not in msg
+
+
+# ---- mi.traverse and params.update() --------------------------------------------------
+def ico_scene(path, to_world=None, reflectance=(0.5, 0.5, 0.5)):
+    obj = {"type": "spherepatch", "filename": path, "to_world": to_world or T(),
+           "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": list(reflectance)}}}
+    return studio_scene(obj, {"type": "spherepatch_path", "max_depth": 4})
+
+
+def image(scene):
+    return render_pass(scene, 4, 3)
+
+
+def test_traverse_exposes_the_shape_like_a_native_mesh(ico80):
+    scene = ico_scene(ico80)
+    shape = [s for s in scene.shapes() if s.id() == "obj"]
+    assert len(shape) == 1 and isinstance(shape[0], sp.plugins.shape_class())
+    params = mi.traverse(scene)
+    for key in ("obj.bsdf.reflectance.value", "obj.to_world", "obj.vertex_positions",
+                "obj.vertex_normals", "obj.faces"):
+        assert key in params, key
+    v, f, n = icosphere(1)
+    # the control mesh (42 vertices), not the prisms nor the bounding box's corners
+    assert np.allclose(np.array(params["obj.vertex_positions"]).reshape(-1, 3), v, atol=1e-6)
+    assert np.allclose(np.array(params["obj.vertex_normals"]).reshape(-1, 3), n, atol=1e-6)
+    assert np.array_equal(np.array(params["obj.faces"]).reshape(-1, 3), f)
+
+
+def test_the_id_survives_xml(ico80, tmp_path):
+    xml = tmp_path / "s.xml"
+    xml.write_text(f'<scene version="3.0.0"><shape type="spherepatch" id="cow">'
+                   f'<string name="filename" value="{ico80}"/></shape></scene>')
+    scene = mi.load_file(str(xml), parallel=False)
+    assert [s.id() for s in scene.shapes()] == ["cow"]
+    assert "cow.bsdf.reflectance.value" in mi.traverse(scene)
+
+
+def test_update_renders_the_changed_scene(ico80, tmp_path):
+    """Reflectance, then placement, then the control mesh's vertices changed through
+    params.update(): each render equals a fresh load of the changed scene (same seed) and
+    differs from the render before the change (so a stale cache would fail)."""
+    scene = ico_scene(ico80)
+    params = mi.traverse(scene)
+    before = image(scene)
+
+    params["obj.bsdf.reflectance.value"] = mi.Color3f(0.2, 0.7, 0.3)
+    params.update()
+    now = image(scene)
+    assert np.array_equal(now, image(ico_scene(ico80, reflectance=(0.2, 0.7, 0.3))))
+    assert np.abs(now - before).max() > 0.1
+    before = now
+
+    to_world = T().translate([0.3, 0.0, 0.2]).scale(0.8)
+    params["obj.to_world"] = to_world
+    params.update()
+    now = image(scene)
+    assert np.array_equal(now, image(ico_scene(ico80, to_world, (0.2, 0.7, 0.3))))
+    assert np.abs(now - before).max() > 0.1
+    before = now
+
+    v = np.array(params["obj.vertex_positions"]).reshape(-1, 3) * np.float32([1.2, 1.0, 0.9])
+    params["obj.vertex_positions"] = mi.Float(v.ravel())
+    params.update()
+    now = image(scene)
+    n = np.array(params["obj.vertex_normals"]).reshape(-1, 3)
+    path = str(tmp_path / "stretched.ply")
+    trimesh.Trimesh(v, icosphere(1)[1], vertex_normals=n, process=False).export(
+        path, vertex_normal=True)
+    assert np.array_equal(now, image(ico_scene(path, to_world, (0.2, 0.7, 0.3))))
+    assert np.abs(now - before).max() > 0.1
+
+
+def test_a_bad_control_mesh_update_is_named(ico80):
+    scene = ico_scene(ico80)
+    params = mi.traverse(scene)
+    params["obj.vertex_positions"] = mi.Float(np.zeros(9, np.float32))
+    with pytest.raises(SceneError, match="vertex_positions holds 9 values"):
+        params.update()
+
+
+# ---- shapegroups ----------------------------------------------------------------------
+def group_scene(path, **extra):
+    return {"type": "scene",
+            "g": {"type": "shapegroup", "s": {"type": "spherepatch", "filename": path, **extra}},
+            "a": {"type": "instance", "shapegroup": {"type": "ref", "id": "g"}},
+            "b": {"type": "instance", "to_world": T().translate([2.5, 0, 0]),
+                  "shapegroup": {"type": "ref", "id": "g"}}}
+
+
+def test_exact_spherepatch_in_a_shapegroup_is_refused_at_load(ico80, tmp_path):
+    """Mitsuba 3.9.1 hands Python only the Instances (scene.shapes()); the shapes inside a
+    group are found by traversing the scene graph, and refused, naming the remedy."""
+    msg = load_error(group_scene(ico80))
+    assert "inside a shapegroup 'g'" in msg and '<string name="mode" value="tessellated"/>' in msg
+    xml = tmp_path / "g.xml"
+    xml.write_text(f'<scene version="3.0.0"><shape type="shapegroup" id="g">'
+                   f'<shape type="spherepatch"><string name="filename" value="{ico80}"/>'
+                   '</shape></shape>'
+                   '<shape type="instance"><ref id="g"/></shape></scene>')
+    with pytest.raises(Exception, match="inside a shapegroup"):
+        mi.load_file(str(xml), parallel=False)
+
+
+def test_tessellated_spherepatch_in_a_shapegroup_still_loads(ico80):
+    scene = mi.load_dict(group_scene(ico80, mode="tessellated", max_error_rel=1e-3))
+    lo, hi = np.array(scene.bbox().min), np.array(scene.bbox().max)
+    # two unit spheres, the second 2.5 along x (the tessellation is within 1e-3 x diagonal)
+    assert np.allclose(lo, [-1, -1, -1], atol=4e-3) and np.allclose(hi, [3.5, 1, 1], atol=4e-3)
+
+
+# ---- sphere-patch render --spp / --resolution ------------------------------------------
+SCENE = """<scene version="3.0.0">
+    <integrator type="spherepatch_path"><integer name="max_depth" value="3"/></integrator>
+    <sensor type="perspective">
+        <float name="fov" value="40"/>
+        <transform name="to_world"><lookat origin="0,-4,1" target="0,0,0" up="0,0,1"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="{spp}"/></sampler>
+        <film type="hdrfilm"><integer name="width" value="{w}"/><integer name="height" value="{h}"/>
+            <rfilter type="box"/></film>
+    </sensor>
+    <shape type="spherepatch"><string name="filename" value="{mesh}"/></shape>
+    <emitter type="constant"/>
+</scene>"""
+
+
+def test_render_overrides_a_sensor_without_defaults(ico80, tmp_path):
+    """--spp/--resolution on a scene declaring no <default>: the image equals that of the
+    scene written with those values (same seed; a box filter puts each sample in one pixel,
+    which one thread fills, so the sums are taken in the same order)."""
+    plain = tmp_path / "plain.xml"
+    plain.write_text(SCENE.format(spp=64, w=64, h=48, mesh=ico80))
+    written = tmp_path / "written.xml"
+    written.write_text(SCENE.format(spp=2, w=40, h=20, mesh=ico80))
+    ours = render_pass(load_scene(plain, spp=2, resolution=(40, 20)), 2, 7)
+    assert ours.shape == (20, 40, 3)
+    assert np.array_equal(ours, render_pass(load_scene(written), 2, 7))
+    from sphere_patch.cli import main
+    out = tmp_path / "o.exr"
+    assert main(["render", str(plain), "-o", str(out), "--spp", "2", "--resolution", "40x20",
+                 "--passes", "1"]) == 0
+    assert out.exists()
