@@ -3,12 +3,13 @@ against Mitsuba's ``prb`` on the 8-segment tessellation of the same surface (64 
 patch, 374,784 triangles, as a native mesh), in one process.
 
 The scene is ``bench_render.py``'s (spot on a floor, an area light, a sky; rough plastic;
-max_depth 6). One pass is: render with the BSDF's diffuse reflectance gradient-enabled, then
-``dr.backward`` of the image's sum, until the gradient is evaluated. ``prb`` runs as Mitsuba
-runs it (``mi.render(scene, params, ...)``, its own adjoint pass, symbolic loops); ours through
-``integrator.render`` with evaluated loops (Dr.Jit then keeps the AD graph of every
-iteration: the README's Gradients section). Each is run once (JIT compilation) and then
-``--repeat`` times; the best is reported, with the ratio. Not a test: run it by hand.
+max_depth 6). One pass is: ``mi.render(scene, params, ...)`` with the BSDF's diffuse
+reflectance gradient-enabled, then ``dr.backward`` of the image's sum, until the gradient is
+evaluated. ``prb`` differentiates with its own adjoint pass (path replay); for
+``spherepatch_path`` Mitsuba's default ``render_backward`` of a sampling integrator renders
+again with naive AD (the AD graph of every path vertex kept; the README's Gradients section).
+Each is run once (JIT compilation) and then ``--repeat`` times; the best is reported, with
+the ratio. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_gradients.py [--spp 4] [--resolution 64x48] [--repeat 2]
 """
@@ -33,16 +34,13 @@ SPOT = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
 KEY = "obj.bsdf.diffuse_reflectance.value"
 
 
-def reverse_pass(mi, dr, scene, spp, seed, ours):
+def reverse_pass(mi, dr, scene, spp, seed):
     """Seconds of one render + backward pass; the gradient's sum (a check that one came)."""
     params = mi.traverse(scene)
     dr.enable_grad(params[KEY])
     params.update()
     t0 = time.perf_counter()
-    if ours:
-        img = scene.integrator().render(scene, scene.sensors()[0], seed=seed, spp=spp)
-    else:
-        img = mi.render(scene, params, spp=spp, seed=seed)
+    img = mi.render(scene, params, spp=spp, seed=seed)
     dr.backward(dr.sum(img, axis=None))
     grad = dr.grad(params[KEY])
     dr.eval(grad)
@@ -75,19 +73,14 @@ def main():
                        np.asarray(tess.vertex_normals), placement(mi))
     native = mi.load_dict(scene_dict(mi, mesh, "prb", w, h, 6))
     rows = []
-    for name, scene, ours in (("spherepatch_path, exact", exact, True),
-                              ("prb, 8-segment tessellation", native, False)):
-        old = dr.flag(dr.JitFlag.SymbolicLoops)
-        dr.set_flag(dr.JitFlag.SymbolicLoops, not ours)
-        try:
-            first, _ = reverse_pass(mi, dr, scene, args.spp, 0, ours)
-            times, grads = [], []
-            for k in range(args.repeat):
-                t, g = reverse_pass(mi, dr, scene, args.spp, 1 + k, ours)
-                times.append(t)
-                grads.append(g)
-        finally:
-            dr.set_flag(dr.JitFlag.SymbolicLoops, old)
+    for name, scene in (("spherepatch_path, exact", exact),
+                        ("prb, 8-segment tessellation", native)):
+        first, _ = reverse_pass(mi, dr, scene, args.spp, 0)
+        times, grads = [], []
+        for k in range(args.repeat):
+            t, g = reverse_pass(mi, dr, scene, args.spp, 1 + k)
+            times.append(t)
+            grads.append(g)
         rows.append((name, first, min(times), float(np.mean(grads))))
     lines = [f"bench_gradients: one reverse pass (render + dr.backward) of {KEY}",
              f"{w}x{h}, {args.spp} spp, max_depth 6, best of {args.repeat} after one warm-up; "

@@ -32,11 +32,19 @@ mode             string    "exact" (traced by spherepatch_path, default) or "tes
 max_error        float     tessellated: largest distance mesh - surface, scene units
 max_error_rel    float     tessellated: the same as a fraction of the bounding-box diagonal
                            (one of the two, not both)
-bsdf             BSDF      nested or referenced; required
+bsdf             BSDF      nested or referenced (default: Mitsuba's diffuse, 0.5)
 emitter          emitter   tessellated mode only (an area light on the mesh)
 interior,        medium    tessellated mode only (media, for volpath)
 exterior
 ================ ========= =====================================================
+
+Properties are typed (:mod:`sphere_patch.properties`) and unread ones are reported by
+Mitsuba as unreferenced, as for its own plugins. ``mi.traverse`` sees an exact-mode shape as
+a native mesh: ``bsdf``, ``to_world`` and the control mesh's ``vertex_positions``,
+``vertex_normals`` and ``faces``; ``params.update()`` rebuilds the surface and bumps
+``version``, which the integrator's cache checks. A tessellated shape is traversed as the
+mesh it holds. Exact-mode shapes in a ``shapegroup`` are refused at load
+(:func:`check_instancing`).
 """
 
 from __future__ import annotations
@@ -364,7 +372,9 @@ def make_classes(mi):
             #: bumped whenever the smooth surface is rebuilt, so that the integrator's cache
             #: of the scene's patches (keyed on it) is rebuilt too
             self.version = 0
-            self._native = False    # traverse/parameters_changed act on the Mesh's buffers
+            # traverse/parameters_changed act on the Mesh's own buffers: always for a
+            # tessellated shape (it is the mesh it holds), else only while we write them
+            self._native = self.mode == "tessellated"
             self._error, self._emitter, self._media = error, emitter, media
             self.patch_mesh = self._placed(v, n)
             name = f"spherepatch:{os.path.basename(filename)}"
@@ -424,7 +434,7 @@ def make_classes(mi):
                     params[key] = (mi.UInt32 if key == "faces" else mi.Float)(value)
                 params.update()
             finally:
-                self._native = False
+                self._native = self.mode == "tessellated"
 
         def _init_tessellated(self, name, error, emitter, media, where):
             """The tessellated mode's world mesh: the surface itself, with the user's BSDF
@@ -448,10 +458,12 @@ def make_classes(mi):
 
         # ---- mi.traverse: the shape as a Mitsuba user sees it --------------------------
         def traverse(self, callback):
-            """Like a native mesh: ``bsdf`` (its parameters), ``to_world``, the control
-            mesh's ``vertex_positions`` and ``vertex_normals`` (float32, x y z per vertex, in
-            the file's space before ``to_world``; normals empty where the file has none and
-            the surface uses Gouraud normals) and ``faces`` (read-only). Not the prisms."""
+            """Exact mode, like a native mesh: ``bsdf`` (its parameters), ``to_world``, the
+            control mesh's ``vertex_positions`` and ``vertex_normals`` (float32, x y z per
+            vertex as the file stores them, before welding and ``to_world``; normals empty
+            where the file has none and the surface uses Gouraud normals) and ``faces``
+            (read-only). Not the prisms. Tessellated mode: the tessellation's own mesh
+            buffers and BSDF, as Mitsuba traverses any mesh."""
             if self._native:
                 return super().traverse(callback)
             flags = mi.ParamFlags
@@ -462,9 +474,10 @@ def make_classes(mi):
             callback.put("faces", self._control["faces"], flags.ReadOnly)
 
         def parameters_changed(self, keys=()):
-            """Rebuild the smooth surface (patches, prisms or tessellation, bounds) after
-            ``to_world``, ``vertex_positions`` or ``vertex_normals`` changed; a BSDF change
-            needs nothing here (the BSDF updates itself)."""
+            """Exact mode: rebuild the smooth surface (patches, prisms, bounds; the
+            integrator rebuilds its tables on the new ``version``) after ``to_world``,
+            ``vertex_positions`` or ``vertex_normals`` changed; a BSDF change needs nothing
+            here (the BSDF updates itself)."""
             if self._native:
                 return super().parameters_changed(keys)
             keys = set(keys)
@@ -482,23 +495,8 @@ def make_classes(mi):
             v = v.reshape(-1, 3)
             n = n.reshape(-1, 3) if n.size else None
             self.patch_mesh = self._placed(v, n)
-            if self.mode == "tessellated":
-                v, n, uv, faces, self.tessellation = tessellated_arrays(
-                    self.patch_mesh, *self._error, self.where)
-                if len(v) != self.vertex_count() or len(faces) != self.face_count():
-                    raise SceneError(
-                        f"{self.where}: the changed control mesh tessellates to {len(faces)} "
-                        f"triangles, {len(v)} vertices, where the loaded mesh has "
-                        f"{self.face_count()}, {self.vertex_count()} (a Mitsuba mesh cannot "
-                        "change its size after loading); load the scene again instead")
-                arrays = {"vertex_positions": v.ravel(), "vertex_normals": n.ravel(),
-                          "faces": faces.ravel()}
-                if uv is not None:
-                    arrays["vertex_texcoords"] = uv.ravel()
-                self._set_buffers(**arrays)
-            else:
-                self._build_hulls()
-                self._set_buffers(vertex_positions=self._corners().astype(np.float32).ravel())
+            self._build_hulls()
+            self._set_buffers(vertex_positions=self._corners().astype(np.float32).ravel())
             self.version += 1
 
         def to_string(self):

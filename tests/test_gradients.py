@@ -39,12 +39,6 @@ KEYS = {"obj.bsdf.reflectance.value": 0.1, "floor.bsdf.reflectance.value": 0.1,
 def variant():
     mi.set_variant("llvm_ad_rgb")
     sp.register()
-    # Reverse mode through the path loop needs evaluated loops (a symbolic loop must be
-    # told its trajectory length, which a path tracer's is not).
-    old = dr.flag(dr.JitFlag.SymbolicLoops)
-    dr.set_flag(dr.JitFlag.SymbolicLoops, False)
-    yield
-    dr.set_flag(dr.JitFlag.SymbolicLoops, old)
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +65,10 @@ def scalar(x):
     return float(np.sum(np.array(x, np.float64)))
 
 
-def render_sum(s, seed):
-    img = s.integrator().render(s, s.sensors()[0], seed=seed, spp=SPP)
+def render_sum(s, seed, params=None):
+    """As a Mitsuba user differentiates a render: mi.render with the scene's parameters
+    (Mitsuba's naive-AD render_forward/render_backward, here of spherepatch_path)."""
+    img = mi.render(s, params, seed=seed, spp=SPP)
     return img, dr.sum(img, axis=None)
 
 
@@ -113,7 +109,7 @@ def test_forward_and_reverse_gradients_match_finite_differences(scene):
         for key in KEYS:
             dr.enable_grad(params[key])
         params.update()
-        _, loss = render_sum(s, seed)
+        _, loss = render_sum(s, seed, params)
         dr.backward(loss)
         for key in KEYS:
             reverse[key].append(scalar(dr.grad(params[key])))
@@ -123,7 +119,7 @@ def test_forward_and_reverse_gradients_match_finite_differences(scene):
         for key in KEYS:
             dr.enable_grad(params[key])
         params.update()
-        _, loss = render_sum(s, seed)
+        _, loss = render_sum(s, seed, params)
         for key in KEYS:
             dr.set_grad(params[key], 1.0)
         dr.enqueue(dr.ADMode.Forward, *[params[k] for k in KEYS])

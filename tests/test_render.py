@@ -133,14 +133,12 @@ def test_other_integrators_are_refused_naming_both_remedies(ico_file):
     ({}, "'filename' property is required"),
     ({"filename": "ICO", "normals": "magic"}, "normals must be"),
     ({"filename": "ICO", "method": "nope"}, "unknown method"),
-    ({"filename": "ICO", "nobsdf": True}, "bsdf"),
+    ({"filename": "ICO", "radius": 1.0}, '(?s)unreferenced property.*"radius"'),
     ({"filename": "ICO", "emitter": {"type": "area"}}, "emitter"),
 ])
 def test_broken_shapes_fail_at_load_with_a_clear_message(props, match, ico_file):
     d = {"type": "spherepatch", "bsdf": {"type": "diffuse"}}
     d.update({k: (ico_file if v == "ICO" else v) for k, v in props.items()})
-    if d.pop("nobsdf", False):
-        d.pop("bsdf")
     with pytest.raises(Exception, match=match):
         mi.load_dict({"type": "scene", "s": d})
 
