@@ -478,7 +478,9 @@ def test_random_meshes_intersect_without_nan(seed, kind, crease):
 
 # ---- item 5: bad scene input (the rest is in test_render.py) ---------------------------
 
-@pytest.mark.parametrize("value, match", [(-3.0, "crease_angle must be"), ("steep", "crease_angle must be")])
+@pytest.mark.parametrize("value, match", [
+    (-3.0, "crease_angle must be"),
+    ("steep", 'property "crease_angle" has the wrong type \\(expected float, got string')])
 def test_bad_crease_angle_property_fails_at_load(value, match):
     import mitsuba as mi
 
