@@ -164,8 +164,12 @@ def test_update_renders_the_changed_scene(ico80, tmp_path):
     params["obj.to_world"] = to_world
     params.update()
     now = image(scene)
-    assert np.array_equal(now, image(ico_scene(ico80, to_world, (0.2, 0.7, 0.3))))
+    fresh = ico_scene(ico80, to_world, (0.2, 0.7, 0.3))
+    assert np.array_equal(now, image(fresh))
     assert np.abs(now - before).max() > 0.1
+    # the scene's bounds (which emitters such as directional lights place rays by) follow
+    assert np.array_equal(np.array(scene.bbox().max), np.array(fresh.bbox().max))
+    assert np.array_equal(np.array(scene.bbox().min), np.array(fresh.bbox().min))
     before = now
 
     v = np.array(params["obj.vertex_positions"]).reshape(-1, 3) * np.float32([1.2, 1.0, 0.9])
@@ -177,6 +181,26 @@ def test_update_renders_the_changed_scene(ico80, tmp_path):
     trimesh.Trimesh(v, icosphere(1)[1], vertex_normals=n, process=False).export(
         path, vertex_normal=True)
     assert np.array_equal(now, image(ico_scene(path, to_world, (0.2, 0.7, 0.3))))
+    assert np.abs(now - before).max() > 0.1
+
+
+def test_update_of_a_mesh_without_normals_recomputes_them(tmp_path):
+    """A file without normals: vertex_normals is empty (as on a native mesh without them),
+    and moved vertices get the Gouraud normals a fresh load of the moved mesh computes."""
+    v, f, _ = icosphere(1)
+    path = str(tmp_path / "plain.ply")
+    trimesh.Trimesh(v, f, process=False).export(path)
+    scene = ico_scene(path)
+    params = mi.traverse(scene)
+    assert len(params["obj.vertex_normals"]) == 0
+    before = image(scene)
+    moved = np.array(params["obj.vertex_positions"]).reshape(-1, 3) * np.float32([1.0, 1.3, 1.0])
+    params["obj.vertex_positions"] = mi.Float(moved.ravel())
+    params.update()
+    now = image(scene)
+    path2 = str(tmp_path / "moved.ply")
+    trimesh.Trimesh(moved, f, process=False).export(path2)
+    assert np.array_equal(now, image(ico_scene(path2)))
     assert np.abs(now - before).max() > 0.1
 
 
