@@ -358,7 +358,10 @@ def make_classes(mi):
             self._flip = get("flip_normals", "boolean", False)
             self._method = method
             v, f, n, uv = _mesh.read_mesh_file(filename)
-            self._file_faces, self._file_uv = f, uv
+            # the control mesh in float64 as read (traverse shows it in float32): a rebuild
+            # takes from the parameters only what was changed, so that a change of to_world
+            # alone places the file's own vertices, as a fresh load does
+            self._file_v, self._file_n, self._file_faces, self._file_uv = v, n, f, uv
             # (in a holder Dr.Jit does not look into: Dr.Jit traverses the attributes of
             # Python plugins for the JIT arrays a loop or call captures, and these arrays of
             # the control mesh's size would then be taken for loop state)
@@ -375,7 +378,6 @@ def make_classes(mi):
             # traverse/parameters_changed act on the Mesh's own buffers: always for a
             # tessellated shape (it is the mesh it holds), else only while we write them
             self._native = self.mode == "tessellated"
-            self._error, self._emitter, self._media = error, emitter, media
             self.patch_mesh = self._placed(v, n)
             name = f"spherepatch:{os.path.basename(filename)}"
             if self.mode == "tessellated":
@@ -483,18 +485,22 @@ def make_classes(mi):
             keys = set(keys)
             if keys and not keys & {"to_world", "vertex_positions", "vertex_normals"}:
                 return
-            v = np.array(self._control["vertex_positions"], np.float64)
-            n = np.array(self._control["vertex_normals"], np.float64)
-            count = len(self._file_faces) and int(self._file_faces.max()) + 1
-            if v.size % 3 or v.size // 3 < count:
-                raise SceneError(f"{self.where}: vertex_positions holds {v.size} values; the "
-                                 f"control mesh's faces need {count} vertices x 3")
-            if n.size not in (0, v.size):
+            v, n = self._file_v, self._file_n
+            if not keys or "vertex_positions" in keys:
+                v = np.array(self._control["vertex_positions"], np.float64)
+                count = len(self._file_faces) and int(self._file_faces.max()) + 1
+                if v.size % 3 or v.size // 3 < count:
+                    raise SceneError(f"{self.where}: vertex_positions holds {v.size} values; "
+                                     f"the control mesh's faces need {count} vertices x 3")
+                v = v.reshape(-1, 3)
+            if not keys or "vertex_normals" in keys:
+                n = np.array(self._control["vertex_normals"], np.float64)
+                n = n.reshape(-1, 3) if n.size else None
+            if n is not None and n.shape != v.shape:
                 raise SceneError(f"{self.where}: vertex_normals holds {n.size} values; give "
                                  f"one normal per vertex ({v.size}) or none (Gouraud)")
-            v = v.reshape(-1, 3)
-            n = n.reshape(-1, 3) if n.size else None
             self.patch_mesh = self._placed(v, n)
+            self._file_v, self._file_n = v, n
             self._build_hulls()
             self._set_buffers(vertex_positions=self._corners().astype(np.float32).ravel())
             self.version += 1
