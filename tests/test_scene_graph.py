@@ -41,10 +41,14 @@ def ico80(tmp_path_factory):
     return path
 
 
-def load_error(d):
+def load_error_of(load, *args):
     with pytest.raises(Exception) as info:
-        mi.load_dict(d)
+        load(*args)
     return str(info.value)
+
+
+def load_error(d):
+    return load_error_of(mi.load_dict, d)
 
 
 # ---- properties -----------------------------------------------------------------------
@@ -59,6 +63,19 @@ def test_a_property_of_the_wrong_type_is_named(name, value, expected):
     assert 'The property "flip_normals" has the wrong type (expected boolean, got string)' in native
     msg = load_error({"type": "spherepatch", "filename": mesh_path("spot.obj"), name: value})
     assert f'the property "{name}" has the wrong type (expected {expected}' in msg
+
+
+def test_the_xml_of_the_issue_fails_naming_the_property(ico80):
+    """<string name="flip_normals" value="false"/> once flipped the surface silently."""
+    def xml(body):
+        return load_error_of(mi.load_string, f'<scene version="3.0.0">{body}</scene>')
+    msg = xml(f'<shape type="spherepatch"><string name="filename" value="{ico80}"/>'
+              '<string name="flip_normals" value="false"/></shape>')
+    assert 'the property "flip_normals" has the wrong type (expected boolean, got string ' \
+           '"false"); write <boolean name="flip_normals"' in msg
+    msg = xml('<integrator type="spherepatch_path"><string name="max_depth" value="six"/>'
+              '</integrator>')
+    assert 'the property "max_depth" has the wrong type (expected integer' in msg
 
 
 def test_unreferenced_properties_fail_as_in_mitsuba():
