@@ -21,7 +21,9 @@ def register(variant=None):
     from .shape import make_classes, make_scalar_refusal
 
     if variant.startswith("scalar"):
-        mi.register_shape("spherepatch", make_scalar_refusal(mi))
+        # both plugins, so that whichever a scene names first says what to do
+        mi.register_shape("spherepatch", make_scalar_refusal(mi, "spherepatch"))
+        mi.register_integrator("spherepatch_path", make_scalar_refusal(mi, "spherepatch_path"))
         _REGISTERED[variant] = None
         return None
     from .integrator import make_integrator_class
@@ -30,9 +32,23 @@ def register(variant=None):
     integrator_cls = make_integrator_class(shape_cls)
     mi.register_bsdf("spherepatch_proxy", lambda props: proxy_cls(props))
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
-    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
+    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(checked(props)))
     _REGISTERED[variant] = (shape_cls, proxy_cls, integrator_cls)
     return _REGISTERED[variant]
+
+
+#: The integrator's typed properties (the constructor reads them; see properties.check)
+INTEGRATOR_PROPERTIES = {"max_depth": "integer", "rr_depth": "integer",
+                         "hide_emitters": "boolean", "shading": "string"}
+
+
+def checked(props):
+    """The integrator's ``props``, once their types are checked as Mitsuba's ``path`` checks
+    its own (``max_depth="six"``: the property, the expected type and what was given)."""
+    from .properties import check
+
+    check(props, INTEGRATOR_PROPERTIES, "spherepatch_path")
+    return props
 
 
 def _on_variant_change(old, new):
@@ -52,15 +68,34 @@ def _checked(render):
     return render_checked
 
 
+def _checked_load(load):
+    def load_checked(*args, **kwargs):
+        from .shape import check_instancing
+
+        return check_instancing(load(*args, **kwargs))
+
+    load_checked.__doc__ = load.__doc__
+    load_checked.__wrapped__ = load
+    return load_checked
+
+
+#: The scene loaders whose scenes are checked for instanced exact-mode shapes
+LOADERS = ("load_file", "load_dict", "load_string")
+
+
 def install():
-    """Register for the current variant and for every variant set later, and make
+    """Register for the current variant and for every variant set later, make
     ``mi.render`` refuse a scene with exact-mode spherepatch shapes under another integrator
-    (:func:`sphere_patch.shape.check_integrator`)."""
+    (:func:`sphere_patch.shape.check_integrator`), and make Mitsuba's loaders refuse one
+    with such a shape in a shapegroup (:func:`sphere_patch.shape.check_instancing`)."""
     import mitsuba as mi
 
     mi.detail.add_variant_callback(_on_variant_change)
     if not hasattr(mi.render, "__wrapped__"):
         mi.render = _checked(mi.render)
+    for name in LOADERS:   # exact-mode spherepatch shapes in shapegroups: refused at load
+        if not hasattr(getattr(mi, name), "__wrapped__"):
+            setattr(mi, name, _checked_load(getattr(mi, name)))
     if mi.variant() is not None:
         register()
 

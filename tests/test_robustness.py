@@ -1,7 +1,7 @@
 """Issue 7: real files, sharp edges, boundaries, hostile geometry and bad scene input.
 
 Item 5 (bad scene input) is mostly in test_render.py: test_broken_shapes_fail_at_load_with_a_clear_message
-(missing file, missing filename, unknown normals/method value, no BSDF, emitter) and
+(missing file, missing filename, unknown normals/method value, an unreferenced property, emitter) and
 test_scalar_variant_is_refused_clearly; the crease_angle property is tested here."""
 
 import warnings
@@ -478,7 +478,9 @@ def test_random_meshes_intersect_without_nan(seed, kind, crease):
 
 # ---- item 5: bad scene input (the rest is in test_render.py) ---------------------------
 
-@pytest.mark.parametrize("value, match", [(-3.0, "crease_angle must be"), ("steep", "crease_angle must be")])
+@pytest.mark.parametrize("value, match", [
+    (-3.0, "crease_angle must be"),
+    ("steep", 'property "crease_angle" has the wrong type \\(expected float, got string')])
 def test_bad_crease_angle_property_fails_at_load(value, match):
     import mitsuba as mi
 
