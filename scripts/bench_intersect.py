@@ -88,7 +88,9 @@ def on_heap(tracer):
 
 
 def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
-    from sphere_patch.intersect import Tracer, trace, INVALID
+    from sphere_patch.intersect import trace
+    from sphere_patch.records import INVALID
+    from sphere_patch.tracer import Tracer
 
     lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
     o, d = random_rays(rng, lo, hi, n)
@@ -160,7 +162,7 @@ def bench_build(mi, m):
     import trimesh
 
     from sphere_patch.hulls import build_hulls
-    from sphere_patch.intersect import Tracer
+    from sphere_patch.tracer import Tracer
 
     big = trimesh.Trimesh(m.vertices, m.faces, process=False)
     while len(big.faces) < 90000:   # spot x 16 = 93696 patches

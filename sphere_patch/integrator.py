@@ -35,8 +35,9 @@ import mitsuba as mi
 import numpy as np
 
 from . import sheets
-from .intersect import (INTERNAL, INVALID, Origin, PatchSet, build_patch_set, hull_scene,
-                        local_frame_origin, patch_arrays, trace)
+from .intersect import Origin, trace
+from .patchset import PatchSet, build_patch_set, hull_scene, local_frame_origin, patch_arrays
+from .records import INTERNAL, INVALID
 from .surface import pooled
 
 

@@ -19,6 +19,10 @@ Two pieces, both free of Python-level state so that they compile into the caller
     ``reach`` (the largest prism diameter), so the walk goes on at least that far and tests
     exits too. Where the hit is found in an isolated prism and the ray crosses the surface
     steeply enough, no nearer hit is possible and the walk stops (:mod:`sphere_patch.sheets`).
+
+What the kernel reads: :class:`~sphere_patch.patchset.PatchSet` (built on the host), its
+prism records through the named accessors of :mod:`sphere_patch.records`. The NumPy API on
+top of it is :mod:`sphere_patch.tracer`.
 """
 
 from __future__ import annotations
@@ -27,9 +31,10 @@ import dataclasses
 
 import drjit as dr
 import mitsuba as mi
-import numpy as np
 
-from .surface import PackedRows, array4_type, array_types, pooled, surface_normal
+from .patchset import PatchSet
+from .records import INTERNAL, INVALID
+from .surface import array4_type, array_types, surface_normal
 
 #: Newton iterations per candidate (the loop stops earlier when converged; see the benchmark
 #: for the count actually needed).
@@ -63,87 +68,6 @@ MAX_STEPS = 64
 #: largest coordinate of the prisms in that frame, makes the step scale with the scene (an
 #: absolute 1 instead skipped the prisms of a mesh 1e-4 across).
 STEP_EPS = 2.0 ** -20
-INVALID = 0xFFFFFFFF
-#: ``wall_patch`` of a wall between two prisms of the same patch.
-INTERNAL = 0xFFFFFFFE
-#: Layout of a prism's record in ``PatchSet.prisms`` (one packet of four values each):
-#: Newton's guess map (plane, then the affine maps x -> b1, x -> b2), the normal cone (axis,
-#: sin stop), the ball (centre, radius), the clearance (thresholds W, sin alpha), then
-#: (diameter, sin spread, k << 16 | local index, patch) and the patches across its three
-#: walls (the last two packets' integers stored bit for bit).
-PLANE, MAP1, MAP2, CONE, BALL, CLEAR, INFO, WALLS = range(8)
-
-
-@dataclasses.dataclass
-class PatchSet:
-    """What the kernel needs to know about the patches in a scene.
-
-    Per patch: ``table`` (every patch's constants), ``diameter`` (its size, for the
-    acceptance tolerance) and ``neighbor[3f + e]`` (the patch across edge e, corners e and
-    e+1, of patch f; INVALID on boundaries); ``patch_first[f]`` and ``patch_level[f]``: the
-    first prism of patch f and its k.
-
-    Per prism q (:mod:`sphere_patch.hulls`, k^2 per patch), one record of ``prisms``
-    (:class:`~sphere_patch.surface.PackedRows`, packets named by :data:`PLANE` ..
-    :data:`WALLS`): the plane through the surface points at its sub-triangle's corners and
-    the affine map from space to the patch's (b1, b2) of the projection onto it (Newton's
-    start, :func:`guess_maps`; rows Q + f hold patch f's level set T(s_mid) instead); the
-    axis of the surface normals around it and the sine of their spread inside it, the
-    centre and radius of a ball holding it, its clearance thresholds and own cone, and the
-    sine of the spread in the ball, which decide whether a hit found through it ends the
-    walk (:mod:`sphere_patch.sheets`); its diameter, its patch's k (high 16 bits) and its
-    index among that patch's prisms, its patch, and the patch across each wall a (INTERNAL
-    where the wall lies inside the patch, INVALID on a boundary).
-    Per triangle of the hull meshes: ``face_code``, its prism << 3 | which face of that
-    prism it is. ``hulls`` lists ``(mi.ShapePtr, first triangle)`` for each hull mesh in the
-    scene; ``reach`` is the largest prism diameter, ``extent`` the largest coordinate of the
-    prisms (the scale of the walk's steps).
-
-    ``scene`` is a Mitsuba scene of its own holding only the hull meshes: its Embree queries
-    find the prism crossings. The ``spherepatch`` shapes of the world scene hold no
-    triangles that a ray can meet (:mod:`sphere_patch.shape`), so a query of the world
-    scene meets its other shapes only; ``shape_count`` is how many of the world scene's
-    shapes are smooth ones (a world scene with more holds other shapes).
-
-    ``frame_origin`` (3,) float64: the world position of the origin of the frame in which
-    the hull meshes and the tables are given (:func:`local_frame_origin`; zero for a scene
-    near the origin). Rays are moved into that frame before anything else, so the float32
-    walk and solve have the spacing of the patches' own size wherever they sit."""
-
-    table: object
-    diameter: object
-    neighbor: object
-    prisms: object
-    face_code: object
-    patch_first: object
-    patch_level: object
-    hulls: list
-    reach: float
-    prism_count: int
-    scene: object = None
-    shape_count: int = 1
-    extent: float = 1.0
-    frame_origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
-
-    def classify(self, pi):
-        """(is_hull, prism, face kind) of a preliminary intersection (see
-        :class:`~sphere_patch.hulls.Hulls`: 0, 1 the caps, 2 + 2a and 3 + 2a wall a)."""
-        is_hull = mi.Bool(False)
-        face = mi.UInt32(0)
-        for ptr, first in self.hulls:
-            mine = pi.is_valid() & (pi.shape == ptr)
-            is_hull |= mine
-            face = dr.select(mine, first + pi.prim_index, face)
-        code = dr.gather(mi.UInt32, self.face_code, face, is_hull)
-        return is_hull, code >> 3, code & 7
-
-    def record(self, prism, packet, active=True):
-        """One packet of prism records (a ``mi.Vector4f``)."""
-        return mi.Vector4f(self.prisms.packet(prism, packet, active))
-
-
-def _bits(x):
-    return dr.reinterpret_array(mi.UInt32, x)
 
 
 def _frame(d):
@@ -175,9 +99,9 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
     Array4 = array4_type(Float)
     Array3 = type(o)
     row = dr.select(from_prism, prism, ps.prism_count + candidate)
-    plane = Array4(ps.record(row, PLANE, active))     # unit normal, offset
-    m1 = Array4(ps.record(row, MAP1, active))         # b1 = m1.xyz . x + m1.w
-    m2 = Array4(ps.record(row, MAP2, active))
+    plane = ps.records.plane(row, active, Array4)     # unit normal, offset
+    map1 = ps.records.map(row, 0, active, Array4)     # x -> b1
+    map2 = ps.records.map(row, 1, active, Array4)
     nrm = Array3(plane.x, plane.y, plane.z)
     dn = dr.dot(d, nrm)
     cos = dr.abs(dn)
@@ -185,9 +109,8 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
     t_plane = (plane.w - dr.dot(nrm, o)) / dr.select(steep, dn, 1.0)
 
     def bary(t):
-        x = o + t * d
-        return _clamp(dr.dot(Array3(m1.x, m1.y, m1.z), x) + m1.w,
-                      dr.dot(Array3(m2.x, m2.y, m2.z), x) + m2.w, 0.0)
+        x = Array3(o + t * d)
+        return _clamp(map1(x), map2(x), 0.0)
 
     far = dr.select(from_prism, Float(prism_diameter),
                     dr.gather(Float, ps.diameter, candidate, active & ~from_prism))
@@ -290,6 +213,10 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
                         exit_edge=exit_edge, point=r, dr1=t1, dr2=t2)
 
 
+# Float-typed fields below have the precision of the solve: ``mi.Float`` when rendering, its
+# float64 twin for the NumPy API (:mod:`sphere_patch.tracer`); Array3 likewise.
+
+
 @dataclasses.dataclass
 class NewtonResult:
     """Outcome of :func:`newton_patch` per lane: ``hit`` (converged inside the patch) at
@@ -297,16 +224,43 @@ class NewtonResult:
     extension beyond edge ``exit_edge``, so the surface point is probably on the neighbour
     there; ``point``, ``dr1``, ``dr2``: r_s and its tangents at the returned barycentrics."""
 
-    hit: object
-    t: object
-    b1: object
-    b2: object
-    iterations: object
-    across: object
-    exit_edge: object
-    point: object       # r_s(b1, b2)
-    dr1: object         # the tangents there (to first order in the last clamp)
-    dr2: object
+    hit: mi.Bool
+    t: mi.Float
+    b1: mi.Float
+    b2: mi.Float
+    iterations: mi.UInt32
+    across: mi.Bool
+    exit_edge: mi.UInt32
+    point: mi.Point3f       # r_s(b1, b2)
+    dr1: mi.Vector3f        # the tangents there (to first order in the last clamp)
+    dr2: mi.Vector3f
+
+
+@dataclasses.dataclass
+class BestHit:
+    """The nearest patch hit found so far by the walk of :func:`trace`, per lane: ray
+    parameter ``t`` (the walk's bound: tmax, or the nearest other shape, until a patch is
+    hit), ``patch`` (INVALID until one is), barycentrics, and r_s with its tangents there."""
+
+    t: mi.Float
+    patch: mi.UInt32
+    b1: mi.Float
+    b2: mi.Float
+    point: mi.Point3f
+    dr1: mi.Vector3f
+    dr2: mi.Vector3f
+
+    @classmethod
+    def none(cls, t, Float, Array3):
+        """No patch hit yet, the walk bounded by ``t``."""
+        n = dr.width(t)
+        return cls(t=t, patch=mi.UInt32(INVALID), b1=Float(0.0), b2=Float(0.0),
+                   point=dr.zeros(Array3, n), dr1=dr.zeros(Array3, n), dr2=dr.zeros(Array3, n))
+
+    @classmethod
+    def of(cls, res: NewtonResult, patch):
+        return cls(t=res.t, patch=patch, b1=res.b1, b2=res.b2, point=res.point, dr1=res.dr1,
+                   dr2=res.dr2)
 
 
 @dataclasses.dataclass
@@ -315,17 +269,17 @@ class TraceResult:
     where the hit is not a patch), ``b1``, ``b2``, and ``pi``: the preliminary intersection of
     another shape where that was hit first (its ``t`` measured from the original origin)."""
 
-    t: object
-    patch: object
-    b1: object
-    b2: object
-    pi: object
-    crossings: object
-    newton_iterations: object
-    steps: object        # steps of the walk (Embree queries and queued tests)
-    point: object        # r_s at the hit, and its tangents (where ``patch`` is valid)
-    dr1: object
-    dr2: object
+    t: mi.Float
+    patch: mi.UInt32
+    b1: mi.Float
+    b2: mi.Float
+    pi: mi.PreliminaryIntersection3f
+    crossings: mi.UInt32         # prism crossings Embree reported
+    newton_iterations: mi.UInt32  # over all candidates tested
+    steps: mi.UInt32             # steps of the walk (Embree queries and queued tests)
+    point: mi.Point3f            # r_s at the hit, and its tangents (where ``patch`` is valid)
+    dr1: mi.Vector3f
+    dr2: mi.Vector3f
 
 
 @dr.syntax
@@ -338,34 +292,29 @@ def _final(ps, prism, b1, b2, point, x_c, d, active):
     normals), or the hit is in the prism's ball and the ray meets the sheet there only once
     (:mod:`sphere_patch.sheets`)."""
     dv = mi.Vector3f(d)
-    cone = ps.record(prism, CONE, active)          # axis, sin(stop)
-    ball = ps.record(prism, BALL, active)
-    info = ps.record(prism, INFO, active)
-    code = _bits(info.z)
-    steep = dr.abs(dr.dot(dv, mi.Vector3f(cone.x, cone.y, cone.z)))
-    own = sub_triangle(b1, b2, code >> 16) == (code & 0xFFFF)
-    near = own & (steep <= cone.w)
+    cone = ps.records.cone(prism, active)          # axis, sin(stop_q)
+    ball = ps.records.ball(prism, active)
+    info = ps.records.info(prism, active)
+    steep = dr.abs(dr.dot(dv, cone.axis))
+    own = sub_triangle(b1, b2, info.level) == info.local
+    near = own & (steep <= cone.sin)
     clear = mi.Bool(False)
     if near:
-        w = ps.record(prism, CLEAR, near)          # thresholds W, sin(alpha)
-        m1 = ps.record(prism, MAP1, near)
-        m2 = ps.record(prism, MAP2, near)
+        w = ps.records.clear(prism, near)          # thresholds W, sin(alpha_q)
+        map1 = ps.records.map(prism, 0, near)
+        map2 = ps.records.map(prism, 1, near)
 
         def mapped(x):
-            c1 = dr.dot(mi.Vector3f(m1.x, m1.y, m1.z), x) + m1.w
-            c2 = dr.dot(mi.Vector3f(m2.x, m2.y, m2.z), x) + m2.w
+            c1, c2 = map1(x), map2(x)
             return c1, c2, 1.0 - c1 - c2
 
         e1, e2, e3 = mapped(mi.Vector3f(x_c))
         h1, h2, h3 = mapped(mi.Vector3f(point))
-        clear = near & (steep > w.w) & (dr.minimum(e1, h1) > w.x) & \
-            (dr.minimum(e2, h2) > w.y) & (dr.minimum(e3, h3) > w.z)
-    return active & ((own & (steep > cone.w)) | clear |
-                     ((steep > info.y) & _in_ball(mi.Point3f(point), ball)))
-
-
-def _in_ball(x, ball):
-    return dr.norm(x - mi.Point3f(ball.x, ball.y, ball.z)) <= ball.w
+        w1, w2, w3 = w.w
+        clear = near & (steep > w.sin_alpha) & (dr.minimum(e1, h1) > w1) & \
+            (dr.minimum(e2, h2) > w2) & (dr.minimum(e3, h3) > w3)
+    return active & ((own & (steep > cone.sin)) | clear |
+                     ((steep > info.sin_spread) & ball.holds(mi.Point3f(point))))
 
 
 def sub_triangle(b1, b2, k):
@@ -387,10 +336,35 @@ class Origin:
     """Where a ray leaves a patch: ``patch`` (INVALID where it does not start on one), the
     barycentrics (b1, b2) and the true normal there."""
 
-    patch: object
-    b1: object
-    b2: object
-    normal: object
+    patch: mi.UInt32
+    b1: mi.Float
+    b2: mi.Float
+    normal: mi.Vector3f
+
+
+def _ball_exit(ps: PatchSet, origin: Origin, o, d, t_cur, active):
+    """Where the walk of a ray leaving the surface at ``origin`` may start: past the ball of
+    the origin's prism where the ray leaves steeply enough to meet the sheet in that ball
+    only once (:mod:`sphere_patch.sheets`), else ``t_cur``."""
+    Float = type(t_cur)
+    leaving = active & (origin.patch != INVALID)
+    level = dr.gather(mi.UInt32, ps.patch_level, origin.patch, leaving)
+    q0 = dr.gather(mi.UInt32, ps.patch_first, origin.patch, leaving) + \
+        sub_triangle(origin.b1, origin.b2, level)
+    cone = ps.records.cone(q0, leaving)
+    ball = ps.records.ball(q0, leaving)
+    once = leaving & ball.holds(mi.Point3f(o)) & (
+        dr.abs(dr.dot(mi.Vector3f(d), cone.axis)) > ps.records.info(q0, leaving).sin_spread)
+    oc = ball.centre - mi.Point3f(o)
+    tc = dr.dot(oc, mi.Vector3f(d))
+    t_exit = tc + dr.safe_sqrt(ball.radius * ball.radius - (dr.squared_norm(oc) - tc * tc))
+    return dr.select(once, dr.maximum(t_cur, Float(t_exit)), t_cur)
+
+
+def _solve(patch, ray, b, diameter, active, iterations):
+    """:func:`newton_patch` of ``ray`` = (o, d, e1, e2) from barycentrics b = (b1, b2)."""
+    o, d, e1, e2 = ray
+    return newton_patch(patch, o, d, e1, e2, b[0], b[1], diameter, active, iterations)
 
 
 @dr.syntax
@@ -408,7 +382,19 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
 
     The precision of ``o`` and ``d`` (and of ``ps.table``) is the precision of the Newton
     solve: ``mi.Point3f`` when rendering, float64 arrays for exact answers in
-    :meth:`PatchMesh.intersect`; Embree always sees the float32 ray (in the prisms' frame)."""
+    :meth:`PatchMesh.intersect`; Embree always sees the float32 ray (in the prisms' frame).
+
+    ===============  =============================================================
+    ``scene``        the world scene (its other shapes are opaque), or None
+    ``ps``           :class:`~sphere_patch.patchset.PatchSet` of the smooth shapes
+    ``o``, ``d``     ray origin and unit direction (world coordinates)
+    ``tmin``         start of the ray segment (Float or float)
+    ``tmax``         end of it
+    ``active``       lanes to trace
+    ``iterations``   Newton iterations per candidate at most
+    ``any_hit``      stop at the first hit (shadow rays)
+    ``origin``       where the ray leaves a patch (:class:`Origin`), or None
+    ===============  ============================================================="""
     Float = type(o.x)
     e1, e2 = _frame(d)
     # o in the frame of the prisms and tables (PatchSet.frame_origin), for all but the
@@ -416,33 +402,16 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     shifted = bool(ps.frame_origin.any())
     o_w = o                            # the world ray's origin (for the other shapes)
     o = o - type(o)(*map(float, ps.frame_origin)) if shifted else o
+    ray = (o, d, e1, e2)               # what Newton sees of the ray
     active = mi.Bool(active)
     tmin = Float(tmin)
     t_cur = Float(tmin)
     if origin is not None:
-        leaving = active & (origin.patch != INVALID)
-        level = dr.gather(mi.UInt32, ps.patch_level, origin.patch, leaving)
-        q0 = dr.gather(mi.UInt32, ps.patch_first, origin.patch, leaving) + \
-            sub_triangle(origin.b1, origin.b2, level)
-        cone = ps.record(q0, CONE, leaving)
-        ball = ps.record(q0, BALL, leaving)
-        once = leaving & _in_ball(mi.Point3f(o), ball) & (
-            dr.abs(dr.dot(mi.Vector3f(d), mi.Vector3f(cone.x, cone.y, cone.z))) >
-            ps.record(q0, INFO, leaving).y)
-        oc = mi.Point3f(ball.x, ball.y, ball.z) - mi.Point3f(o)
-        tc = dr.dot(oc, mi.Vector3f(d))
-        t_exit = tc + dr.safe_sqrt(ball.w * ball.w - (dr.squared_norm(oc) - tc * tc))
-        t_cur = dr.select(once, dr.maximum(t_cur, Float(t_exit)), t_cur)
+        t_cur = _ball_exit(ps, origin, o, d, t_cur, active)
     # prisms holding the walk's start are left within `reach`: go at least that far
     t_reach = t_cur + ps.reach
-    best_t = dr.select(active, Float(tmax), dr.inf)
-    best_patch = mi.UInt32(INVALID)
-    best_b1 = Float(0.0)
-    best_b2 = Float(0.0)
     _, Array3, _, _ = array_types(type(ps.diameter))
-    best_p = dr.zeros(Array3, dr.width(best_t))
-    best_dr1 = dr.zeros(Array3, dr.width(best_t))
-    best_dr2 = dr.zeros(Array3, dr.width(best_t))
+    best = BestHit.none(dr.select(active, Float(tmax), dr.inf), Float, Array3)
     # Shapes other than the smooth ones are opaque: the nearest of them bounds the walk.
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
     if dr.hint(scene is not None and len(scene.shapes()) > ps.shape_count, mode="scalar"):
@@ -450,16 +419,18 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         world.maxt = mi.Float(Float(tmax) - tmin)
         other_pi = scene.ray_intersect_preliminary(world, coherent=False, active=active)
         other_pi.t = mi.Float(tmin + Float(other_pi.t))
-        best_t = dr.select(other_pi.is_valid(), Float(other_pi.t), best_t)
-    last = mi.UInt32(INVALID)          # the patch tested last, and the prism it was tested from
-    last_prism = mi.UInt32(INVALID)
-    hops = mi.UInt32(0)
-    pending = mi.UInt32(INVALID)
-    t_pending = Float(0.0)
-    crossings = mi.UInt32(0)
-    steps = mi.UInt32(0)
-    newton_its = mi.UInt32(0)
-    walking = mi.Bool(active)
+        best.t = dr.select(other_pi.is_valid(), Float(other_pi.t), best.t)
+
+    # Loop state (besides ``t_cur`` and ``best``):
+    last = mi.UInt32(INVALID)          # the patch tested last
+    last_prism = mi.UInt32(INVALID)    # the prism it was tested from (INVALID: from a queue)
+    hops = mi.UInt32(0)                # consecutive jumps across patch edges
+    pending = mi.UInt32(INVALID)       # a patch queued for testing at t_pending
+    t_pending = Float(0.0)             # the crossing that queued it
+    crossings = mi.UInt32(0)           # prism crossings Embree reported
+    steps = mi.UInt32(0)               # Embree queries and queued tests
+    newton_its = mi.UInt32(0)          # Newton iterations, all candidates
+    walking = mi.Bool(active)          # lanes still walking
     if dr.hint(any_hit, mode="scalar"):
         walking &= ~other_pi.is_valid()
     while walking:
@@ -470,24 +441,21 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # tests the patch across that wall too.
         use_pending = walking & (pending != INVALID)
         tracing = walking & ~use_pending
-        ray = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d))
-        ray.maxt = mi.Float(dr.maximum(best_t, t_reach) - t_cur)   # (3rd positional arg: time)
-        pi = ps.scene.ray_intersect_preliminary(ray, coherent=False, active=tracing)
+        query = mi.Ray3f(mi.Point3f(o + t_cur * d), mi.Vector3f(d))
+        query.maxt = mi.Float(dr.maximum(best.t, t_reach) - t_cur)   # (3rd positional arg: time)
+        pi = ps.scene.ray_intersect_preliminary(query, coherent=False, active=tracing)
         hit = tracing & pi.is_valid()
         t_c = dr.select(use_pending, t_pending, t_cur + Float(pi.t))
         is_hull, prism, local = ps.classify(pi)
         is_hull &= hit
-        info = ps.record(prism, INFO, is_hull)      # diameter, sin spread, local code, patch
+        info = ps.records.info(prism, is_hull)
         # Past the best hit (the walk goes on to `reach` to see the exits of prisms holding
         # the origin) only a prism entered before it can hold a nearer one: its entry lies
         # less than its diameter before this crossing.
-        is_useful = is_hull & (t_c - Float(info.x) < best_t)
+        is_useful = is_hull & (t_c - Float(info.diameter) < best.t)
         wall = is_useful & (local >= 2)
-        across_wall = ps.record(prism, WALLS, wall)
-        side = (local - 2) // 2
-        wall_neighbor = _bits(dr.select(side == 0, across_wall.x,
-                                        dr.select(side == 1, across_wall.y, across_wall.z)))
-        crossed = _bits(info.w)
+        wall_neighbor = ps.records.wall_patch(prism, (local - 2) // 2, wall)
+        crossed = info.patch
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         # The patch just tested is not tested again where the walk only leaves the prism it
         # was tested from, or passes into the next prism of the same patch; a ray that comes
@@ -503,16 +471,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             diameter = dr.gather(Float, ps.diameter, candidate, test)
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique, far, to_bary = _initial_guesses(
-                ps, candidate, prism, test & ~use_pending, info.x, o, d, t_in, test)
-            res = newton_patch(patch, o, d, e1, e2, first[0], first[1], diameter, test,
-                               iterations)
+                ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
+            res = _solve(patch, ray, first, diameter, test, iterations)
             newton_its += res.iterations
             # (also where the first run ended on the patch's extension: at grazing incidence
             # that can be a fold of the map rather than the neighbour's root)
             retry = test & ~res.hit & oblique
             if retry:
-                res2 = newton_patch(patch, o, d, e1, e2, second[0], second[1], diameter, retry,
-                                    iterations)
+                res2 = _solve(patch, ray, second, diameter, retry, iterations)
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
                     res = res2
@@ -525,24 +491,17 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             nearer = test & res.hit & oblique & (res.t < t_in)
             if farther | nearer:
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
-                res3 = newton_patch(patch, o, d, e1, e2, mid[0], mid[1], diameter,
-                                    farther | nearer, iterations)
+                res3 = _solve(patch, ray, mid, diameter, farther | nearer, iterations)
                 newton_its += res3.iterations
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3
             behind = res.hit & (res.t < tmin)
-            found = res.hit & (res.t >= tmin) & (res.t < best_t)
+            found = res.hit & (res.t >= tmin) & (res.t < best.t)
             if found:
-                best_t = res.t
-                best_patch = candidate
-                best_b1 = res.b1
-                best_b2 = res.b2
-                best_p = res.point
-                best_dr1 = res.dr1
-                best_dr2 = res.dr2
+                best = BestHit.of(res, candidate)
             # Converged just past one of its edges: the ray meets the neighbour there, whose
             # prism crossing may have been too close to this one to be reported.
-            go_across = res.across & (res.t >= tmin) & (res.t < best_t)
+            go_across = res.across & (res.t >= tmin) & (res.t < best.t)
             if go_across:
                 across = dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + res.exit_edge, go_across)
                 # Both extensions past a ridge can meet a ray that passes over it; going back
@@ -550,15 +509,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 across = dr.select((across == last) | (hops >= MAX_HOPS), INVALID, across)
         # The best hit so far is final once the walk, past `reach`, crosses a prism of its
         # patch through which the ray meets the sheet only once (:mod:`sphere_patch.sheets`).
-        check = is_useful & ~use_pending & (t_c >= t_reach) & (best_patch == crossed)
+        check = is_useful & ~use_pending & (t_c >= t_reach) & (best.patch == crossed)
         if check:
-            stop = _final(ps, prism, best_b1, best_b2, best_p, o + t_c * d, d, check)
+            stop = _final(ps, prism, best.b1, best.b2, best.point, o + t_c * d, d, check)
         # A patch just tested is not tested again at its next crossing, unless Newton found
         # the root behind tmin (a ray leaving the patch finds its origin): another start,
         # from a crossing further on, can find a second root of the same patch.
         last = dr.select(test & ~behind, candidate, last)
         last_prism = dr.select(test | again, dr.select(use_pending, INVALID, prism), last_prism)
-        # hops: consecutive jumps across edges since the last prism crossing
         hops = dr.select(across != INVALID, hops + 1, dr.select(hit, 0, hops))
         queued = wall & (wall_neighbor != INTERNAL)
         pending = dr.select(across != INVALID, across, dr.select(queued, wall_neighbor, INVALID))
@@ -570,15 +528,13 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS) & ~stop
         if dr.hint(any_hit, mode="scalar"):
             # Shadow rays: any blocker will do, the nearest is not needed.
-            walking &= best_patch == INVALID
-    other_pi.t = dr.select(best_patch == INVALID, other_pi.t, dr.inf)
-    best_t = dr.select((best_patch == INVALID) & ~other_pi.is_valid(), dr.inf, best_t)
-    if shifted:
-        best_p = best_p + type(best_p)(*map(float, ps.frame_origin))
-    return TraceResult(t=best_t, patch=best_patch, b1=best_b1, b2=best_b2, pi=other_pi,
+            walking &= best.patch == INVALID
+    other_pi.t = dr.select(best.patch == INVALID, other_pi.t, dr.inf)
+    t = dr.select((best.patch == INVALID) & ~other_pi.is_valid(), dr.inf, best.t)
+    point = best.point + type(best.point)(*map(float, ps.frame_origin)) if shifted else best.point
+    return TraceResult(t=t, patch=best.patch, b1=best.b1, b2=best.b2, pi=other_pi,
                        crossings=crossings, newton_iterations=newton_its, steps=steps,
-                       point=best_p,
-                       dr1=best_dr1, dr2=best_dr2)
+                       point=point, dr1=best.dr1, dr2=best.dr2)
 
 
 def surface_at(ps: PatchSet, patch_id, b1, b2, active=True):
@@ -588,292 +544,3 @@ def surface_at(ps: PatchSet, patch_id, b1, b2, active=True):
     return r, surface_normal(patch, t1, t2), t1, t2
 
 
-# --------------------------------------------------------------------------------------
-# NumPy-facing intersection (PatchMesh.intersect)
-
-
-def hull_mesh(name, vertices, faces):
-    """An ``mi.Mesh`` of the prisms' triangles (what Embree traces as candidates)."""
-    mesh = mi.Mesh(name, len(vertices), len(faces), has_vertex_normals=False,
-                   has_vertex_texcoords=False)
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
-    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
-    params.update()
-    return mesh
-
-
-def hull_scene(hull_list):
-    """A Mitsuba scene of its own holding the triangles of all ``hull_list`` (a list of
-    :class:`~sphere_patch.hulls.Hulls`, in one frame) as one mesh, triangles numbered in
-    list order: where the walk's Embree queries go. Apart from the world scene, so the
-    prisms can sit in a frame of their own (:func:`local_frame_origin`)."""
-    starts = np.cumsum([0] + [len(h.vertices) for h in hull_list])
-    vertices = np.concatenate([h.vertices for h in hull_list])
-    faces = np.concatenate([h.faces + start for h, start in zip(hull_list, starts)])
-    return mi.load_dict({"type": "scene",
-                         "hulls": hull_mesh("spherepatch_hulls", vertices, faces)})
-
-
-def ensure_variant():
-    """The Mitsuba variant to trace with: the one set, or ``llvm_ad_rgb`` if none is."""
-    variant = mi.variant()
-    if variant is None:
-        mi.set_variant("llvm_ad_rgb")
-        variant = "llvm_ad_rgb"
-    if variant.startswith("scalar"):
-        from .errors import SpherePatchError
-
-        raise SpherePatchError(f"sphere_patch needs a vectorized Mitsuba variant (llvm_* or "
-                               f"cuda_*), not {variant!r}")
-    return variant
-
-
-@dataclasses.dataclass
-class Hit:
-    """Result of :meth:`PatchMesh.intersect`, NumPy arrays per ray."""
-
-    t: np.ndarray        # (n,) inf where missed
-    face: np.ndarray     # (n,) patch (face) index, -1 where missed
-    bary: np.ndarray     # (n, 3)
-    point: np.ndarray    # (n, 3) r_s
-    normal: np.ndarray   # (n, 3) true surface normal at the hit
-    crossings: np.ndarray
-    newton_iterations: np.ndarray
-
-    @property
-    def mask(self) -> np.ndarray:
-        return self.face >= 0
-
-
-def patch_arrays(patch_mesh, hulls):
-    """Host-side (NumPy) arrays of the kernel for one PatchMesh and its prisms: per patch
-    ``diameter`` (of the union of its prisms), ``neighbor`` (F, 3) (INVALID on boundaries)
-    and ``patch_guess`` (F, 12) (:func:`guess_maps` of its level set at its mean offset); per
-    prism ``wall_patch`` (Q, 3), ``prism_guess`` (Q, 12), ``prism_diameter`` (Q,), ``ball``
-    (Q, 4), the normal cones ``cone_axis`` (Q, 3) and ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
-    (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
-    from . import sheets
-    from .creases import position_interior_edges
-
-    F = patch_mesh.face_count
-    corners = hulls.corners
-    lo = np.full((F, 3), np.inf)
-    hi = np.full((F, 3), -np.inf)
-    np.minimum.at(lo, hulls.patch, corners.min(axis=1))       # the union of a patch's prisms
-    np.maximum.at(hi, hulls.patch, corners.max(axis=1))
-    diameter = np.where(np.isfinite(lo[:, 0]), np.linalg.norm(hi - lo, axis=1), 0.0)
-    s_mid = np.zeros(F)
-    s_mid[hulls.patch] = hulls.s_mean
-    fv = patch_mesh.faces
-    level_set = patch_mesh.vertices[fv] + s_mid[:, None, None] * patch_mesh.normals[fv]
-    # neighbour[f, e]: the face across edge (e, e+1) of face f
-    # matched by position: across a sharp edge (split vertices) the surface goes on, too
-    neighbor = np.full((F, 3), INVALID, dtype=np.uint32)
-    faces, local, _ = position_interior_edges(patch_mesh.vertices, patch_mesh.faces,
-                                              patch_mesh.valid)
-    neighbor[faces[:, 0], local[:, 0]] = faces[:, 1]
-    neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]
-    edge = hulls.wall_edge.astype(np.int64)
-    wall_patch = np.where(edge >= 0, neighbor[hulls.patch[:, None], np.maximum(edge, 0)], INTERNAL)
-    first = np.zeros(F, dtype=np.uint32)
-    level = np.ones(F, dtype=np.uint32)
-    ids, start = np.unique(hulls.patch, return_index=True)   # a patch's prisms are consecutive
-    first[ids] = start
-    level[hulls.patch] = hulls.subdivisions
-    prism_local = np.arange(len(hulls.patch)) - first[hulls.patch]
-    centre, radius = sheets.prism_balls(hulls)
-    Q = len(hulls.patch)
-    if Q <= sheets.MAX_PRISMS:
-        axis, half = sheets.normal_cones(patch_mesh, hulls)
-        planes, convex = sheets.prism_planes(hulls)
-    else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
-        axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
-        planes, convex = np.zeros((Q, 8, 4)), np.zeros(Q, dtype=bool)
-    return {"diameter": diameter, "neighbor": neighbor,
-            "wall_patch": wall_patch.astype(np.uint32),
-            "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
-            "patch_guess": guess_maps(level_set, np.broadcast_to(np.eye(3), (F, 3, 3))),
-            "prism_diameter": hulls.diameter,
-            "ball": np.concatenate([centre, radius[:, None]], axis=1),
-            "cone_axis": axis, "cone_half": half, "planes": planes, "convex": convex,
-            "corners": hulls.corners,
-            "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,
-            "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
-            "patch_first": first, "patch_level": level, "prism_local": prism_local,
-            "prism_level": hulls.subdivisions}
-
-
-def guess_maps(corners, bary):
-    """Newton's starting maps (:func:`_initial_guesses`) of triangles with ``corners`` (T, 3, 3)
-    whose corners have patch barycentrics ``bary`` (T, 3, 3): (T, 12) rows of the unit normal
-    and offset of the triangle's plane, then two affine maps x -> b1, x -> b2 (3 coefficients
-    and a constant each) that give the patch barycentrics of x's orthogonal projection onto
-    that plane. Degenerate triangles map every point to their first corner and have a zero
-    normal (so no ray counts as steep)."""
-    corners = np.asarray(corners, np.float64)
-    bary = np.asarray(bary, np.float64)
-    u, v = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-    n = np.cross(u, v)
-    length = np.linalg.norm(n, axis=1)
-    ok = length > 0
-    n = np.where(ok[:, None], n / np.where(ok, length, 1.0)[:, None], 0.0)
-    # weights (w1, w2) of u, v in the projection of x: Gram^-1 [u; v] (x - X0)
-    uu, uv, vv = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
-    det = uu * vv - uv * uv
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)[:, None]
-    w1 = (vv[:, None] * u - uv[:, None] * v) * inv
-    w2 = (uu[:, None] * v - uv[:, None] * u) * inv
-    rows = [n, (n * corners[:, 0]).sum(1, keepdims=True)]
-    for c in range(2):   # b_c = bary[0, c] + w1 (bary[1, c] - bary[0, c]) + w2 (...)
-        lin = (bary[:, 1, c] - bary[:, 0, c])[:, None] * w1 + \
-              (bary[:, 2, c] - bary[:, 0, c])[:, None] * w2
-        rows += [lin, (bary[:, 0, c] - (lin * corners[:, 0]).sum(1))[:, None]]
-    return np.concatenate(rows, axis=1)
-
-
-def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=(),
-                    frame_origin=None, shape_count=1) -> PatchSet:
-    """A :class:`PatchSet` from the Dr.Jit ``table``, the arrays ``a`` of
-    :func:`patch_arrays` (of one mesh, or of a scene's meshes concatenated), the prisms'
-    patches (unique ids across the scene), the scene holding the one hull mesh of all of
-    them (:func:`hull_scene`) and ``reach``; ``Float`` is the precision of the table,
-    ``blockers`` the (lo, hi) boxes of the world scene's other shapes (for
-    :func:`sphere_patch.sheets.sheet_spreads`), all in the frame whose origin lies at
-    ``frame_origin`` (default: the world origin), and ``shape_count`` the number of smooth
-    shapes in the world scene (see :class:`PatchSet`)."""
-    from .sheets import sheet_spreads
-
-    spread, stop, clear = sheet_spreads(a, prism_patch, blockers)
-    # where the walk never stops (spread pi/2): 2, which no |cos| exceeds, even rounded
-    sin_of = lambda angle: np.where(angle < np.pi / 2, np.sin(angle), 2.0)
-    flat = lambda key, T: T(np.asarray(a[key]).ravel())
-    Q, F = len(prism_patch), len(a["diameter"])
-    rec = np.zeros((Q + F, 4 * (WALLS + 1)), np.float32)
-    guess = np.concatenate([a["prism_guess"], a["patch_guess"]])
-    rec[:, 4 * PLANE:4 * MAP2 + 4] = guess
-    rec[:Q, 4 * CONE:4 * CONE + 3] = a["cone_axis"]
-    rec[:Q, 4 * CONE + 3] = sin_of(stop)
-    rec[:Q, 4 * BALL:4 * BALL + 4] = a["ball"]
-    rec[:Q, 4 * CLEAR:4 * CLEAR + 3] = clear[:, :3]
-    rec[:Q, 4 * CLEAR + 3] = sin_of(clear[:, 3])
-    rec[:Q, 4 * INFO] = a["prism_diameter"]
-    rec[:Q, 4 * INFO + 1] = sin_of(spread)
-    bits = rec.view(np.uint32)
-    bits[:Q, 4 * INFO + 2] = (a["prism_level"].astype(np.uint32) << 16) | \
-        a["prism_local"].astype(np.uint32)
-    bits[:Q, 4 * INFO + 3] = np.asarray(prism_patch, dtype=np.uint32)
-    bits[:Q, 4 * WALLS:4 * WALLS + 3] = np.asarray(a["wall_patch"], np.uint32).reshape(Q, 3)
-    prisms = PackedRows.from_rows(rec, mi.Float)
-    face_prism = np.asarray(a["face_prism"], np.uint64)
-    if len(face_prism) and face_prism.max() >= 2 ** 29:
-        raise ValueError(f"{face_prism.max() + 1} prisms: more than the kernel's 2^29")
-    face_code = (face_prism << 3) | np.asarray(a["face_kind"], np.uint64)
-    return PatchSet(table=table,
-                    diameter=pooled(flat("diameter", Float)),
-                    neighbor=pooled(flat("neighbor", mi.UInt32)),
-                    prisms=prisms, face_code=pooled(mi.UInt32(face_code.astype(np.uint32))),
-                    prism_count=Q,
-                    patch_first=pooled(flat("patch_first", mi.UInt32)),
-                    patch_level=pooled(flat("patch_level", mi.UInt32)),
-                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
-                    scene=hull_scene, shape_count=shape_count,
-                    extent=_extent(hull_scene),
-                    frame_origin=np.zeros(3) if frame_origin is None
-                    else np.asarray(frame_origin, np.float64))
-
-
-def _extent(scene):
-    """Largest coordinate (absolute) of the bounding box of ``scene``: the scale of the
-    walk's steps (:data:`STEP_EPS`)."""
-    box = scene.bbox()
-    return float(max(max(abs(box.min[i]), abs(box.max[i])) for i in range(3)))
-
-
-def patch_set(patch_mesh, hulls, scene, Float=None) -> PatchSet:
-    """The kernel's view of one PatchMesh whose prisms ``hulls`` the :func:`hull_scene`
-    ``scene`` holds; ``Float`` (default ``mi.Float``) is the precision of the table."""
-    Float = Float or mi.Float
-    a = patch_arrays(patch_mesh, hulls)
-    return build_patch_set(patch_mesh.dr_table(Float), a, hulls.patch, scene,
-                           hulls.diameter.max(), Float)
-
-
-def local_frame_origin(vertices) -> np.ndarray:
-    """Where :class:`Tracer` puts the origin of the frame it traces in: the centre of the
-    bounding box when the mesh lies farther from the world origin than its own size (its
-    largest coordinate above its bounding-box diagonal), else the world origin itself.
-
-    Embree's float32 traversal and the kernel's float32 records (guess planes, balls) round
-    positions to the float32 spacing of their magnitude: a unit sphere at 1e5 sees steps of
-    0.008, so its prisms and early stops are off by about 1 % of its size. In a frame centred
-    on the mesh the spacing is that of the mesh's own size, wherever the mesh sits. Meshes
-    near the origin gain nothing from the shift and are traced where they are, bit for bit as
-    before."""
-    v = np.asarray(vertices, np.float64)
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    if np.abs(v).max() > np.linalg.norm(hi - lo):
-        return centre
-    return np.zeros(3)
-
-
-class Tracer:
-    """A Mitsuba scene holding the prisms of one PatchMesh, and the kernel's PatchSet.
-
-    Rays are traced in a frame centred on the mesh when it lies far from the world origin
-    (:func:`local_frame_origin`): origins are shifted in float64 before anything is rounded
-    to float32, and hit points shifted back, so the result does not depend on where the mesh
-    sits. ``hulls``, when given, are in the mesh's (world) coordinates."""
-
-    def __init__(self, patch_mesh, hulls=None, double=True):
-        from .hulls import build_hulls
-
-        self.variant = ensure_variant()
-        #: (3,) float64, the world position of the traced frame's origin
-        self.frame_origin = local_frame_origin(patch_mesh.vertices)
-        if self.frame_origin.any():
-            patch_mesh = patch_mesh.translated(-self.frame_origin)
-            hulls = hulls.translated(-self.frame_origin) if hulls is not None else None
-        self.hulls = hulls if hulls is not None else build_hulls(patch_mesh)
-        self.scene = hull_scene([self.hulls])
-        self.mesh = self.scene.shapes()[0]
-        self.Float = dr.float64_array_t(mi.Float) if double else mi.Float
-        self.Array3 = dr.float64_array_t(mi.Point3f) if double else mi.Point3f
-        self.patchset = patch_set(patch_mesh, self.hulls, self.scene, self.Float)
-
-    def intersect(self, origins, directions, tmin=0.0, tmax=np.inf, iterations=NEWTON_ITERATIONS):
-        o = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-        if o.shape != d.shape:
-            raise ValueError(f"origins {o.shape} and directions {d.shape} differ")
-        length = np.linalg.norm(d, axis=1)
-        ok = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1) & (length > 0)
-        du = np.where(ok[:, None], d / np.where(length > 0, length, 1)[:, None], [0, 0, 1])
-        o = np.where(ok[:, None], o - self.frame_origin, 0.0)
-        scale = np.where(ok, length, 1.0)
-        tmin_a = np.broadcast_to(np.asarray(tmin, float), len(o)) * scale
-        tmax_a = np.broadcast_to(np.asarray(tmax, float), len(o)) * scale
-        tmax_a = np.minimum(tmax_a, np.finfo(np.float32).max)
-
-        if len(o) == 0:
-            empty = np.zeros((0, 3))
-            return Hit(t=np.zeros(0), face=np.zeros(0, np.int64), bary=empty, point=empty,
-                       normal=empty, crossings=np.zeros(0, np.uint32),
-                       newton_iterations=np.zeros(0, np.uint32))
-        F, A3 = self.Float, self.Array3
-        res = trace(None, self.patchset, A3(o.T), A3(du.T), F(tmin_a), F(tmax_a),
-                    mi.Bool(ok), iterations)
-        hit = res.patch != INVALID
-        _, nrm, _, _ = surface_at(self.patchset, res.patch, res.b1, res.b2, hit)
-        r = res.point      # the root, on the ray (in the traced frame)
-        dr.eval(res.t, res.patch, res.b1, res.b2, r, nrm, res.crossings, res.newton_iterations)
-        mask = hit.numpy()
-        face = np.where(mask, res.patch.numpy().astype(np.int64), -1)
-        b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
-        bary = np.where(mask[:, None], np.stack([b1, b2, np.maximum(1.0 - b1 - b2, 0.0)], axis=1), 0.0)
-        t = np.where(mask, res.t.numpy().astype(np.float64) / scale, np.inf)
-        point = np.where(mask[:, None], r.numpy().T.astype(np.float64) + self.frame_origin, np.nan)
-        normal = np.where(mask[:, None], nrm.numpy().T.astype(np.float64), np.nan)
-        return Hit(t=t, face=face, bary=bary, point=point, normal=normal,
-                   crossings=res.crossings.numpy(), newton_iterations=res.newton_iterations.numpy())

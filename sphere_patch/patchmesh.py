@@ -173,15 +173,15 @@ class PatchMesh:
         """Nearest hits of rays with the smooth surface, traced directly (no tessellation).
 
         ``origins`` and ``directions`` are ``(n, 3)``; ``t`` is in units of ``directions``
-        (which need not be unit). Returns a :class:`~sphere_patch.intersect.Hit` with ``t``
+        (which need not be unit). Returns a :class:`~sphere_patch.tracer.Hit` with ``t``
         (inf where missed), ``face`` (-1 where missed), ``bary``, ``point`` and ``normal``
         (NaN where missed). Uses the Mitsuba variant that is set (``llvm_ad_rgb`` if none)."""
         return self.tracer().intersect(origins, directions, tmin, tmax)
 
     def tracer(self):
-        """The cached :class:`~sphere_patch.intersect.Tracer` (bounding prisms in an Embree
+        """The cached :class:`~sphere_patch.tracer.Tracer` (bounding prisms in an Embree
         scene) of this mesh, built on first use."""
-        from .intersect import Tracer
+        from .tracer import Tracer
         import mitsuba as mi
 
         key = mi.variant()

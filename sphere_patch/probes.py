@@ -44,7 +44,8 @@ def kernel_slips(scene, o, d):
     import mitsuba as mi
 
     from .integrator import scene_geometry
-    from .intersect import INVALID, trace
+    from .intersect import trace
+    from .records import INVALID
     from .plugins import shape_class
 
     geo = scene_geometry(scene, shape_class())

@@ -4,7 +4,7 @@ Mitsuba 3.9.1 cannot take a shape whose intersection is defined in Python, but i
 Python subclass of ``mi.Mesh``. So the shape *is* a mesh, of no area: the eight corners of the
 box around its bounding prisms (:mod:`sphere_patch.hulls`), which give Mitsuba the shape's
 bounds, and one degenerate triangle. The prisms themselves go to a Mitsuba scene of their own
-(:func:`sphere_patch.intersect.hull_scene`, in a frame centred on the shapes when they lie far
+(:func:`sphere_patch.patchset.hull_scene`, in a frame centred on the shapes when they lie far
 from the origin), where Embree finds which patches a ray may meet, and the
 ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
 surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
@@ -217,7 +217,7 @@ def make_classes(mi):
     """The shape and proxy-BSDF classes for the current Mitsuba variant (Python subclasses bind
     to one variant's base classes)."""
     from .hulls import build_hulls
-    from .intersect import local_frame_origin
+    from .patchset import local_frame_origin
 
     class ProxyBSDF(mi.BSDF):
         """Pass-through BSDF of the bounding prisms, seen only by integrators other than
@@ -322,7 +322,7 @@ def make_classes(mi):
         def _init_exact(self, name):
             """The exact mode's world mesh: bounds only; the prisms in a scene of their own."""
             # The prisms are built and traced in a frame centred on the shape when it lies
-            # far from the origin (float32 spacing of its own size; intersect.PatchSet).
+            # far from the origin (float32 spacing of its own size; patchset.PatchSet).
             self.hulls_origin = local_frame_origin(self.patch_mesh.vertices)
             self.hulls = build_hulls(self.patch_mesh.translated(-self.hulls_origin)
                                      if self.hulls_origin.any() else self.patch_mesh)
@@ -331,7 +331,7 @@ def make_classes(mi):
             # What the world scene holds of the shape: the corners of its prisms' bounding
             # box, and one degenerate triangle that no ray meets. Mitsuba takes the shape's
             # bounds from them (emitters that cover the scene use those); our integrators
-            # find the prisms in a scene of their own (intersect.hull_scene).
+            # find the prisms in a scene of their own (patchset.hull_scene).
             lo = self.hulls.vertices.min(axis=0) + self.hulls_origin
             hi = self.hulls.vertices.max(axis=0) + self.hulls_origin
             lo, hi = _float32_out(lo, -np.inf), _float32_out(hi, np.inf)

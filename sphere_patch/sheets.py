@@ -32,7 +32,7 @@ the neighbour's tilted normals, though the neighbour's surface only reaches a sl
 Where the segment provably misses every other-patch prism p that comes near q, only q's
 own sheet can cross it, and ``|d . axis_q| > sin(alpha_q)`` suffices. The proof is a
 threshold per barycentric: q's guess map x -> b (affine: the projection onto the plane of
-its sub-triangle's surface corners, :func:`sphere_patch.intersect.guess_maps`) sends p's
+its sub-triangle's surface corners, :func:`sphere_patch.records.guess_maps`) sends p's
 corners, hence all of p, to b_i <= W_i for the i that keeps p farthest; a segment whose
 two ends map to b_i > W_i for every i then misses p (``clear_q``).
 
@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .records import GUESS_MAPS, map_points
 from .tessellate import barycentric_grid
 
 #: Sampling steps per sub-triangle edge for the normal cones.
@@ -178,12 +179,9 @@ def _separated(planes, corners, margin, i, j):
 
 def _mapped_max(guess, q, corners):
     """(P, 3): the largest patch barycentrics, under prism q's guess map (the affine map
-    x -> b of :func:`sphere_patch.intersect.guess_maps`, rows ``guess[q]``), of the corners
+    x -> b of :func:`sphere_patch.records.guess_maps`, rows ``guess[q]``), of the corners
     (P, 6, 3) of other prisms."""
-    g = guess[q]
-    b1 = np.einsum("pck,pk->pc", corners, g[:, 4:7]) + g[:, 7:8]
-    b2 = np.einsum("pck,pk->pc", corners, g[:, 8:11]) + g[:, 11:12]
-    return np.stack([b1, b2, 1.0 - b1 - b2], axis=2).max(axis=1)
+    return map_points(guess[q], corners).max(axis=1)
 
 
 def sheet_spreads(a, prism_patch, blockers=()):
@@ -193,7 +191,7 @@ def sheet_spreads(a, prism_patch, blockers=()):
     thresholds W (3) on the patch barycentrics of q's guess map and alpha_q (pi/2 where q
     does not stop the walk). A segment in q whose two ends both map to b_i > W_i (i = 1..3)
     meets no other patch's prism that comes near q, so there only q's own cone alpha_q
-    counts. ``a`` holds the arrays of :func:`sphere_patch.intersect.patch_arrays` (``ball``,
+    counts. ``a`` holds the arrays of :func:`sphere_patch.patchset.patch_arrays` (``ball``,
     ``cone_axis``, ``cone_half``, ``stars``, ``planes``, ``convex``, ``corners``,
     ``prism_guess``; one mesh's or a scene's concatenated), ``prism_patch`` patch ids unique
     across the scene, ``blockers`` (lo, hi) boxes of the scene's other shapes."""
@@ -247,9 +245,25 @@ def sheet_spreads(a, prism_patch, blockers=()):
     # the kernel evaluates the maps in float32: pad by a bound on their rounding there
     g = a["prism_guess"]
     reach = np.abs(corners).max(axis=(1, 2))
-    err = [16 * 2.0 ** -24 * (np.abs(g[:, c:c + 3]).sum(axis=1) * reach + np.abs(g[:, c + 3]))
-           for c in (4, 8)]
+    err = [16 * 2.0 ** -24 * (np.abs(g[:, lin]).sum(axis=1) * reach + np.abs(g[:, const]))
+           for lin, const in GUESS_MAPS]
     clear[:, :3] += CLEAR_PAD + np.stack([err[0], err[1], err[0] + err[1]], axis=1)
     clear[:, 3] = np.where(alone & (half < MAX_SPREAD), half, never)
     return (np.where(isolated & (spread < MAX_SPREAD), spread, never),
             np.where(alone & (stop < MAX_SPREAD), stop, never), clear)
+
+
+def sin_of(angle):
+    """The sine the kernel compares |cos| with; where the walk never stops (pi/2): 2, which
+    no |cos| exceeds, even rounded."""
+    return np.where(angle < np.pi / 2, np.sin(angle), 2.0)
+
+
+def stop_fields(a, prism_patch, blockers=()):
+    """The early-stop fields of the prism records (:mod:`sphere_patch.records`: ``cone_axis``,
+    ``sin_stop``, ``ball``, ``clear``, ``sin_alpha``, ``sin_spread``) from the arrays ``a`` of
+    :func:`sphere_patch.patchset.patch_arrays`, as :func:`sheet_spreads` takes them."""
+    spread, stop, clear = sheet_spreads(a, prism_patch, blockers)
+    return {"cone_axis": a["cone_axis"], "sin_stop": sin_of(stop), "ball": a["ball"],
+            "clear": clear[:, :3], "sin_alpha": sin_of(clear[:, 3]),
+            "sin_spread": sin_of(spread)}

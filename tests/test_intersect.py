@@ -70,7 +70,7 @@ def test_first_hit_matches_dense_tessellation(spot):
     tessellation's own error, and no hit of ours lies behind a nearer surface."""
     import mitsuba as mi
 
-    from sphere_patch.intersect import ensure_variant
+    from sphere_patch.tracer import ensure_variant
     from sphere_patch.tessellate import barycentric_grid
 
     ensure_variant()
@@ -228,7 +228,7 @@ def test_bad_rays_are_misses_not_nan(ico):
 
 def test_float32_render_path_is_accurate(ico):
     """The float32 kernel that the renderer uses: hits agree with the sphere at float32 level."""
-    from sphere_patch.intersect import Tracer
+    from sphere_patch.tracer import Tracer
 
     tracer = Tracer(ico, double=False)
     rng = np.random.default_rng(7)
@@ -250,7 +250,9 @@ def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch.intersect import INVALID, Origin, Tracer, trace
+    from sphere_patch.intersect import Origin, trace
+    from sphere_patch.records import INVALID
+    from sphere_patch.tracer import Tracer
 
     m = request.getfixturevalue(name)
     tracer = Tracer(m, double=False)
