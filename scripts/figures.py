@@ -4,7 +4,7 @@
     .venv/bin/python scripts/figures.py --cases torus,spot --resolution 160x120 --spp 16
     .venv/bin/python scripts/figures.py --workers 2          # panels as tasks on a local Dask cluster
 
-For each case it runs the pipeline of ``sphere-patch compare`` (sphere_patch/compare.py) into
+For each case it runs the pipeline of ``sphere-patch compare`` (sphere_patch/study/compare.py) into
 ``out/compare/<case>/`` (EXRs, full-size PNGs, summary.json), then copies its figures into
 ``docs/gallery/`` as palette PNGs (small enough to commit, under ~300 KB each) and writes
 ``docs/gallery/summary.json`` (every number) and ``docs/gallery/summary.md`` (the per-case
@@ -19,7 +19,7 @@ import sys
 import time
 
 import sphere_patch  # noqa: F401  (before mitsuba)
-from sphere_patch.compare import compare, summary_lines
+from sphere_patch.study.compare import compare, summary_lines
 from sphere_patch.errors import SpherePatchError
 from sphere_patch.tasks import add_options, runner_from_args
 

@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/make_scenes.py
 
-The Table 1 surfaces come from sphere_patch.references (the accuracy study's generators), so
+The Table 1 surfaces come from sphere_patch.study.references (the accuracy study's generators), so
 the scenes render exactly the meshes that the accuracy table measures. The XML scenes in
 scenes/ are written by hand and refer to these files."""
 
@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 
 import sphere_patch  # noqa: F401
-from sphere_patch import references as refs
+from sphere_patch.study import references as refs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(ROOT, "scenes", "meshes")

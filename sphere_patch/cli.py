@@ -15,8 +15,8 @@ import time
 import numpy as np
 
 #: Modules that contribute subcommands, in the order they appear in ``--help``.
-COMMANDS = ("sphere_patch.cli", "sphere_patch.accuracy", "sphere_patch.render",
-            "sphere_patch.compare")
+COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.render",
+            "sphere_patch.study.compare")
 
 
 def _info(args):

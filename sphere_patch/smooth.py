@@ -16,12 +16,12 @@ This construction keeps the guide field and changes what is found on the guide l
     see :func:`vertex_quadrics`). The vertex function is the paper's interpolating sphere
     with that curvature, ``Q_i(x) = kappa(w) |x - p_i|^2 - 2 n_i.(x - p_i)``,
     ``kappa(w) = II_i(w, w) / |w|^2``, w the tangential part of x - p_i (every normal section
-    a circle: "dupin"; a quadric variant is kept for comparison). Per edge end, a rank-1 term
+    a circle, as Dupin's indicatrix of a sphere). Per edge end, a rank-1 term
     ``rho (v.x)^2`` added to the form makes the section towards the other end exactly the
     support circle. On a sphere every k_ij is -1/R, rho = 0 and Q_i is the sphere.
 *edge function*
     ``F_e(x) = (1 - S(l)) Q_i(x) + S(l) Q_j(x)`` for edge i -> j, ``l = (x - p_i).e / |e|^2``
-    (the 3D projection onto the edge), S linear (default) or the clamped smoothstep. A
+    (the 3D projection onto the edge). A
     function of 3D position built from the edge's data alone: both faces of the edge see the
     same function. It vanishes at p_i and p_j with gradient ``-2 n_i``, ``-2 n_j`` there.
 *face function and surface point*
@@ -41,6 +41,10 @@ Derivatives are analytic: the root t is found by a quadratic first guess and New
 values; then ``dt/db = -(dF/db) / (dF/dt)`` at fixed t (implicit function theorem), with
 ``dF/db`` carried through by a small forward-mode jet (:class:`_J`), so the code stays generic
 over Dr.Jit float32/float64 and every backend, and needs no AD inside symbolic loops.
+
+The variants tried before this one (a quadric vertex function, no rank-1 term, a smoothstep
+edge blend) and how they measured are in the README (*Smooth variant*); the script
+``scripts/smooth_variants.py`` reproduces that table.
 """
 
 from __future__ import annotations
@@ -59,19 +63,6 @@ METHOD_NAME = "smooth"
 
 #: Newton steps on the guide line after the quadratic first guess (exact on spheres at once).
 NEWTON_STEPS = 2
-
-#: The vertex function: "dupin" (every normal section a circle of curvature II(w, w), the
-#: paper's interpolating sphere with Euler's formula for its curvature) or "quadric"
-#: (``(x - p)^T (II + H n n^T) (x - p) - 2 n.(x - p)``).
-VERTEX_MODEL = "dupin"
-
-#: How an edge function blends its two corners' functions along the edge: "smoothstep"
-#: (clamped 3 l^2 - 2 l^3) or "linear" (l).
-EDGE_BLEND = "linear"
-
-#: Per-edge rank-1 correction of the corner forms (so that edge curves follow the support
-#: circles through both ends).
-RANK1_CORRECTION = True
 
 #: Relative weight of the isotropy prior in the per-vertex fit: it only decides directions the
 #: edges leave undetermined (two edges at a vertex) and is zero for isotropic data (spheres).
@@ -95,7 +86,7 @@ def _tangent_frames(n):
     return u1, u2
 
 
-def vertex_quadrics(vertices, faces, normals, valid=None, model=None):
+def vertex_quadrics(vertices, faces, normals, valid=None):
     """Per-vertex second fundamental forms, fitted to the support spheres of all edges at the
     vertex: ``(II, H, abd, u1, u2)`` with ``II`` (V, 3, 3) the form embedded in 3D
     (``a u1u1^T + b (u1u2^T + u2u1^T) + d u2u2^T``, zero along n), ``H = (a + d)/2``.
@@ -103,11 +94,9 @@ def vertex_quadrics(vertices, faces, normals, valid=None, model=None):
     Least squares over the directed edges i -> j of the valid faces, of
     ``II(w, w) / |w|^2 = k_ij`` (w the chord's projection on the tangent plane: Euler's formula;
     the vertex function's normal section towards p_j is the support circle exactly when it
-    holds) for ``model="dupin"``, or of ``ê^T (II + H n n^T) ê = k_ij`` (ê the chord's
-    direction: the quadric passes through p_j) for ``model="quadric"``; plus a tiny isotropy
+    holds); plus a tiny isotropy
     prior ``(a - d)^2 + 4 b^2`` that only decides what the edges leave open (two edges at a
     vertex). Isotropic data (a sphere: every k_ij = -1/R) give ``II = -(I - n n^T)/R``."""
-    model = VERTEX_MODEL if model is None else model
     v = np.asarray(vertices, np.float64)
     n = np.asarray(normals, np.float64)
     f = np.asarray(faces)
@@ -129,11 +118,7 @@ def vertex_quadrics(vertices, faces, normals, valid=None, model=None):
     ok = (ee > 0) & (tt > 1e-24 * ee)
     src, e, ee, c1, c2, cn, tt = src[ok], e[ok], ee[ok], c1[ok], c2[ok], cn[ok], tt[ok]
     k = 2.0 * cn / ee
-    if model == "quadric":
-        rows = np.stack([c1 * c1 + 0.5 * cn * cn, 2.0 * c1 * c2, c2 * c2 + 0.5 * cn * cn],
-                        axis=1) / ee[:, None]
-    else:
-        rows = np.stack([c1 * c1, 2.0 * c1 * c2, c2 * c2], axis=1) / tt[:, None]
+    rows = np.stack([c1 * c1, 2.0 * c1 * c2, c2 * c2], axis=1) / tt[:, None]
     M = np.zeros((V, 3, 3))
     rhs = np.zeros((V, 3))
     np.add.at(M, src, rows[:, :, None] * rows[:, None, :])
@@ -154,18 +139,19 @@ def vertex_quadrics(vertices, faces, normals, valid=None, model=None):
     return II, H, abd, u1, u2
 
 
-#: Field names of the per-face table. p, n: (F, 3, 3); A: (F, 3, 6), the vertex forms II
-#: (symmetric, order xx yy zz xy xz yz); H: (F, 3) their mean curvatures; inv_ee: (F, 3),
-#: 1 / |p_{k+2} - p_{k+1}|^2 of the edge opposite corner k.
-TABLE_FIELDS = ("p", "n", "A", "H", "inv_ee")
+#: Field names of the per-face table, in storage order (:class:`SmoothTable`). p, n:
+#: (F, 3, 3); A: (F, 3, 6), the vertex forms II (symmetric, order xx yy zz xy xz yz); H:
+#: (F, 3) their mean curvatures; inv_ee: (F, 3), 1 / |p_{k+2} - p_{k+1}|^2 of the edge
+#: opposite corner k; rho: (F, 3, 2) and v: (F, 3, 2, 3), the rank-1 term of each end of
+#: edge k (its size and unit direction).
+TABLE_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
 
 
 def smooth_table(vertices, faces, normals, valid=None):
     """Per-face constants of the ``smooth`` construction (dict of float64 arrays, see
     :data:`TABLE_FIELDS`). Faces with ``valid`` False get zero normals and forms: their
     patch is the flat triangle."""
-    model = VERTEX_MODEL
-    II, H, _, _, _ = vertex_quadrics(vertices, faces, normals, valid, model=model)
+    II, H, _, _, _ = vertex_quadrics(vertices, faces, normals, valid)
     p = np.asarray(vertices, np.float64)[faces]
     n = np.asarray(normals, np.float64)[faces].copy()
     Af = np.stack([II[:, r, c] for r, c in _SYM], axis=-1)[faces]       # (F, 3, 6)
@@ -186,19 +172,13 @@ def smooth_table(vertices, faces, normals, valid=None):
             en = np.einsum("fk,fk->f", ed, ni)
             with np.errstate(divide="ignore", invalid="ignore"):
                 k = 2.0 * en / L2
-                if model == "quadric":
-                    w = ed / np.sqrt(L2)[:, None]
-                    form = np.einsum("fa,fab,fb->f", w, IIf[:, i], w) + Hf[:, i] * (en * en / L2)
-                else:
-                    et = ed - en[:, None] * ni
-                    w = et / np.linalg.norm(et, axis=1, keepdims=True)
-                    form = np.einsum("fa,fab,fb->f", w, IIf[:, i], w)
+                et = ed - en[:, None] * ni
+                w = et / np.linalg.norm(et, axis=1, keepdims=True)
+                form = np.einsum("fa,fab,fb->f", w, IIf[:, i], w)
                 r = k - form
             good = np.isfinite(r) & np.all(np.isfinite(w), axis=1)
             rho[:, kk, end] = np.where(good, r, 0.0)
             vdir[:, kk, end] = np.where(good[:, None], w, 0.0)
-    if not RANK1_CORRECTION:
-        rho[:] = 0.0
     if valid is not None:
         bad = ~np.asarray(valid, bool)
         n[bad] = 0.0
@@ -273,22 +253,6 @@ def _symv_j(A, x):
 # Dr.Jit evaluation
 
 
-def _blend(l):
-    """The edge blend S(l) with S', S'': clamped smoothstep or linear (:data:`EDGE_BLEND`)."""
-    if EDGE_BLEND == "linear":
-        return l, 1.0, 0.0
-    return _smoothstep(l)
-
-
-def _smoothstep(l):
-    """Clamped smoothstep S(l) = 3 l^2 - 2 l^3 on [0, 1], with S' and S'' (C1 overall)."""
-    import drjit as dr
-
-    c = dr.clip(l, 0.0, 1.0)
-    inside = (l > 0.0) & (l < 1.0)
-    return c * c * (3.0 - 2.0 * c), 6.0 * c * (1.0 - c), dr.select(inside, 6.0 - 12.0 * c, 0.0)
-
-
 def _jdiv(a, b):
     """Jet quotient a / b."""
     q = a.v / b.v
@@ -303,7 +267,7 @@ def _poly(c, t):
     return out
 
 
-def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
+def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
     weight from corner 3 to corner 1): same conventions as
     :func:`sphere_patch.surface.surface_jet`. Returns ``(r, dr1, dr2)`` (None, None without
@@ -315,8 +279,6 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
     import drjit as dr
 
     steps = NEWTON_STEPS if newton_steps is None else newton_steps
-    model = VERTEX_MODEL if model is None else model
-    dupin = model != "quadric"
     dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
     P, N = patch.p, patch.n
     bv = [b1, b2, 1.0 - b1 - b2]
@@ -335,12 +297,7 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
         ic = [_dot(d, _symv_j(patch.A[i], d)), 2.0 * _dot(d, Ig), _dot(g, Ig)]
         nx = [_dot(d, N[i]), _dot(g, N[i])]
         sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
-        if dupin:
-            T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
-        else:
-            ic = [ic[0] + nx[0] * nx[0] * patch.H[i], ic[1] + 2.0 * nx[0] * nx[1] * patch.H[i],
-                  ic[2] + nx[1] * nx[1] * patch.H[i]]
-            T = None
+        T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
         corner.append((d, ic, nx, sq, T, patch.H[i]))
 
     # Edges: e opposite corner kk runs from corner i = kk+1 to j = kk+2; l(t) = l0 + l1 t;
@@ -384,8 +341,6 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
                ic[1].v + 2.0 * ic[2].v * t + 2.0 * rho * v1 * vt,
                2.0 * ic[2].v + 2.0 * rho * v1 * v1]
         n0 = nx[0].v + nx[1].v * t
-        if not dupin:
-            return [num[0] - 2.0 * n0, num[1] - 2.0 * nx[1].v, num[2]][:order + 1]
         s = [_poly([x.v for x in sq], t), sq[1].v + 2.0 * sq[2].v * t, 2.0 * sq[2].v]
         dn = [_poly([x.v for x in T], t), T[1].v + 2.0 * T[2].v * t, 2.0 * T[2].v]
         ok = dn[0] > 1e-30 * s[0]
@@ -404,12 +359,13 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
         for kk, (l0, l1, ends) in enumerate(edges):
             qi = q_end(*ends[0], t, order)
             qj = q_end(*ends[1], t, order)
-            S, S1, S2 = _blend(l0.v + l1.v * t)
+            # the linear blend S(l) = l, S' = 1, S'' = 0
+            S, S1 = l0.v + l1.v * t, 1.0
             L1 = l1.v
             D = [y - x for x, y in zip(qi, qj)]
             fe = [qi[0] + S * D[0], qi[1] + S1 * L1 * D[0] + S * D[1]]
             if order > 1:
-                fe.append(qi[2] + S2 * L1 * L1 * D[0] + 2.0 * S1 * L1 * D[1] + S * D[2])
+                fe.append(qi[2] + 2.0 * S1 * L1 * D[1] + S * D[2])
             F = [f + W[kk].v * x for f, x in zip(F, fe)]
         return F
 
@@ -438,8 +394,6 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
         vt = vx[0] + vx[1] * t
         num = _poly(ic, t) + vt * vt * rho
         n0 = nx[0] + nx[1] * t
-        if not dupin:
-            return num - 2.0 * n0
         dn = _poly(T, t)
         s = _poly(sq, t)
         ok = dn.v > 1e-30 * s.v
@@ -452,7 +406,7 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None, model=None):
         qi = q_jet(*ends[0], t)
         qj = q_jet(*ends[1], t)
         l = l0 + l1 * t
-        S, S1, _ = _blend(l.v)
+        S, S1 = l.v, 1.0
         term = W[kk] * (qi + _J(S, [S1 * x for x in l.d]) * (qj - qi))
         Fb = term if Fb is None else Fb + term
     # dF/dt from the last Newton step (t moved by less than the step's own size since).
@@ -514,37 +468,3 @@ class SmoothTable:
 
 
 _surface.CONSTRUCTIONS[METHOD_NAME] = (smooth_table, SmoothTable)
-
-
-# --------------------------------------------------------------------------------------
-# Accuracy-study evaluator
-
-
-def _register_method():
-    from . import methods as _methods
-
-    class Smooth(_methods.Method):
-        """The tangent-continuous variant (:mod:`sphere_patch.smooth`), evaluated by a
-        PatchMesh with ``method="smooth"`` over the same prepared mesh."""
-
-        name = METHOD_NAME
-        label = "tangent-continuous spherical interpolation (smooth)"
-
-        def __init__(self, mesh):
-            super().__init__(mesh)
-            from .patchmesh import PatchMesh
-
-            self.smooth = (mesh if getattr(mesh, "method", None) == METHOD_NAME else
-                           PatchMesh(None, None, method=METHOD_NAME, _prepared=mesh.prepared))
-
-        def evaluate(self, face_ids, bary):
-            return self.smooth.evaluate(np.asarray(face_ids), np.asarray(bary, np.float64))
-
-        def normal(self, face_ids, bary):
-            return self.smooth.normal(np.asarray(face_ids), np.asarray(bary, np.float64))
-
-    _methods.register_method(Smooth)
-    return Smooth
-
-
-Smooth = _register_method()

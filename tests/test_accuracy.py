@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp  # noqa: F401  (configures Dr.Jit before anything else uses it)
-from sphere_patch import accuracy as acc
-from sphere_patch import methods as me
-from sphere_patch import references as refs
+from sphere_patch.study import accuracy as acc
+from sphere_patch.study import methods as me
+from sphere_patch.study import references as refs
 
 
 def _surface_points(ref, n, rng):

@@ -13,7 +13,7 @@ import sphere_patch as sp
 from conftest import ROOT
 
 mi = pytest.importorskip("mitsuba")
-from sphere_patch import compare as cmp  # noqa: E402
+from sphere_patch.study import compare as cmp  # noqa: E402
 
 SCENE = os.path.join(ROOT, "scenes", "icosphere.xml")
 FIGURES = ("side_by_side.png", "crop_silhouette.png", "crop_shadow.png", "difference.png",
@@ -70,7 +70,7 @@ def test_smooth_surface_is_the_sphere_within_noise_and_flat_is_not(ico_run):
 
 
 def test_references_are_recognised():
-    from sphere_patch import references as refs
+    from sphere_patch.study import references as refs
     from sphere_patch.patchmesh import PatchMesh
 
     def ref_of(v, f, n):
@@ -89,8 +89,8 @@ def test_references_are_recognised():
 
 def test_tessellation_is_watertight_and_on_the_method_surface():
     import trimesh
-    from sphere_patch import methods
-    from sphere_patch import references as refs
+    from sphere_patch.study import methods
+    from sphere_patch.study import references as refs
     from sphere_patch.patchmesh import PatchMesh
 
     pm = PatchMesh(*refs.Torus().mesh(0))

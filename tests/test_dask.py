@@ -171,7 +171,7 @@ def test_a_cluster_run_interrupted_resumes_here_exactly(runner, reference, tmp_p
 def test_compare_panels_as_tasks_match_the_single_process(runner, tmp_path):
     import OpenEXR
 
-    from sphere_patch.compare import compare
+    from sphere_patch.study.compare import compare
 
     kw = dict(panels=("flat", "paper_true", "reference"), resolution=(32, 24), spp=4, passes=2,
               ss=1, progress=None)

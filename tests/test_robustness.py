@@ -172,7 +172,7 @@ def test_crease_tangents_are_the_derivatives(fandisk):
 
 
 def test_cone_apex_no_crack_and_straight_slant_edges():
-    from sphere_patch import references as refs
+    from sphere_patch.study import references as refs
 
     ref = refs.Cone(apex="faces")
     v, f, n = ref.mesh(0)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch import accuracy as acc
-from sphere_patch import methods as _methods
-from sphere_patch import references as refs
+from sphere_patch.study import accuracy as acc
+from sphere_patch.study import methods as _methods
+from sphere_patch.study import references as refs
 
 from conftest import icosphere
 from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples

@@ -17,6 +17,7 @@ runs on identical input. Registered methods (:data:`METHODS`):
 ``phong``  Phong tessellation (Boubekeur & Alexa 2008), shape factor ``a = 3/4``.
 ``pn``     curved PN triangles (Vlachos et al. 2001), cubic geometry.
 ``paper``  the spherical interpolation of Gusyatin & Gusyatin (2013): the PatchMesh itself.
+``smooth`` its tangent-continuous variant (:mod:`sphere_patch.smooth`).
 
 More can be added with :func:`register_method` (a class taking the PatchMesh).
 """
@@ -25,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Method", "Flat", "Phong", "PN", "Paper", "METHODS", "register_method", "build",
+__all__ = ["Method", "Flat", "Phong", "PN", "Paper", "Smooth", "METHODS", "register_method", "build",
            "available", "guide_vector"]
 
 
@@ -185,6 +186,28 @@ class Paper(Method):
         return self.mesh.normal(np.asarray(face_ids), np.asarray(bary, dtype=np.float64))
 
 
+class Smooth(Method):
+    """The tangent-continuous variant (:mod:`sphere_patch.smooth`), evaluated by a
+    PatchMesh with ``method="smooth"`` over the same prepared mesh."""
+
+    name = "smooth"
+    label = "tangent-continuous spherical interpolation (smooth)"
+
+    def __init__(self, mesh):
+        super().__init__(mesh)
+        from ..patchmesh import PatchMesh
+        from ..smooth import METHOD_NAME
+
+        self.smooth = (mesh if getattr(mesh, "method", None) == METHOD_NAME else
+                       PatchMesh(None, None, method=METHOD_NAME, _prepared=mesh.prepared))
+
+    def evaluate(self, face_ids, bary):
+        return self.smooth.evaluate(np.asarray(face_ids), np.asarray(bary, np.float64))
+
+    def normal(self, face_ids, bary):
+        return self.smooth.normal(np.asarray(face_ids), np.asarray(bary, np.float64))
+
+
 #: name -> class taking a PatchMesh. Order is the order of rows in the accuracy table.
 METHODS: dict = {}
 
@@ -195,7 +218,7 @@ def register_method(cls, name: str | None = None):
     return cls
 
 
-for _cls in (Paper, Flat, Phong, PN):
+for _cls in (Paper, Flat, Phong, PN, Smooth):
     register_method(_cls)
 
 

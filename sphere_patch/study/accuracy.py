@@ -60,7 +60,7 @@ def angle_deg(a, b):
 def face_samples(face_count, steps):
     """``(face_ids, bary)`` of the barycentric grid with ``steps`` steps per edge on every face:
     (steps + 1)(steps + 2)/2 points per face."""
-    from .tessellate import barycentric_grid
+    from ..tessellate import barycentric_grid
 
     ij, _ = barycentric_grid(steps)
     b = np.stack([ij[:, 0], ij[:, 1], steps - ij[:, 0] - ij[:, 1]], axis=1) / steps
@@ -72,7 +72,7 @@ def edge_samples(prepared, steps):
     """Points along every interior edge, seen from both faces: ``(face_a, bary_a, face_b,
     bary_b)``, each (E * (steps + 1), ...). Edges are matched by vertex position, so corners
     split on purpose (different normals at one position) still pair up."""
-    from .mesh import interior_edges
+    from ..mesh import interior_edges
 
     _, pos_id = np.unique(prepared.vertices, axis=0, return_inverse=True)
     pos_faces = pos_id.ravel()[prepared.faces]
@@ -169,7 +169,7 @@ def study(steps=40, levels=4, methods=None, surfaces=None, keep_torus=False, pro
     and, with ``keep_torus``, ``_torus`` (per-point arrays at level 0 for the heat map)."""
     from . import methods as _methods
     from . import references as _refs
-    from .patchmesh import PatchMesh
+    from ..patchmesh import PatchMesh
 
     names = list(methods or _methods.available())
     refs = [r for r in _refs.REFERENCES() if surfaces is None or r.name in surfaces]
@@ -325,7 +325,7 @@ def write_figures(result, directory):
     from matplotlib.tri import Triangulation
 
     from .references import Torus
-    from .tessellate import barycentric_grid
+    from ..tessellate import barycentric_grid
 
     os.makedirs(directory, exist_ok=True)
     paths = []
@@ -413,7 +413,7 @@ def write_figures(result, directory):
 
 def _run(args):
     from . import methods as _methods
-    from .errors import SpherePatchError
+    from ..errors import SpherePatchError
 
     names = args.methods.split(",") if args.methods else None
     if names:

@@ -43,7 +43,7 @@ import time
 
 import numpy as np
 
-from .errors import SpherePatchError
+from ..errors import SpherePatchError
 
 #: key -> (label, kind). Order is the order of the panels in every figure.
 PANELS = {
@@ -78,7 +78,7 @@ class Case:
 def _mi():
     import mitsuba as mi
 
-    from . import plugins
+    from .. import plugins
     if mi.variant() is None or mi.variant().startswith("scalar"):
         mi.set_variant("llvm_ad_rgb")
     plugins.register()
@@ -87,7 +87,7 @@ def _mi():
 
 def scene_case(path, resolution=None, spp=None):
     """The case of an XML scene: its spherepatch shapes become the compared objects."""
-    from .render import load_scene
+    from ..render import load_scene
 
     mi = _mi()
     scene = load_scene(path, mi.variant(), spp, resolution)
@@ -112,8 +112,8 @@ def mesh_case(path, resolution=(320, 240), up="y", normals="file"):
     """A default studio scene around a bare mesh file: the mesh is centred, scaled to a
     bounding sphere of radius 1 (``up`` axis turned to +z) and set on a floor; one area light
     and a dim sky; a neutral rough-plastic BSDF."""
-    from . import mesh as _mesh
-    from .shape import world_patch_mesh
+    from .. import mesh as _mesh
+    from ..shape import world_patch_mesh
 
     mi = _mi()
     prep = _mesh.load(path, normals=normals)
@@ -201,7 +201,7 @@ class CaseSpec:
     def load(self, shipped=None):
         """The case, once per process; from this process's copy of ``shipped``
         (:func:`sphere_patch.tasks.ship`) when given."""
-        from .tasks import cached, unpack
+        from ..tasks import cached, unpack
 
         if shipped is not None:
             return dataclasses.replace(self, source=unpack(shipped)).load()
@@ -285,11 +285,11 @@ def auto_segments(face_count, budget=160_000, lo=2, hi=32):
 
 
 def tessellation(patch_mesh, method, segments):
-    """``(V, F, N)``: the surface of ``method`` (a :mod:`sphere_patch.methods` evaluator) on
+    """``(V, F, N)``: the surface of ``method`` (a :mod:`sphere_patch.study.methods` evaluator) on
     a barycentric grid of ``segments`` per edge, points shared between faces evaluated once
     (crack-free grid keys), normals the surface's own."""
     from . import methods
-    from .tessellate import grid_points
+    from ..tessellate import grid_points
 
     ev = methods.build(method, patch_mesh)
     prep = patch_mesh.prepared
@@ -360,7 +360,7 @@ def panel_objects(mi, case, panel, tmpdir, segments=None):
 
 def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     """``(pass stack (P, H, W, 3) float32, info)``."""
-    from .render import render_pass
+    from ..render import render_pass
 
     objs, integrator, info = panel_objects(mi, case, panel, tmpdir, segments)
     d = {"type": "scene", "integrator": integrator, "sensor": case.sensor}
@@ -423,7 +423,7 @@ def coverage(mi, case, panel, rays, tmpdir, segments=None):
     h, w, n, _ = o.shape
     kind = PANELS[panel][1]
     if kind == "patch":
-        from .patchmesh import PatchMesh
+        from ..patchmesh import PatchMesh
         method = panel.split("_")[0]
         hit = np.zeros(h * w * n, bool)
         for pm, _ in case.objects:
@@ -659,8 +659,8 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
     bar over all their passes and a line per finished panel (``progress=None``: neither);
     ``ship``: send the source's files with the tasks (:func:`sphere_patch.tasks.ship`).
     Returns the summary dict."""
-    from .render import merge, write_exr
-    from .tasks import Progress, check_count, open_runner, ship as ship_files
+    from ..render import merge, write_exr
+    from ..tasks import Progress, check_count, open_runner, ship as ship_files
 
     check_count("--spp", spp)
     check_count("--passes", passes, 2)      # the noise estimates need two passes
@@ -772,8 +772,8 @@ def summary_lines(summary):
 
 
 def _cmd(args):
-    from .render import parse_resolution
-    from .tasks import runner_from_args
+    from ..render import parse_resolution
+    from ..tasks import runner_from_args
 
     res = parse_resolution(args.resolution)
     panels = tuple(args.panels.split(",")) if args.panels else DEFAULT_PANELS
@@ -790,7 +790,7 @@ def _cmd(args):
 
 
 def register(sub):
-    from .tasks import add_options
+    from ..tasks import add_options
 
     p = sub.add_parser("compare", help="render the smooth surface beside flat, vertex-normal, "
                                        "Phong, PN and the exact surface")
