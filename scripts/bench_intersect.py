@@ -45,12 +45,9 @@ def torus_mesh(major=2.0, minor=1.0, n_ring=12, n_tube=8):
 
 
 def native_scene(mi, vertices, faces):
-    mesh = mi.Mesh("m", len(vertices), len(faces))
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
-    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
-    params.update()
-    return mi.load_dict({"type": "scene", "m": mesh})
+    from sphere_patch.geometry import mitsuba_mesh
+
+    return mi.load_dict({"type": "scene", "m": mitsuba_mesh("m", vertices, faces)})
 
 
 def random_rays(rng, lo, hi, n):

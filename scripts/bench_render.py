@@ -65,12 +65,9 @@ def native_mesh(mi, vertices, faces, normals, to_world):
     v = vertices @ M[:3, :3].T + M[:3, 3]
     n = normals @ np.linalg.inv(M[:3, :3])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    mesh = mi.Mesh("spot", len(v), len(faces), has_vertex_normals=True)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(v.astype(np.float32).ravel())
-    p["vertex_normals"] = mi.Float(n.astype(np.float32).ravel())
-    p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
-    p.update()
+    from sphere_patch.geometry import mitsuba_mesh
+
+    mesh = mitsuba_mesh("spot", v, faces, n)
     mesh.set_bsdf(mi.load_dict(BSDF))
     return mesh
 

@@ -21,9 +21,10 @@ COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.ren
 
 def _info(args):
     from . import mesh as _mesh
+    from . import topology as _topology
 
     prep = _mesh.load(args.mesh, normals=args.normals)
-    topo = _mesh.edge_topology(prep.faces, prep.valid)
+    topo = _topology.edge_topology(prep.faces, prep.valid)
     lo, hi = prep.vertices.min(axis=0), prep.vertices.max(axis=0)
     rows = [
         ("file", prep.source),

@@ -34,23 +34,12 @@ import dataclasses
 import numpy as np
 
 
+from .geometry import corner_angles, unit_face_normals
+from .topology import face_edges, position_ids, position_interior_edges
+
+
 # --------------------------------------------------------------------------------------
-# Topology by position (NumPy)
-
-
-def position_ids(vertices):
-    """Id of each vertex's position (bit-identical coordinates share one), (V,)."""
-    _, pos = np.unique(vertices, axis=0, return_inverse=True)
-    return pos.ravel()
-
-
-def face_edges(faces, valid=None):
-    """Face-edge slots of the valid faces: ``(face (S,), local (S,), a (S,), b (S,))`` with
-    edge ``local`` joining corners local and local+1 (vertex ids a and b)."""
-    fid = np.arange(len(faces)) if valid is None else np.flatnonzero(valid)
-    f = faces[fid]
-    return (np.repeat(fid, 3), np.tile(np.arange(3), len(fid)), f.reshape(-1),
-            np.roll(f, -1, axis=1).reshape(-1))
+# Sharp-edge flags (NumPy)
 
 
 def sharp_edges(vertices, faces, valid=None, boundaries=False):
@@ -83,42 +72,10 @@ def sharp_edges(vertices, faces, valid=None, boundaries=False):
     return sharp
 
 
-def position_interior_edges(vertices, faces, valid=None):
-    """Like :func:`sphere_patch.mesh.interior_edges`, but edges are matched by *position*, so
-    that the two sides of a split (sharp) edge pair up: ``(faces (E, 2), local (E, 2),
-    start (E, 2))``, with ``start[:, s]`` the vertex id at the edge's lower position as seen
-    by face s. Edges used by exactly two faces only."""
-    face, local, a, b = face_edges(faces, valid)
-    pos = position_ids(vertices)
-    pa, pb = pos[a], pos[b]
-    key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
-    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    twice = np.flatnonzero(count[inv] == 2)
-    order = np.argsort(inv[twice], kind="stable")
-    idx = twice[order].reshape(-1, 2)
-    start = np.where(pa[idx] <= pb[idx], a[idx], b[idx])
-    return face[idx], local[idx], start
-
-
 # --------------------------------------------------------------------------------------
 # Crease splitting (NumPy)
 
 
-def unit_face_normals(vertices, faces):
-    cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                     vertices[faces[:, 2]] - vertices[faces[:, 0]])
-    length = np.linalg.norm(cross, axis=1)
-    return cross / np.where(length > 0, length, 1.0)[:, None], length
-
-
-def corner_angles(vertices, faces):
-    """Interior angle of every corner, (F, 3); 0 for degenerate corners."""
-    p = vertices[faces]
-    u = np.roll(p, -1, axis=1) - p
-    w = np.roll(p, -2, axis=1) - p
-    cross = np.linalg.norm(np.cross(u, w), axis=2)
-    return np.arctan2(cross, np.einsum("fik,fik->fi", u, w))
 
 
 def split_creases(vertices, faces, normals, valid, crease_angle):

@@ -2,7 +2,7 @@
 
 In guide-field coordinates a point is ``X(b, s) = p(b) + s vg(b)`` (METHOD.md section 4), and a
 patch is the graph ``s = h(b)`` over its triangle. Each patch is cut into ``k x k``
-sub-triangles (the barycentric grid of :func:`~sphere_patch.tessellate.barycentric_grid`),
+sub-triangles (the barycentric grid of :func:`~sphere_patch.geometry.barycentric_grid`),
 and each sub-triangle gets a thin prism around its piece of the surface:
 
 * its corners lie on the guide lines of the grid points, at ``s = h(b_v) - delta_minus_v``
@@ -37,7 +37,7 @@ import dataclasses
 
 import numpy as np
 
-from .tessellate import barycentric_grid
+from .geometry import barycentric_grid, grid_bary, grid_weights, triangle_normals, unit
 
 #: Triangles of a prism, as indices into its 6 corners (0-2 bottom B_i, 3-5 top T_i), for the
 #: two caps, wound outwards. Walls are added per edge with the outer diagonal.
@@ -155,8 +155,7 @@ def offset_samples(patch_mesh, steps, fids=None, chunk=CHUNK_FACES):
     Evaluated ``chunk`` faces at a time, which bounds the memory of one Dr.Jit launch (a
     million-triangle mesh would otherwise need tens of GiB at once)."""
     fids = np.flatnonzero(patch_mesh.valid) if fids is None else np.asarray(fids)
-    ij, _ = barycentric_grid(steps)
-    bary = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps
+    bary = grid_bary(steps)
     G = len(bary)
     h = np.empty((len(fids), G))
     for a in range(0, len(fids), chunk):   # chunks of faces, not a loop over faces
@@ -185,8 +184,7 @@ def sub_triangles(k, samples):
     lookup = -np.ones((S + 1, S + 1), dtype=np.int64)
     lookup[ij_fine[:, 0], ij_fine[:, 1]] = np.arange(len(ij_fine))
     ij_k, tris = barycentric_grid(k)
-    ij_m, _ = barycentric_grid(samples)
-    lam = np.stack([ij_m[:, 0], ij_m[:, 1], samples - ij_m.sum(axis=1)], axis=1)   # (M, 3) ints
+    lam = grid_weights(samples)                                    # (M, 3) ints
     C = ij_k[tris]                                                  # (T, 3, 2) k-grid steps
     fine_ij = np.einsum("ma,tac->tmc", lam, C)                      # steps on the fine grid
     fine = lookup[fine_ij[..., 0], fine_ij[..., 1]]
@@ -194,21 +192,17 @@ def sub_triangles(k, samples):
     return corners, fine, lam / samples
 
 
-def _unit(v):
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-300)
-
-
 def _mitred_offset(corners, amount):
     """Move the 6 corners of each prism so that each of its faces moves outwards by
     ``amount`` (P,) (the three face planes meeting at a corner each move by that much)."""
     B, T = corners[:, :3], corners[:, 3:]
     centre = corners.mean(axis=1)
-    cap_t = _unit(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]))
-    cap_b = -_unit(np.cross(B[:, 1] - B[:, 0], B[:, 2] - B[:, 0]))
+    cap_t = unit(triangle_normals(T))
+    cap_b = -unit(triangle_normals(B))
     wall = []
     for a in range(3):                          # wall over edge (a, a+1): diagonals' cross
         b = (a + 1) % 3
-        w = _unit(np.cross(T[:, b] - B[:, a], T[:, a] - B[:, b]))
+        w = unit(np.cross(T[:, b] - B[:, a], T[:, a] - B[:, b]))
         mid = 0.25 * (B[:, a] + B[:, b] + T[:, a] + T[:, b])
         w *= np.where(np.einsum("pk,pk->p", w, mid - centre) < 0, -1.0, 1.0)[:, None]
         wall.append(w)
@@ -225,7 +219,7 @@ def _mitred_offset(corners, amount):
         # allow that up to MAX_MITRE; a degenerate corner is pushed away from the centre.
         length = np.linalg.norm(u, axis=1, keepdims=True)
         u = np.where(length > MAX_MITRE, MAX_MITRE * u / np.maximum(length, 1e-300), u)
-        u[~ok] = MAX_MITRE * _unit(corners[~ok, c] - centre[~ok])
+        u[~ok] = MAX_MITRE * unit(corners[~ok, c] - centre[~ok])
         out[:, c] += amount[:, None] * u
     return out
 
@@ -253,8 +247,8 @@ def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
     if subdivisions is None and np.sum(ks ** 2) > MAX_PRISMS:
         ks[:] = 1   # a dense mesh: its patches are small, one prism each is a thin shell
     N = patch_mesh.normals[patch_mesh.faces[fids]]
-    fn = _unit(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]))
-    twisted = np.abs(np.einsum("fik,fk->fi", _unit(N), fn)).min(axis=1) < MIN_GUIDE_COS
+    fn = unit(triangle_normals(P))
+    twisted = np.abs(np.einsum("fik,fk->fi", unit(N), fn)).min(axis=1) < MIN_GUIDE_COS
     parts = []
     for k in np.unique(ks):   # a few levels, each vectorized over its patches
         for build, sel in ((_shell, (ks == k) & ~twisted), (_loose_prisms, (ks == k) & twisted)):
@@ -341,7 +335,7 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     ``k * samples`` steps."""
     corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples)
     ij, tris = barycentric_grid(k)                             # (G, 2), (T, 3): the same grid
-    grid_b = np.concatenate([ij, (k - ij.sum(axis=1))[:, None]], axis=1) / k   # (G, 3)
+    grid_b = grid_bary(k)                                      # (G, 3)
     G, T, F = len(ij), len(tris), len(fids)
 
     def at_vertices(per_triangle):
@@ -370,16 +364,16 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
 
     def cap_offset(points):
         c = points[:, tris]
-        n = _unit(np.cross(c[:, :, 1] - c[:, :, 0], c[:, :, 2] - c[:, :, 0]))
+        n = unit(triangle_normals(c))
         cos = np.abs(np.einsum("ftk,ftak->fta", n, vg_t)) / length
         return at_vertices(gap[..., None] / (length * np.maximum(cos, MIN_COS)))
 
     top = surf_v + (up + cap_offset(surf_v + up[..., None] * vg_v))[..., None] * vg_v
     bottom = surf_v - (down + cap_offset(surf_v - down[..., None] * vg_v))[..., None] * vg_v
-    fn = _unit(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]))
+    fn = unit(triangle_normals(P))
     out = []
     for e in range(3):   # in-plane unit normal of edge e, pointing out of the patch
-        o = _unit(np.cross(P[:, (e + 1) % 3] - P[:, e], fn))
+        o = unit(np.cross(P[:, (e + 1) % 3] - P[:, e], fn))
         o *= np.sign(np.einsum("fk,fk->f", o, P[:, e] - P[:, (e + 2) % 3]))[:, None]
         out.append(o)
     on = _on_edges(grid_b)                                     # (G, 3)
@@ -472,7 +466,7 @@ def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
 
     Q = len(corners)
     local = _prism_faces(corners, pf.reshape(-1, 3, 3),
-                         np.repeat(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), T, axis=0))
+                         np.repeat(triangle_normals(P), T, axis=0))
     faces = (local + 6 * np.arange(Q)[:, None, None]).reshape(-1, 3)
     diameter = np.max(np.linalg.norm(corners[:, :, None] - corners[:, None, :], axis=-1), axis=(1, 2))
     wall_edge = _wall_edges(corners_b)

@@ -20,6 +20,8 @@ import warnings
 import numpy as np
 
 from .errors import MeshError
+from .geometry import corner_angles, face_normals, unit_face_normals
+from .topology import edge_topology, face_edges, position_ids, position_interior_edges
 
 #: Two given normals at one position are "the same" (corners welded) above this cosine
 #: (about 0.08 degrees): tighter than any intended crease, looser than float noise in files.
@@ -198,8 +200,7 @@ def weld(vertices, faces, normals=None, cos_tol=WELD_COS):
     be bit-identical to merge (what UV-seam splitting in files produces); normals agree when
     their cosine exceeds ``cos_tol``. The merged normal is the normalised mean.
     """
-    _, pos_id = np.unique(vertices, axis=0, return_inverse=True)
-    pos_id = pos_id.ravel()
+    pos_id = position_ids(vertices)
     if normals is None:
         label = pos_id
     else:
@@ -227,24 +228,18 @@ def weld(vertices, faces, normals=None, cos_tol=WELD_COS):
     return new_vertices, index[faces], new_normals, index
 
 
-def face_geometry(vertices, faces):
-    """Unnormalised face normals (cross products, length = twice the area), (F, 3)."""
-    tri = vertices[faces]
-    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-
-
 def gouraud_normals(vertices, faces, valid=None):
     """Vertex normals by the Gouraud method: the angle-weighted mean of the unit normals of
     the incident faces (trimesh's ``weighted_vertex_normals``). Degenerate faces (``valid``
     False) do not vote. Vertices with no valid face get +z (they bound no patch)."""
     import trimesh
 
-    cross = face_geometry(vertices, faces)
+    cross = face_normals(vertices, faces)
     length = np.linalg.norm(cross, axis=1)
     ok = length > 0 if valid is None else (valid & (length > 0))
     fn = np.zeros_like(cross)
     fn[ok] = cross[ok] / length[ok, None]
-    angles = np.nan_to_num(trimesh.triangles.angles(vertices[faces]))
+    angles = corner_angles(vertices, faces)
     angles[~ok] = 0.0
     normals = trimesh.geometry.weighted_vertex_normals(
         vertex_count=len(vertices), faces=faces, face_normals=fn, face_angles=angles)
@@ -281,7 +276,6 @@ def consistent_winding(vertices, faces, valid, normals=None):
     import scipy.sparse as sps
     from scipy.sparse.csgraph import breadth_first_order, connected_components
 
-    from .creases import position_ids, position_interior_edges, unit_face_normals
 
     F = len(faces)
     flip = np.zeros(F, bool)
@@ -326,7 +320,7 @@ def consistent_winding(vertices, faces, valid, normals=None):
     else:
         p = vertices[faces]
         vol = np.einsum("fk,fk->f", p[:, 0], np.cross(p[:, 1], p[:, 2])) * sign
-        face_e, _, a, b = _face_edge_slots(faces, valid)
+        face_e, _, a, b = face_edges(faces, valid)
         pa, pb = pos[a], pos[b]
         key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
         _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
@@ -338,19 +332,12 @@ def consistent_winding(vertices, faces, valid, normals=None):
     return flip & valid, conflicts
 
 
-def _face_edge_slots(faces, valid):
-    from .creases import face_edges
-    return face_edges(faces, valid)
-
-
 def repair_guides(vertices, faces, normals, valid, given, min_cos):
     """Corners whose normal points against (or along) their face, ``n . N <= min_cos``, where
     the guide field folds. Given normals that point against most of their faces are flipped;
     the normals of the remaining bad vertices are replaced by the Gouraud normal; corners
     still bad get their own vertex with the face normal (a split corner: sharp edges keep
     them crack-free). Returns ``(vertices, faces, normals, messages)``."""
-    from .creases import corner_angles, unit_face_normals
-
     msgs = []
     fn, _ = unit_face_normals(vertices, faces)
     cosines = lambda nrm: np.einsum("fk,fik->fi", fn, nrm[faces])
@@ -360,7 +347,7 @@ def repair_guides(vertices, faces, normals, valid, given, min_cos):
         return vertices, faces, normals, msgs
     normals = normals.copy()
     if given:
-        ang = np.nan_to_num(corner_angles(vertices, faces))
+        ang = corner_angles(vertices, faces)
         score = np.zeros(len(vertices))
         np.add.at(score, faces[valid].ravel(), (ang * c)[valid].ravel())
         flip = np.zeros(len(vertices), bool)
@@ -448,7 +435,7 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
             corner_uv = uv[faces]
 
     scale2 = float(np.sum(np.ptp(vertices, axis=0) ** 2))
-    twice_area = np.linalg.norm(face_geometry(vertices, faces), axis=1)
+    twice_area = np.linalg.norm(face_normals(vertices, faces), axis=1)
     valid = twice_area > DEGENERATE_REL_AREA * max(scale2, 1e-300)
     if not valid.all():
         bad = np.flatnonzero(~valid)
@@ -471,7 +458,7 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
                                "precision")
 
     if repair:
-        pos = _creases.position_ids(vertices)
+        pos = position_ids(vertices)
         dup = duplicate_faces(faces, valid, pos)
         if dup.any():
             valid = valid & ~dup
@@ -546,39 +533,3 @@ def load(path, normals="file", **kwargs) -> PreparedMesh:
     return prepare(v, f, n, uv, source=os.fspath(path),
                    normal_source="file" if n is not None else None, **kwargs)
 
-
-# --------------------------------------------------------------------------------------
-# Topology summary
-
-
-def edge_topology(faces, valid=None):
-    """Counts of edges by the number of faces that use them.
-
-    Returns a dict: ``edges`` (distinct undirected edges), ``boundary`` (used once),
-    ``interior`` (twice), ``non_manifold`` (three times or more)."""
-    f = faces if valid is None else faces[valid]
-    e = np.sort(np.stack([f, np.roll(f, -1, axis=1)], axis=-1).reshape(-1, 2), axis=1)
-    _, count = np.unique(e, axis=0, return_counts=True)
-    return {"edges": int(len(count)), "boundary": int(np.sum(count == 1)),
-            "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2))}
-
-
-def interior_edges(faces, valid=None):
-    """Interior edges and their two faces: ``(edge (E, 2) vertex ids, faces (E, 2),
-    local (E, 2) index of the edge's first vertex in each face)``. Non-manifold and
-    boundary edges are left out."""
-    fid = np.arange(len(faces))
-    if valid is not None:
-        fid = fid[valid]
-    f = faces[fid]
-    a = f.reshape(-1)
-    b = np.roll(f, -1, axis=1).reshape(-1)
-    owner = np.repeat(fid, 3)
-    local = np.tile(np.arange(3), len(fid))
-    key = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
-    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    twice = count[inv] == 2
-    order = np.argsort(inv[twice], kind="stable")
-    idx = np.flatnonzero(twice)[order].reshape(-1, 2)
-    return key[idx[:, 0]], owner[idx], local[idx]

@@ -16,9 +16,10 @@ import mitsuba as mi
 import numpy as np
 
 from . import sheets
-from .creases import position_interior_edges
+from .geometry import mitsuba_mesh
 from .records import INTERNAL, INVALID, PrismRecords, guess_maps, pack_prisms
 from .surface import PackedRows, pooled
+from .topology import position_interior_edges
 
 
 @dataclasses.dataclass
@@ -82,17 +83,6 @@ class PatchSet:
         return is_hull, code >> 3, code & 7
 
 
-def hull_mesh(name, vertices, faces):
-    """An ``mi.Mesh`` of the prisms' triangles (what Embree traces as candidates)."""
-    mesh = mi.Mesh(name, len(vertices), len(faces), has_vertex_normals=False,
-                   has_vertex_texcoords=False)
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
-    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
-    params.update()
-    return mesh
-
-
 def hull_scene(hull_list):
     """A Mitsuba scene of its own holding the triangles of all ``hull_list`` (a list of
     :class:`~sphere_patch.hulls.Hulls`, in one frame) as one mesh, triangles numbered in
@@ -102,7 +92,7 @@ def hull_scene(hull_list):
     vertices = np.concatenate([h.vertices for h in hull_list])
     faces = np.concatenate([h.faces + start for h, start in zip(hull_list, starts)])
     return mi.load_dict({"type": "scene",
-                         "hulls": hull_mesh("spherepatch_hulls", vertices, faces)})
+                         "hulls": mitsuba_mesh("spherepatch_hulls", vertices, faces)})
 
 
 def patch_arrays(patch_mesh, hulls):

@@ -322,13 +322,19 @@ def write_exr(path, image, metadata):
         f.write(os.fspath(path))
 
 
+def srgb8(image):
+    """8-bit sRGB encoding (IEC 61966-2-1) of the linear RGB of ``image`` (..., >= 3),
+    clipped to [0, 1]."""
+    rgb = np.clip(image[..., :3], 0.0, None)
+    srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
+    return (np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
 def tonemap_png(path, image):
     """sRGB-encoded 8-bit PNG of the linear image (clipped), through pillow."""
     from PIL import Image
 
-    rgb = np.clip(image[:, :, :3], 0.0, None)
-    srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
-    Image.fromarray((np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)).save(path)
+    Image.fromarray(srgb8(image)).save(path)
 
 
 def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_rgb",

@@ -48,8 +48,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import grid_bary
 from .records import GUESS_MAPS, map_points
-from .tessellate import barycentric_grid
 
 #: Sampling steps per sub-triangle edge for the normal cones.
 NORMAL_STEPS = 3
@@ -94,8 +94,7 @@ def prism_balls(hulls):
 def normal_cones(patch_mesh, hulls, steps=NORMAL_STEPS, grow=CONE_GROW):
     """Axis (Q, 3) and half-angle (Q,) of the true normals sampled on each prism's piece of
     surface (its sub-triangle of the patch, scaled about its centroid by 1 + ``grow``)."""
-    ij, _ = barycentric_grid(steps)
-    lam = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps   # (G, 3)
+    lam = grid_bary(steps)                                            # (G, 3)
     lam = 1.0 / 3.0 + (1.0 + grow) * (lam - 1.0 / 3.0)
     Q, G = len(hulls.patch), len(lam)
     axis = np.empty((Q, 3))

@@ -39,6 +39,9 @@ import functools
 
 import numpy as np
 
+from .geometry import barycentric_grid, grid_weights
+from .topology import position_ids
+
 #: Patch levels (segments per edge) the error-bounded mode chooses from: every integer to 8,
 #: then about four per octave, so a level overshoots what is needed by at most 25 %.
 LEVELS = np.array(sorted({1, 2, 3} | {k << a for k in (4, 5, 6, 7) for a in range(9)}
@@ -62,34 +65,6 @@ MAX_TRIANGLES = 20_000_000
 CHUNK = 1_000_000
 
 
-def barycentric_grid(segments: int):
-    """Grid of a triangle cut into ``segments**2`` sub-triangles.
-
-    Returns ``(ij, tris)``: ``ij`` (G, 2) integer steps (i along corner 1, j along corner 2;
-    b = (i, j, s - i - j) / s) of the G = (s+1)(s+2)/2 grid points, and ``tris`` (s^2, 3)
-    indices into them, counter-clockwise like the face."""
-    s = int(segments)
-    ii, jj = np.meshgrid(np.arange(s + 1), np.arange(s + 1), indexing="ij")
-    keep = ii + jj <= s
-    ij = np.stack([ii[keep], jj[keep]], axis=1)
-    index = -np.ones((s + 2, s + 2), dtype=np.int64)
-    index[ij[:, 0], ij[:, 1]] = np.arange(len(ij))
-    i, j = ii[keep], jj[keep]
-    up = (i + j) < s          # triangle (i,j) (i+1,j) (i,j+1)
-    down = (i + j) < s - 1    # triangle (i+1,j) (i+1,j+1) (i,j+1)
-    t_up = np.stack([index[i[up], j[up]], index[i[up] + 1, j[up]], index[i[up], j[up] + 1]], 1)
-    t_dn = np.stack([index[i[down] + 1, j[down]], index[i[down] + 1, j[down] + 1],
-                     index[i[down], j[down] + 1]], 1)
-    # b = (i, j, k)/s with corner 1 weight i: moving i+1 goes towards corner 1, so the
-    # order (i,j)->(i+1,j)->(i,j+1) runs 3->1->2, which is counter-clockwise like 1->2->3.
-    return ij, np.concatenate([t_up, t_dn])
-
-
-def grid_weights(segments: int):
-    """(G, 3) integer corner weights (summing to ``segments``) of :func:`barycentric_grid`'s
-    points; divided by ``segments`` they are the barycentric coordinates."""
-    ij, _ = barycentric_grid(segments)
-    return np.stack([ij[:, 0], ij[:, 1], segments - ij.sum(axis=1)], axis=1)
 
 
 # --------------------------------------------------------------------------------------
@@ -274,13 +249,6 @@ def _slots(faces, fids, sharp, pos):
     return v_id, v_first_lo, p_id, np.where(sh, pa < pb, v_first_lo)
 
 
-def _position_ids(vertices):
-    """Position id per vertex (bit-identical coordinates share one)."""
-    from .creases import position_ids
-
-    return position_ids(vertices)
-
-
 def _edge_segments(p_id, fids, levels, F):
     """(F, 3) segments of every edge slot: the largest level among the patches that share the
     edge (``p_id`` (F', 3) the edge ids of the valid faces ``fids``); 0 on dropped faces."""
@@ -304,7 +272,7 @@ def plan(faces, valid, levels, sharp=None, vertices=None) -> Plan:
     if vertices is None:
         pos, sharp = np.arange(V), None
     else:
-        pos = _position_ids(vertices)
+        pos = position_ids(vertices)
     v_id, v_first_lo, p_id, p_first_lo = _slots(faces, fids, sharp, pos)
     segs = _edge_segments(p_id, fids, levels, len(faces))
     S = MAX_LEVEL + 1
@@ -528,7 +496,7 @@ def adaptive_levels(patch_mesh, max_error, max_triangles=MAX_TRIANGLES):
     if len(fids):
         base = np.full((len(fids), 4), BASE_LEVEL)
         levels[fids] = _predict(_patch_errors(pm, fids, base), BASE_LEVEL, target)
-    p_id = _slots(pm.faces, fids, pm.sharp, _position_ids(pm.vertices))[2]
+    p_id = _slots(pm.faces, fids, pm.sharp, position_ids(pm.vertices))[2]
     known = np.full((F, 4), -1, np.int64)            # the pattern each patch was verified with
     err = np.zeros(F)                                # and its largest sampled error there
     first = np.zeros((F, 2))                         # (level, error) when first verified

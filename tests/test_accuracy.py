@@ -10,6 +10,7 @@ import sphere_patch as sp  # noqa: F401  (configures Dr.Jit before anything else
 from sphere_patch.study import accuracy as acc
 from sphere_patch.study import methods as me
 from sphere_patch.study import references as refs
+from sphere_patch.geometry import unit
 
 
 def _surface_points(ref, n, rng):
@@ -43,7 +44,7 @@ def test_reference_distance_is_exact(ref):
     assert np.abs(n_y - nrm).max() < 1e-13
     assert np.abs(ref.line_hit(y, nrm) + d).max() < 1e-13
     # An oblique line through a surface point meets it there (t = 0 is the nearest root).
-    tilt = refs._unit(nrm + 0.3 * rng.normal(size=nrm.shape))
+    tilt = unit(nrm + 0.3 * rng.normal(size=nrm.shape))
     assert np.abs(ref.line_hit(x, tilt)).max() < 1e-12
 
 
@@ -109,7 +110,7 @@ def test_method_normals_match_finite_differences():
         m = me.build(name, mesh)
         d1 = (m.evaluate(fid, b + h * me.PARAM_DIRS[0]) - m.evaluate(fid, b - h * me.PARAM_DIRS[0])) / (2 * h)
         d2 = (m.evaluate(fid, b + h * me.PARAM_DIRS[1]) - m.evaluate(fid, b - h * me.PARAM_DIRS[1])) / (2 * h)
-        fd = refs._unit(np.cross(d1, d2))
+        fd = unit(np.cross(d1, d2))
         assert np.abs(fd - m.normal(fid, b)).max() < 1e-7, name
 
 

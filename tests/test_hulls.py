@@ -6,7 +6,7 @@ import pytest
 
 import sphere_patch as sp
 from sphere_patch.hulls import build_hulls
-from sphere_patch.tessellate import barycentric_grid
+from sphere_patch.geometry import barycentric_grid
 
 from conftest import icosphere
 

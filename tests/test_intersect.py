@@ -71,18 +71,14 @@ def test_first_hit_matches_dense_tessellation(spot):
     import mitsuba as mi
 
     from sphere_patch.tracer import ensure_variant
-    from sphere_patch.tessellate import barycentric_grid
+    from sphere_patch.geometry import barycentric_grid, mitsuba_mesh
 
     ensure_variant()
     seg = 64
     tess = spot.tessellate(seg)
-    mesh = mi.Mesh("tess", len(tess.vertices), len(tess.faces))
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(tess.vertices.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(tess.faces.astype(np.uint32).ravel())
-    params.update()
+    mesh = mitsuba_mesh("tess", tess.vertices, tess.faces)
     scene = mi.load_dict({"type": "scene", "m": mesh})
-    del tess, params
+    del tess
 
     # The tessellation's own error: the surface's deviation from its sub-triangles, sampled
     # at sub-triangle edge midpoints on every patch (bounds the chord error to ~10%).

@@ -11,7 +11,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import sphere_patch as sp
-from sphere_patch.creases import position_ids, position_interior_edges, unit_face_normals
+from sphere_patch.geometry import unit_face_normals
+from sphere_patch.topology import position_ids, position_interior_edges
 from sphere_patch.probes import kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path

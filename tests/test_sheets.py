@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 import sphere_patch as sp
 from sphere_patch import sheets
 from sphere_patch.patchset import patch_arrays
-from sphere_patch.tessellate import barycentric_grid
+from sphere_patch.geometry import barycentric_grid
 
 from test_hulls import torus
 

@@ -60,10 +60,9 @@ def angle_deg(a, b):
 def face_samples(face_count, steps):
     """``(face_ids, bary)`` of the barycentric grid with ``steps`` steps per edge on every face:
     (steps + 1)(steps + 2)/2 points per face."""
-    from ..tessellate import barycentric_grid
+    from ..geometry import grid_bary
 
-    ij, _ = barycentric_grid(steps)
-    b = np.stack([ij[:, 0], ij[:, 1], steps - ij[:, 0] - ij[:, 1]], axis=1) / steps
+    b = grid_bary(steps)
     face_ids = np.repeat(np.arange(face_count), len(b))
     return face_ids, np.tile(b, (face_count, 1))
 
@@ -72,10 +71,9 @@ def edge_samples(prepared, steps):
     """Points along every interior edge, seen from both faces: ``(face_a, bary_a, face_b,
     bary_b)``, each (E * (steps + 1), ...). Edges are matched by vertex position, so corners
     split on purpose (different normals at one position) still pair up."""
-    from ..mesh import interior_edges
+    from ..topology import interior_edges, position_ids
 
-    _, pos_id = np.unique(prepared.vertices, axis=0, return_inverse=True)
-    pos_faces = pos_id.ravel()[prepared.faces]
+    pos_faces = position_ids(prepared.vertices)[prepared.faces]
     key, owners, _ = interior_edges(pos_faces, prepared.valid)
     s = np.linspace(0.0, 1.0, steps + 1)
     out = []
@@ -325,7 +323,7 @@ def write_figures(result, directory):
     from matplotlib.tri import Triangulation
 
     from .references import Torus
-    from ..tessellate import barycentric_grid
+    from ..geometry import barycentric_grid
 
     os.makedirs(directory, exist_ok=True)
     paths = []

@@ -265,18 +265,14 @@ def find_reference(objects, tol=1e-6, level=5):
 # ----------------------------------------------------------------------------------------
 
 def native_mesh(mi, name, V, F, N, bsdf):
-    """An ``mi.Mesh`` from arrays; without ``N`` Mitsuba shades it with face normals."""
+    """An ``mi.Mesh`` from arrays with ``bsdf``; without ``N`` Mitsuba shades it with face
+    normals."""
+    from ..geometry import mitsuba_mesh
+
     props = mi.Properties()
     if bsdf is not None:
         props["bsdf"] = bsdf
-    m = mi.Mesh(name, len(V), len(F), props, has_vertex_normals=N is not None)
-    p = mi.traverse(m)
-    p["vertex_positions"] = mi.Float(np.asarray(V, np.float32).ravel())
-    p["faces"] = mi.UInt32(np.asarray(F, np.uint32).ravel())
-    if N is not None:
-        p["vertex_normals"] = mi.Float(np.asarray(N, np.float32).ravel())
-    p.update()
-    return m
+    return mitsuba_mesh(name, V, F, N, props)
 
 
 def auto_segments(face_count, budget=160_000, lo=2, hi=32):
@@ -525,12 +521,6 @@ def measure(stack, base_stack):
             "max_abs_t": float(np.abs(t).max())}
 
 
-def _srgb8(img):
-    rgb = np.clip(img[..., :3], 0.0, None)
-    srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
-    return (np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
 def _font(size):
     from PIL import ImageFont
     try:
@@ -659,7 +649,7 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
     bar over all their passes and a line per finished panel (``progress=None``: neither);
     ``ship``: send the source's files with the tasks (:func:`sphere_patch.tasks.ship`).
     Returns the summary dict."""
-    from ..render import merge, write_exr
+    from ..render import merge, srgb8, write_exr
     from ..tasks import Progress, check_count, open_runner, ship as ship_files
 
     check_count("--spp", spp)
@@ -727,7 +717,7 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
         summary["panels"][p] = row
 
     # figures
-    tiles = [_srgb8(means[p]) for p in panels]
+    tiles = [srgb8(means[p]) for p in panels]
     cols = 4 if len(panels) > 4 else len(panels)
     labelled_grid(tiles, [labels[p] for p in panels], cols,
                   title=f"{case.name}: {W}x{H}, {spp} spp").save(os.path.join(out_dir, "side_by_side.png"))
@@ -739,7 +729,7 @@ def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, pas
                            union, covs[sil_base], size, shadow)
     summary["crops"] = {}
     for name, (y, x, s) in zip(("silhouette", "shadow"), windows):
-        crops = [_srgb8(means[p][y:y + s, x:x + s]) for p in panels]
+        crops = [srgb8(means[p][y:y + s, x:x + s]) for p in panels]
         labelled_grid(crops, [labels[p] for p in panels], cols, scale=zoom,
                       title=f"{case.name}: {name} crop, pixels ({x}, {y}) - ({x + s}, {y + s}), x{zoom}"
                       ).save(os.path.join(out_dir, f"crop_{name}.png"))

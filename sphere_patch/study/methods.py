@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import unit
+
 __all__ = ["Method", "Flat", "Phong", "PN", "Paper", "Smooth", "METHODS", "register_method", "build",
            "available", "guide_vector"]
 
@@ -34,12 +36,6 @@ def _normalise_bary(bary):
     bary = np.asarray(bary, dtype=np.float64)
     s = bary.sum(axis=1, keepdims=True)
     return bary / np.where(s != 0, s, 1.0)
-
-
-def _unit(v, fallback):
-    length = np.linalg.norm(v, axis=-1, keepdims=True)
-    ok = length > 1e-300
-    return np.where(ok, v / np.where(ok, length, 1.0), fallback)
 
 
 #: Parameter directions of the two tangents: d/db1 moves weight from corner 3 to corner 1,
@@ -76,8 +72,8 @@ class Method:
     def normal(self, face_ids, bary) -> np.ndarray:
         P, N, b = self._gather(face_ids, bary)
         _, (t1, t2) = self._jet(P, N, b)
-        fallback = _unit(np.einsum("ni,nik->nk", b, N), np.array([0.0, 0.0, 1.0]))
-        return _unit(np.cross(t1, t2), fallback)
+        fallback = unit(np.einsum("ni,nik->nk", b, N), np.array([0.0, 0.0, 1.0]))
+        return unit(np.cross(t1, t2), fallback)
 
     def __repr__(self):
         return f"{type(self).__name__}({self.face_count} faces)"

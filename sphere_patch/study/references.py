@@ -25,16 +25,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import unit
+
 __all__ = ["Reference", "Cylinder", "Cone", "Torus", "Sphere", "Ellipsoid", "REFERENCES",
            "quadratic_roots_nearest"]
 
 
 def _dot(a, b):
     return np.einsum("...k,...k->...", a, b)
-
-
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def quadratic_roots_nearest(A, B, C, valid=None):
@@ -290,14 +288,14 @@ class Torus(Reference):
     def closest(self, x):
         x = np.asarray(x, dtype=np.float64)
         c = self._core(x)
-        return c + self.r * _unit(x - c)
+        return c + self.r * unit(x - c)
 
     def distance(self, x):
         return np.abs(self.sdf(np.asarray(x, dtype=np.float64)))
 
     def normal(self, x, hint=None):
         x = np.asarray(x, dtype=np.float64)
-        return _unit(x - self._core(x))
+        return unit(x - self._core(x))
 
     def line_hit(self, o, d, iterations=40):
         """Safeguarded Newton on the signed distance along the line, from t = 0 (the method's
@@ -402,12 +400,12 @@ class Ellipsoid(Reference):
         return e2 * x / (e2 + lam[..., None])
 
     def normal(self, x, hint=None):
-        return _unit(self.closest(x) / self.e ** 2)
+        return unit(self.closest(x) / self.e ** 2)
 
     def distance_normal(self, x, hint=None):
         x = np.asarray(x, dtype=np.float64)
         c = self.closest(x)
-        return np.linalg.norm(x - c, axis=-1), _unit(c / self.e ** 2)
+        return np.linalg.norm(x - c, axis=-1), unit(c / self.e ** 2)
 
     def line_hit(self, o, d):
         A = np.sum(d * d / self.e ** 2, axis=-1)
@@ -419,14 +417,14 @@ class Ellipsoid(Reference):
         import trimesh
 
         ico = trimesh.creation.icosphere(subdivisions=self.subdivisions + level)
-        u = _unit(np.asarray(ico.vertices, dtype=np.float64))
+        u = unit(np.asarray(ico.vertices, dtype=np.float64))
         v = u * self.e
-        return v, np.asarray(ico.faces, dtype=np.int64), _unit(v / self.e ** 2)
+        return v, np.asarray(ico.faces, dtype=np.int64), unit(v / self.e ** 2)
 
     def sample(self, n, rng):
-        u = _unit(rng.normal(size=(n, 3)))
+        u = unit(rng.normal(size=(n, 3)))
         x = u * self.e
-        return x, _unit(x / self.e ** 2)
+        return x, unit(x / self.e ** 2)
 
 
 class Sphere(Ellipsoid):
@@ -444,13 +442,13 @@ class Sphere(Ellipsoid):
 
     def closest(self, x):
         x = np.asarray(x, dtype=np.float64)
-        return self.radius * _unit(x)
+        return self.radius * unit(x)
 
     def distance(self, x):
         return np.abs(np.linalg.norm(np.asarray(x, dtype=np.float64), axis=-1) - self.radius)
 
     def normal(self, x, hint=None):
-        return _unit(np.asarray(x, dtype=np.float64))
+        return unit(np.asarray(x, dtype=np.float64))
 
     distance_normal = Reference.distance_normal
 
