@@ -35,6 +35,7 @@ import numpy as np
 
 
 from .geometry import corner_angles, unit_face_normals
+from .surface import PackedRows
 from .topology import face_edges, position_ids, position_interior_edges
 
 
@@ -157,8 +158,8 @@ def sharp_table(base_build):
 class SharpTable:
     """Dr.Jit table of a construction with sharp edges: the base table and per-face flags."""
 
-    base: object
-    sharp: object        # PackedRows: per face 1.0 where edge e is sharp (e = 0, 1, 2)
+    base: object         # the base construction's table (surface.CONSTRUCTIONS)
+    sharp: PackedRows    # per face 1.0 where edge e is sharp (e = 0, 1, 2)
     count: int
 
     @classmethod

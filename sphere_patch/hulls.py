@@ -1,7 +1,7 @@
 """Bounding prisms of the patches: the candidates that Embree traces (NumPy, once per mesh).
 
-In guide-field coordinates a point is ``X(b, s) = p(b) + s vg(b)`` (METHOD.md section 4), and a
-patch is the graph ``s = h(b)`` over its triangle. Each patch is cut into ``k x k``
+In guide-field coordinates a point is ``X(b, s) = p(b) + s vg(b)`` (``docs/method.md``,
+section 4), and a patch is the graph ``s = h(b)`` over its triangle. Each patch is cut into ``k x k``
 sub-triangles (the barycentric grid of :func:`~sphere_patch.geometry.barycentric_grid`),
 and each sub-triangle gets a thin prism around its piece of the surface:
 

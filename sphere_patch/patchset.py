@@ -18,7 +18,7 @@ import numpy as np
 from . import sheets
 from .geometry import mitsuba_mesh
 from .records import INTERNAL, INVALID, PrismRecords, guess_maps, pack_prisms
-from .surface import PackedRows, pooled
+from .surface import PackedRows, PatchTable, pooled
 from .topology import position_interior_edges
 
 
@@ -50,8 +50,8 @@ class PatchSet:
     near the origin). Rays are moved into that frame before anything else, so the float32
     walk and solve have the spacing of the patches' own size wherever they sit."""
 
-    table: object                 # a PatchTable (or a method's table class), one row per patch
-    diameter: object              # Float per patch
+    table: PatchTable             # or another construction's table class; one row per patch
+    diameter: dr.ArrayBase        # Float (the table's precision) per patch
     neighbor: mi.UInt32           # 3 per patch
     prisms: PackedRows            # one record per prism, then one per patch
     face_code: mi.UInt32          # per hull triangle

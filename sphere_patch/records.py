@@ -35,6 +35,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from .surface import PackedRows
+
 #: No patch (a miss, a boundary edge).
 INVALID = 0xFFFFFFFF
 #: The patch across a wall between two prisms of the same patch.
@@ -127,7 +129,7 @@ def bits(x):
 class AffineMap:
     """x -> a . x + c, from one packet (a in xyz, c in w)."""
 
-    packet: object      # mi.Vector4f, or a float64 Array4
+    packet: dr.ArrayBase   # mi.Vector4f, or a float64 Array4
 
     def __call__(self, x):
         p = self.packet
@@ -216,7 +218,7 @@ class PrismRecords:
     """The packed records (:class:`~sphere_patch.surface.PackedRows`) and one accessor per
     packet; each accessor is one packet gather of rows ``row``."""
 
-    rows: object
+    rows: PackedRows
 
     def _packet(self, row, name, active, Array4=None):
         """One packet, as an ``mi.Vector4f``, then converted to ``Array4`` where given (the

@@ -50,8 +50,12 @@ edge blend) and how they measured are in the README (*Smooth variant*); the scri
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:   # annotations only: Dr.Jit arrays of either precision
+    import drjit as dr
 
 from . import surface as _surface
 
@@ -426,13 +430,13 @@ class SmoothPatch:
     positions and normals, which bound the guide field), ``A`` (3 lists of 6 Floats: the
     vertex quadrics), ``inv_ee`` (3 Floats)."""
 
-    p: list
-    n: list
-    A: list
-    H: list
-    inv_ee: list
-    rho: list     # [edge][end] Float
-    v: list       # [edge][end] Array3
+    p: list[dr.ArrayBase]         # 3 Array3
+    n: list[dr.ArrayBase]         # 3 Array3
+    A: list[list[dr.ArrayBase]]   # [corner][6] Float
+    H: list[dr.ArrayBase]         # 3 Float
+    inv_ee: list[dr.ArrayBase]    # 3 Float
+    rho: list[list[dr.ArrayBase]]  # [edge][end] Float
+    v: list[list[dr.ArrayBase]]    # [edge][end] Array3
 
     def jet(self, b1, b2, derivatives=True):
         """``(r, dr/db1, dr/db2)``; see :func:`smooth_jet`."""
@@ -444,7 +448,7 @@ class SmoothTable:
     """The ``smooth`` per-face table as one packed Dr.Jit array
     (:class:`~sphere_patch.surface.PackedRows`), ready for gathers."""
 
-    rows: object
+    rows: _surface.PackedRows
     count: int
 
     @classmethod

@@ -1,5 +1,8 @@
 """The spherical-interpolation surface of Gusyatin & Gusyatin (2013), eqs 1-22.
 
+The construction, its conventions and the choices the paper leaves open are described in
+``docs/method.md`` (equation numbers are the paper's, as there).
+
 Vocabulary (the paper's, used everywhere in this package):
 
 *support sphere* (eqs 2-10)
@@ -30,8 +33,12 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:   # annotations only: Dr.Jit arrays of either precision
+    import drjit as dr
 
 # --------------------------------------------------------------------------------------
 # Per-face constants (NumPy)
@@ -113,10 +120,9 @@ def pooled(x):
     memory pool. Arrays built from NumPy are copied into ordinary heap memory; on the LLVM
     backend the pool gives large blocks 2 MB aligned and backed by huge pages
     (``AnonHugePages`` in ``/proc/self/smaps``), and the kernel's random gathers into its
-    tables are faster there and do not depend on where the heap put them
-    (``scripts/bench_intersect.py --heap``: spot 0.46x to 0.48x of the tessellation's
-    throughput with the tables in the heap, 0.58x in the pool; the torus 0.32x to 0.43x
-    against 0.41x to 0.43x). The scatter copies the bits exactly."""
+    tables are faster there and do not depend on where the heap put them (README,
+    *Performance*; ``scripts/bench_intersect.py --heap`` measures it). The scatter copies the
+    bits exactly."""
     import drjit as dr
 
     UInt32 = sys.modules[type(x).__module__].UInt32
@@ -133,16 +139,16 @@ class PackedRows:
 
     A kernel reads every constant of the patch (or prism) it tests, so one row each (padded
     to a multiple of four values) lets Dr.Jit fetch it with packet gathers of four consecutive
-    values: on the LLVM backend about three times faster than one gather per value from a
-    separate array per field (a scratch microbenchmark of 32 values), and a row shares a few
-    cache lines instead of touching one line in each of many arrays.
+    values, faster than one gather per value from a separate array per field (README,
+    *Performance*), and a row shares a few cache lines instead of touching one line in each
+    of many arrays.
 
     Build with :meth:`from_blocks` from NumPy arrays with one row each (any trailing shape,
     flattened per row), or :meth:`from_rows`; :meth:`fetch` returns the values of the rows
     asked for as a list of Float arrays, in the order of the blocks' flattened columns, and
     :meth:`packet` one packet of four."""
 
-    data: object
+    data: dr.ArrayBase  # flat Float array, ``packets * 4`` values a row
     width: int      # values per row
     packets: int    # packets of four per row (the stride)
     count: int
@@ -228,14 +234,14 @@ class Patch:
     and normals, which bound the guide field) and a ``jet`` method; the intersection kernel
     only calls ``patch.jet``, so it serves any construction built on the guide field."""
 
-    p: list
-    n: list
-    k_ij: list
-    k_ik: list
-    twice_area: object
-    ac: list
-    aa: list
-    alpha: list
+    p: list[dr.ArrayBase]        # 3 Array3: corner positions
+    n: list[dr.ArrayBase]        # 3 Array3: corner normals
+    k_ij: list[dr.ArrayBase]     # 3 Float each
+    k_ik: list[dr.ArrayBase]
+    twice_area: dr.ArrayBase     # Float
+    ac: list[dr.ArrayBase]
+    aa: list[dr.ArrayBase]
+    alpha: list[dr.ArrayBase]
 
     def jet(self, b1, b2, derivatives=True):
         """``(r, dr/db1, dr/db2)`` of this construction; see :func:`surface_jet`."""

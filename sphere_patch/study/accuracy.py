@@ -36,7 +36,8 @@ import time
 
 import numpy as np
 
-#: The paper's published Table 1 (METHOD.md section 7): patches, triangles, delta_max, delta_mean.
+#: The paper's published Table 1 (section 4 of the paper; docs/method.md section 5 for eq 23):
+#: patches, triangles, delta_max, delta_mean.
 #: The paper gives no radii, heights or sampling.
 PAPER_TABLE1 = {
     "cylinder": {"patches": 8, "triangles": 16, "delta_max": 0.0053, "delta_mean": 0.0014},

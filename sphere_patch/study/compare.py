@@ -41,7 +41,12 @@ import os
 import tempfile
 import time
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import mitsuba as mi
 
 from ..errors import SpherePatchError
 
@@ -67,11 +72,11 @@ T_LIMIT = 6.0
 @dataclasses.dataclass
 class Case:
     name: str
-    sensor: object                 # mi.Sensor (shared)
+    sensor: mi.Sensor              # (shared)
     background: dict               # name -> mi object or dict (floor, lights, ...)
     objects: list                  # [(PatchMesh in world space, bsdf)]
     max_depth: int
-    reference: object = None       # Reference spec (see find_reference) or None
+    reference: ReferenceSpec | None = None   # see find_reference
     source: str = ""
 
 
