@@ -50,12 +50,9 @@ edge blend) and how they measured are in the README (*Smooth variant*); the scri
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
 
+import drjit as dr
 import numpy as np
-
-if TYPE_CHECKING:   # annotations only: Dr.Jit arrays of either precision
-    import drjit as dr
 
 from . import surface as _surface
 
@@ -232,8 +229,6 @@ class _J:
 
 
 def _dot(x, y):
-    import drjit as dr
-
     if isinstance(x, _J) and isinstance(y, _J):
         return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
     if isinstance(x, _J):
@@ -280,8 +275,6 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a
     polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x), so their coefficients are
     computed once, as jets in b; the root search then works on scalars only."""
-    import drjit as dr
-
     steps = NEWTON_STEPS if newton_steps is None else newton_steps
     dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
     P, N = patch.p, patch.n

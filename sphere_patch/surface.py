@@ -33,12 +33,9 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from typing import TYPE_CHECKING
 
+import drjit as dr
 import numpy as np
-
-if TYPE_CHECKING:   # annotations only: Dr.Jit arrays of either precision
-    import drjit as dr
 
 # --------------------------------------------------------------------------------------
 # Per-face constants (NumPy)
@@ -100,8 +97,6 @@ def patch_table(vertices, faces, normals, valid=None):
 
 def array_types(Float):
     """(Float, Array3, UInt32, Bool) of the Dr.Jit backend and precision of ``Float``."""
-    import drjit as dr
-
     mod = sys.modules[Float.__module__]
     is64 = dr.type_v(Float) == dr.VarType.Float64
     return Float, getattr(mod, "Array3f64" if is64 else "Array3f"), mod.UInt32, mod.Bool
@@ -109,8 +104,6 @@ def array_types(Float):
 
 def array4_type(Float):
     """The Array4 type of the Dr.Jit backend and precision of ``Float``."""
-    import drjit as dr
-
     mod = sys.modules[Float.__module__]
     return getattr(mod, "Array4f64" if dr.type_v(Float) == dr.VarType.Float64 else "Array4f")
 
@@ -123,8 +116,6 @@ def pooled(x):
     tables are faster there and do not depend on where the heap put them (README,
     *Performance*; ``scripts/bench_intersect.py --heap`` measures it). The scatter copies the
     bits exactly."""
-    import drjit as dr
-
     UInt32 = sys.modules[type(x).__module__].UInt32
     out = dr.zeros(type(x), dr.width(x))
     dr.eval(out)
@@ -163,8 +154,6 @@ class PackedRows:
     def from_rows(cls, rows, Float):
         """From a (count, m) NumPy array; a float32 one keeps its bits (integers stored in
         it with ``view`` survive)."""
-        import drjit as dr
-
         rows = np.asarray(rows)
         dtype = np.float64 if dr.type_v(Float) == dr.VarType.Float64 else np.float32
         packets = -(-rows.shape[1] // 4)
@@ -175,8 +164,6 @@ class PackedRows:
 
     def packet(self, row, j, active=True):
         """Values 4j .. 4j+3 of the rows ``row`` (an Array4 of the table's precision)."""
-        import drjit as dr
-
         return dr.gather(array4_type(type(self.data)), self.data, row * self.packets + j,
                          active)
 
@@ -258,8 +245,6 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
 
     Returns ``(r, dr1, dr2)``; ``dr1`` and ``dr2`` are None when ``derivatives`` is False.
     """
-    import drjit as dr
-
     b = [b1, b2, 1.0 - b1 - b2]
     # Parameter directions: d/db1 moves weight from corner 3 to corner 1, d/db2 from 3 to 2.
     dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
@@ -328,8 +313,6 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
 def surface_normal(patch: Patch, dr1, dr2):
     """Unit normal from the two tangents. Where they are parallel (a fold, or a dropped
     degenerate face) the mean vertex normal, or +z, stands in, so no NaN escapes."""
-    import drjit as dr
-
     Array3 = type(dr1)
     nrm = dr.cross(dr1, dr2)
     length = dr.norm(nrm)

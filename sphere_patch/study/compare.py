@@ -41,12 +41,7 @@ import os
 import tempfile
 import time
 
-from typing import TYPE_CHECKING
-
 import numpy as np
-
-if TYPE_CHECKING:
-    import mitsuba as mi
 
 from ..errors import SpherePatchError
 
@@ -72,11 +67,11 @@ T_LIMIT = 6.0
 @dataclasses.dataclass
 class Case:
     name: str
-    sensor: mi.Sensor              # (shared)
+    sensor: object                 # mi.Sensor (shared)
     background: dict               # name -> mi object or dict (floor, lights, ...)
     objects: list                  # [(PatchMesh in world space, bsdf)]
     max_depth: int
-    reference: ReferenceSpec | None = None   # see find_reference
+    reference: object = None       # a ReferenceSpec (see find_reference) or None
     source: str = ""
 
 
