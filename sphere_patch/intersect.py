@@ -318,7 +318,7 @@ def _final(ps, prism, b1, b2, point, x_c, d, active):
 
 
 def sub_triangle(b1, b2, k):
-    """Index, in :func:`~sphere_patch.tessellate.barycentric_grid` order, of the sub-triangle
+    """Index, in :func:`~sphere_patch.geometry.barycentric_grid` order, of the sub-triangle
     of a patch cut k x k (k a UInt32 per lane) that holds barycentrics (b1, b2)."""
     kf = mi.Float(k)
     x, y = mi.Float(b1) * kf, mi.Float(b2) * kf
@@ -405,12 +405,13 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     ray = (o, d, e1, e2)               # what Newton sees of the ray
     active = mi.Bool(active)
     tmin = Float(tmin)
-    t_cur = Float(tmin)
+    t_cur = Float(tmin)                # loop state: where the next Embree query starts
     if origin is not None:
         t_cur = _ball_exit(ps, origin, o, d, t_cur, active)
     # prisms holding the walk's start are left within `reach`: go at least that far
     t_reach = t_cur + ps.reach
     _, Array3, _, _ = array_types(type(ps.diameter))
+    # loop state: the nearest patch hit so far, and the bound of the walk
     best = BestHit.none(dr.select(active, Float(tmax), dr.inf), Float, Array3)
     # Shapes other than the smooth ones are opaque: the nearest of them bounds the walk.
     other_pi = dr.zeros(mi.PreliminaryIntersection3f)
@@ -421,7 +422,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         other_pi.t = mi.Float(tmin + Float(other_pi.t))
         best.t = dr.select(other_pi.is_valid(), Float(other_pi.t), best.t)
 
-    # Loop state (besides ``t_cur`` and ``best``):
+    # The rest of the loop state:
     last = mi.UInt32(INVALID)          # the patch tested last
     last_prism = mi.UInt32(INVALID)    # the prism it was tested from (INVALID: from a queue)
     hops = mi.UInt32(0)                # consecutive jumps across patch edges
