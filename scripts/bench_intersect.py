@@ -45,12 +45,9 @@ def torus_mesh(major=2.0, minor=1.0, n_ring=12, n_tube=8):
 
 
 def native_scene(mi, vertices, faces):
-    mesh = mi.Mesh("m", len(vertices), len(faces))
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
-    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
-    params.update()
-    return mi.load_dict({"type": "scene", "m": mesh})
+    from sphere_patch.geometry import mitsuba_mesh
+
+    return mi.load_dict({"type": "scene", "m": mitsuba_mesh("m", vertices, faces)})
 
 
 def random_rays(rng, lo, hi, n):
@@ -88,7 +85,9 @@ def on_heap(tracer):
 
 
 def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
-    from sphere_patch.intersect import Tracer, trace, INVALID
+    from sphere_patch.intersect import trace
+    from sphere_patch.records import INVALID
+    from sphere_patch.tracer import Tracer
 
     lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
     o, d = random_rays(rng, lo, hi, n)
@@ -160,7 +159,7 @@ def bench_build(mi, m):
     import trimesh
 
     from sphere_patch.hulls import build_hulls
-    from sphere_patch.intersect import Tracer
+    from sphere_patch.tracer import Tracer
 
     big = trimesh.Trimesh(m.vertices, m.faces, process=False)
     while len(big.faces) < 90000:   # spot x 16 = 93696 patches

@@ -15,15 +15,16 @@ import time
 import numpy as np
 
 #: Modules that contribute subcommands, in the order they appear in ``--help``.
-COMMANDS = ("sphere_patch.cli", "sphere_patch.accuracy", "sphere_patch.render",
-            "sphere_patch.compare")
+COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.render",
+            "sphere_patch.study.compare")
 
 
 def _info(args):
     from . import mesh as _mesh
+    from . import topology as _topology
 
     prep = _mesh.load(args.mesh, normals=args.normals)
-    topo = _mesh.edge_topology(prep.faces, prep.valid)
+    topo = _topology.edge_topology(prep.faces, prep.valid)
     lo, hi = prep.vertices.min(axis=0), prep.vertices.max(axis=0)
     rows = [
         ("file", prep.source),

@@ -1,5 +1,8 @@
 """The spherical-interpolation surface of Gusyatin & Gusyatin (2013), eqs 1-22.
 
+The construction, its conventions and the choices the paper leaves open are described in
+``docs/method.md`` (equation numbers are the paper's, as there).
+
 Vocabulary (the paper's, used everywhere in this package):
 
 *support sphere* (eqs 2-10)
@@ -31,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 
+import drjit as dr
 import numpy as np
 
 # --------------------------------------------------------------------------------------
@@ -93,8 +97,6 @@ def patch_table(vertices, faces, normals, valid=None):
 
 def array_types(Float):
     """(Float, Array3, UInt32, Bool) of the Dr.Jit backend and precision of ``Float``."""
-    import drjit as dr
-
     mod = sys.modules[Float.__module__]
     is64 = dr.type_v(Float) == dr.VarType.Float64
     return Float, getattr(mod, "Array3f64" if is64 else "Array3f"), mod.UInt32, mod.Bool
@@ -102,8 +104,6 @@ def array_types(Float):
 
 def array4_type(Float):
     """The Array4 type of the Dr.Jit backend and precision of ``Float``."""
-    import drjit as dr
-
     mod = sys.modules[Float.__module__]
     return getattr(mod, "Array4f64" if dr.type_v(Float) == dr.VarType.Float64 else "Array4f")
 
@@ -113,12 +113,9 @@ def pooled(x):
     memory pool. Arrays built from NumPy are copied into ordinary heap memory; on the LLVM
     backend the pool gives large blocks 2 MB aligned and backed by huge pages
     (``AnonHugePages`` in ``/proc/self/smaps``), and the kernel's random gathers into its
-    tables are faster there and do not depend on where the heap put them
-    (``scripts/bench_intersect.py --heap``: spot 0.46x to 0.48x of the tessellation's
-    throughput with the tables in the heap, 0.58x in the pool; the torus 0.32x to 0.43x
-    against 0.41x to 0.43x). The scatter copies the bits exactly."""
-    import drjit as dr
-
+    tables are faster there and do not depend on where the heap put them (README,
+    *Performance*; ``scripts/bench_intersect.py --heap`` measures it). The scatter copies the
+    bits exactly."""
     UInt32 = sys.modules[type(x).__module__].UInt32
     out = dr.zeros(type(x), dr.width(x))
     dr.eval(out)
@@ -133,16 +130,16 @@ class PackedRows:
 
     A kernel reads every constant of the patch (or prism) it tests, so one row each (padded
     to a multiple of four values) lets Dr.Jit fetch it with packet gathers of four consecutive
-    values: on the LLVM backend about three times faster than one gather per value from a
-    separate array per field (a scratch microbenchmark of 32 values), and a row shares a few
-    cache lines instead of touching one line in each of many arrays.
+    values, faster than one gather per value from a separate array per field (README,
+    *Performance*), and a row shares a few cache lines instead of touching one line in each
+    of many arrays.
 
     Build with :meth:`from_blocks` from NumPy arrays with one row each (any trailing shape,
     flattened per row), or :meth:`from_rows`; :meth:`fetch` returns the values of the rows
     asked for as a list of Float arrays, in the order of the blocks' flattened columns, and
     :meth:`packet` one packet of four."""
 
-    data: object
+    data: dr.ArrayBase  # flat Float array, ``packets * 4`` values a row
     width: int      # values per row
     packets: int    # packets of four per row (the stride)
     count: int
@@ -157,8 +154,6 @@ class PackedRows:
     def from_rows(cls, rows, Float):
         """From a (count, m) NumPy array; a float32 one keeps its bits (integers stored in
         it with ``view`` survive)."""
-        import drjit as dr
-
         rows = np.asarray(rows)
         dtype = np.float64 if dr.type_v(Float) == dr.VarType.Float64 else np.float32
         packets = -(-rows.shape[1] // 4)
@@ -169,8 +164,6 @@ class PackedRows:
 
     def packet(self, row, j, active=True):
         """Values 4j .. 4j+3 of the rows ``row`` (an Array4 of the table's precision)."""
-        import drjit as dr
-
         return dr.gather(array4_type(type(self.data)), self.data, row * self.packets + j,
                          active)
 
@@ -228,14 +221,14 @@ class Patch:
     and normals, which bound the guide field) and a ``jet`` method; the intersection kernel
     only calls ``patch.jet``, so it serves any construction built on the guide field."""
 
-    p: list
-    n: list
-    k_ij: list
-    k_ik: list
-    twice_area: object
-    ac: list
-    aa: list
-    alpha: list
+    p: list[dr.ArrayBase]        # 3 Array3: corner positions
+    n: list[dr.ArrayBase]        # 3 Array3: corner normals
+    k_ij: list[dr.ArrayBase]     # 3 Float each
+    k_ik: list[dr.ArrayBase]
+    twice_area: dr.ArrayBase     # Float
+    ac: list[dr.ArrayBase]
+    aa: list[dr.ArrayBase]
+    alpha: list[dr.ArrayBase]
 
     def jet(self, b1, b2, derivatives=True):
         """``(r, dr/db1, dr/db2)`` of this construction; see :func:`surface_jet`."""
@@ -252,8 +245,6 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
 
     Returns ``(r, dr1, dr2)``; ``dr1`` and ``dr2`` are None when ``derivatives`` is False.
     """
-    import drjit as dr
-
     b = [b1, b2, 1.0 - b1 - b2]
     # Parameter directions: d/db1 moves weight from corner 3 to corner 1, d/db2 from 3 to 2.
     dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
@@ -322,8 +313,6 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
 def surface_normal(patch: Patch, dr1, dr2):
     """Unit normal from the two tangents. Where they are parallel (a fold, or a dropped
     degenerate face) the mean vertex normal, or +z, stands in, so no NaN escapes."""
-    import drjit as dr
-
     Array3 = type(dr1)
     nrm = dr.cross(dr1, dr2)
     length = dr.norm(nrm)

@@ -70,19 +70,15 @@ def test_first_hit_matches_dense_tessellation(spot):
     tessellation's own error, and no hit of ours lies behind a nearer surface."""
     import mitsuba as mi
 
-    from sphere_patch.intersect import ensure_variant
-    from sphere_patch.tessellate import barycentric_grid
+    from sphere_patch.tracer import ensure_variant
+    from sphere_patch.geometry import barycentric_grid, mitsuba_mesh
 
     ensure_variant()
     seg = 64
     tess = spot.tessellate(seg)
-    mesh = mi.Mesh("tess", len(tess.vertices), len(tess.faces))
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(tess.vertices.astype(np.float32).ravel())
-    params["faces"] = mi.UInt32(tess.faces.astype(np.uint32).ravel())
-    params.update()
+    mesh = mitsuba_mesh("tess", tess.vertices, tess.faces)
     scene = mi.load_dict({"type": "scene", "m": mesh})
-    del tess, params
+    del tess
 
     # The tessellation's own error: the surface's deviation from its sub-triangles, sampled
     # at sub-triangle edge midpoints on every patch (bounds the chord error to ~10%).
@@ -228,7 +224,7 @@ def test_bad_rays_are_misses_not_nan(ico):
 
 def test_float32_render_path_is_accurate(ico):
     """The float32 kernel that the renderer uses: hits agree with the sphere at float32 level."""
-    from sphere_patch.intersect import Tracer
+    from sphere_patch.tracer import Tracer
 
     tracer = Tracer(ico, double=False)
     rng = np.random.default_rng(7)
@@ -250,7 +246,9 @@ def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch.intersect import INVALID, Origin, Tracer, trace
+    from sphere_patch.intersect import Origin, trace
+    from sphere_patch.records import INVALID
+    from sphere_patch.tracer import Tracer
 
     m = request.getfixturevalue(name)
     tracer = Tracer(m, double=False)

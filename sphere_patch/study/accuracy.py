@@ -36,7 +36,8 @@ import time
 
 import numpy as np
 
-#: The paper's published Table 1 (METHOD.md section 7): patches, triangles, delta_max, delta_mean.
+#: The paper's published Table 1 (section 4 of the paper; docs/method.md section 5 for eq 23):
+#: patches, triangles, delta_max, delta_mean.
 #: The paper gives no radii, heights or sampling.
 PAPER_TABLE1 = {
     "cylinder": {"patches": 8, "triangles": 16, "delta_max": 0.0053, "delta_mean": 0.0014},
@@ -60,10 +61,9 @@ def angle_deg(a, b):
 def face_samples(face_count, steps):
     """``(face_ids, bary)`` of the barycentric grid with ``steps`` steps per edge on every face:
     (steps + 1)(steps + 2)/2 points per face."""
-    from .tessellate import barycentric_grid
+    from ..geometry import grid_bary
 
-    ij, _ = barycentric_grid(steps)
-    b = np.stack([ij[:, 0], ij[:, 1], steps - ij[:, 0] - ij[:, 1]], axis=1) / steps
+    b = grid_bary(steps)
     face_ids = np.repeat(np.arange(face_count), len(b))
     return face_ids, np.tile(b, (face_count, 1))
 
@@ -72,10 +72,9 @@ def edge_samples(prepared, steps):
     """Points along every interior edge, seen from both faces: ``(face_a, bary_a, face_b,
     bary_b)``, each (E * (steps + 1), ...). Edges are matched by vertex position, so corners
     split on purpose (different normals at one position) still pair up."""
-    from .mesh import interior_edges
+    from ..topology import interior_edges, position_ids
 
-    _, pos_id = np.unique(prepared.vertices, axis=0, return_inverse=True)
-    pos_faces = pos_id.ravel()[prepared.faces]
+    pos_faces = position_ids(prepared.vertices)[prepared.faces]
     key, owners, _ = interior_edges(pos_faces, prepared.valid)
     s = np.linspace(0.0, 1.0, steps + 1)
     out = []
@@ -169,7 +168,7 @@ def study(steps=40, levels=4, methods=None, surfaces=None, keep_torus=False, pro
     and, with ``keep_torus``, ``_torus`` (per-point arrays at level 0 for the heat map)."""
     from . import methods as _methods
     from . import references as _refs
-    from .patchmesh import PatchMesh
+    from ..patchmesh import PatchMesh
 
     names = list(methods or _methods.available())
     refs = [r for r in _refs.REFERENCES() if surfaces is None or r.name in surfaces]
@@ -325,7 +324,7 @@ def write_figures(result, directory):
     from matplotlib.tri import Triangulation
 
     from .references import Torus
-    from .tessellate import barycentric_grid
+    from ..geometry import barycentric_grid
 
     os.makedirs(directory, exist_ok=True)
     paths = []
@@ -413,7 +412,7 @@ def write_figures(result, directory):
 
 def _run(args):
     from . import methods as _methods
-    from .errors import SpherePatchError
+    from ..errors import SpherePatchError
 
     names = args.methods.split(",") if args.methods else None
     if names:
