@@ -26,12 +26,12 @@ def register(variant=None):
         return None
     from .integrator import make_integrator_class
 
-    shape_cls, proxy_cls = make_classes(mi)
+    _wrap_render_methods(mi)
+    shape_cls = make_classes(mi)
     integrator_cls = make_integrator_class(shape_cls)
-    mi.register_bsdf("spherepatch_proxy", lambda props: proxy_cls(props))
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
     mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
-    _REGISTERED[variant] = (shape_cls, proxy_cls, integrator_cls)
+    _REGISTERED[variant] = (shape_cls, integrator_cls)
     return _REGISTERED[variant]
 
 
@@ -41,15 +41,54 @@ def _on_variant_change(old, new):
 
 
 def _checked(render):
+    """``mi.render`` refusing a scene its integrator cannot render (the integrator given, or
+    the scene's)."""
     def render_checked(scene, *args, **kwargs):
         from .shape import check_integrator
 
-        check_integrator(scene, kwargs.get("integrator"))
+        integrator = kwargs.get("integrator")
+        if integrator is None and len(args) >= 3:     # mi.render(scene, params, sensor, integrator)
+            integrator = args[2]
+        check_integrator(scene, integrator)
         return render(scene, *args, **kwargs)
 
     render_checked.__doc__ = render.__doc__
     render_checked.__wrapped__ = render
     return render_checked
+
+
+def _checked_method(render):
+    """An integrator's ``render`` method refusing, when called directly, a scene it cannot
+    render (:func:`sphere_patch.shape.check_integrator`)."""
+    def render_checked(self, scene, *args, **kwargs):
+        from .shape import check_integrator
+
+        check_integrator(scene, self)
+        return render(self, scene, *args, **kwargs)
+
+    render_checked.__doc__ = render.__doc__
+    render_checked.__wrapped__ = render
+    return render_checked
+
+
+def _wrap_render_methods(mi):
+    """Make ``Integrator.render`` (every C++ integrator's) and the Python AD integrators'
+    ``render`` check the scene, so that ``integrator.render(scene, ...)`` refuses as
+    ``mi.render`` does."""
+    classes = [mi.Integrator]
+    try:
+        from mitsuba.ad.integrators import common
+        classes += [c for c in vars(common).values()
+                    if isinstance(c, type) and issubclass(c, mi.Integrator)]
+    except ImportError:      # variants without the AD integrators
+        pass
+    for cls in classes:
+        method = cls.__dict__.get("render")
+        if method is not None and not hasattr(method, "__wrapped__"):
+            try:
+                setattr(cls, "render", _checked_method(method))
+            except (AttributeError, TypeError):
+                pass         # a type that takes no attributes: mi.render still checks
 
 
 def install():

@@ -9,9 +9,9 @@ from the origin), where Embree finds which patches a ray may meet, and the
 ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
 surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
 
-Any other integrator sees nothing of the shape (no surface, no shadow), so ``mi.render``
-refuses to render a scene with such a shape through one. The mesh carries a pass-through BSDF
-(``spherepatch_proxy``), so nothing of it is ever shaded as a surface.
+Mitsuba's integrators see nothing of the shape (no surface, no shadow), so a render through
+one is refused when it starts (:func:`check_integrator`). The stand-in mesh carries the
+user's BSDF and media, which the query layer's interactions reach through ``si.shape``.
 
 With ``mode="tessellated"`` the shape is instead an ordinary Mitsuba mesh of the smooth
 surface (:func:`sphere_patch.tessellate.adaptive_levels`): within ``max_error`` of it
@@ -34,7 +34,8 @@ max_error_rel    float     tessellated: the same as a fraction of the bounding-b
                            (one of the two, not both)
 bsdf             BSDF      nested or referenced; required
 emitter          emitter   tessellated mode only (an area light on the mesh)
-interior,        medium    tessellated mode only (media, for volpath)
+interior,        medium    media inside/outside the surface (spherepatch_volpath; volpath
+                           in tessellated mode)
 exterior
 ================ ========= =====================================================
 """
@@ -48,32 +49,100 @@ import numpy as np
 
 from .errors import SpherePatchError
 
-WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes in exact mode, which only "
-                    "the 'spherepatch_path' integrator renders; {name} sees through them (they "
-                    "would be missing from the image). Use <integrator type=\"spherepatch_path\"/>,"
-                    " or give the shapes <string name=\"mode\" value=\"tessellated\"/> and a "
+#: Mitsuba's integrators by class (``class_name()`` of the C++ ones, the Python type's name of
+#: the others) -> (plugin name, ours to use instead or None).
+MITSUBA_INTEGRATORS = {
+    "PathIntegrator": ("path", "spherepatch_path"),
+    "VolumetricPathIntegrator": ("volpath", "spherepatch_volpath"),
+    "VolumetricSimplePathIntegrator": ("volpath", "spherepatch_volpath"),
+    "VolpathMisIntegratorImpl": ("volpathmis", "spherepatch_volpath"),
+    "VolumetricMisPathIntegrator": ("volpathmis", "spherepatch_volpath"),
+    "AOVIntegrator": ("aov", "spherepatch_aov"),
+    "DepthIntegrator": ("depth", "spherepatch_aov"),
+    "DirectIntegrator": ("direct", None),
+    "ParticleTracerIntegrator": ("ptracer", None),
+    "MomentIntegrator": ("moment", None),
+    "StokesIntegrator": ("stokes", None),
+    "PRBIntegrator": ("prb", None),
+    "BasicPRBIntegrator": ("prb_basic", None),
+    "PRBVolpathIntegrator": ("prbvolpath", None),
+    "DirectProjectiveIntegrator": ("direct_projective", None),
+    "PRBProjectiveIntegrator": ("prb_projective", None),
+}
+
+WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes in exact mode ({shapes}), "
+                    "which Mitsuba's {name!r} integrator cannot see: it would render them "
+                    "wrongly (missing surfaces, black prisms, shadows of nothing). {instead}"
+                    "Or give the shapes <string name=\"mode\" value=\"tessellated\"/> and a "
                     "max_error (or max_error_rel) to render them as meshes with any integrator.")
+
+NO_MEDIA = ("sphere_patch: the 'spherepatch' shape{s} {shapes} carr{ies} a medium, which "
+            "{name!r} does not render (like Mitsuba's path, it would show clear glass). Use "
+            "<integrator type=\"spherepatch_volpath\"/>.")
 
 
 def is_exact(shape):
-    """True for a ``spherepatch`` shape in exact mode (its surface traced by our integrator);
+    """True for a ``spherepatch`` shape in exact mode (its surface traced by our integrators);
     tessellated ones are ordinary meshes."""
-    return type(shape).__name__ == "SpherePatchShape" and shape.mode == "exact"
+    from .plugins import shape_class
+
+    cls = shape_class()
+    return cls is not None and isinstance(shape, cls) and shape.mode == "exact"
+
+
+def integrator_name(integrator):
+    """The plugin name of a Mitsuba integrator (``'volpath'``, ``'prb'``, ...), else its class
+    name."""
+    cls = type(integrator)
+    # Python integrators (prb, ...) are Python classes; C++ ones are bound as their base
+    # class (MonteCarloIntegrator, ...) and say their own class through class_name()
+    key = cls.__name__ if cls.__module__.split(".")[0] != "mitsuba" or \
+        cls.__name__ in MITSUBA_INTEGRATORS else integrator.class_name()
+    plugin = getattr(integrator, "plugin_name", None)
+    if plugin:
+        return plugin
+    return MITSUBA_INTEGRATORS.get(key, (key, None))[0]
 
 
 def check_integrator(scene, integrator=None):
     """Refuse (:class:`SceneError`) to render a scene with exact-mode ``spherepatch`` shapes
-    through an integrator that cannot see them. Called by the ``mi.render`` wrapper installed
-    by :func:`sphere_patch.plugins.install` (Dr.Jit traces every BSDF instance when it records
-    a virtual call, so the proxy BSDF itself cannot tell whether a render really uses it)."""
+    through an integrator that cannot see them, naming it and ours to use instead; and a
+    scene whose spherepatch shapes carry media through one of ours that renders no media.
+    Called whenever a render starts (:func:`sphere_patch.plugins.install` wraps ``mi.render``
+    and the integrators' ``render``), every time.
+
+    Our integrators say what they see by class attributes: ``sees_spherepatch`` (True for
+    all of ours) and ``renders_media``; those that nest others list them in ``nested``."""
     integrator = integrator or scene.integrator()
-    if integrator is None or type(integrator).__name__ == "SpherePatchPathIntegrator":
+    if integrator is None:
         return
-    if not any(is_exact(s) for s in scene.shapes()):
+    exact = [s for s in scene.shapes() if is_exact(s)]
+    if not exact:
         return
-    # its own description names it (PathIntegrator[...]); the Python type is a base class
-    name = str(integrator).split("[", 1)[0].strip() or type(integrator).__name__
-    raise SceneError(WRONG_INTEGRATOR.format(name=f"the {name!r} integrator"))
+    names = ", ".join(repr(s.id() or s.filename) for s in exact[:3]) + \
+        (", ..." if len(exact) > 3 else "")
+    stack = [integrator]
+    while stack:
+        it = stack.pop()
+        if not getattr(it, "sees_spherepatch", False):
+            name = integrator_name(it)
+            key = next((k for k, v in MITSUBA_INTEGRATORS.items() if v[0] == name), None)
+            ours = MITSUBA_INTEGRATORS[key][1] if key else None
+            instead = (f"Use <integrator type=\"{ours}\"/>, which does what {name!r} does on "
+                       "the smooth surface. " if ours else
+                       f"sphere_patch has no equivalent of {name!r} (see the README's "
+                       "integrator table); spherepatch_path, spherepatch_volpath and "
+                       "spherepatch_aov see the surface. ")
+            raise SceneError(WRONG_INTEGRATOR.format(shapes=names, name=name, instead=instead))
+        if not getattr(it, "renders_media", False):
+            carrying = [s for s in exact if s.interior_medium() is not None
+                        or s.exterior_medium() is not None]
+            if carrying:
+                many = len(carrying) > 1
+                raise SceneError(NO_MEDIA.format(
+                    s="s" if many else "", ies="y" if many else "ies", name=integrator_name(it),
+                    shapes=", ".join(repr(s.id() or s.filename) for s in carrying)))
+        stack.extend(getattr(it, "nested", ()))
 
 
 class SceneError(SpherePatchError, ValueError):
@@ -214,42 +283,10 @@ def tessellated_arrays(patch_mesh, max_error, max_error_rel, where):
 
 
 def make_classes(mi):
-    """The shape and proxy-BSDF classes for the current Mitsuba variant (Python subclasses bind
-    to one variant's base classes)."""
+    """The shape class for the current Mitsuba variant (Python subclasses bind to one
+    variant's base classes)."""
     from .hulls import build_hulls
     from .intersect import local_frame_origin
-
-    class ProxyBSDF(mi.BSDF):
-        """Pass-through BSDF of the bounding prisms, seen only by integrators other than
-        ``spherepatch_path``: rays go through (``mi.render`` refuses such renders, see check_integrator)."""
-
-        def __init__(self, props):
-            mi.BSDF.__init__(self, props)
-            self.m_flags = mi.BSDFFlags.Null | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide
-            self.m_components = [self.m_flags]
-
-        def sample(self, ctx, si, sample1, sample2, active=True):
-            import drjit as dr
-
-            bs = dr.zeros(mi.BSDFSample3f)
-            bs.wo = -si.wi
-            bs.pdf = mi.Float(1.0)
-            bs.eta = mi.Float(1.0)
-            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.Null)
-            bs.sampled_component = mi.UInt32(0)
-            return bs, mi.Spectrum(1.0)
-
-        def eval(self, ctx, si, wo, active=True):
-            return mi.Spectrum(0.0)
-
-        def pdf(self, ctx, si, wo, active=True):
-            return mi.Float(0.0)
-
-        def eval_pdf(self, ctx, si, wo, active=True):
-            return mi.Spectrum(0.0), mi.Float(0.0)
-
-        def to_string(self):
-            return "SpherePatchProxyBSDF[]"
 
     class SpherePatchShape(mi.Mesh):
         """See the module docstring."""
@@ -286,10 +323,9 @@ def make_classes(mi):
             media = {}
             for name, obj in props.objects():
                 if isinstance(obj, mi.Medium):
-                    if self.mode == "exact":
-                        raise SceneError(f"{where}: media ({name!r}) need mode=\"tessellated\" "
-                                         "and a volumetric integrator (volpath); "
-                                         "spherepatch_path renders no media")
+                    if name not in ("interior", "exterior"):
+                        raise SceneError(f"{where}: a medium must be named 'interior' or "
+                                         f"'exterior', got {name!r}")
                     media[name] = obj
                 if isinstance(obj, mi.Emitter):
                     if self.mode == "exact":
@@ -315,19 +351,23 @@ def make_classes(mi):
             if self.mode == "tessellated":
                 self._init_tessellated(name, error, emitter, media, where)
             else:
-                self._init_exact(name)
+                self._init_exact(name, media)
             if props.id():   # the scene's name for it (mi.traverse keys, references)
                 self.set_id(props.id())
 
-        def _init_exact(self, name):
-            """The exact mode's world mesh: bounds only; the prisms in a scene of their own."""
+        def _init_exact(self, name, media):
+            """The exact mode's world mesh: bounds only; the prisms in a scene of their own.
+            It carries the user's BSDF and media, which the query layer's interactions
+            (:mod:`sphere_patch.query`) reach through ``si.shape`` as on any mesh."""
             # The prisms are built and traced in a frame centred on the shape when it lies
             # far from the origin (float32 spacing of its own size; intersect.PatchSet).
             self.hulls_origin = local_frame_origin(self.patch_mesh.vertices)
             self.hulls = build_hulls(self.patch_mesh.translated(-self.hulls_origin)
                                      if self.hulls_origin.any() else self.patch_mesh)
             inner = mi.Properties()
-            inner["bsdf"] = mi.load_dict({"type": "spherepatch_proxy"})
+            inner["bsdf"] = self.user_bsdf
+            for key, medium in media.items():
+                inner[key] = medium
             # What the world scene holds of the shape: the corners of its prisms' bounding
             # box, and one degenerate triangle that no ray meets. Mitsuba takes the shape's
             # bounds from them (emitters that cover the scene use those); our integrators
@@ -374,7 +414,7 @@ def make_classes(mi):
                     f"patches={self.patch_mesh.face_count}, method={self.patch_mesh.method}"
                     f"{extra}]")
 
-    return SpherePatchShape, ProxyBSDF
+    return SpherePatchShape
 
 
 def make_scalar_refusal(mi):

@@ -118,13 +118,44 @@ def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
     assert left[0] > 3 * left[2] and right[2] > 3 * right[0]
 
 
-def test_other_integrators_are_refused_naming_both_remedies(ico_file):
-    """In exact mode another integrator would see nothing of the shape: mi.render refuses,
-    naming spherepatch_path and the tessellated mode."""
-    scene = sphere_scene("patch", {"type": "diffuse"}, "path", path=ico_file)
-    with pytest.raises(sp.SpherePatchError, match="spherepatch_path.*mode.*tessellated"):
-        mi.render(scene, spp=1)
-    with pytest.raises(sp.SpherePatchError, match="'PathIntegrator'"):
+@pytest.mark.parametrize("integrator, ours", [
+    ({"type": "path"}, "spherepatch_path"),
+    ({"type": "volpath"}, "spherepatch_volpath"),
+    ({"type": "volpathmis"}, "spherepatch_volpath"),
+    ({"type": "aov", "aovs": "dd:depth"}, "spherepatch_aov"),
+    ({"type": "aov", "aovs": "dd:depth", "img": {"type": "spherepatch_path"}}, "spherepatch_aov"),
+    ({"type": "depth"}, "spherepatch_aov"),
+    ({"type": "direct"}, "no equivalent"),
+    ({"type": "ptracer"}, "no equivalent"),
+    ({"type": "prb"}, "no equivalent"),
+], ids=lambda x: x["type"] if isinstance(x, dict) else None)
+def test_other_integrators_are_refused_every_time(integrator, ours, ico_file):
+    """In exact mode Mitsuba's integrators cannot see the surface: a render through one is
+    refused when it starts, by mi.render and by the integrator's own render(), every time
+    (not once per process), naming the integrator's plugin name, ours to use instead (or
+    that there is none) and the tessellated mode. The aov nesting spherepatch_path is
+    refused too: aov's own rays would still miss the surface."""
+    scene = sphere_scene("patch", {"type": "diffuse"}, "spherepatch_path", path=ico_file)
+    it = mi.load_dict(integrator)
+    name = integrator["type"]
+    for _ in range(2):
+        with pytest.raises(sp.SpherePatchError, match=rf"'{name}'.*{ours}.*mode.*tessellated"):
+            mi.render(scene, spp=1, integrator=it)
+    with pytest.raises(sp.SpherePatchError, match=rf"'{name}'"):
+        it.render(scene, seed=0, spp=1)
+    own = studio_scene({"type": "spherepatch", "filename": ico_file, "bsdf": {"type": "diffuse"}},
+                       integrator)                      # the scene's own integrator
+    with pytest.raises(sp.SpherePatchError, match=rf"'{name}'"):
+        mi.render(own, spp=1)
+
+
+def test_media_on_a_patch_are_refused_by_spherepatch_path(ico_file):
+    """spherepatch_path renders no media (as Mitsuba's path): on a spherepatch shape it would
+    show clear glass, so the render is refused, naming spherepatch_volpath."""
+    obj = {"type": "spherepatch", "filename": ico_file, "bsdf": {"type": "dielectric"},
+           "interior": {"type": "homogeneous", "sigma_t": 1.0, "albedo": 0.5}}
+    scene = studio_scene(obj, {"type": "spherepatch_path"})
+    with pytest.raises(sp.SpherePatchError, match="medium.*'spherepatch_path'.*spherepatch_volpath"):
         mi.render(scene, spp=1)
 
 
