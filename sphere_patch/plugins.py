@@ -25,13 +25,16 @@ def register(variant=None):
         _REGISTERED[variant] = None
         return None
     from .integrator import make_integrator_class
+    from .volpath import make_volpath_class
 
     _wrap_render_methods(mi)
     shape_cls = make_classes(mi)
     integrator_cls = make_integrator_class(shape_cls)
+    volpath_cls = make_volpath_class(integrator_cls)
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
     mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
-    _REGISTERED[variant] = (shape_cls, integrator_cls)
+    mi.register_integrator("spherepatch_volpath", lambda props: volpath_cls(props))
+    _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls)
     return _REGISTERED[variant]
 
 
