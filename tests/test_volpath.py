@@ -125,3 +125,19 @@ def test_hide_emitters_and_alpha_as_in_volpath(ico_file):
     assert np.abs(block_t(ours, ref)).max() < T_LIMIT
     sky = ref[..., 3].mean(axis=0) == 0
     assert sky.sum() > 100 and np.all(ours.mean(axis=0)[sky] == 0)
+
+
+def test_spectral_variant(ico_file):
+    """The absorbing glass in llvm_ad_spectral (hero-wavelength free-flight sampling,
+    spectral upsampling of the RGB coefficients) as Mitsuba's volpath renders it. Power:
+    clear glass is told apart (|t| ~ 60 in a trial)."""
+    mi.set_variant("llvm_ad_spectral")
+    try:
+        ref = passes(glass_scene("sphere", absorbing(), "volpath"), 4, 0)
+        ours = passes(glass_scene("patch", absorbing(), "spherepatch_volpath", ico_file), 4, 1000)
+        assert np.all(np.isfinite(ours))
+        assert np.abs(block_t(ours, ref)).max() < T_LIMIT
+        clear = passes(glass_scene("sphere", None, "volpath"), 4, 3000)
+        assert np.abs(block_t(clear, ref)).max() > T_LIMIT
+    finally:
+        mi.set_variant("llvm_ad_rgb")
