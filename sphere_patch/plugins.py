@@ -1,5 +1,6 @@
-"""Registration of the Mitsuba plugins (``spherepatch`` shape, ``spherepatch_path``
-integrator) with every Mitsuba variant that gets set.
+"""Registration of the Mitsuba plugins (the ``spherepatch`` shape; the ``spherepatch_path``,
+``spherepatch_volpath`` and ``spherepatch_aov`` integrators) with every Mitsuba variant that
+gets set.
 
 ``import sphere_patch`` registers them for the variant that is set, if any, and hooks
 ``mi.set_variant`` so that later variants get them too."""
@@ -24,6 +25,7 @@ def register(variant=None):
         mi.register_shape("spherepatch", make_scalar_refusal(mi))
         _REGISTERED[variant] = None
         return None
+    from .aov import make_aov_class
     from .integrator import make_integrator_class
     from .volpath import make_volpath_class
 
@@ -31,10 +33,12 @@ def register(variant=None):
     shape_cls = make_classes(mi)
     integrator_cls = make_integrator_class(shape_cls)
     volpath_cls = make_volpath_class(integrator_cls)
+    aov_cls = make_aov_class()
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
     mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
     mi.register_integrator("spherepatch_volpath", lambda props: volpath_cls(props))
-    _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls)
+    mi.register_integrator("spherepatch_aov", lambda props: aov_cls(props))
+    _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls, aov_cls)
     return _REGISTERED[variant]
 
 

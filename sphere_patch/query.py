@@ -116,13 +116,18 @@ class SmoothScene:
                  query is ``scene``'s own)
     shading      ``"true"``: shading normal of the smooth surface itself;
                  ``"vertex"``: the barycentric blend of the vertex normals
+    exact_jet    evaluate the tangents (n, dp_du, dp_dv) at the hit itself; else
+                 those of Newton's last iterate are used, moved by at most
+                 CONVERGED sqrt(eps) in each barycentric (the normal turned by up
+                 to ~2e-4 D/R rad, invisible in an image; the AOVs want better)
     ============ ===============================================================
     """
 
-    def __init__(self, scene, geometry, shading="true"):
+    def __init__(self, scene, geometry, shading="true", exact_jet=False):
         self.scene = scene
         self.geometry = geometry
         self.shading = shading
+        self.exact_jet = exact_jet
 
     def nowhere(self):
         """The departure of rays that leave no patch (camera rays, medium and emitter
@@ -169,6 +174,9 @@ class SmoothScene:
         b1, b2 = res.b1, res.b2
         b3 = 1.0 - b1 - b2
         p, t1, t2 = mi.Point3f(res.point), mi.Vector3f(res.dr1), mi.Vector3f(res.dr2)
+        if self.exact_jet:
+            _, t1, t2 = geo.ps.table.fetch(patch_id, active).jet(b1, b2)
+            t1, t2 = mi.Vector3f(t1), mi.Vector3f(t2)
         n = dr.cross(t1, t2)
         length = dr.norm(n)
         # tangents parallel (a fold of the surface): face the ray
@@ -209,7 +217,7 @@ class SmoothScene:
         return si
 
 
-def smooth_scene(scene, cache, shading="true"):
+def smooth_scene(scene, cache, shading="true", exact_jet=False):
     """The :class:`SmoothScene` of ``scene``, its geometry built on the first call and kept
     in ``cache`` (a dict the integrator owns: id(scene) -> (scene, geometry); scenes take no
     weak references, so the entry holds its scene, as long as the integrator lives)."""
@@ -219,4 +227,4 @@ def smooth_scene(scene, cache, shading="true"):
     entry = cache.get(key)
     if entry is None or entry[0] is not scene:
         entry = cache[key] = (scene, scene_geometry(scene, shape_class()))
-    return SmoothScene(scene, entry[1], shading)
+    return SmoothScene(scene, entry[1], shading, exact_jet)

@@ -130,7 +130,7 @@ def test_hide_emitters_and_alpha_as_in_volpath(ico_file):
 def test_spectral_variant(ico_file):
     """The absorbing glass in llvm_ad_spectral (hero-wavelength free-flight sampling,
     spectral upsampling of the RGB coefficients) as Mitsuba's volpath renders it. Power:
-    clear glass is told apart (|t| ~ 60 in a trial)."""
+    clear glass is told apart."""
     mi.set_variant("llvm_ad_spectral")
     try:
         ref = passes(glass_scene("sphere", absorbing(), "volpath"), 4, 0)
