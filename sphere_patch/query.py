@@ -119,7 +119,9 @@ class SmoothScene:
     exact_jet    evaluate the tangents (n, dp_du, dp_dv) at the hit itself; else
                  those of Newton's last iterate are used, moved by at most
                  CONVERGED sqrt(eps) in each barycentric (the normal turned by up
-                 to ~2e-4 D/R rad, invisible in an image; the AOVs want better)
+                 to 2 CONVERGED sqrt(eps) D/R = 1.5e-3 D/R rad in float32, D the
+                 patch diameter, R the radius of curvature: invisible in an image,
+                 not float32 rounding, which the AOVs want)
     ============ ===============================================================
     """
 
