@@ -141,3 +141,56 @@ def test_spectral_variant(ico_file):
         assert np.abs(block_t(clear, ref)).max() > T_LIMIT
     finally:
         mi.set_variant("llvm_ad_rgb")
+
+
+def test_null_spherepatch_bounding_a_medium(ico_file):
+    """An icosphere spherepatch with a null BSDF only bounds a scattering medium (a cloud
+    ball): camera rays, scattered rays and shadow rays cross its surface (the shadow rays'
+    transmittance through null interfaces, the departure bookkeeping at each crossing) as
+    through Mitsuba's sphere under volpath. Power: a 40% thinner cloud is told apart."""
+    def scene(kind, integrator, scale=1.0):
+        obj = {"type": "sphere"} if kind == "sphere" else {"type": "spherepatch",
+                                                           "filename": ico_file}
+        obj.update(bsdf={"type": "null"}, interior=scattering(scale))
+        return studio_scene(obj, {"type": integrator, "max_depth": 8})
+    ref = passes(scene("sphere", "volpath"), 4, 0)
+    ours = passes(scene("patch", "spherepatch_volpath"), 4, 1000)
+    assert np.all(np.isfinite(ours))
+    assert np.abs(block_t(ours, ref)).max() < T_LIMIT
+    thinner = passes(scene("sphere", "volpath", 0.6), 4, 2000)
+    assert np.abs(block_t(thinner, ref)).max() > T_LIMIT
+
+
+def test_exterior_medium_and_the_sensors_medium(ico_file):
+    """The glass icosphere (absorbing inside) standing in a fog: its exterior medium is the
+    fog, which a null sphere of radius 8 bounds and the camera sits in (the sensor's
+    medium). Rays leaving the patch outward enter the fog, inward the absorbing medium, as on
+    Mitsuba's sphere under volpath. Power: a fog half as dense is told apart."""
+    # the studio's camera, object and sky; a point light (inside the fog)
+    def build(kind, integrator, fog_scale=1.0):
+        T = mi.ScalarTransform4f
+        fog = {"type": "homogeneous", "sigma_t": 0.25 * fog_scale, "albedo": 0.9}
+        obj = {"type": "sphere"} if kind == "sphere" else {"type": "spherepatch",
+                                                           "filename": ico_file}
+        obj.update(bsdf=GLASS, interior=absorbing(), exterior={"type": "ref", "id": "fog"})
+        return mi.load_dict({
+            "type": "scene", "fog": fog,
+            "integrator": {"type": integrator, "max_depth": 8},
+            "sensor": {"type": "perspective", "fov": 32,
+                       "to_world": T().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
+                       "film": {"type": "hdrfilm", "width": 64, "height": 48,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent"},
+                       "medium": {"type": "ref", "id": "fog"}},
+            "obj": obj,
+            "bound": {"type": "sphere", "radius": 8.0, "bsdf": {"type": "null"},
+                      "interior": {"type": "ref", "id": "fog"}},
+            "light": {"type": "point", "position": [2, -2, 4],
+                      "intensity": {"type": "rgb", "value": [60, 60, 60]}},
+            "env": {"type": "constant", "radiance": {"type": "rgb", "value": [0.3, 0.3, 0.35]}}})
+    ref = passes(build("sphere", "volpath"), 4, 0)
+    ours = passes(build("patch", "spherepatch_volpath"), 4, 1000)
+    assert np.all(np.isfinite(ours))
+    assert np.abs(block_t(ours, ref)).max() < T_LIMIT
+    thinner = passes(build("sphere", "volpath", 0.5), 4, 2000)
+    assert np.abs(block_t(thinner, ref)).max() > T_LIMIT
