@@ -71,8 +71,8 @@ MITSUBA_INTEGRATORS = {
 }
 
 WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes in exact mode ({shapes}), "
-                    "which Mitsuba's {name!r} integrator cannot see: it would render them "
-                    "wrongly (missing surfaces, black prisms, shadows of nothing). {instead}"
+                    "which Mitsuba's {name!r} integrator cannot see: its rays would miss "
+                    "them (no surface, no shadow, no medium). {instead}"
                     "Or give the shapes <string name=\"mode\" value=\"tessellated\"/> and a "
                     "max_error (or max_error_rel) to render them as meshes with any integrator.")
 

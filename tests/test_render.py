@@ -128,16 +128,19 @@ def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
     ({"type": "direct"}, "no equivalent"),
     ({"type": "ptracer"}, "no equivalent"),
     ({"type": "prb"}, "no equivalent"),
+    ({"type": "spherepatch_aov", "aovs": "dd:depth", "img": {"type": "path"}}, "spherepatch_path"),
 ], ids=lambda x: x["type"] if isinstance(x, dict) else None)
 def test_other_integrators_are_refused_every_time(integrator, ours, ico_file):
     """In exact mode Mitsuba's integrators cannot see the surface: a render through one is
     refused when it starts, by mi.render and by the integrator's own render(), every time
     (not once per process), naming the integrator's plugin name, ours to use instead (or
     that there is none) and the tessellated mode. The aov nesting spherepatch_path is
-    refused too: aov's own rays would still miss the surface."""
+    refused too: aov's own rays would still miss the surface; and ours nesting path, whose
+    rays would."""
     scene = sphere_scene("patch", {"type": "diffuse"}, "spherepatch_path", path=ico_file)
     it = mi.load_dict(integrator)
-    name = integrator["type"]
+    # ours nesting path: path is named
+    name = "path" if integrator["type"] == "spherepatch_aov" else integrator["type"]
     for _ in range(2):
         with pytest.raises(sp.SpherePatchError, match=rf"'{name}'.*{ours}.*mode.*tessellated"):
             mi.render(scene, spp=1, integrator=it)
