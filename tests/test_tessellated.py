@@ -480,7 +480,8 @@ def test_mixed_scene_with_spherepatch_path(ico_file):
     ({"mode": "tessellated", "max_error": "lots"}, "max_error must be a positive number"),
     ({"mode": "tessellated", "max_error_rel": 1.5}, "max_error_rel .* below 1"),
     ({"max_error": 0.01}, "apply only with .*tessellated"),
-    ({"interior": {"type": "homogeneous"}}, "media .* need mode"),
+    # (exact mode takes interior/exterior media since spherepatch_volpath; test_volpath.py)
+    ({"inside": {"type": "homogeneous"}}, "medium must be named 'interior' or 'exterior'"),
     ({"mode": "tessellated", "max_error": 1e-3, "to_world": "FAR"}, "max_error asks for .* float32"),
 ])
 def test_bad_tessellation_properties_fail_at_load(props, match, ico_file):
