@@ -71,7 +71,7 @@ MITSUBA_INTEGRATORS = {
 }
 
 WRONG_INTEGRATOR = ("sphere_patch: this scene has 'spherepatch' shapes in exact mode ({shapes}), "
-                    "which Mitsuba's {name!r} integrator cannot see: its rays would miss "
+                    "which the {name!r} integrator cannot see: its rays would miss "
                     "them (no surface, no shadow, no medium). {instead}"
                     "Or give the shapes <string name=\"mode\" value=\"tessellated\"/> and a "
                     "max_error (or max_error_rel) to render them as meshes with any integrator.")
@@ -91,16 +91,16 @@ def is_exact(shape):
 
 
 def integrator_name(integrator):
-    """The plugin name of a Mitsuba integrator (``'volpath'``, ``'prb'``, ...), else its class
+    """The plugin name of an integrator (``'volpath'``, ``'prb'``, ours' own), else its class
     name."""
-    cls = type(integrator)
-    # Python integrators (prb, ...) are Python classes; C++ ones are bound as their base
-    # class (MonteCarloIntegrator, ...) and say their own class through class_name()
-    key = cls.__name__ if cls.__module__.split(".")[0] != "mitsuba" or \
-        cls.__name__ in MITSUBA_INTEGRATORS else integrator.class_name()
     plugin = getattr(integrator, "plugin_name", None)
     if plugin:
         return plugin
+    cls = type(integrator)
+    # Python integrators (prb, ...) are Python classes; C++ ones are bound as their base
+    # class (MonteCarloIntegrator, ...) and say their own class through class_name()
+    python = cls.__module__.split(".")[0] != "mitsuba" or cls.__name__ in MITSUBA_INTEGRATORS
+    key = cls.__name__ if python else integrator.class_name()
     return MITSUBA_INTEGRATORS.get(key, (key, None))[0]
 
 
