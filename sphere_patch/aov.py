@@ -114,6 +114,9 @@ def make_aov_class():
             if not self.names:
                 mi.Log(mi.LogLevel.Warn, "spherepatch_aov: no AOVs were specified!")
             self._geometry = {}
+            for it in self.nested:      # one geometry per scene for all (query.smooth_scene)
+                if getattr(it, "sees_spherepatch", False):
+                    it._geometry = self._geometry
 
         def aov_names(self):
             return list(self.names)
