@@ -76,7 +76,8 @@ def to_color(spec, wavelengths, active):
     xyz = mi.Color3f(0.0)
     for k in range(dr.size_v(mi.Spectrum)):
         xyz += mi.cie1931_xyz(wavelengths[k]) * spec[k]
-    xyz /= dr.size_v(mi.Spectrum)
+    # the mean over the wavelengths, in units where Y of the unit spectrum is 1
+    xyz *= mi.MI_CIE_Y_NORMALIZATION / dr.size_v(mi.Spectrum)
     return dr.select(active, mi.xyz_to_srgb(xyz), 0.0)
 
 

@@ -193,3 +193,33 @@ def test_without_nested_integrators(ico_file):
     """aovs only: the image is the AOV channels alone, as aov returns it."""
     ours, ref, _, _ = render_pair(ico_file, nested=False)
     assert ours.shape == ref.shape
+
+
+def test_spectral_colour_channels_as_in_aov(ico_file):
+    """llvm_ad_spectral: the albedo AOV and the nested image are converted from spectra to
+    sRGB as aov converts them (the CIE integral over the sampled wavelengths, normalised by
+    the Y integral). The camera rays and their wavelengths are the same at equal seeds, so
+    the albedo is equal per pixel within the rounding of two conversions of about 20
+    operations each on values <= 1 (2 * 20 * eps); the nested image's mean over the object
+    within 5 standard errors. Power: a missing normalisation is a factor ~107."""
+    mi.set_variant("llvm_ad_spectral")
+    try:
+        def scene(kind, integrator, nested):
+            obj = ({"type": "sphere", "bsdf": BSDF} if kind == "sphere" else
+                   {"type": "spherepatch", "filename": ico_file, "bsdf": BSDF})
+            return studio_scene(obj, {"type": integrator, "aovs": "al:albedo,dd:depth",
+                                      "img": {"type": nested, "max_depth": 4}}, floor=False)
+        ref = np.array(mi.render(scene("sphere", "aov", "path"), spp=4, seed=3))
+        ours = np.array(mi.render(scene("patch", "spherepatch_aov", "spherepatch_path"),
+                                  spp=4, seed=3))
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+    assert ours.shape == ref.shape
+    # pixels on the sphere (mean depth of the 4 rays above 2: most of the silhouette's
+    # partly covered pixels left out, where the two surfaces may part by a ray or two)
+    hit = (ref[..., 6] > 2.0) & (ours[..., 6] > 2.0) & (ref[..., 6] < 3.5)
+    assert hit.sum() > 300
+    assert np.abs(ours[..., 3:6] - ref[..., 3:6])[hit].max() <= 2 * 20 * EPS
+    x, y = ours[..., :3][hit], ref[..., :3][hit]
+    se = np.sqrt(x.var(0) / len(x) + y.var(0) / len(y))
+    assert np.all(np.abs(x.mean(0) - y.mean(0)) < 5 * se)
