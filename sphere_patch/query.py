@@ -221,12 +221,16 @@ class SmoothScene:
 
 def smooth_scene(scene, cache, shading="true", exact_jet=False):
     """The :class:`SmoothScene` of ``scene``, its geometry built on the first call and kept
-    in ``cache`` (a dict the integrator owns: id(scene) -> (scene, geometry); scenes take no
-    weak references, so the entry holds its scene, as long as the integrator lives)."""
+    in ``cache`` (a dict the integrator owns: id(scene) -> (scene, geometry, versions);
+    scenes take no weak references, so the entry holds its scene, as long as the integrator
+    lives). Rebuilt when a shape's surface changed (a shape's ``version``, where it has
+    one)."""
     from .plugins import shape_class
 
+    cls = shape_class()
+    versions = tuple(getattr(s, "version", 0) for s in scene.shapes() if isinstance(s, cls))
     key = id(scene)
     entry = cache.get(key)
-    if entry is None or entry[0] is not scene:
-        entry = cache[key] = (scene, scene_geometry(scene, shape_class()))
+    if entry is None or entry[0] is not scene or entry[2] != versions:
+        entry = cache[key] = (scene, scene_geometry(scene, cls), versions)
     return SmoothScene(scene, entry[1], shading, exact_jet)
