@@ -22,7 +22,10 @@ def register(variant=None):
     from .shape import make_classes, make_scalar_refusal
 
     if variant.startswith("scalar"):
-        mi.register_shape("spherepatch", make_scalar_refusal(mi))
+        # both plugins, so that whichever a scene names first says what to do
+        mi.register_shape("spherepatch", make_scalar_refusal(mi, "spherepatch"))
+        for name in ("spherepatch_path", "spherepatch_volpath", "spherepatch_aov"):
+            mi.register_integrator(name, make_scalar_refusal(mi, name))
         _REGISTERED[variant] = None
         return None
     from .aov import make_aov_class
@@ -35,11 +38,29 @@ def register(variant=None):
     volpath_cls = make_volpath_class(integrator_cls)
     aov_cls = make_aov_class()
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
-    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(props))
-    mi.register_integrator("spherepatch_volpath", lambda props: volpath_cls(props))
-    mi.register_integrator("spherepatch_aov", lambda props: aov_cls(props))
+    mi.register_integrator("spherepatch_path", lambda props: integrator_cls(checked(props)))
+    mi.register_integrator("spherepatch_volpath",
+                           lambda props: volpath_cls(checked(props, "spherepatch_volpath")))
+    mi.register_integrator("spherepatch_aov",
+                           lambda props: aov_cls(checked(props, "spherepatch_aov",
+                                                         AOV_PROPERTIES)))
     _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls, aov_cls)
     return _REGISTERED[variant]
+
+
+#: The integrators' typed properties (the constructor reads them; see properties.check)
+INTEGRATOR_PROPERTIES = {"max_depth": "integer", "rr_depth": "integer",
+                         "hide_emitters": "boolean", "shading": "string"}
+AOV_PROPERTIES = {"aovs": "string", "shading": "string"}
+
+
+def checked(props, plugin="spherepatch_path", types=INTEGRATOR_PROPERTIES):
+    """The integrator's ``props``, once their types are checked as Mitsuba's ``path`` checks
+    its own (``max_depth="six"``: the property, the expected type and what was given)."""
+    from .properties import check
+
+    check(props, types, plugin)
+    return props
 
 
 def _on_variant_change(old, new):
@@ -98,15 +119,34 @@ def _wrap_render_methods(mi):
                 pass         # a type that takes no attributes: mi.render still checks
 
 
+def _checked_load(load):
+    def load_checked(*args, **kwargs):
+        from .shape import check_instancing
+
+        return check_instancing(load(*args, **kwargs))
+
+    load_checked.__doc__ = load.__doc__
+    load_checked.__wrapped__ = load
+    return load_checked
+
+
+#: The scene loaders whose scenes are checked for instanced exact-mode shapes
+LOADERS = ("load_file", "load_dict", "load_string")
+
+
 def install():
-    """Register for the current variant and for every variant set later, and make
+    """Register for the current variant and for every variant set later, make
     ``mi.render`` refuse a scene with exact-mode spherepatch shapes under another integrator
-    (:func:`sphere_patch.shape.check_integrator`)."""
+    (:func:`sphere_patch.shape.check_integrator`), and make Mitsuba's loaders refuse one
+    with such a shape in a shapegroup (:func:`sphere_patch.shape.check_instancing`)."""
     import mitsuba as mi
 
     mi.detail.add_variant_callback(_on_variant_change)
     if not hasattr(mi.render, "__wrapped__"):
         mi.render = _checked(mi.render)
+    for name in LOADERS:   # exact-mode spherepatch shapes in shapegroups: refused at load
+        if not hasattr(getattr(mi, name), "__wrapped__"):
+            setattr(mi, name, _checked_load(getattr(mi, name)))
     if mi.variant() is not None:
         register()
 

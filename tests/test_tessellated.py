@@ -477,7 +477,8 @@ def test_mixed_scene_with_spherepatch_path(ico_file):
     ({"mode": "tessellated"}, "exactly one of max_error.*neither"),
     ({"mode": "tessellated", "max_error": 0.01, "max_error_rel": 0.001}, "both"),
     ({"mode": "tessellated", "max_error": -0.01}, "max_error must be a positive number"),
-    ({"mode": "tessellated", "max_error": "lots"}, "max_error must be a positive number"),
+    ({"mode": "tessellated", "max_error": "lots"},
+     'property "max_error" has the wrong type \\(expected float, got string'),
     ({"mode": "tessellated", "max_error_rel": 1.5}, "max_error_rel .* below 1"),
     ({"max_error": 0.01}, "apply only with .*tessellated"),
     # (exact mode takes interior/exterior media since spherepatch_volpath; test_volpath.py)
