@@ -45,6 +45,10 @@ def register(variant=None):
 def _on_variant_change(old, new):
     if new is not None:
         register()
+        import mitsuba as mi
+
+        if not new.startswith("scalar"):
+            _wrap_render_methods(mi)
 
 
 def _checked(render):
@@ -82,13 +86,13 @@ def _wrap_render_methods(mi):
     """Make ``Integrator.render`` (every C++ integrator's) and the Python AD integrators'
     ``render`` check the scene, so that ``integrator.render(scene, ...)`` refuses as
     ``mi.render`` does."""
-    classes = [mi.Integrator]
-    try:
-        from mitsuba.ad.integrators import common
-        classes += [c for c in vars(common).values()
-                    if isinstance(c, type) and issubclass(c, mi.Integrator)]
-    except ImportError:      # variants without the AD integrators
-        pass
+    # Mitsuba re-imports its Python integrators (prb, ...) as new classes when the variant
+    # changes, so every subclass is looked at, at every variant change (_on_variant_change).
+    classes, stack = [], [mi.Integrator]
+    while stack:
+        cls = stack.pop()
+        classes.append(cls)
+        stack.extend(cls.__subclasses__())
     for cls in classes:
         method = cls.__dict__.get("render")
         if method is not None and not hasattr(method, "__wrapped__"):

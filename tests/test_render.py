@@ -152,6 +152,16 @@ def test_other_integrators_are_refused_every_time(integrator, ours, ico_file):
         mi.render(own, spp=1)
 
 
+def test_refusal_survives_a_variant_change(ico_file):
+    """Mitsuba re-imports its Python integrators (prb, ...) as new classes when the variant
+    changes; their render() called directly still refuses afterwards."""
+    mi.set_variant("scalar_rgb")
+    mi.set_variant("llvm_ad_rgb")
+    scene = sphere_scene("patch", {"type": "diffuse"}, "spherepatch_path", path=ico_file)
+    with pytest.raises(sp.SpherePatchError, match="'prb'"):
+        mi.load_dict({"type": "prb"}).render(scene, seed=0, spp=1)
+
+
 def test_media_on_a_patch_are_refused_by_spherepatch_path(ico_file):
     """spherepatch_path renders no media (as Mitsuba's path): on a spherepatch shape it would
     show clear glass, so the render is refused, naming spherepatch_volpath."""
