@@ -238,7 +238,14 @@ def choose_subdivisions(h, edge):
 def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
     """Bounding prisms of all valid patches of a :class:`~sphere_patch.PatchMesh`:
     ``k^2`` per patch, k chosen per patch by :func:`choose_subdivisions` or, if
-    ``subdivisions`` is given, that k for all."""
+    ``subdivisions`` is given, that k for all. Kept in :mod:`sphere_patch.cache`."""
+    from .cache import cached_dataclass
+
+    return cached_dataclass(Hulls, "hulls", [patch_mesh.cache_key(), subdivisions, samples],
+                            lambda: _build_hulls(patch_mesh, subdivisions, samples))
+
+
+def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:
     h, fids = offset_samples(patch_mesh, MIN_STEPS)
     P = patch_mesh.vertices[patch_mesh.faces[fids]]
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)

@@ -71,6 +71,13 @@ class PatchMesh:
     normals = property(lambda self: self.prepared.normals, doc="(V, 3) unit vertex normals")
     valid = property(lambda self: self.prepared.valid, doc="(F,) False for dropped faces")
 
+    def cache_key(self) -> dict:
+        """What the surface of this mesh depends on, for :mod:`sphere_patch.cache`: the
+        prepared arrays, the construction and the sharp edges (the code is keyed apart)."""
+        return {"vertices": self.vertices, "faces": self.faces, "normals": self.normals,
+                "valid": self.valid, "method": self.method,
+                "sharp": self.sharp if self.sharp is not None else "none"}
+
     @property
     def face_count(self) -> int:
         return len(self.prepared.faces)

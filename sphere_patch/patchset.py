@@ -102,7 +102,18 @@ def patch_arrays(patch_mesh, hulls):
     at its mean offset); per prism ``wall_patch`` (Q, 3), ``prism_guess`` (Q, 12),
     ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3) and
     ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
-    (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`)."""
+    (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`). Kept in
+    :mod:`sphere_patch.cache`."""
+    import dataclasses
+
+    from .cache import cached
+
+    hull_arrays = {f.name: getattr(hulls, f.name) for f in dataclasses.fields(hulls)}
+    return cached("patch-arrays", [patch_mesh.cache_key(), hull_arrays],
+                  lambda: _patch_arrays(patch_mesh, hulls))
+
+
+def _patch_arrays(patch_mesh, hulls):
     F = patch_mesh.face_count
     corners = hulls.corners
     lo = np.full((F, 3), np.inf)

@@ -1,5 +1,6 @@
-"""Registration of the Mitsuba plugins (``spherepatch`` shape, ``spherepatch_path``
-integrator) with every Mitsuba variant that gets set.
+"""Registration of the Mitsuba plugins (the ``spherepatch`` shape; the ``spherepatch_path``,
+``spherepatch_volpath`` and ``spherepatch_aov`` integrators) with every Mitsuba variant that
+gets set.
 
 ``import sphere_patch`` registers them for the variant that is set, if any, and hooks
 ``mi.set_variant`` so that later variants get them too."""
@@ -23,49 +24,103 @@ def register(variant=None):
     if variant.startswith("scalar"):
         # both plugins, so that whichever a scene names first says what to do
         mi.register_shape("spherepatch", make_scalar_refusal(mi, "spherepatch"))
-        mi.register_integrator("spherepatch_path", make_scalar_refusal(mi, "spherepatch_path"))
+        for name in ("spherepatch_path", "spherepatch_volpath", "spherepatch_aov"):
+            mi.register_integrator(name, make_scalar_refusal(mi, name))
         _REGISTERED[variant] = None
         return None
+    from .aov import make_aov_class
     from .integrator import make_integrator_class
+    from .volpath import make_volpath_class
 
-    shape_cls, proxy_cls = make_classes(mi)
+    _wrap_render_methods(mi)
+    shape_cls = make_classes(mi)
     integrator_cls = make_integrator_class(shape_cls)
-    mi.register_bsdf("spherepatch_proxy", lambda props: proxy_cls(props))
+    volpath_cls = make_volpath_class(integrator_cls)
+    aov_cls = make_aov_class()
     mi.register_shape("spherepatch", lambda props: shape_cls(props))
     mi.register_integrator("spherepatch_path", lambda props: integrator_cls(checked(props)))
-    _REGISTERED[variant] = (shape_cls, proxy_cls, integrator_cls)
+    mi.register_integrator("spherepatch_volpath",
+                           lambda props: volpath_cls(checked(props, "spherepatch_volpath")))
+    mi.register_integrator("spherepatch_aov",
+                           lambda props: aov_cls(checked(props, "spherepatch_aov",
+                                                         AOV_PROPERTIES)))
+    _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls, aov_cls)
     return _REGISTERED[variant]
 
 
-#: The integrator's typed properties (the constructor reads them; see properties.check)
+#: The integrators' typed properties (the constructor reads them; see properties.check)
 INTEGRATOR_PROPERTIES = {"max_depth": "integer", "rr_depth": "integer",
                          "hide_emitters": "boolean", "shading": "string"}
+AOV_PROPERTIES = {"aovs": "string", "shading": "string"}
 
 
-def checked(props):
+def checked(props, plugin="spherepatch_path", types=INTEGRATOR_PROPERTIES):
     """The integrator's ``props``, once their types are checked as Mitsuba's ``path`` checks
     its own (``max_depth="six"``: the property, the expected type and what was given)."""
     from .properties import check
 
-    check(props, INTEGRATOR_PROPERTIES, "spherepatch_path")
+    check(props, types, plugin)
     return props
 
 
 def _on_variant_change(old, new):
     if new is not None:
         register()
+        import mitsuba as mi
+
+        if not new.startswith("scalar"):
+            _wrap_render_methods(mi)
 
 
 def _checked(render):
+    """``mi.render`` refusing a scene its integrator cannot render (the integrator given, or
+    the scene's)."""
     def render_checked(scene, *args, **kwargs):
         from .shape import check_integrator
 
-        check_integrator(scene, kwargs.get("integrator"))
+        integrator = kwargs.get("integrator")
+        if integrator is None and len(args) >= 3:     # mi.render(scene, params, sensor, integrator)
+            integrator = args[2]
+        check_integrator(scene, integrator)
         return render(scene, *args, **kwargs)
 
     render_checked.__doc__ = render.__doc__
     render_checked.__wrapped__ = render
     return render_checked
+
+
+def _checked_method(render):
+    """An integrator's ``render`` method refusing, when called directly, a scene it cannot
+    render (:func:`sphere_patch.shape.check_integrator`)."""
+    def render_checked(self, scene, *args, **kwargs):
+        from .shape import check_integrator
+
+        check_integrator(scene, self)
+        return render(self, scene, *args, **kwargs)
+
+    render_checked.__doc__ = render.__doc__
+    render_checked.__wrapped__ = render
+    return render_checked
+
+
+def _wrap_render_methods(mi):
+    """Make ``Integrator.render`` (every C++ integrator's) and the Python AD integrators'
+    ``render`` check the scene, so that ``integrator.render(scene, ...)`` refuses as
+    ``mi.render`` does."""
+    # Mitsuba re-imports its Python integrators (prb, ...) as new classes when the variant
+    # changes, so every subclass is looked at, at every variant change (_on_variant_change).
+    classes, stack = [], [mi.Integrator]
+    while stack:
+        cls = stack.pop()
+        classes.append(cls)
+        stack.extend(cls.__subclasses__())
+    for cls in classes:
+        method = cls.__dict__.get("render")
+        if method is not None and not hasattr(method, "__wrapped__"):
+            try:
+                setattr(cls, "render", _checked_method(method))
+            except (AttributeError, TypeError):
+                pass         # a type that takes no attributes: mi.render still checks
 
 
 def _checked_load(load):

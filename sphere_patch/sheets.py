@@ -193,7 +193,18 @@ def sheet_spreads(a, prism_patch, blockers=()):
     counts. ``a`` holds the arrays of :func:`sphere_patch.patchset.patch_arrays` (``ball``,
     ``cone_axis``, ``cone_half``, ``stars``, ``planes``, ``convex``, ``corners``,
     ``prism_guess``; one mesh's or a scene's concatenated), ``prism_patch`` patch ids unique
-    across the scene, ``blockers`` (lo, hi) boxes of the scene's other shapes."""
+    across the scene, ``blockers`` (lo, hi) boxes of the scene's other shapes. Kept in
+    :mod:`sphere_patch.cache`."""
+    from .cache import cached
+
+    blockers = [(np.asarray(lo, np.float64), np.asarray(hi, np.float64)) for lo, hi in blockers]
+    out = cached("sheet-spreads", [a, np.asarray(prism_patch), blockers],
+                 lambda: dict(zip(("spread", "stop", "clear"),
+                                  _sheet_spreads(a, prism_patch, blockers))))
+    return out["spread"], out["stop"], out["clear"]
+
+
+def _sheet_spreads(a, prism_patch, blockers):
     centre, radius = a["ball"][:, :3], a["ball"][:, 3]
     axis, half, stars = a["cone_axis"], a["cone_half"], np.sort(a["stars"])
     Q = len(centre)
