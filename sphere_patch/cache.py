@@ -11,7 +11,9 @@ An entry is a set of NumPy arrays keyed by a SHA-256 of
 
 Entries are ``.npz`` files in ``$SPHERE_PATCH_CACHE`` (default ``~/.cache/sphere-patch``),
 written to a temporary name and renamed, so concurrent processes (Dask workers) never see a
-half-written one. ``SPHERE_PATCH_CACHE=off`` disables the cache. A cache that cannot be
+half-written one. ``SPHERE_PATCH_CACHE=off`` disables the cache. The directory is held to
+``SPHERE_PATCH_CACHE_MAX_MB`` megabytes (default 2048): after a write, the entries used least
+recently (a hit refreshes an entry's time) are removed until it holds at most that. A cache that cannot be
 written (read-only home, full disk) is skipped with one warning; the result is built as if
 there were none. An entry that cannot be read is rebuilt.
 """
@@ -94,7 +96,9 @@ def cached(kind, inputs, build):
     path = os.path.join(root, f"{kind}-{key(kind, inputs)[:40]}.npz")
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            out = {k: z[k] for k in z.files}
+        os.utime(path)   # recently used: kept longest by _trim
+        return out
     except FileNotFoundError:
         pass
     except Exception:   # a truncated or foreign file: build again, overwrite below
@@ -113,6 +117,7 @@ def cached(kind, inputs, build):
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        _trim(root, keep=path)
     except OSError as e:
         if not _warned_unwritable:
             _warned_unwritable = True
@@ -120,6 +125,33 @@ def cached(kind, inputs, build):
                           "set SPHERE_PATCH_CACHE to a writable directory, or to 'off'",
                           stacklevel=2)
     return result
+
+
+def max_bytes() -> int:
+    return int(float(os.environ.get("SPHERE_PATCH_CACHE_MAX_MB", "2048")) * 2 ** 20)
+
+
+def _trim(root, keep):
+    """Remove the least recently used entries of ``root`` (never ``keep``, just written)
+    until the entries take at most :func:`max_bytes`."""
+    entries = []
+    for name in os.listdir(root):
+        if name.endswith(".npz"):
+            try:
+                st = os.stat(os.path.join(root, name))
+            except FileNotFoundError:   # removed by another process meanwhile
+                continue
+            entries.append((st.st_mtime, st.st_size, os.path.join(root, name)))
+    total, limit = sum(e[1] for e in entries), max_bytes()
+    for _, size, path in sorted(entries):
+        if total <= limit:
+            break
+        if path != keep:
+            try:
+                os.unlink(path)
+            except FileNotFoundError:
+                pass
+            total -= size
 
 
 def cached_dataclass(cls, kind, inputs, build):

@@ -1,7 +1,20 @@
 import os
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
+
+# The suite builds everything it traces itself: a preprocessing cache of its own, emptied at
+# the end (sphere_patch.cache; tests/test_cache.py tests the cache).
+_CACHE = None
+if "SPHERE_PATCH_CACHE" not in os.environ:
+    _CACHE = os.environ["SPHERE_PATCH_CACHE"] = tempfile.mkdtemp(prefix="sphere-patch-cache-")
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _CACHE:
+        shutil.rmtree(_CACHE, ignore_errors=True)
 
 import sphere_patch  # noqa: F401  (configures Dr.Jit's libLLVM before anything else)
 

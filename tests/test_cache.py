@@ -82,3 +82,25 @@ def test_object_fields_are_refused(store):
     with pytest.raises(TypeError, match="'o' is not a numeric array"):
         cache.cached("t", {"k": 1}, lambda: {"o": np.array([None, 1], dtype=object)})
     assert not list(store.glob("*.npz"))
+
+
+def test_least_recently_used_entries_go_first(store, monkeypatch):
+    monkeypatch.setenv("SPHERE_PATCH_CACHE_MAX_MB", "2.5")
+    builds = []
+
+    def big(k):   # 1 MiB each: three do not fit in 2.5 MiB
+        builds.append(k)
+        return {"x": np.full(2 ** 17, float(k))}
+
+    def entry(k):
+        return cache.cached("t", {"k": k}, lambda: big(k))
+
+    entry(0)
+    entry(1)
+    (first,) = [p for p in store.glob("*.npz") if np.load(p)["x"][0] == 0]
+    os.utime(first, (1000, 1000))          # k = 0 used longest ago
+    entry(1)                               # a hit refreshes k = 1
+    entry(2)                               # over the limit: k = 0 goes
+    assert builds == [0, 1, 2] and len(list(store.glob("*.npz"))) == 2
+    assert entry(1)["x"][0] == 1 and builds == [0, 1, 2]
+    assert entry(0)["x"][0] == 0 and builds == [0, 1, 2, 0]
