@@ -149,6 +149,9 @@ def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
           f"({times['8-segment tessellation (Embree)'] / shell:.2f}x the tessellation's throughput)")
     print(f"per ray: {crossings.mean():.2f} prism crossings, {its.mean():.2f} Newton iterations "
           f"({its[hit].mean():.2f} on hitting rays)")
+    # exact totals, for comparing two versions of the kernel on the same rays
+    print(f"totals: {int(hit.sum())} hits, {int(its.sum())} Newton iterations, "
+          f"{int(crossings.sum())} prism crossings")
     return r_fine
 
 
