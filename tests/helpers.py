@@ -14,6 +14,29 @@ from sphere_patch.mesh import interior_edges
 TANGENT_COS = 1e-4
 
 
+#: Relative radial error of r_s on an icosphere with exact normals (both constructions are
+#: exact on spheres, so only float64 rounding remains). Measured: 1 to 2 eps (2.2e-16) at
+#: radius 1 and 1e3 and at subdivisions 2-3, and 105 eps on the 80-face icosphere of radius
+#: 1e-3 (paper and smooth alike). Allowed: 1e-12 (4500 eps, 40x the worst, for other CPUs'
+#: FMA contraction); a construction that is not exact errs by 1e-4 or more on these meshes
+#: (PN and Phong: 3e-3 of M on the 80-face icosphere).
+SPHERE_REL = 1e-12
+
+#: 1 - cos between the surface normal and the radial direction on such a sphere: the dot
+#: product of two unit vectors rounded to float64 (each normalised to within 1 eps, the dot
+#: product to 3 more). Measured 2 eps; allowed 16 eps (an angle of 3 sqrt(eps) = 4e-8 rad).
+SPHERE_COS = 16 * np.finfo(np.float64).eps
+
+
+def acceptance(m, face, o, point):
+    """How far from its ray newton_patch may take a root to be (float64): 0.01 sqrt(eps) of
+    the patch's diameter (its acceptance tolerance) plus 16 eps of the largest coordinate."""
+    eps = np.finfo(np.float64).eps
+    diameter = np.array(m.tracer().patchset.diameter)[face]
+    scale = np.maximum(np.abs(point).max(axis=1), np.abs(o).max(axis=1))
+    return 0.01 * np.sqrt(eps) * diameter + 16 * eps * scale
+
+
 def vertex_samples(face_count):
     """(face_ids, bary) for the three corners of every face."""
     return np.repeat(np.arange(face_count), 3), np.tile(np.eye(3), (face_count, 1))

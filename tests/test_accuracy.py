@@ -2,6 +2,7 @@
 comparison that can fail, convergence under refinement, and the command's JSON output."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from sphere_patch import accuracy as acc
 from sphere_patch import methods as me
 from sphere_patch import references as refs
 
+from conftest import ROOT
 
 def _surface_points(ref, n, rng):
     """Random points on ``ref`` away from its rims and apex (where the closest point of a point
@@ -131,26 +133,54 @@ def test_icosphere_paper_exact_and_peers_not():
         assert res["normal_max"] > 1.0 and res["jump_max"] > 1.0, name
 
 
-def test_convergence_on_torus():
-    """Every method converges on the torus (4 levels, halving the edge length): the finest
-    error is below a tenth of the coarsest; flat triangles converge at order about 2."""
+def readme_convergence():
+    """The README's convergence table: {surface: {method: order or "exact"}}."""
+    text = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    table = text[text.index("### Convergence"):].split("\n\n")[2].splitlines()
+    methods = [c.strip() for c in table[0].strip("|").split("|")][2:]
+    out = {}
+    for line in table[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        out[cells[0]] = dict(zip(methods, cells[2:]))
+    return out
+
+
+def test_convergence_on_torus_at_the_readme_orders():
+    """Every method converges on the torus (4 levels, halving the edge length) at the order the
+    README states (paper 2.03, smooth 3.05, pn 3.80, ...). Margin 0.05: the README's orders
+    come from 40 sampling steps per edge, this run from 8, which changes the largest distance
+    per level by under 1% and so a 4-level least-squares slope by under 0.02 (measured: at
+    most 0.01); printing adds 0.005. A method one order lower, or an error that stops falling,
+    fails."""
     result = acc.study(steps=8, levels=4, surfaces=["torus"])
     by_method = {c["method"]: c for c in result["convergence"]}
     assert set(by_method) == set(me.available())
     assert by_method["paper"]["triangles"] == [96, 384, 1536, 6144]
+    stated = readme_convergence()["torus"]
+    assert set(stated) == set(by_method)
     for name, c in by_method.items():
-        for metric in ("dist_max", "delta_max"):
-            err = [lvl[metric] for lvl in c["levels"]]
-            assert err[-1] < 0.1 * err[0], (name, metric, err)
-    flat = by_method["flat"]["order_dist_max"]
-    assert 1.8 < flat["fit"] < 2.2 and 1.8 < flat["last"] < 2.2, flat
+        assert abs(c["order_dist_max"]["fit"] - float(stated[name])) <= 0.05, (name, c)
 
 
-def test_cli_json_has_every_pair(tmp_path, capsys):
+def test_readme_convergence_table_is_the_json():
+    """The README's convergence orders are the committed JSON's (printed to 2 decimals)."""
+    data = json.load(open(os.path.join(ROOT, "docs", "accuracy", "accuracy.json")))
+    stated = readme_convergence()
+    for c in data["convergence"]:
+        o = c["order_dist_max"]
+        assert stated[c["surface"]][c["method"]] == ("exact" if o["exact"] else f"{o['fit']:.2f}")
+    assert sum(len(v) for v in stated.values()) == len(data["convergence"])
+
+
+def test_cli_json_has_every_pair_and_the_readme_rows(tmp_path, capsys):
+    """The command at the README's sampling (40 steps, level 0) writes every (surface, method)
+    pair, and its rows are the README's Table 1 as printed (3 significant digits). Cells at
+    rounding level (below 1e-10: cracks, normal jumps and errors of exact methods, ~1e-16 to
+    1e-13, which FMA contraction changes between CPUs) need only be below 1e-10 in both."""
     from sphere_patch.cli import main
 
     path = tmp_path / "acc.json"
-    assert main(["accuracy", "--levels", "1", "--steps", "6", "--json", str(path), "--quiet"]) == 0
+    assert main(["accuracy", "--levels", "1", "--steps", "40", "--json", str(path), "--quiet"]) == 0
     data = json.loads(path.read_text())
     pairs = {(r["surface"], r["method"]) for r in data["rows"]}
     surfaces = [r.name for r in refs.REFERENCES()]
@@ -162,3 +192,15 @@ def test_cli_json_has_every_pair(tmp_path, capsys):
     assert "| surface | triangles | method |" in out
     for published in acc.PAPER_TABLE1.values():       # the paper's figures in their columns
         assert f"| {published['delta_max']:g} | {published['delta_mean']:g} |" in out
+    readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    def rows(text):
+        return {tuple(c.strip() for c in line.strip("|").split("|"))[:3]:
+                [c.strip() for c in line.strip("|").split("|")][3:]
+                for line in text.splitlines() if line.count("|") == 14 and "---" not in line
+                and not line.startswith("| surface")}
+    ours, stated = rows(out), rows(readme)
+    assert len(ours) == len(pairs) and set(ours) == set(stated)
+    for key, cells in ours.items():
+        for a, b in zip(cells, stated[key]):
+            if a == "-" or b == "-" or max(float(a), float(b)) >= 1e-10:
+                assert a == b, (key, cells, stated[key])

@@ -6,7 +6,7 @@ import pytest
 import sphere_patch as sp
 
 from conftest import icosphere
-from helpers import TANGENT_COS, edge_pairs, random_bary, vertex_samples
+from helpers import SPHERE_REL, TANGENT_COS, acceptance, edge_pairs, random_bary, vertex_samples
 
 
 def sphere_hits(o, d, radius=1.0):
@@ -37,6 +37,13 @@ def ico():
 
 
 def test_sphere_million_rays(ico):
+    """General rays (random origins 3 R away, random targets in a cube): the same hits and
+    misses as the analytic sphere, and the README's claim that the float64 hits agree with it
+    to 1e-9. A hit lies within the acceptance distance a (~5e-11 here) of its ray and on the
+    surface, which is the sphere to SPHERE_REL (helpers), so its t is off by at most
+    (a + SPHERE_REL R) / |cos| (|cos| at the hit): below 1e-9 for |cos| > 0.06, which is
+    99.8% of the hits; every hit is held to its own bound. (Measured: 4e-13 at worst, at
+    |cos| ~ 1e-3.)"""
     rng = np.random.default_rng(0)
     n = 10 ** 6
     o, d = rays_at(rng, rng.uniform(-1.2, 1.2, (n, 3)), 3.0)
@@ -46,7 +53,13 @@ def test_sphere_million_rays(ico):
     assert np.isfinite(t_ref).sum() > 0.4 * n and (~np.isfinite(t_ref)).sum() > 0.3 * n
     assert np.count_nonzero((hit.mask != np.isfinite(t_ref)) & clear) == 0
     both = hit.mask & np.isfinite(t_ref)
-    assert np.abs(hit.t[both] - t_ref[both]).max() <= 1e-5
+    err = np.abs(hit.t[both] - t_ref[both])
+    p = o[both] + t_ref[both, None] * d[both]                   # the sphere's own hit point
+    cos = np.abs(np.einsum("ij,ij->i", p, d[both]))
+    bound = (acceptance(ico, hit.face[both], o[both], p) + SPHERE_REL) / cos
+    assert np.all(err <= bound)
+    claim = bound <= 1e-9                                       # where the bound gives 1e-9
+    assert claim.mean() > 0.99 and err[claim].max() <= 1e-9
 
 
 def test_hits_lie_on_their_patch_and_on_the_ray(spot):
@@ -56,11 +69,31 @@ def test_hits_lie_on_their_patch_and_on_the_ray(spot):
     d *= rng.uniform(0.5, 2.0, (len(d), 1))          # non-unit directions: t in their units
     hit = spot.intersect(o, d)
     assert hit.mask.mean() > 0.3
-    diag = spot.prepared.bbox_diagonal
     m = hit.mask
     assert np.all(hit.bary[m] >= 0) and np.allclose(hit.bary[m].sum(axis=1), 1)
-    assert np.abs(spot.evaluate(hit.face[m], hit.bary[m]) - hit.point[m]).max() <= 1e-6 * diag
-    assert np.abs(o[m] + hit.t[m, None] * d[m] - hit.point[m]).max() <= 1e-6 * diag
+    # The point is the root, on its ray: within newton_patch's acceptance distance of it
+    # (~1e-10 of the patch; measured 2.6e-15). t is in units of |d|, so the ray point is
+    # o + t d.
+    on_ray = o[m] + hit.t[m, None] * d[m]
+    assert np.all(np.linalg.norm(on_ray - hit.point[m], axis=1) <=
+                  acceptance(spot, hit.face[m], o[m], hit.point[m]))
+    # On its patch: a root up to EDGE_TOLERANCE past an edge is reported with clamped
+    # barycentrics, which moves b by at most 2 EDGE_TOLERANCE per coordinate (b1, b2 up from
+    # -EDGE_TOLERANCE, or both scaled down by (1 + EDGE_TOLERANCE)), so the surface point at
+    # them lies within 2 EDGE_TOLERANCE (|dr/db1| + |dr/db2|) of the root, to first order
+    # (margin 10% for the tangents' change over that step; measured 0.3 of the bound).
+    # Strictly inside, nothing is clamped: the two agree to the acceptance distance ("inside":
+    # every barycentric above 1e-12, since a clamped b3 = 1 - b1 - b2 rounds to 0 +- 2 eps).
+    from sphere_patch.intersect import EDGE_TOLERANCE
+
+    t1, t2 = spot.tangents(hit.face[m], hit.bary[m])
+    gap = np.linalg.norm(spot.evaluate(hit.face[m], hit.bary[m]) - hit.point[m], axis=1)
+    moved = 2 * EDGE_TOLERANCE * (np.linalg.norm(t1, axis=1) + np.linalg.norm(t2, axis=1))
+    assert np.all(gap <= 1.1 * moved)
+    inner = hit.bary[m].min(axis=1) > 1e-12
+    assert inner.mean() > 0.99
+    assert np.all(gap[inner] <= acceptance(spot, hit.face[m][inner], o[m][inner],
+                                           hit.point[m][inner]))
     np.testing.assert_allclose(hit.normal[m], spot.normal(hit.face[m], hit.bary[m]), atol=1e-9)
     assert np.all(np.isinf(hit.t[~m])) and np.all(hit.face[~m] == -1)
 

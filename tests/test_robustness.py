@@ -143,8 +143,18 @@ def test_fandisk_has_no_pinholes(fandisk):
 
 def test_fandisk_creases_are_crack_free_and_flat_faces_flat(fandisk):
     m = fandisk
-    assert m.sharp is not None and m.sharp.sum() > 500
-    assert crack(m) <= 1e-12 * m.prepared.bbox_diagonal
+    # Sharp slots: both sides of every edge whose faces' normals differ by more than 30 deg,
+    # counted independently by trimesh on the welded file (722 edges, the README's 1444
+    # slots; the dihedral angles keep clear of 30 deg: 29.4 below, 30.4 above).
+    import trimesh
+
+    welded = trimesh.load(mesh_path("fandisk.obj"), process=True)
+    creases = int(np.count_nonzero(np.degrees(welded.face_adjacency_angles) > 30))
+    assert m.sharp is not None and m.sharp.sum() == 2 * creases == 1444
+    # Both patches of a sharp edge take the straight edge as their boundary, so they meet up
+    # to the rounding of evaluating it from each side: measured 1.9e-15 of the diagonal
+    # (9 eps). Allowed 1e-13 (450 eps, 50x); a crack of the unrepaired kind is 1e-3 or more.
+    assert crack(m) <= 1e-13 * m.prepared.bbox_diagonal
     # flat faces (every corner normal is the face normal) stay flat
     fn, _ = unit_face_normals(m.vertices, m.faces)
     flat = np.all(np.einsum("fk,fik->fi", fn, m.normals[m.faces]) > 1 - 1e-12, axis=1)
@@ -153,7 +163,8 @@ def test_fandisk_creases_are_crack_free_and_flat_faces_flat(fandisk):
     fid = np.repeat(np.flatnonzero(flat), 10)
     b = random_bary(rng, len(fid))
     off = np.einsum("nk,nk->n", m.evaluate(fid, b) - m.vertices[m.faces[fid, 0]], fn[fid])
-    assert np.abs(off).max() <= 1e-12 * m.prepared.bbox_diagonal
+    # rounding of r_s on a plane (measured 2e-16 of the diagonal); allowed 1e-13 as above
+    assert np.abs(off).max() <= 1e-13 * m.prepared.bbox_diagonal
     # without the crease angle the same faces bulge (the test can fail)
     m0 = sp.PatchMesh.load(mesh_path("fandisk.obj"))
     off0 = np.einsum("nk,nk->n", m0.evaluate(fid, b) - m0.vertices[m0.faces[fid, 0]], fn[fid])

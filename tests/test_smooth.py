@@ -13,7 +13,7 @@ from sphere_patch import methods as _methods
 from sphere_patch import references as refs
 
 from conftest import icosphere
-from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
+from helpers import SPHERE_COS, SPHERE_REL, acceptance, sphere_errors, edge_pairs, random_bary, vertex_samples
 
 
 def smooth_of(m):
@@ -37,8 +37,8 @@ def test_registered():
 def test_exact_on_spheres(subdivisions, radius):
     v, f, n = icosphere(subdivisions, radius)
     rel, cos = sphere_errors(sp.PatchMesh(v, f, n, method="smooth"), radius, subdivisions)
-    assert rel.max() <= 1e-12
-    assert np.all(cos > 1 - 1e-12)   # the normal of the surface is the radial direction
+    assert rel.max() <= SPHERE_REL
+    assert np.all(cos >= 1 - SPHERE_COS)   # the normal of the surface is the radial direction
 
 
 @pytest.mark.parametrize("name", ["spot", "teapot"])
@@ -68,7 +68,11 @@ def test_tangent_continuous_on_spot(spot):
     jump = angle_deg(m.normal(f0, b0), m.normal(f1, b1))
     paper = angle_deg(spot.normal(f0, b0), spot.normal(f1, b1))
     assert paper.max() > 5.0
-    assert np.percentile(jump, 99.9) <= 1e-4 and jump.max() <= 0.05
+    # G1 holds at the exact root of smooth.py's blend; its NEWTON_STEPS (2) leave a residual
+    # that is quadratically small off the cone-axis case (an apex normal no surface has,
+    # 0.013 deg there): measured 1.1e-6 deg at most on spot. Allowed 1e-4 deg, 90x that, and
+    # 5e4 times below the paper's jumps (> 5 deg) that a non-G1 blend would show.
+    assert jump.max() <= 1e-4
 
 
 def test_normal_is_the_true_surface_normal(spot):
@@ -170,9 +174,22 @@ def test_intersect_hits_lie_on_the_surface():
     hit = m.intersect(o, d)
     mask = hit.mask
     assert mask.mean() > 0.3
-    on_surface = m.evaluate(hit.face[mask], hit.bary[mask])
-    assert np.abs(on_surface - hit.point[mask]).max() <= 1e-4
+    # as in test_intersect.test_hits_lie_on_their_patch_and_on_the_ray: the point within
+    # newton_patch's acceptance distance of its ray, and the surface at the (clamped)
+    # barycentrics within the clamp's move of it (to the acceptance distance strictly inside)
+    from sphere_patch.intersect import EDGE_TOLERANCE
+
     on_ray = o[mask] + hit.t[mask, None] * d[mask]
-    assert np.abs(on_ray - hit.point[mask]).max() <= 1e-4
-    # and the reported normal is the smooth surface's own
-    assert angle_deg(hit.normal[mask], m.normal(hit.face[mask], hit.bary[mask])).max() <= 0.1
+    assert np.all(np.linalg.norm(on_ray - hit.point[mask], axis=1) <=
+                  acceptance(m, hit.face[mask], o[mask], hit.point[mask]))
+    gap = np.linalg.norm(m.evaluate(hit.face[mask], hit.bary[mask]) - hit.point[mask], axis=1)
+    t1, t2 = m.tangents(hit.face[mask], hit.bary[mask])
+    assert np.all(gap <= 1.1 * 2 * EDGE_TOLERANCE * (np.linalg.norm(t1, axis=1) +
+                                                    np.linalg.norm(t2, axis=1)))
+    inner = hit.bary[mask].min(axis=1) > 1e-12
+    assert np.all(gap[inner] <= acceptance(m, hit.face[mask][inner], o[mask][inner],
+                                           hit.point[mask][inner]))
+    # and the reported normal is the smooth surface's own at those barycentrics: the same
+    # formula in another launch, rounding only (measured 5e-14 deg, 4 eps in radians);
+    # allowed 1e-9 deg (1.7e-11 rad). The paper's normal there differs by degrees.
+    assert angle_deg(hit.normal[mask], m.normal(hit.face[mask], hit.bary[mask])).max() <= 1e-9

@@ -8,7 +8,7 @@ import sphere_patch as sp
 from sphere_patch.surface import support_curvature
 
 from conftest import icosphere
-from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
+from helpers import SPHERE_COS, SPHERE_REL, sphere_errors, edge_pairs, random_bary, vertex_samples
 
 
 @pytest.mark.parametrize("subdivisions", [1, 2, 3])
@@ -16,8 +16,8 @@ from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
 def test_exact_on_spheres(subdivisions, radius):
     v, f, n = icosphere(subdivisions, radius)
     rel, cos = sphere_errors(sp.PatchMesh(v, f, n), radius, subdivisions)
-    assert rel.max() <= 2e-6
-    assert np.all(cos > 1 - 1e-9)   # the normal of the surface is the radial direction
+    assert rel.max() <= SPHERE_REL
+    assert np.all(cos >= 1 - SPHERE_COS)   # the normal of the surface is the radial direction
 
 
 def test_support_curvature_of_a_sphere_is_minus_inverse_radius():
