@@ -37,16 +37,22 @@ def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=Non
 
 
 def test_matches_mitsuba_path_on_the_cornell_box():
-    """Without any spherepatch, spherepatch_path is Mitsuba's path tracer."""
+    """Without any spherepatch, spherepatch_path is Mitsuba's path tracer: per block within
+    noise. Power (64 spp per pass): a uniform 2% bias gives a block |t| of about 10, and the
+    last bounce dropped (path at max_depth 5 against 6: 2% darker, most in the shadows) about
+    20; both are rendered or applied here and must fail the same statistic."""
     box = mi.cornell_box()
     box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
     box["integrator"] = {"type": "path", "max_depth": 6}
-    a = passes(mi.load_dict(box), 4, 0)
+    a = passes(mi.load_dict(box), 64, 0)
     box["integrator"] = {"type": "spherepatch_path", "max_depth": 6}
-    b = passes(mi.load_dict(box), 4, 1000)
-    t = block_t(a, b)
-    assert np.abs(t).max() < T_LIMIT
+    b = passes(mi.load_dict(box), 64, 1000)
     assert np.all(np.isfinite(b))
+    assert np.abs(block_t(a, b)).max() < T_LIMIT
+    assert np.abs(block_t(1.02 * a, b)).max() > T_LIMIT             # a uniform 2% bias
+    box["integrator"] = {"type": "path", "max_depth": 5}
+    shorter = passes(mi.load_dict(box), 64, 2000)
+    assert np.abs(block_t(shorter, b)).max() > T_LIMIT              # one bounce fewer
 
 
 @pytest.mark.parametrize("bsdf", [
@@ -171,27 +177,52 @@ def test_render_command_writes_exr_and_png(tmp_path):
     assert (tmp_path / "ico.png").exists()
 
 
+def uv_texture(flip_v=False):
+    """A bitmap whose red channel is u and green channel v (blue 0.5): every texture
+    coordinate reads back as a colour, so a mirrored, swapped or shifted uv map changes it."""
+    n = 64
+    u = (np.arange(n) + 0.5) / n
+    img = np.empty((n, n, 3), np.float32)
+    img[..., 0] = u[None, :]
+    img[..., 1] = (u[::-1] if flip_v else u)[:, None]
+    img[..., 2] = 0.5
+    return {"type": "bitmap", "bitmap": mi.Bitmap(img), "filter_type": "bilinear",
+            "wrap_mode": "clamp", "raw": True}
+
+
 def test_textures_follow_the_mesh_uvs():
-    """A checkerboard on spot (whose UVs are kept per corner through welding) shows up on the
-    smooth surface: the object's pixels split into dark and bright squares."""
+    """A texture that shows u in red and v in green, on spot (whose UVs are kept per corner
+    through welding): exact mode under spherepatch_path is, per block and channel, within noise
+    of Mitsuba's path on the tessellated mode (an ordinary mesh carrying the same UVs, within
+    1e-3 of the diagonal of the surface, interpolated by Mitsuba). Power: the same reference
+    with v mirrored (v -> 1 - v, as a wrong uv map would give) fails by far, and so would a
+    u/v swap or corners taken in the wrong order (the red and green channels differ)."""
     spot = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
-    def render(reflectance):
-        return np.array(mi.render(mi.load_dict({
-            "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 2},
+
+    def scene(mode, integrator, flip_v=False):
+        obj = {"type": "spherepatch", "filename": spot,
+               "bsdf": {"type": "diffuse", "reflectance": uv_texture(flip_v)}}
+        if mode == "tessellated":
+            obj.update(mode="tessellated", max_error_rel=1e-3)
+        return mi.load_dict({
+            "type": "scene", "integrator": {"type": integrator, "max_depth": 2},
             "sensor": {"type": "perspective", "fov": 30,
                        "to_world": mi.ScalarTransform4f().look_at([0, 0.1, 4.5], [0, 0.1, 0], [0, 1, 0]),
-                       "film": {"type": "hdrfilm", "width": 64, "height": 64, "rfilter": {"type": "box"}}},
-            "spot": {"type": "spherepatch", "filename": spot,
-                     "bsdf": {"type": "diffuse", "reflectance": reflectance}},
-            "env": {"type": "constant"}}), spp=32))[:, :, 0]
-    checker = render({"type": "checkerboard", "color0": 0.05, "color1": 0.95,
-                      "to_uv": mi.ScalarTransform4f().scale([8, 8, 1])})
-    plain = render({"type": "rgb", "value": [0.5, 0.5, 0.5]})
-    obj = plain < 0.99                                   # pixels on the cow, not the sky
-    assert obj.sum() > 300
-    vals = checker[obj]
-    assert np.mean(vals < 0.2) > 0.15 and np.mean(vals > 0.6) > 0.15
-    assert np.std(plain[obj]) < 0.5 * np.std(vals)
+                       "film": {"type": "hdrfilm", "width": 48, "height": 48, "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent"}},
+            "spot": obj, "env": {"type": "constant"}})
+
+    ours = passes(scene("exact", "spherepatch_path"), 4, 0, n=8)
+    ref = passes(scene("tessellated", "path"), 4, 1000, n=8)
+    mirrored = passes(scene("tessellated", "path", flip_v=True), 4, 2000, n=8)
+    obj = ours.mean(axis=0)[..., 2] < 0.99                # the cow, not the sky (1 in all)
+    assert obj.sum() > 300 and np.all(np.isfinite(ours))
+    for c in (0, 1):                                      # u in red, v in green
+        assert np.abs(block_t(ours[..., c:c + 1], ref[..., c:c + 1])).max() < T_LIMIT, c
+    assert np.abs(block_t(mirrored[..., 1:2], ref[..., 1:2])).max() > T_LIMIT
+    # the texture is read: red and green vary over the cow, beyond its shading
+    ratio = ours.mean(axis=0)[obj][:, :2] / ours.mean(axis=0)[obj][:, 2:]
+    assert np.all(np.percentile(ratio, 90, axis=0) - np.percentile(ratio, 10, axis=0) > 0.5)
 
 
 def test_flip_normals_turns_the_surface_inside_out(ico_file):
