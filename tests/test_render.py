@@ -225,6 +225,49 @@ def test_textures_follow_the_mesh_uvs():
     assert np.all(np.percentile(ratio, 90, axis=0) - np.percentile(ratio, 10, axis=0) > 0.5)
 
 
+def test_vertex_shading_is_the_blended_vertex_normal(tmp_path):
+    """``shading="vertex"`` shades with the normalised barycentric blend of the patch's vertex
+    normals. On the coarse torus (96 faces, exact vertex normals) that blend differs from the
+    true normal of r_s by up to 14 deg, so the option shows (on an icosphere with exact
+    normals the two nearly coincide and an ignored option would pass). Reference: Mitsuba's
+    ``path`` on the surface tessellated at 16 segments per patch edge, each vertex carrying
+    the blend at its barycentrics (Mitsuba interpolates it linearly across a sub-triangle:
+    off by the blend's curvature over 1/16 of a patch, far below the 14 deg). Per block within
+    noise; the true-normal render (the option ignored) must be told apart from it."""
+    import trimesh
+
+    from sphere_patch import references as refs
+    from sphere_patch.tessellate import barycentric_grid
+
+    v, f, n = refs.Torus().mesh(0)
+    v = v / 3.0                                        # a unit sphere's size for studio_scene
+    m = sp.PatchMesh(v, f, n)
+    path = str(tmp_path / "torus.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    seg = 16
+    ij, tris = barycentric_grid(seg)
+    bary = np.stack([ij[:, 0], ij[:, 1], seg - ij.sum(axis=1)], 1) / seg
+    F, G = m.face_count, len(bary)
+    face = np.repeat(np.arange(F), G)
+    bb = np.tile(bary, (F, 1))
+    blend = np.einsum("ni,nik->nk", bb, m.normals[m.faces[face]])
+    blend /= np.linalg.norm(blend, axis=1, keepdims=True)
+    true_n = m.normal(face, bb)
+    assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", blend, true_n), -1, 1))).max() > 5
+    ref_path = str(tmp_path / "blend.ply")
+    trimesh.Trimesh(m.evaluate(face, bb), (tris[None] + G * np.arange(F)[:, None, None]).reshape(-1, 3),
+                    vertex_normals=blend, process=False).export(ref_path, vertex_normal=True)
+    bsdf = {"type": "roughconductor", "material": "Al", "alpha": 0.2}
+    integ = {"type": "path", "max_depth": 4}
+    ref = passes(studio_scene({"type": "ply", "filename": ref_path, "face_normals": False,
+                               "bsdf": bsdf}, integ), 4, 0)
+    def ours(shading):
+        return passes(studio_scene({"type": "spherepatch", "filename": path, "bsdf": bsdf},
+                                   dict(integ, type="spherepatch_path", shading=shading)), 4, 1000)
+    assert np.abs(block_t(ours("vertex"), ref)).max() < T_LIMIT     # measured 2.3
+    assert np.abs(block_t(ours("true"), ref)).max() > T_LIMIT       # measured 18
+
+
 def test_flip_normals_turns_the_surface_inside_out(ico_file):
     """Mitsuba's diffuse BSDF is one-sided: with flipped normals the camera sees the back of
     the surface, which reflects nothing."""
