@@ -274,6 +274,9 @@ def make_integrator_class(shape_class):
                 bsdf_delta_prev = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
 
                 # ------------------------ Russian roulette ------------------------
+                # depth counts this vertex before the roulette, as in Mitsuba's path
+                # (src/integrators/path.cpp), so roulette starts at the same rr_depth
+                depth[si.is_valid()] += 1
                 beta_max = dr.max(mi.unpolarized_spectrum(beta))
                 active_next &= beta_max != 0
                 rr_prob = dr.minimum(beta_max * dr.square(eta), 0.95)
@@ -281,7 +284,6 @@ def make_integrator_class(shape_class):
                 beta[rr_active] *= dr.rcp(rr_prob)
                 active_next &= ~rr_active | (sampler.next_1d() < rr_prob)
 
-                depth[si.is_valid()] += 1
                 active = active_next
 
             # Valid (alpha 1) where the path met something, and everywhere when a visible

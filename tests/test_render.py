@@ -55,6 +55,25 @@ def test_matches_mitsuba_path_on_the_cornell_box():
     assert np.abs(block_t(shorter, b)).max() > T_LIMIT              # one bounce fewer
 
 
+@pytest.mark.parametrize("rr_depth", [1, 3])
+def test_rr_depth_as_in_path(rr_depth):
+    """rr_depth as in Mitsuba's path: without spherepatch shapes, spherepatch_path takes the
+    same samples in the same order as path, so at the same seed (Cornell box, max_depth 8,
+    Russian roulette from rr_depth) the two images agree to float32 rounding of a few
+    bounces' sums (measured: 1.2e-7 at most). Allowed: 1e-5 (80 spacings at 1), except in at
+    most 5 of the 2304 pixels, where a roulette draw within an ulp of its probability may go
+    the other way. Roulette started one bounce late or early changes most pixels by up to 0.3
+    (measured: the integrator did so before it counted depth first, as path does)."""
+    box = mi.cornell_box()
+    box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
+    images = []
+    for integrator in ("path", "spherepatch_path"):
+        box["integrator"] = {"type": integrator, "max_depth": 8, "rr_depth": rr_depth}
+        images.append(np.array(mi.render(mi.load_dict(box), spp=4, seed=3)))
+    differ = np.abs(images[0] - images[1]).max(axis=-1) > 1e-5
+    assert np.count_nonzero(differ) <= 5
+
+
 @pytest.mark.parametrize("bsdf", [
     {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.3, 0.2]}},
     {"type": "roughconductor", "material": "Cu", "alpha": 0.2},

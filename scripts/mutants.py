@@ -1,0 +1,282 @@
+"""Deliberate bugs, each run against the tests that should catch it: which survive?
+
+Every mutant is ``(file, exact old text, new text)`` with the tests meant to catch it. For each
+one the script copies the repository's files (``git ls-files``: tracked and untracked, not
+ignored) to a temporary folder once, runs the mutant's tests there unmutated (the baseline,
+once per distinct selection: a mutant is only killed by tests that pass without it), then
+replaces the old text by the new (it must occur exactly once in the file, else the mutant is
+*not applicable*: the code moved, and nothing is claimed about it), runs ``pytest -x`` on the
+selection with a timeout, and restores the file. A mutant whose tests fail is *killed*; one
+whose tests pass *SURVIVED*.
+
+The copy is imported in place of the editable install (``PYTHONPATH`` and the working folder
+put it first; checked before anything runs). Run from the repository root::
+
+    .venv/bin/python scripts/mutants.py            # all; writes docs/bench/mutants.txt
+    .venv/bin/python scripts/mutants.py --list
+    .venv/bin/python scripts/mutants.py --only last_bounce --only uv_mirror_v --no-write
+
+Exit status 1 when a mutant survives or a baseline fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+OUT = os.path.join(ROOT, "docs", "bench", "mutants.txt")
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    file: str          # relative to the repository root
+    old: str           # exact text, must occur once
+    new: str
+    tests: tuple       # pytest arguments: files, node ids, -k expressions
+    what: str          # the bug, in words
+
+
+INTEGRATOR = "sphere_patch/integrator.py"
+INTERSECT = "sphere_patch/intersect.py"
+RENDER = "tests/test_render.py"
+CLAIMS = "tests/test_claims.py"
+
+MUTANTS = [
+    # ---- integrator ---------------------------------------------------------------------
+    Mutant("last_bounce", INTEGRATOR,
+           "active_next = active & si.is_valid() & (depth + 1 < max_depth)",
+           "active_next = active & si.is_valid() & (depth + 2 < max_depth)",
+           (f"{RENDER}::test_matches_mitsuba_path_on_the_cornell_box",),
+           "the path tracer drops its last bounce"),
+    Mutant("mis_emitter_dropped", INTEGRATOR,
+           "beta * mis_em * bsdf_val * em_weight",
+           "beta * bsdf_val * em_weight",
+           (f"{RENDER}::test_matches_mitsuba_path_on_the_cornell_box",),
+           "emitter sampling without its MIS weight"),
+    Mutant("mis_bsdf_dropped", INTEGRATOR,
+           "beta * mis * ds.emitter.eval(si, visible)",
+           "beta * ds.emitter.eval(si, visible)",
+           (f"{RENDER}::test_matches_mitsuba_path_on_the_cornell_box",),
+           "emitters hit by BSDF sampling without their MIS weight"),
+    Mutant("flipped_normal_render", INTEGRATOR,
+           "n = dr.cross(t1, t2)\n",
+           "n = dr.cross(t2, t1)\n",
+           (RENDER, "-k", "icosphere_renders_as_the_analytic_sphere and diffuse"),
+           "the renderer's surface normal points inwards"),
+    Mutant("uv_mirror_v", INTEGRATOR,
+           "b1 * v0 + b2 * v1 + b3 * v2)",
+           "1.0 - (b1 * v0 + b2 * v1 + b3 * v2))",
+           (f"{RENDER}::test_textures_follow_the_mesh_uvs",),
+           "texture coordinate v -> 1 - v"),
+    Mutant("uv_swap", INTEGRATOR,
+           "u0, v0, u1, v1, u2, v2 = uv",
+           "v0, u0, v1, u1, v2, u2 = uv",
+           (f"{RENDER}::test_textures_follow_the_mesh_uvs",),
+           "u and v swapped"),
+    Mutant("uv_off_by_one", INTEGRATOR,
+           "geo.corner_uv, patch_id * 6 + j, active) for j in range(6)]",
+           "geo.corner_uv, patch_id * 6 + (j + 2) % 6, active) for j in range(6)]",
+           (f"{RENDER}::test_textures_follow_the_mesh_uvs",),
+           "the uv map's corners taken one off (corner k gets corner k+1's uv)"),
+    Mutant("vertex_shading_ignored", INTEGRATOR,
+           'if self.shading == "vertex":',
+           "if False:",
+           (f"{RENDER}::test_vertex_shading_is_the_blended_vertex_normal",),
+           'shading="vertex" ignored (the true normal used)'),
+    Mutant("hide_emitters_wrong_depth", INTEGRATOR,
+           "visible = active & (depth > 0) if self.hide else active",
+           "visible = active & (depth > 1) if self.hide else active",
+           (RENDER, "-k", "hide_emitters"),
+           "hide_emitters also hides emitters seen after one bounce"),
+    Mutant("rr_depth_ignored", INTEGRATOR,
+           "rr_active = depth >= self.rr_depth",
+           "rr_active = depth >= 5",
+           (f"{RENDER}::test_rr_depth_as_in_path",),
+           "rr_depth ignored (Russian roulette always from depth 5)"),
+    # ---- shape -------------------------------------------------------------------------
+    Mutant("proxy_diffuse", "sphere_patch/shape.py",
+           'inner["bsdf"] = mi.load_dict({"type": "spherepatch_proxy"})',
+           'inner["bsdf"] = mi.load_dict({"type": "diffuse"})',
+           (f"{CLAIMS}::test_a_scene_s_shape_uses_the_proxy",),
+           "the shape's own mesh carries a diffuse BSDF instead of the pass-through proxy"),
+    Mutant("proxy_flags_diffuse", "sphere_patch/shape.py",
+           "self.m_flags = mi.BSDFFlags.Null | mi.BSDFFlags.FrontSide | mi.BSDFFlags.BackSide",
+           "self.m_flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide",
+           (f"{CLAIMS}::test_the_proxy_bsdf_lets_every_ray_through",),
+           "the proxy BSDF declares itself diffuse"),
+    Mutant("to_world_normals_untransposed", "sphere_patch/shape.py",
+           "n = prep.normals @ np.linalg.inv(M[:3, :3])",
+           "n = prep.normals @ M[:3, :3].T",
+           (f"{CLAIMS}::test_to_world_with_rotation_and_non_uniform_scale_places_it_as_mitsuba_does",),
+           "normals transformed like positions (not by the inverse transpose)"),
+    # ---- kernel and walk ---------------------------------------------------------------
+    Mutant("walk_wrong_neighbour", INTERSECT,
+           "ps.neighbor, candidate * 3 + res.exit_edge, go_across)",
+           "ps.neighbor, candidate * 3 + (res.exit_edge + 1) % 3, go_across)",
+           ("tests/test_intersect.py::test_watertight_no_pinholes",),
+           "the walk jumps to the patch across the wrong edge"),
+    Mutant("walk_skips_neighbour", INTERSECT,
+           "    neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]\n",
+           "",
+           ("tests/test_intersect.py::test_watertight_no_pinholes",),
+           "one side of every interior edge has no neighbour in the walk's table"),
+    Mutant("walk_no_wall_queue", INTERSECT,
+           "queued = wall & (wall_neighbor != INTERNAL)",
+           "queued = wall & (wall_neighbor == INTERNAL)",
+           ("tests/test_intersect.py::test_watertight_no_pinholes",),
+           "a ray leaving a prism through a wall does not queue the patch behind it"),
+    Mutant("newton_stops_early", INTERSECT,
+           "CONVERGED = 3.0\n",
+           "CONVERGED = 3e5\n",
+           ("tests/test_intersect.py::test_sphere_million_rays",),
+           "Newton stops once its step is below 3e5 sqrt(eps) (4.5e-3 of the patch)"),
+    # ---- construction and mesh preparation ----------------------------------------------
+    Mutant("support_curvature_half", "sphere_patch/surface.py",
+           'return 2.0 * np.einsum("...k,...k->...", n_i, e)',
+           'return 1.0 * np.einsum("...k,...k->...", n_i, e)',
+           ("tests/test_surface.py", "-k", "exact_on_spheres"),
+           "support sphere of half the curvature"),
+    Mutant("flipped_normal_api", "sphere_patch/surface.py",
+           "nrm = dr.cross(dr1, dr2)",
+           "nrm = dr.cross(dr2, dr1)",
+           ("tests/test_surface.py", "-k", "exact_on_spheres"),
+           "the surface normal (NumPy API and tables) points inwards"),
+    Mutant("gouraud_unweighted", "sphere_patch/mesh.py",
+           "face_normals=fn, face_angles=angles)",
+           "face_normals=fn, face_angles=np.ones_like(angles))",
+           (f"{CLAIMS}::test_gouraud_normals_are_the_angle_weighted_mean",),
+           "Gouraud normals without the angle weights"),
+    Mutant("degenerate_kept", "sphere_patch/mesh.py",
+           "valid = twice_area > DEGENERATE_REL_AREA * max(scale2, 1e-300)",
+           "valid = twice_area >= 0",
+           (f"{CLAIMS}::test_zero_area_faces_are_never_hit",),
+           "zero-area faces kept as patches"),
+    Mutant("winding_repair_skipped", "sphere_patch/mesh.py",
+           "        if flip.any():\n            faces = faces.copy()",
+           "        if False:\n            faces = faces.copy()",
+           (f"{CLAIMS}::test_repair_false_skips_duplicate_winding_and_normal_repairs",),
+           "inconsistent winding never repaired"),
+    Mutant("crease_angle_halved", "sphere_patch/creases.py",
+           "crease = cos < np.cos(np.radians(float(crease_angle)))",
+           "crease = cos < np.cos(np.radians(float(crease_angle) / 2))",
+           ("tests/test_robustness.py", "-k", "creases_are_crack_free"),
+           "crease_angle taken as half the angle given"),
+]
+
+
+def copy_repository(dest):
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=ROOT,
+                           check=True, capture_output=True).stdout.decode().split("\0")
+    for rel in filter(None, files):
+        src = os.path.join(ROOT, rel)
+        if not os.path.isfile(src):
+            continue                      # deleted in the working tree
+        os.makedirs(os.path.dirname(os.path.join(dest, rel)), exist_ok=True)
+        shutil.copy2(src, os.path.join(dest, rel))
+
+
+def environment(copy):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = copy + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def run_pytest(copy, tests, timeout):
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
+    start = time.time()
+    try:
+        p = subprocess.run(cmd, cwd=copy, env=environment(copy), capture_output=True,
+                           text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return "timeout", time.time() - start, ""
+    failed = re.findall(r"^(?:FAILED|ERROR) (\S+)", p.stdout, re.M)
+    status = "passed" if p.returncode == 0 else ("failed" if p.returncode == 1 else
+                                                 f"error (pytest exit {p.returncode})")
+    return status, time.time() - start, failed[0] if failed else ""
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--only", action="append", help="run only this mutant (repeatable)")
+    ap.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run")
+    ap.add_argument("--list", action="store_true", help="list the mutants and exit")
+    ap.add_argument("--no-write", action="store_true", help=f"do not write {os.path.relpath(OUT, ROOT)}")
+    args = ap.parse_args(argv)
+    chosen = [m for m in MUTANTS if not args.only or m.name in args.only]
+    if args.only and len(chosen) != len(set(args.only)):
+        known = {m.name for m in MUTANTS}
+        ap.error(f"unknown mutant(s): {sorted(set(args.only) - known)}")
+    if args.list:
+        for m in chosen:
+            print(f"{m.name:32s} {m.file:28s} {m.what}")
+        return 0
+    lines = []
+    def say(text):
+        print(text, flush=True)
+        lines.append(text)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                            capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain"], cwd=ROOT, capture_output=True,
+                           text=True).stdout.strip()
+    say(f"# scripts/mutants.py at {commit}{' (with uncommitted changes)' if dirty else ''}, "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, timeout {args.timeout:.0f} s")
+    with tempfile.TemporaryDirectory(prefix="sphere-patch-mutants-") as copy:
+        copy_repository(copy)
+        where = subprocess.run([sys.executable, "-c", "import sphere_patch; print(sphere_patch.__file__)"],
+                               cwd=copy, env=environment(copy), capture_output=True, text=True)
+        if not where.stdout.strip().startswith(copy):
+            raise SystemExit(f"mutants.py: the copy's sphere_patch is not the one imported "
+                             f"({where.stdout.strip() or where.stderr.strip()}); refusing to run")
+        baseline = {}
+        results = []
+        for m in chosen:
+            path = os.path.join(copy, m.file)
+            text = open(path, encoding="utf-8").read() if os.path.exists(path) else None
+            count = 0 if text is None else text.count(m.old)
+            if count != 1:
+                why = "file missing" if text is None else f"old text occurs {count} times"
+                results.append((m, "not applicable", 0.0, why))
+                say(f"{m.name:32s} not applicable ({why})")
+                continue
+            if m.tests not in baseline:
+                baseline[m.tests] = run_pytest(copy, m.tests, args.timeout)
+            base = baseline[m.tests]
+            if base[0] != "passed":
+                results.append((m, "baseline fails", base[1], base[2] or base[0]))
+                say(f"{m.name:32s} baseline fails: {base[2] or base[0]} (unmutated tests)")
+                continue
+            try:
+                with open(path, "w", encoding="utf-8") as f:
+                    f.write(text.replace(m.old, m.new))
+                status, seconds, first = run_pytest(copy, m.tests, args.timeout)
+            finally:
+                with open(path, "w", encoding="utf-8") as f:
+                    f.write(text)
+            verdict = {"passed": "SURVIVED", "timeout": "killed (timeout)"}.get(status, "killed")
+            results.append((m, verdict, seconds, first))
+            say(f"{m.name:32s} {verdict:16s} {seconds:6.1f} s  {first or status}")
+    survived = [r for r in results if r[1] == "SURVIVED"]
+    broken = [r for r in results if r[1] == "baseline fails"]
+    na = [r for r in results if r[1] == "not applicable"]
+    say(f"# {len(results)} mutants: {sum(r[1].startswith('killed') for r in results)} killed, "
+        f"{len(survived)} survived, {len(na)} not applicable, {len(broken)} with failing baselines")
+    for m, verdict, _, _ in results:
+        if verdict != "killed":
+            say(f"#   {m.name}: {verdict} - {m.what} ({m.file})")
+    if not args.no_write and not args.only:
+        with open(OUT, "w", encoding="utf-8") as f:
+            f.write("\n".join(lines) + "\n")
+    return 1 if survived or broken else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
