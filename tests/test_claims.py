@@ -260,3 +260,27 @@ def test_a_scene_s_shape_uses_the_proxy(ico_file):
                                                  "bsdf": {"type": "diffuse"}}})
     shape = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"][0]
     assert "SpherePatchProxyBSDF" in str(shape.bsdf())
+
+
+def test_gallery_lines_in_the_readme_are_the_summary_s():
+    """README's gallery figures are scripts/figures.py's lines for the committed
+    docs/gallery/summary.json (its own formatter, case_line), verbatim, one per case, and
+    every picture the README shows from docs/ exists."""
+    import importlib.util
+    import json
+    import os
+
+    from conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("figures", os.path.join(ROOT, "scripts", "figures.py"))
+    figures = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(figures)
+    cases = json.load(open(os.path.join(ROOT, "docs", "gallery", "summary.json")))["cases"]
+    readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    assert set(cases) == set(figures.CASES)
+    for s in cases.values():
+        assert f"- {figures.case_line(s)}\n" in readme, s["case"]
+    shown = re.findall(r"\]\((docs/[^)]+\.png)\)", readme)
+    assert len(shown) >= 4 * len(cases)
+    for rel in shown:
+        assert os.path.isfile(os.path.join(ROOT, rel)), rel

@@ -55,23 +55,43 @@ def test_matches_mitsuba_path_on_the_cornell_box():
     assert np.abs(block_t(shorter, b)).max() > T_LIMIT              # one bounce fewer
 
 
-@pytest.mark.parametrize("rr_depth", [1, 3])
-def test_rr_depth_as_in_path(rr_depth):
-    """rr_depth as in Mitsuba's path: without spherepatch shapes, spherepatch_path takes the
-    same samples in the same order as path, so at the same seed (Cornell box, max_depth 8,
-    Russian roulette from rr_depth) the two images agree to float32 rounding of a few
-    bounces' sums (measured: 1.2e-7 at most). Allowed: 1e-5 (80 spacings at 1), except in at
-    most 5 of the 2304 pixels, where a roulette draw within an ulp of its probability may go
-    the other way. Roulette started one bounce late or early changes most pixels by up to 0.3
-    (measured: the integrator did so before it counted depth first, as path does)."""
-    box = mi.cornell_box()
-    box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
+SAME_SAMPLES = {
+    "cornell_rr1": ("cornell", None, {"max_depth": 8, "rr_depth": 1}),
+    "cornell_rr3": ("cornell", None, {"max_depth": 8, "rr_depth": 3}),
+    "roughconductor": ("studio", {"type": "roughconductor", "material": "Cu", "alpha": 0.2},
+                       {"max_depth": 6, "rr_depth": 2}),
+    "roughplastic_hidden": ("studio", {"type": "roughplastic", "alpha": 0.3},
+                            {"max_depth": 6, "rr_depth": 2, "hide_emitters": True}),
+    "dielectric": ("studio", {"type": "dielectric", "int_ior": 1.5}, {"max_depth": 6}),
+}
+
+
+@pytest.mark.parametrize("case", list(SAME_SAMPLES))
+def test_same_samples_as_path(case):
+    """Without spherepatch shapes spherepatch_path draws the same samples in the same order
+    as Mitsuba's path and weighs them the same, so at the same seed the two images agree
+    pixel for pixel, to float32 rounding of a few bounces' sums: measured 4.8e-7 at most
+    (the rough conductor's highlight). Allowed: 1e-5 of max(1, the pixel) (80 float32
+    spacings), except in at most 5 of the pixels, where a roulette draw within an ulp of its
+    probability may go the other way. Each case exercises a part of path: both MIS weights
+    (the rough BSDFs' highlights of a large area light), Russian roulette from rr_depth 1, 2
+    and 3, delta BSDFs, hide_emitters. Any change to them moves most lit pixels: roulette
+    started one bounce late (as the integrator did before it counted depth first, as path
+    does) by up to 0.3."""
+    kind, bsdf, options = SAME_SAMPLES[case]
     images = []
     for integrator in ("path", "spherepatch_path"):
-        box["integrator"] = {"type": integrator, "max_depth": 8, "rr_depth": rr_depth}
-        images.append(np.array(mi.render(mi.load_dict(box), spp=4, seed=3)))
-    differ = np.abs(images[0] - images[1]).max(axis=-1) > 1e-5
-    assert np.count_nonzero(differ) <= 5
+        if kind == "cornell":
+            box = mi.cornell_box()
+            box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
+            box["integrator"] = dict(options, type=integrator)
+            scene = mi.load_dict(box)
+        else:
+            scene = studio_scene({"type": "sphere", "bsdf": bsdf}, dict(options, type=integrator))
+        images.append(np.array(mi.render(scene, spp=4, seed=3)))
+    ref, ours = images
+    differ = (np.abs(ref - ours) > 1e-5 * np.maximum(1.0, np.abs(ref))).any(axis=-1)
+    assert ref.mean() > 0.05 and np.count_nonzero(differ) <= 5
 
 
 @pytest.mark.parametrize("bsdf", [
