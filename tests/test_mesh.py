@@ -34,10 +34,29 @@ def test_formats_round_trip(tmp_path, ext):
     trimesh.Trimesh(v, f, process=False).export(path)
     m = sp.PatchMesh.load(path)
     assert m.face_count == len(f)
-    r = m.evaluate(np.arange(len(f)), np.full((len(f), 3), 1 / 3))
-    assert np.all(np.isfinite(r))
     # STL stores triangle soup: welding recovers the shared vertices
     assert len(m.vertices) == len(v)
+    # the same surface as from the arrays (Gouraud normals both): faces matched by their
+    # flat centroids, the surface compared at the centroids and at the edge midpoints. STL
+    # and GLB store float32 (6e-8 relative, the vertices of a unit sphere), which moves the
+    # Gouraud normals and the surface by a few times that: 1e-6 allowed; a format that lost
+    # or permuted faces, or a wrong weld, moves points by 0.1 or more.
+    from scipy.spatial import cKDTree
+
+    ref = sp.PatchMesh(v, f)
+    match = cKDTree(ref.vertices[ref.faces].mean(axis=1)).query(m.vertices[m.faces].mean(axis=1))[1]
+    assert len(np.unique(match)) == len(f)
+    F = len(f)
+    centre = np.full((F, 3), 1 / 3)
+    np.testing.assert_allclose(m.evaluate(np.arange(F), centre), ref.evaluate(match, centre),
+                               atol=1e-6)
+    # edge midpoints: the corner order of a face may rotate between formats, so each of ours
+    # must have one of the matched face's three within the bound
+    mids = [np.tile(b, (F, 1)) for b in ([0.5, 0.5, 0], [0, 0.5, 0.5], [0.5, 0, 0.5])]
+    ours = np.stack([m.evaluate(np.arange(F), b) for b in mids], 1)
+    theirs = np.stack([ref.evaluate(match, b) for b in mids], 1)
+    gap = np.linalg.norm(ours[:, :, None] - theirs[:, None, :], axis=-1).min(axis=2)
+    assert gap.max() <= 1e-6
 
 
 def test_file_normals_are_used(tmp_path):

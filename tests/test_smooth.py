@@ -95,8 +95,12 @@ def test_planar_mesh_gives_flat_triangles():
     f = Delaunay(v[:, :2]).simplices
     m = sp.PatchMesh(v, f, np.tile([0.0, 0.0, 1.0], (60, 1)), method="smooth")
     fid = rng.integers(0, len(f), 5000)
-    r = m.evaluate(fid, random_bary(rng, len(fid)))
-    assert np.abs(r[:, 2]).max() <= 1e-12
+    b = random_bary(rng, len(fid))
+    # the flat triangle itself, point for point (not only in its plane): with every normal
+    # the plane's, each sphere is the plane and r_s(b) is the barycentric point, to rounding
+    # (1e-14 on coordinates of size 1, ~45 eps, as the paper's twin in test_surface)
+    flat = np.einsum("ni,nik->nk", b, v[m.faces[fid]])
+    np.testing.assert_allclose(m.evaluate(fid, b), flat, rtol=0, atol=1e-14)
 
 
 @pytest.fixture(scope="module")
