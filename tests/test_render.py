@@ -133,15 +133,70 @@ def test_hide_emitters_and_alpha_as_in_path(hide, ico_file):
         assert np.all(ours[..., 3] == 1) and np.all(ref[..., 3] == 1)
 
 
+def as_tessellated_under_path(scene_file, folder):
+    """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
+    diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
+    text = open(scene_file, encoding="utf-8").read()
+    for old, new in (('<integrator type="spherepatch_path">', '<integrator type="path">'),
+                     ('<string name="shading" value="$shading"/>', ''),
+                     ('<shape type="spherepatch">', '<shape type="spherepatch">\n<string '
+                      'name="mode" value="tessellated"/><float name="max_error_rel" value="1e-3"/>')):
+        assert text.count(old) == 1, (scene_file, old)
+        text = text.replace(old, new)
+    out = os.path.join(folder, os.path.basename(scene_file))
+    if not os.path.exists(os.path.join(folder, "meshes")):
+        os.symlink(os.path.join(ROOT, "scenes", "meshes"), os.path.join(folder, "meshes"))
+    with open(out, "w", encoding="utf-8") as f:
+        f.write(text)
+    return out
+
+
 @pytest.mark.parametrize("scene_file", sorted(glob.glob(os.path.join(ROOT, "scenes", "*.xml"))),
                          ids=os.path.basename)
 def test_every_scene_loads_and_renders_finite(scene_file):
+    """A smoke test of every shipped scene (one spherepatch shape, a finite, lit image); what
+    the image is, is checked on the torus below (two 16-pass renders each; spot's, against
+    its tessellation too, in test_textures_follow_the_mesh_uvs)."""
     scene = load_scene(scene_file, spp=2, resolution=(40, 30))
     img = np.array(mi.render(scene))
     assert img.shape[:2] == (30, 40) and np.all(np.isfinite(img))
     assert img.mean() > 0.01                       # lit, not black
     shapes = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"]
     assert len(shapes) == 1
+
+
+def as_tessellated_under_path(scene_file, folder):
+    """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
+    diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
+    text = open(scene_file, encoding="utf-8").read()
+    for old, new in (('<integrator type="spherepatch_path">', '<integrator type="path">'),
+                     ('<string name="shading" value="$shading"/>', ''),
+                     ('<shape type="spherepatch">', '<shape type="spherepatch">\n<string '
+                      'name="mode" value="tessellated"/><float name="max_error_rel" value="1e-3"/>')):
+        assert text.count(old) == 1, (scene_file, old)
+        text = text.replace(old, new)
+    out = os.path.join(folder, os.path.basename(scene_file))
+    if not os.path.exists(os.path.join(folder, "meshes")):
+        os.symlink(os.path.join(ROOT, "scenes", "meshes"), os.path.join(folder, "meshes"))
+    with open(out, "w", encoding="utf-8") as f:
+        f.write(text)
+    return out
+
+
+@pytest.mark.parametrize("name", ["torus.xml"])
+def test_scene_renders_as_its_tessellation_under_path(name, tmp_path):
+    """A shipped scene, per block within noise of the same scene with the shape tessellated
+    within 1e-3 of its diagonal under Mitsuba's path (16 passes of 2 spp at 40x30): the
+    torus (96 large, strongly curved patches; the other scenes would cost 10-50 s each, and
+    the teapot's surface is torn at 3 faces, so its tessellation is refused). Power: the reference
+    brightened by 10% fails (a missing shadow, bounce or object moves blocks by more)."""
+    scene_file = os.path.join(ROOT, "scenes", name)
+    ours = passes(load_scene(scene_file, spp=2, resolution=(40, 30)), 2, 0)
+    assert np.all(np.isfinite(ours))
+    ref = passes(load_scene(as_tessellated_under_path(scene_file, str(tmp_path)), spp=2,
+                            resolution=(40, 30)), 2, 1000)
+    assert np.abs(block_t(ours, ref)).max() < T_LIMIT
+    assert np.abs(block_t(ours, 1.1 * ref)).max() > T_LIMIT
 
 
 def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
