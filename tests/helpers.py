@@ -28,10 +28,10 @@ SPHERE_REL = 1e-12
 SPHERE_COS = 16 * np.finfo(np.float64).eps
 
 
-def acceptance(m, face, o, point):
-    """How far from its ray newton_patch may take a root to be (float64): 0.01 sqrt(eps) of
-    the patch's diameter (its acceptance tolerance) plus 16 eps of the largest coordinate."""
-    eps = np.finfo(np.float64).eps
+def acceptance(m, face, o, point, dtype=np.float64):
+    """How far from its ray newton_patch may take a root to be (in ``dtype``): 0.01 sqrt(eps)
+    of the patch's diameter (its acceptance tolerance) plus 16 eps of the largest coordinate."""
+    eps = float(np.finfo(dtype).eps)
     diameter = np.array(m.tracer().patchset.diameter)[face]
     scale = np.maximum(np.abs(point).max(axis=1), np.abs(o).max(axis=1))
     return 0.01 * np.sqrt(eps) * diameter + 16 * eps * scale

@@ -271,7 +271,14 @@ def test_float32_render_path_is_accurate(ico):
     clear = np.abs(line_dist - 1.0) > 1e-3
     assert np.count_nonzero((hit.mask != np.isfinite(t_ref)) & clear) == 0
     both = hit.mask & np.isfinite(t_ref) & clear
-    assert np.abs(hit.t[both] - t_ref[both]).max() <= 2e-5
+    # as in test_sphere_million_rays, in float32: a hit within the acceptance distance
+    # (0.01 sqrt(2^-23) of the patch, 1.6e-6 here, plus 16 float32 spacings of |o| = 3, 6e-6)
+    # of its ray, on a sphere that float32 r_s reproduces to about 8 spacings (1e-6), has t
+    # off by at most their sum over |cos| at the hit.
+    p = o[both] + t_ref[both, None] * d[both]
+    cos = np.abs(np.einsum("ij,ij->i", p, d[both]))
+    bound = (acceptance(ico, hit.face[both], o[both], p, np.float32) + 1e-6) / cos
+    assert np.all(np.abs(hit.t[both] - t_ref[both]) <= bound)
 
 
 @pytest.mark.parametrize("name", ["spot", "teapot"])
