@@ -85,7 +85,7 @@ MUTANTS = [
     Mutant("uv_off_by_one", INTEGRATOR,
            "geo.corner_uv, patch_id * 6 + j, active) for j in range(6)]",
            "geo.corner_uv, patch_id * 6 + (j + 2) % 6, active) for j in range(6)]",
-           (f"{RENDER}::test_textures_follow_the_mesh_uvs",),
+           (f"{RENDER}::test_textures_follow_the_mesh_uvs[torus]",),
            "the uv map's corners taken one off (corner k gets corner k+1's uv)"),
     Mutant("vertex_shading_ignored", INTEGRATOR,
            'if self.shading == "vertex":',

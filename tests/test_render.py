@@ -284,17 +284,39 @@ def uv_texture(flip_v=False):
             "wrap_mode": "clamp", "raw": True}
 
 
-def test_textures_follow_the_mesh_uvs():
+@pytest.fixture(scope="module")
+def uv_torus(tmp_path_factory):
+    """The coarse torus (96 faces, exact normals, a unit sphere's size) as an OBJ with a
+    planar projection for UVs: its triangles are large in uv, so any permutation of a face's
+    corner uvs moves its texture by a large fraction of the face."""
+    import trimesh
+
+    from sphere_patch import references as refs
+
+    v, f, n = refs.Torus().mesh(0)
+    v = v / 3.0
+    uv = 0.5 + 0.5 * v[:, :2]
+    path = str(tmp_path_factory.mktemp("uv") / "torus.obj")
+    trimesh.Trimesh(v, f, vertex_normals=n, visual=trimesh.visual.TextureVisuals(uv=uv),
+                    process=False).export(path, include_normals=True)
+    return path
+
+
+@pytest.mark.parametrize("mesh", ["spot", "torus"])
+def test_textures_follow_the_mesh_uvs(mesh, uv_torus):
     """A texture that shows u in red and v in green, on spot (whose UVs are kept per corner
-    through welding): exact mode under spherepatch_path is, per block and channel, within noise
-    of Mitsuba's path on the tessellated mode (an ordinary mesh carrying the same UVs, within
-    1e-3 of the diagonal of the surface, interpolated by Mitsuba). Power: the same reference
-    with v mirrored (v -> 1 - v, as a wrong uv map would give) fails by far, and so would a
-    u/v swap or corners taken in the wrong order (the red and green channels differ)."""
-    spot = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
+    through welding, seams included) and on the coarse torus (large faces in uv): exact mode
+    under spherepatch_path is, per block and channel, within noise of Mitsuba's path on the
+    tessellated mode (an ordinary mesh carrying the same UVs, within 1e-3 of the diagonal of
+    the surface, interpolated by Mitsuba). Power: the same reference with v mirrored
+    (v -> 1 - v, as a wrong uv map would give) fails by far; on the torus so does a face's
+    corner uvs taken one corner off (on spot, with faces about a pixel wide, that moves the
+    texture by under a pixel and the blocks cannot see it), and a u/v swap everywhere (the
+    red and green channels differ)."""
+    filename = os.path.join(ROOT, "scenes", "meshes", "spot.obj") if mesh == "spot" else uv_torus
 
     def scene(mode, integrator, flip_v=False):
-        obj = {"type": "spherepatch", "filename": spot,
+        obj = {"type": "spherepatch", "filename": filename,
                "bsdf": {"type": "diffuse", "reflectance": uv_texture(flip_v)}}
         if mode == "tessellated":
             obj.update(mode="tessellated", max_error_rel=1e-3)
@@ -304,17 +326,17 @@ def test_textures_follow_the_mesh_uvs():
                        "to_world": mi.ScalarTransform4f().look_at([0, 0.1, 4.5], [0, 0.1, 0], [0, 1, 0]),
                        "film": {"type": "hdrfilm", "width": 48, "height": 48, "rfilter": {"type": "box"}},
                        "sampler": {"type": "independent"}},
-            "spot": obj, "env": {"type": "constant"}})
+            "obj": obj, "env": {"type": "constant"}})
 
     ours = passes(scene("exact", "spherepatch_path"), 4, 0, n=8)
     ref = passes(scene("tessellated", "path"), 4, 1000, n=8)
     mirrored = passes(scene("tessellated", "path", flip_v=True), 4, 2000, n=8)
-    obj = ours.mean(axis=0)[..., 2] < 0.99                # the cow, not the sky (1 in all)
+    obj = ours.mean(axis=0)[..., 2] < 0.99                # the object, not the sky (1 in all)
     assert obj.sum() > 300 and np.all(np.isfinite(ours))
     for c in (0, 1):                                      # u in red, v in green
         assert np.abs(block_t(ours[..., c:c + 1], ref[..., c:c + 1])).max() < T_LIMIT, c
     assert np.abs(block_t(mirrored[..., 1:2], ref[..., 1:2])).max() > T_LIMIT
-    # the texture is read: red and green vary over the cow, beyond its shading
+    # the texture is read: red and green vary over the object, beyond its shading
     ratio = ours.mean(axis=0)[obj][:, :2] / ours.mean(axis=0)[obj][:, 2:]
     assert np.all(np.percentile(ratio, 90, axis=0) - np.percentile(ratio, 10, axis=0) > 0.5)
 
