@@ -129,11 +129,11 @@ MUTANTS = [
            "",
            ("tests/test_intersect.py::test_watertight_no_pinholes",),
            "one side of every interior edge has no neighbour in the walk's table"),
-    Mutant("walk_no_wall_queue", INTERSECT,
-           "queued = wall & (wall_neighbor != INTERNAL)",
-           "queued = wall & (wall_neighbor == INTERNAL)",
-           ("tests/test_intersect.py::test_watertight_no_pinholes",),
-           "a ray leaving a prism through a wall does not queue the patch behind it"),
+    # (Not listed: the walk not queueing the patch behind a wall it leaves through,
+    # `queued = wall & (wall_neighbor == INTERNAL)`. On 10^6 random rays at spot and the
+    # icosphere it gives the same hits, faces and crossings as the unmutated walk, t within
+    # 7e-14: a safety net for a neighbour's wall that Embree skips where it coincides with
+    # the crossed one, whose effect no test here sees. See README, "Tests and mutants".)
     Mutant("newton_stops_early", INTERSECT,
            "CONVERGED = 3.0\n",
            "CONVERGED = 3e5\n",

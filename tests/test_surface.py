@@ -33,7 +33,10 @@ def test_no_cracks_on_real_meshes(name, request):
     f0, b0, f1, b1 = edge_pairs(m)
     gap = np.linalg.norm(m.evaluate(f0, b0) - m.evaluate(f1, b1), axis=1)
     assert len(gap) > 10000
-    assert gap.max() <= 1e-6 * m.prepared.bbox_diagonal
+    # both patches evaluate the same edge curve from their own corners: rounding only
+    # (measured 1.7e-16 of the diagonal on spot, 1.2e-16 on the teapot); allowed 1e-13 (450
+    # eps) as for fandisk's sharp edges; a crack of split corners is 1e-3 or more
+    assert gap.max() <= 1e-13 * m.prepared.bbox_diagonal
 
 
 @pytest.mark.parametrize("name", ["spot", "teapot"])
@@ -44,7 +47,9 @@ def test_interpolates_vertices_and_normals(name, request):
     np.testing.assert_allclose(m.evaluate(fv, bv), corners, rtol=0, atol=1e-12)
     nrm = m.normal(fv, bv)
     angle = np.arccos(np.clip(np.einsum("ij,ij->i", nrm, m.normals[m.faces].reshape(-1, 3)), -1, 1))
-    assert angle.max() <= 1e-3
+    # arccos of a dot product of unit float64 vectors within 3 eps of 1 resolves only
+    # sqrt(6 eps) = 3.7e-8 rad (measured 2.6e-8); allowed 1e-7 rad
+    assert angle.max() <= 1e-7
 
 
 def test_normal_is_the_true_surface_normal(spot):
