@@ -37,6 +37,15 @@ def acceptance(m, face, o, point, dtype=np.float64):
     return 0.01 * np.sqrt(eps) * diameter + 16 * eps * scale
 
 
+def central_difference_tolerance(m, step):
+    """Bound on |central difference - analytic tangent| for evaluate() with barycentric step
+    ``step``: each evaluation rounds r_s to within about 4 eps |r| (float64), so the
+    difference quotient errs by up to 4 eps max|r| / step; allowed twice that (measured: 0.2
+    of it on spot, 0.4 on fandisk). The truncation error, step^2 / 6 times the third
+    derivative, is below 1e-12 of the patch here and neglected."""
+    return 8 * np.finfo(np.float64).eps * np.abs(m.vertices).max() / step
+
+
 def vertex_samples(face_count):
     """(face_ids, bary) for the three corners of every face."""
     return np.repeat(np.arange(face_count), 3), np.tile(np.eye(3), (face_count, 1))

@@ -15,7 +15,7 @@ from sphere_patch.creases import position_ids, position_interior_edges, unit_fac
 from sphere_patch.probes import kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path
-from helpers import TANGENT_COS, random_bary, vertex_samples
+from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vertex_samples
 
 
 # ---- helpers ---------------------------------------------------------------------------
@@ -179,7 +179,7 @@ def test_crease_tangents_are_the_derivatives(fandisk):
     for d, tangent in zip(([1, 0, -1], [0, 1, -1]), fandisk.tangents(fid, b)):
         d = np.asarray(d, float)
         fd = (fandisk.evaluate(fid, b + eps * d) - fandisk.evaluate(fid, b - eps * d)) / (2 * eps)
-        assert np.abs(fd - tangent).max() <= 1e-7 * fandisk.prepared.bbox_diagonal
+        assert np.abs(fd - tangent).max() <= central_difference_tolerance(fandisk, eps)
 
 
 def test_cone_apex_no_crack_and_straight_slant_edges():

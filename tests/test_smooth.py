@@ -13,7 +13,8 @@ from sphere_patch import methods as _methods
 from sphere_patch import references as refs
 
 from conftest import icosphere
-from helpers import SPHERE_COS, SPHERE_REL, acceptance, sphere_errors, edge_pairs, random_bary, vertex_samples
+from helpers import (central_difference_tolerance, SPHERE_COS, SPHERE_REL, acceptance,
+                     sphere_errors, edge_pairs, random_bary, vertex_samples)
 
 
 def smooth_of(m):
@@ -89,7 +90,7 @@ def test_normal_is_the_true_surface_normal(spot):
     for d, tangent in zip(([1, 0, -1], [0, 1, -1]), m.tangents(fid, b)):
         d = np.asarray(d, float)
         fd = (m.evaluate(fid, b + eps * d) - m.evaluate(fid, b - eps * d)) / (2 * eps)
-        np.testing.assert_allclose(fd, tangent, atol=1e-7 * m.prepared.bbox_diagonal)
+        np.testing.assert_allclose(fd, tangent, rtol=0, atol=central_difference_tolerance(m, eps))
 
 
 def test_planar_mesh_gives_flat_triangles():

@@ -8,7 +8,8 @@ import sphere_patch as sp
 from sphere_patch.surface import support_curvature
 
 from conftest import icosphere
-from helpers import SPHERE_COS, SPHERE_REL, sphere_errors, edge_pairs, random_bary, vertex_samples
+from helpers import (central_difference_tolerance, SPHERE_COS, SPHERE_REL, sphere_errors,
+                     edge_pairs, random_bary, vertex_samples)
 
 
 @pytest.mark.parametrize("subdivisions", [1, 2, 3])
@@ -62,7 +63,7 @@ def test_normal_is_the_true_surface_normal(spot):
     for d, tangent in zip(([1, 0, -1], [0, 1, -1]), spot.tangents(fid, b)):
         d = np.asarray(d, float)
         fd = (spot.evaluate(fid, b + eps * d) - spot.evaluate(fid, b - eps * d)) / (2 * eps)
-        np.testing.assert_allclose(fd, tangent, atol=1e-7 * spot.prepared.bbox_diagonal)
+        np.testing.assert_allclose(fd, tangent, rtol=0, atol=central_difference_tolerance(spot, eps))
         assert np.abs(np.einsum("ij,ij->i", spot.normal(fid, b), tangent)).max() < 1e-9
     # and it differs from the interpolated vertex normal inside patches
     interp = np.einsum("ni,nik->nk", b, spot.normals[spot.faces[fid]])
