@@ -1,6 +1,7 @@
 """Deliberate bugs, each run against the tests that should catch it: which survive?
 
-Every mutant is ``(file, exact old text, new text)`` with the tests meant to catch it. For each
+Every mutant is ``(file, exact old text, new text)`` (file: or a tuple of the places that code
+has lived, across a refactor) with the tests meant to catch it. For each
 one the script copies the repository's files (``git ls-files``: tracked and untracked, not
 ignored) to a temporary folder once, runs the mutant's tests there unmutated (the baseline,
 once per distinct selection: a mutant is only killed by tests that pass without it), then
@@ -38,7 +39,8 @@ OUT = os.path.join(ROOT, "docs", "bench", "mutants.txt")
 @dataclass(frozen=True)
 class Mutant:
     name: str
-    file: str          # relative to the repository root
+    file: object       # relative to the repository root; or a tuple of the places the code
+                       # has lived (the old text must occur once in all of them together)
     old: str           # exact text, must occur once
     new: str
     tests: tuple       # pytest arguments: files, node ids, -k expressions
@@ -124,7 +126,7 @@ MUTANTS = [
            "ps.neighbor, candidate * 3 + (res.exit_edge + 1) % 3, go_across)",
            ("tests/test_intersect.py::test_watertight_no_pinholes",),
            "the walk jumps to the patch across the wrong edge"),
-    Mutant("walk_skips_neighbour", INTERSECT,
+    Mutant("walk_skips_neighbour", (INTERSECT, "sphere_patch/patchset.py"),
            "    neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]\n",
            "",
            ("tests/test_intersect.py::test_watertight_no_pinholes",),
@@ -217,7 +219,8 @@ def main(argv=None):
         ap.error(f"unknown mutant(s): {sorted(set(args.only) - known)}")
     if args.list:
         for m in chosen:
-            print(f"{m.name:32s} {m.file:28s} {m.what}")
+            where = m.file if isinstance(m.file, str) else " or ".join(m.file)
+            print(f"{m.name:32s} {where:28s} {m.what}")
         return 0
     lines = []
     def say(text):
@@ -239,14 +242,18 @@ def main(argv=None):
         baseline = {}
         results = []
         for m in chosen:
-            path = os.path.join(copy, m.file)
-            text = open(path, encoding="utf-8").read() if os.path.exists(path) else None
-            count = 0 if text is None else text.count(m.old)
+            homes = (m.file,) if isinstance(m.file, str) else m.file
+            texts = {rel: open(os.path.join(copy, rel), encoding="utf-8").read()
+                     for rel in homes if os.path.exists(os.path.join(copy, rel))}
+            count = sum(t.count(m.old) for t in texts.values())
             if count != 1:
-                why = "file missing" if text is None else f"old text occurs {count} times"
+                why = ("file missing" if not texts else
+                       f"old text occurs {count} times in {', '.join(texts)}")
                 results.append((m, "not applicable", 0.0, why))
                 say(f"{m.name:32s} not applicable ({why})")
                 continue
+            rel = next(r for r, t in texts.items() if m.old in t)
+            path, text = os.path.join(copy, rel), texts[rel]
             if m.tests not in baseline:
                 baseline[m.tests] = run_pytest(copy, m.tests, args.timeout)
             base = baseline[m.tests]
@@ -271,7 +278,7 @@ def main(argv=None):
         f"{len(survived)} survived, {len(na)} not applicable, {len(broken)} with failing baselines")
     for m, verdict, _, _ in results:
         if verdict != "killed":
-            say(f"#   {m.name}: {verdict} - {m.what} ({m.file})")
+            say(f"#   {m.name}: {verdict} - {m.what} ({m.file if isinstance(m.file, str) else ' or '.join(m.file)})")
     if not args.no_write and not args.only:
         with open(OUT, "w", encoding="utf-8") as f:
             f.write("\n".join(lines) + "\n")

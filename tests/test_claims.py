@@ -116,7 +116,11 @@ def test_walk_does_not_cross_non_manifold_edges():
     walk does not cross it: the kernel's neighbour table has no patch across such an edge
     (INVALID), while every manifold interior edge has its neighbour. Rays at the fin face
     still hit it where it is nearest."""
-    from sphere_patch.intersect import INVALID, patch_arrays
+    from sphere_patch.intersect import INVALID
+    try:                               # its home from issue 15 on
+        from sphere_patch.patchset import patch_arrays
+    except ImportError:
+        from sphere_patch.intersect import patch_arrays
 
     v, f, _ = icosphere(2)
     q = np.vstack([v, [[0.0, 0.0, 3.0]]])

@@ -17,6 +17,11 @@ from sphere_patch.render import load_scene
 from conftest import ROOT
 from helpers import T_LIMIT, block_t, passes, studio_scene
 
+try:                                   # the study's home from issue 15 on
+    from sphere_patch.study import references as refs
+except ImportError:
+    from sphere_patch import references as refs
+
 mi = pytest.importorskip("mitsuba")
 
 
@@ -291,7 +296,6 @@ def uv_torus(tmp_path_factory):
     corner uvs moves its texture by a large fraction of the face."""
     import trimesh
 
-    from sphere_patch import references as refs
 
     v, f, n = refs.Torus().mesh(0)
     v = v / 3.0
@@ -352,7 +356,6 @@ def test_vertex_shading_is_the_blended_vertex_normal(tmp_path):
     noise; the true-normal render (the option ignored) must be told apart from it."""
     import trimesh
 
-    from sphere_patch import references as refs
     from sphere_patch.tessellate import barycentric_grid
 
     v, f, n = refs.Torus().mesh(0)
