@@ -48,6 +48,8 @@ class Mutant:
 
 
 INTEGRATOR = "sphere_patch/integrator.py"
+#: where the integrator's surface interaction lives from issue 16 on (the query layer)
+INTERACTION = (INTEGRATOR, "sphere_patch/query.py")
 INTERSECT = "sphere_patch/intersect.py"
 RENDER = "tests/test_render.py"
 CLAIMS = "tests/test_claims.py"
@@ -69,27 +71,27 @@ MUTANTS = [
            "beta * ds.emitter.eval(si, visible)",
            (RENDER, "-k", "same_samples_as_path or cornell_box"),
            "emitters hit by BSDF sampling without their MIS weight"),
-    Mutant("flipped_normal_render", INTEGRATOR,
+    Mutant("flipped_normal_render", INTERACTION,
            "n = dr.cross(t1, t2)\n",
            "n = dr.cross(t2, t1)\n",
            (RENDER, "-k", "icosphere_renders_as_the_analytic_sphere and diffuse"),
            "the renderer's surface normal points inwards"),
-    Mutant("uv_mirror_v", INTEGRATOR,
+    Mutant("uv_mirror_v", INTERACTION,
            "b1 * v0 + b2 * v1 + b3 * v2)",
            "1.0 - (b1 * v0 + b2 * v1 + b3 * v2))",
            (f"{RENDER}::test_textures_follow_the_mesh_uvs",),
            "texture coordinate v -> 1 - v"),
-    Mutant("uv_swap", INTEGRATOR,
+    Mutant("uv_swap", INTERACTION,
            "u0, v0, u1, v1, u2, v2 = uv",
            "v0, u0, v1, u1, v2, u2 = uv",
            (f"{RENDER}::test_textures_follow_the_mesh_uvs",),
            "u and v swapped"),
-    Mutant("uv_off_by_one", INTEGRATOR,
+    Mutant("uv_off_by_one", INTERACTION,
            "geo.corner_uv, patch_id * 6 + j, active) for j in range(6)]",
            "geo.corner_uv, patch_id * 6 + (j + 2) % 6, active) for j in range(6)]",
            (f"{RENDER}::test_textures_follow_the_mesh_uvs[torus]",),
            "the uv map's corners taken one off (corner k gets corner k+1's uv)"),
-    Mutant("vertex_shading_ignored", INTEGRATOR,
+    Mutant("vertex_shading_ignored", INTERACTION,
            'if self.shading == "vertex":',
            "if False:",
            (f"{RENDER}::test_vertex_shading_is_the_blended_vertex_normal",),

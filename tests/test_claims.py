@@ -233,10 +233,22 @@ def test_to_world_with_rotation_and_non_uniform_scale_places_it_as_mitsuba_does(
     assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", ours.normals, radial), -1, 1))).max() > 5
 
 
+def has_proxy():
+    """Whether this version has the proxy BSDF (issue 16 gives the shape's mesh the user's
+    BSDF instead and drops it: the two proxy tests then skip)."""
+    try:
+        mi.load_dict({"type": "spherepatch_proxy"})
+    except Exception:
+        return False
+    return True
+
+
 def test_the_proxy_bsdf_lets_every_ray_through():
     """The exact-mode shape's own mesh carries ``spherepatch_proxy``: a null BSDF (rays go on
     unchanged, nothing is reflected), so nothing of the proxy is ever shaded. A proxy made
     ``diffuse`` would reflect (eval > 0) and stop rays."""
+    if not has_proxy():
+        pytest.skip("no spherepatch_proxy BSDF in this version")
     bsdf = mi.load_dict({"type": "spherepatch_proxy"})
     assert mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
     assert not mi.has_flag(bsdf.flags(), mi.BSDFFlags.Diffuse)
@@ -260,6 +272,8 @@ def dr_zeros_interaction():
 
 def test_a_scene_s_shape_uses_the_proxy(ico_file):
     """The shape's mesh (the one Mitsuba's scene holds) carries the proxy, not the user's BSDF."""
+    if not has_proxy():
+        pytest.skip("no spherepatch_proxy BSDF in this version")
     scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": ico_file,
                                                  "bsdf": {"type": "diffuse"}}})
     shape = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"][0]
