@@ -17,6 +17,11 @@ from sphere_patch.render import load_scene
 from conftest import ROOT
 from helpers import T_LIMIT, block_t, passes, studio_scene
 
+try:                                   # the study's home from issue 15 on
+    from sphere_patch.study import references as refs
+except ImportError:
+    from sphere_patch import references as refs
+
 mi = pytest.importorskip("mitsuba")
 
 
@@ -37,16 +42,61 @@ def sphere_scene(kind, bsdf, integrator="spherepatch_path", radius=1.0, path=Non
 
 
 def test_matches_mitsuba_path_on_the_cornell_box():
-    """Without any spherepatch, spherepatch_path is Mitsuba's path tracer."""
+    """Without any spherepatch, spherepatch_path is Mitsuba's path tracer: per block within
+    noise. Power (64 spp per pass): a uniform 2% bias gives a block |t| of about 10, and the
+    last bounce dropped (path at max_depth 5 against 6: 2% darker, most in the shadows) about
+    20; both are rendered or applied here and must fail the same statistic."""
     box = mi.cornell_box()
     box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
     box["integrator"] = {"type": "path", "max_depth": 6}
-    a = passes(mi.load_dict(box), 4, 0)
+    a = passes(mi.load_dict(box), 64, 0)
     box["integrator"] = {"type": "spherepatch_path", "max_depth": 6}
-    b = passes(mi.load_dict(box), 4, 1000)
-    t = block_t(a, b)
-    assert np.abs(t).max() < T_LIMIT
+    b = passes(mi.load_dict(box), 64, 1000)
     assert np.all(np.isfinite(b))
+    assert np.abs(block_t(a, b)).max() < T_LIMIT
+    assert np.abs(block_t(1.02 * a, b)).max() > T_LIMIT             # a uniform 2% bias
+    box["integrator"] = {"type": "path", "max_depth": 5}
+    shorter = passes(mi.load_dict(box), 64, 2000)
+    assert np.abs(block_t(shorter, b)).max() > T_LIMIT              # one bounce fewer
+
+
+SAME_SAMPLES = {
+    "cornell_rr1": ("cornell", None, {"max_depth": 8, "rr_depth": 1}),
+    "cornell_rr3": ("cornell", None, {"max_depth": 8, "rr_depth": 3}),
+    "roughconductor": ("studio", {"type": "roughconductor", "material": "Cu", "alpha": 0.2},
+                       {"max_depth": 6, "rr_depth": 2}),
+    "roughplastic_hidden": ("studio", {"type": "roughplastic", "alpha": 0.3},
+                            {"max_depth": 6, "rr_depth": 2, "hide_emitters": True}),
+    "dielectric": ("studio", {"type": "dielectric", "int_ior": 1.5}, {"max_depth": 6}),
+}
+
+
+@pytest.mark.parametrize("case", list(SAME_SAMPLES))
+def test_same_samples_as_path(case):
+    """Without spherepatch shapes spherepatch_path draws the same samples in the same order
+    as Mitsuba's path and weighs them the same, so at the same seed the two images agree
+    pixel for pixel, to float32 rounding of a few bounces' sums: measured 4.8e-7 at most
+    (the rough conductor's highlight). Allowed: 1e-5 of max(1, the pixel) (80 float32
+    spacings), except in at most 5 of the pixels, where a roulette draw within an ulp of its
+    probability may go the other way. Each case exercises a part of path: both MIS weights
+    (the rough BSDFs' highlights of a large area light), Russian roulette from rr_depth 1, 2
+    and 3, delta BSDFs, hide_emitters. Any change to them moves most lit pixels: roulette
+    started one bounce late (as the integrator did before it counted depth first, as path
+    does) by up to 0.3."""
+    kind, bsdf, options = SAME_SAMPLES[case]
+    images = []
+    for integrator in ("path", "spherepatch_path"):
+        if kind == "cornell":
+            box = mi.cornell_box()
+            box["sensor"]["film"]["width"] = box["sensor"]["film"]["height"] = 48
+            box["integrator"] = dict(options, type=integrator)
+            scene = mi.load_dict(box)
+        else:
+            scene = studio_scene({"type": "sphere", "bsdf": bsdf}, dict(options, type=integrator))
+        images.append(np.array(mi.render(scene, spp=4, seed=3)))
+    ref, ours = images
+    differ = (np.abs(ref - ours) > 1e-5 * np.maximum(1.0, np.abs(ref))).any(axis=-1)
+    assert ref.mean() > 0.05 and np.count_nonzero(differ) <= 5
 
 
 @pytest.mark.parametrize("bsdf", [
@@ -88,15 +138,70 @@ def test_hide_emitters_and_alpha_as_in_path(hide, ico_file):
         assert np.all(ours[..., 3] == 1) and np.all(ref[..., 3] == 1)
 
 
+def as_tessellated_under_path(scene_file, folder):
+    """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
+    diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
+    text = open(scene_file, encoding="utf-8").read()
+    for old, new in (('<integrator type="spherepatch_path">', '<integrator type="path">'),
+                     ('<string name="shading" value="$shading"/>', ''),
+                     ('<shape type="spherepatch">', '<shape type="spherepatch">\n<string '
+                      'name="mode" value="tessellated"/><float name="max_error_rel" value="1e-3"/>')):
+        assert text.count(old) == 1, (scene_file, old)
+        text = text.replace(old, new)
+    out = os.path.join(folder, os.path.basename(scene_file))
+    if not os.path.exists(os.path.join(folder, "meshes")):
+        os.symlink(os.path.join(ROOT, "scenes", "meshes"), os.path.join(folder, "meshes"))
+    with open(out, "w", encoding="utf-8") as f:
+        f.write(text)
+    return out
+
+
 @pytest.mark.parametrize("scene_file", sorted(glob.glob(os.path.join(ROOT, "scenes", "*.xml"))),
                          ids=os.path.basename)
 def test_every_scene_loads_and_renders_finite(scene_file):
+    """A smoke test of every shipped scene (one spherepatch shape, a finite, lit image); what
+    the image is, is checked on the torus below (two 16-pass renders each; spot's, against
+    its tessellation too, in test_textures_follow_the_mesh_uvs)."""
     scene = load_scene(scene_file, spp=2, resolution=(40, 30))
     img = np.array(mi.render(scene))
     assert img.shape[:2] == (30, 40) and np.all(np.isfinite(img))
     assert img.mean() > 0.01                       # lit, not black
     shapes = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"]
     assert len(shapes) == 1
+
+
+def as_tessellated_under_path(scene_file, folder):
+    """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
+    diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
+    text = open(scene_file, encoding="utf-8").read()
+    for old, new in (('<integrator type="spherepatch_path">', '<integrator type="path">'),
+                     ('<string name="shading" value="$shading"/>', ''),
+                     ('<shape type="spherepatch">', '<shape type="spherepatch">\n<string '
+                      'name="mode" value="tessellated"/><float name="max_error_rel" value="1e-3"/>')):
+        assert text.count(old) == 1, (scene_file, old)
+        text = text.replace(old, new)
+    out = os.path.join(folder, os.path.basename(scene_file))
+    if not os.path.exists(os.path.join(folder, "meshes")):
+        os.symlink(os.path.join(ROOT, "scenes", "meshes"), os.path.join(folder, "meshes"))
+    with open(out, "w", encoding="utf-8") as f:
+        f.write(text)
+    return out
+
+
+@pytest.mark.parametrize("name", ["torus.xml"])
+def test_scene_renders_as_its_tessellation_under_path(name, tmp_path):
+    """A shipped scene, per block within noise of the same scene with the shape tessellated
+    within 1e-3 of its diagonal under Mitsuba's path (16 passes of 2 spp at 40x30): the
+    torus (96 large, strongly curved patches; the other scenes would cost 10-50 s each, and
+    the teapot's surface is torn at 3 faces, so its tessellation is refused). Power: the reference
+    brightened by 10% fails (a missing shadow, bounce or object moves blocks by more)."""
+    scene_file = os.path.join(ROOT, "scenes", name)
+    ours = passes(load_scene(scene_file, spp=2, resolution=(40, 30)), 2, 0)
+    assert np.all(np.isfinite(ours))
+    ref = passes(load_scene(as_tessellated_under_path(scene_file, str(tmp_path)), spp=2,
+                            resolution=(40, 30)), 2, 1000)
+    assert np.abs(block_t(ours, ref)).max() < T_LIMIT
+    assert np.abs(block_t(ours, 1.1 * ref)).max() > T_LIMIT
 
 
 def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
@@ -213,27 +318,115 @@ def test_render_command_writes_exr_and_png(tmp_path):
     assert (tmp_path / "ico.png").exists()
 
 
-def test_textures_follow_the_mesh_uvs():
-    """A checkerboard on spot (whose UVs are kept per corner through welding) shows up on the
-    smooth surface: the object's pixels split into dark and bright squares."""
-    spot = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
-    def render(reflectance):
-        return np.array(mi.render(mi.load_dict({
-            "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 2},
+def uv_texture(flip_v=False):
+    """A bitmap whose red channel is u and green channel v (blue 0.5): every texture
+    coordinate reads back as a colour, so a mirrored, swapped or shifted uv map changes it."""
+    n = 64
+    u = (np.arange(n) + 0.5) / n
+    img = np.empty((n, n, 3), np.float32)
+    img[..., 0] = u[None, :]
+    img[..., 1] = (u[::-1] if flip_v else u)[:, None]
+    img[..., 2] = 0.5
+    return {"type": "bitmap", "bitmap": mi.Bitmap(img), "filter_type": "bilinear",
+            "wrap_mode": "clamp", "raw": True}
+
+
+@pytest.fixture(scope="module")
+def uv_torus(tmp_path_factory):
+    """The coarse torus (96 faces, exact normals, a unit sphere's size) as an OBJ with a
+    planar projection for UVs: its triangles are large in uv, so any permutation of a face's
+    corner uvs moves its texture by a large fraction of the face."""
+    import trimesh
+
+
+    v, f, n = refs.Torus().mesh(0)
+    v = v / 3.0
+    uv = 0.5 + 0.5 * v[:, :2]
+    path = str(tmp_path_factory.mktemp("uv") / "torus.obj")
+    trimesh.Trimesh(v, f, vertex_normals=n, visual=trimesh.visual.TextureVisuals(uv=uv),
+                    process=False).export(path, include_normals=True)
+    return path
+
+
+@pytest.mark.parametrize("mesh", ["spot", "torus"])
+def test_textures_follow_the_mesh_uvs(mesh, uv_torus):
+    """A texture that shows u in red and v in green, on spot (whose UVs are kept per corner
+    through welding, seams included) and on the coarse torus (large faces in uv): exact mode
+    under spherepatch_path is, per block and channel, within noise of Mitsuba's path on the
+    tessellated mode (an ordinary mesh carrying the same UVs, within 1e-3 of the diagonal of
+    the surface, interpolated by Mitsuba). Power: the same reference with v mirrored
+    (v -> 1 - v, as a wrong uv map would give) fails by far; on the torus so does a face's
+    corner uvs taken one corner off (on spot, with faces about a pixel wide, that moves the
+    texture by under a pixel and the blocks cannot see it), and a u/v swap everywhere (the
+    red and green channels differ)."""
+    filename = os.path.join(ROOT, "scenes", "meshes", "spot.obj") if mesh == "spot" else uv_torus
+
+    def scene(mode, integrator, flip_v=False):
+        obj = {"type": "spherepatch", "filename": filename,
+               "bsdf": {"type": "diffuse", "reflectance": uv_texture(flip_v)}}
+        if mode == "tessellated":
+            obj.update(mode="tessellated", max_error_rel=1e-3)
+        return mi.load_dict({
+            "type": "scene", "integrator": {"type": integrator, "max_depth": 2},
             "sensor": {"type": "perspective", "fov": 30,
                        "to_world": mi.ScalarTransform4f().look_at([0, 0.1, 4.5], [0, 0.1, 0], [0, 1, 0]),
-                       "film": {"type": "hdrfilm", "width": 64, "height": 64, "rfilter": {"type": "box"}}},
-            "spot": {"type": "spherepatch", "filename": spot,
-                     "bsdf": {"type": "diffuse", "reflectance": reflectance}},
-            "env": {"type": "constant"}}), spp=32))[:, :, 0]
-    checker = render({"type": "checkerboard", "color0": 0.05, "color1": 0.95,
-                      "to_uv": mi.ScalarTransform4f().scale([8, 8, 1])})
-    plain = render({"type": "rgb", "value": [0.5, 0.5, 0.5]})
-    obj = plain < 0.99                                   # pixels on the cow, not the sky
-    assert obj.sum() > 300
-    vals = checker[obj]
-    assert np.mean(vals < 0.2) > 0.15 and np.mean(vals > 0.6) > 0.15
-    assert np.std(plain[obj]) < 0.5 * np.std(vals)
+                       "film": {"type": "hdrfilm", "width": 48, "height": 48, "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent"}},
+            "obj": obj, "env": {"type": "constant"}})
+
+    ours = passes(scene("exact", "spherepatch_path"), 4, 0, n=8)
+    ref = passes(scene("tessellated", "path"), 4, 1000, n=8)
+    mirrored = passes(scene("tessellated", "path", flip_v=True), 4, 2000, n=8)
+    obj = ours.mean(axis=0)[..., 2] < 0.99                # the object, not the sky (1 in all)
+    assert obj.sum() > 300 and np.all(np.isfinite(ours))
+    for c in (0, 1):                                      # u in red, v in green
+        assert np.abs(block_t(ours[..., c:c + 1], ref[..., c:c + 1])).max() < T_LIMIT, c
+    assert np.abs(block_t(mirrored[..., 1:2], ref[..., 1:2])).max() > T_LIMIT
+    # the texture is read: red and green vary over the object, beyond its shading
+    ratio = ours.mean(axis=0)[obj][:, :2] / ours.mean(axis=0)[obj][:, 2:]
+    assert np.all(np.percentile(ratio, 90, axis=0) - np.percentile(ratio, 10, axis=0) > 0.5)
+
+
+def test_vertex_shading_is_the_blended_vertex_normal(tmp_path):
+    """``shading="vertex"`` shades with the normalised barycentric blend of the patch's vertex
+    normals. On the coarse torus (96 faces, exact vertex normals) that blend differs from the
+    true normal of r_s by up to 14 deg, so the option shows (on an icosphere with exact
+    normals the two nearly coincide and an ignored option would pass). Reference: Mitsuba's
+    ``path`` on the surface tessellated at 16 segments per patch edge, each vertex carrying
+    the blend at its barycentrics (Mitsuba interpolates it linearly across a sub-triangle:
+    off by the blend's curvature over 1/16 of a patch, far below the 14 deg). Per block within
+    noise; the true-normal render (the option ignored) must be told apart from it."""
+    import trimesh
+
+    from sphere_patch.tessellate import barycentric_grid
+
+    v, f, n = refs.Torus().mesh(0)
+    v = v / 3.0                                        # a unit sphere's size for studio_scene
+    m = sp.PatchMesh(v, f, n)
+    path = str(tmp_path / "torus.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    seg = 16
+    ij, tris = barycentric_grid(seg)
+    bary = np.stack([ij[:, 0], ij[:, 1], seg - ij.sum(axis=1)], 1) / seg
+    F, G = m.face_count, len(bary)
+    face = np.repeat(np.arange(F), G)
+    bb = np.tile(bary, (F, 1))
+    blend = np.einsum("ni,nik->nk", bb, m.normals[m.faces[face]])
+    blend /= np.linalg.norm(blend, axis=1, keepdims=True)
+    true_n = m.normal(face, bb)
+    assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", blend, true_n), -1, 1))).max() > 5
+    ref_path = str(tmp_path / "blend.ply")
+    trimesh.Trimesh(m.evaluate(face, bb), (tris[None] + G * np.arange(F)[:, None, None]).reshape(-1, 3),
+                    vertex_normals=blend, process=False).export(ref_path, vertex_normal=True)
+    bsdf = {"type": "roughconductor", "material": "Al", "alpha": 0.2}
+    integ = {"type": "path", "max_depth": 4}
+    ref = passes(studio_scene({"type": "ply", "filename": ref_path, "face_normals": False,
+                               "bsdf": bsdf}, integ), 4, 0)
+    def ours(shading):
+        return passes(studio_scene({"type": "spherepatch", "filename": path, "bsdf": bsdf},
+                                   dict(integ, type="spherepatch_path", shading=shading)), 4, 1000)
+    assert np.abs(block_t(ours("vertex"), ref)).max() < T_LIMIT     # measured 2.3
+    assert np.abs(block_t(ours("true"), ref)).max() > T_LIMIT       # measured 18
 
 
 def test_flip_normals_turns_the_surface_inside_out(ico_file):

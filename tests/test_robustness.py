@@ -16,7 +16,7 @@ from sphere_patch.topology import position_ids, position_interior_edges
 from sphere_patch.probes import kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path
-from helpers import TANGENT_COS, random_bary, vertex_samples
+from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vertex_samples
 
 
 # ---- helpers ---------------------------------------------------------------------------
@@ -144,8 +144,18 @@ def test_fandisk_has_no_pinholes(fandisk):
 
 def test_fandisk_creases_are_crack_free_and_flat_faces_flat(fandisk):
     m = fandisk
-    assert m.sharp is not None and m.sharp.sum() > 500
-    assert crack(m) <= 1e-12 * m.prepared.bbox_diagonal
+    # Sharp slots: both sides of every edge whose faces' normals differ by more than 30 deg,
+    # counted independently by trimesh on the welded file (722 edges, the README's 1444
+    # slots; the dihedral angles keep clear of 30 deg: 29.4 below, 30.4 above).
+    import trimesh
+
+    welded = trimesh.load(mesh_path("fandisk.obj"), process=True)
+    creases = int(np.count_nonzero(np.degrees(welded.face_adjacency_angles) > 30))
+    assert m.sharp is not None and m.sharp.sum() == 2 * creases == 1444
+    # Both patches of a sharp edge take the straight edge as their boundary, so they meet up
+    # to the rounding of evaluating it from each side: measured 1.9e-15 of the diagonal
+    # (9 eps). Allowed 1e-13 (450 eps, 50x); a crack of the unrepaired kind is 1e-3 or more.
+    assert crack(m) <= 1e-13 * m.prepared.bbox_diagonal
     # flat faces (every corner normal is the face normal) stay flat
     fn, _ = unit_face_normals(m.vertices, m.faces)
     flat = np.all(np.einsum("fk,fik->fi", fn, m.normals[m.faces]) > 1 - 1e-12, axis=1)
@@ -154,7 +164,8 @@ def test_fandisk_creases_are_crack_free_and_flat_faces_flat(fandisk):
     fid = np.repeat(np.flatnonzero(flat), 10)
     b = random_bary(rng, len(fid))
     off = np.einsum("nk,nk->n", m.evaluate(fid, b) - m.vertices[m.faces[fid, 0]], fn[fid])
-    assert np.abs(off).max() <= 1e-12 * m.prepared.bbox_diagonal
+    # rounding of r_s on a plane (measured 2e-16 of the diagonal); allowed 1e-13 as above
+    assert np.abs(off).max() <= 1e-13 * m.prepared.bbox_diagonal
     # without the crease angle the same faces bulge (the test can fail)
     m0 = sp.PatchMesh.load(mesh_path("fandisk.obj"))
     off0 = np.einsum("nk,nk->n", m0.evaluate(fid, b) - m0.vertices[m0.faces[fid, 0]], fn[fid])
@@ -169,7 +180,7 @@ def test_crease_tangents_are_the_derivatives(fandisk):
     for d, tangent in zip(([1, 0, -1], [0, 1, -1]), fandisk.tangents(fid, b)):
         d = np.asarray(d, float)
         fd = (fandisk.evaluate(fid, b + eps * d) - fandisk.evaluate(fid, b - eps * d)) / (2 * eps)
-        assert np.abs(fd - tangent).max() <= 1e-7 * fandisk.prepared.bbox_diagonal
+        assert np.abs(fd - tangent).max() <= central_difference_tolerance(fandisk, eps)
 
 
 def test_cone_apex_no_crack_and_straight_slant_edges():

@@ -8,7 +8,8 @@ import sphere_patch as sp
 from sphere_patch.surface import support_curvature
 
 from conftest import icosphere
-from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
+from helpers import (central_difference_tolerance, SPHERE_COS, SPHERE_REL, sphere_errors,
+                     edge_pairs, random_bary, vertex_samples)
 
 
 @pytest.mark.parametrize("subdivisions", [1, 2, 3])
@@ -16,8 +17,8 @@ from helpers import sphere_errors, edge_pairs, random_bary, vertex_samples
 def test_exact_on_spheres(subdivisions, radius):
     v, f, n = icosphere(subdivisions, radius)
     rel, cos = sphere_errors(sp.PatchMesh(v, f, n), radius, subdivisions)
-    assert rel.max() <= 2e-6
-    assert np.all(cos > 1 - 1e-9)   # the normal of the surface is the radial direction
+    assert rel.max() <= SPHERE_REL
+    assert np.all(cos >= 1 - SPHERE_COS)   # the normal of the surface is the radial direction
 
 
 def test_support_curvature_of_a_sphere_is_minus_inverse_radius():
@@ -33,7 +34,10 @@ def test_no_cracks_on_real_meshes(name, request):
     f0, b0, f1, b1 = edge_pairs(m)
     gap = np.linalg.norm(m.evaluate(f0, b0) - m.evaluate(f1, b1), axis=1)
     assert len(gap) > 10000
-    assert gap.max() <= 1e-6 * m.prepared.bbox_diagonal
+    # both patches evaluate the same edge curve from their own corners: rounding only
+    # (measured 1.7e-16 of the diagonal on spot, 1.2e-16 on the teapot); allowed 1e-13 (450
+    # eps) as for fandisk's sharp edges; a crack of split corners is 1e-3 or more
+    assert gap.max() <= 1e-13 * m.prepared.bbox_diagonal
 
 
 @pytest.mark.parametrize("name", ["spot", "teapot"])
@@ -44,7 +48,9 @@ def test_interpolates_vertices_and_normals(name, request):
     np.testing.assert_allclose(m.evaluate(fv, bv), corners, rtol=0, atol=1e-12)
     nrm = m.normal(fv, bv)
     angle = np.arccos(np.clip(np.einsum("ij,ij->i", nrm, m.normals[m.faces].reshape(-1, 3)), -1, 1))
-    assert angle.max() <= 1e-3
+    # arccos of a dot product of unit float64 vectors within 3 eps of 1 resolves only
+    # sqrt(6 eps) = 3.7e-8 rad (measured 2.6e-8); allowed 1e-7 rad
+    assert angle.max() <= 1e-7
 
 
 def test_normal_is_the_true_surface_normal(spot):
@@ -57,7 +63,7 @@ def test_normal_is_the_true_surface_normal(spot):
     for d, tangent in zip(([1, 0, -1], [0, 1, -1]), spot.tangents(fid, b)):
         d = np.asarray(d, float)
         fd = (spot.evaluate(fid, b + eps * d) - spot.evaluate(fid, b - eps * d)) / (2 * eps)
-        np.testing.assert_allclose(fd, tangent, atol=1e-7 * spot.prepared.bbox_diagonal)
+        np.testing.assert_allclose(fd, tangent, rtol=0, atol=central_difference_tolerance(spot, eps))
         assert np.abs(np.einsum("ij,ij->i", spot.normal(fid, b), tangent)).max() < 1e-9
     # and it differs from the interpolated vertex normal inside patches
     interp = np.einsum("ni,nik->nk", b, spot.normals[spot.faces[fid]])
