@@ -1,7 +1,7 @@
 """README claims that had no test of their own: Gouraud weights, ``repair=False``, zero-area
 faces never hit, the walk stopping at non-manifold edges, the non-orientable warning's count,
 the shape's ``normals="gouraud"`` and ``to_world`` (rotation and non-uniform scale, against
-Mitsuba's own mesh), and the proxy BSDF that lets every ray through. Each test says what
+Mitsuba's own mesh), and the shape's stand-in mesh that no ray meets. Each test says what
 wrong code it catches."""
 
 import re
@@ -116,11 +116,8 @@ def test_walk_does_not_cross_non_manifold_edges():
     walk does not cross it: the kernel's neighbour table has no patch across such an edge
     (INVALID), while every manifold interior edge has its neighbour. Rays at the fin face
     still hit it where it is nearest."""
-    from sphere_patch.intersect import INVALID
-    try:                               # its home from issue 15 on
-        from sphere_patch.patchset import patch_arrays
-    except ImportError:
-        from sphere_patch.intersect import patch_arrays
+    from sphere_patch.patchset import patch_arrays
+    from sphere_patch.records import INVALID
 
     v, f, _ = icosphere(2)
     q = np.vstack([v, [[0.0, 0.0, 3.0]]])
@@ -233,51 +230,19 @@ def test_to_world_with_rotation_and_non_uniform_scale_places_it_as_mitsuba_does(
     assert np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", ours.normals, radial), -1, 1))).max() > 5
 
 
-def has_proxy():
-    """Whether this version has the proxy BSDF (issue 16 gives the shape's mesh the user's
-    BSDF instead and drops it: the two proxy tests then skip)."""
-    try:
-        mi.load_dict({"type": "spherepatch_proxy"})
-    except Exception:
-        return False
-    return True
-
-
-def test_the_proxy_bsdf_lets_every_ray_through():
-    """The exact-mode shape's own mesh carries ``spherepatch_proxy``: a null BSDF (rays go on
-    unchanged, nothing is reflected), so nothing of the proxy is ever shaded. A proxy made
-    ``diffuse`` would reflect (eval > 0) and stop rays."""
-    if not has_proxy():
-        pytest.skip("no spherepatch_proxy BSDF in this version")
-    bsdf = mi.load_dict({"type": "spherepatch_proxy"})
-    assert mi.has_flag(bsdf.flags(), mi.BSDFFlags.Null)
-    assert not mi.has_flag(bsdf.flags(), mi.BSDFFlags.Diffuse)
-    si = dr_zeros_interaction()
-    bs, weight = bsdf.sample(mi.BSDFContext(), si, 0.3, mi.Point2f(0.4, 0.6))
-    assert np.allclose(np.array(bs.wo).ravel(), -np.array(si.wi).ravel())
-    assert np.allclose(np.array(weight).ravel(), 1.0)
-    value = bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(0, 0, 1))
-    assert np.allclose(np.array(value).ravel(), 0.0)
-
-
-def dr_zeros_interaction():
-    import drjit as dr
-
-    si = dr.zeros(mi.SurfaceInteraction3f)
-    si.wi = mi.Vector3f(0.3, 0.2, 0.933)
-    si.n = mi.Normal3f(0, 0, 1)
-    si.sh_frame = mi.Frame3f(si.n)
-    return si
-
-
-def test_a_scene_s_shape_uses_the_proxy(ico_file):
-    """The shape's mesh (the one Mitsuba's scene holds) carries the proxy, not the user's BSDF."""
-    if not has_proxy():
-        pytest.skip("no spherepatch_proxy BSDF in this version")
+def test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets(ico_file):
+    """The exact-mode shape's mesh (the one Mitsuba's scene holds) carries the user's BSDF,
+    so ``si.bsdf()`` of a hit on the smooth surface is the user's; its one triangle is
+    degenerate, so Embree never reports a hit on it (our integrators find the surface)."""
     scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": ico_file,
-                                                 "bsdf": {"type": "diffuse"}}})
-    shape = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"][0]
-    assert "SpherePatchProxyBSDF" in str(shape.bsdf())
+                                                 "bsdf": {"type": "roughconductor"}}})
+    (shape,) = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"]
+    assert "RoughConductor" in str(shape.bsdf())
+    # rays through the centre from all sides: Mitsuba's own traversal sees nothing
+    d = np.random.default_rng(0).normal(size=(256, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = mi.Ray3f(mi.Point3f(-3 * d.T), mi.Vector3f(d.T))
+    assert not np.any(np.array(scene.ray_intersect(rays).is_valid()))
 
 
 def test_gallery_lines_in_the_readme_are_the_summary_s():

@@ -17,10 +17,7 @@ from sphere_patch.render import load_scene
 from conftest import ROOT
 from helpers import T_LIMIT, block_t, passes, studio_scene
 
-try:                                   # the study's home from issue 15 on
-    from sphere_patch.study import references as refs
-except ImportError:
-    from sphere_patch import references as refs
+from sphere_patch.study import references as refs
 
 mi = pytest.importorskip("mitsuba")
 

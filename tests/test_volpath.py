@@ -50,7 +50,14 @@ def grid(scale=1.0):
                         "to_world": T().translate([-1, -1, -1]).scale(2)}}
 
 
-MEDIA = {"absorbing": absorbing, "scattering": scattering, "gridvolume": grid}
+def grey_scattering(scale=1.0):
+    """As ``scattering``, declared grey (``has_spectral_extinction`` false): volpath's other
+    branch, weighting a scattering event by the albedo without channel sampling."""
+    return {**scattering(scale), "has_spectral_extinction": False}
+
+
+MEDIA = {"absorbing": absorbing, "scattering": scattering, "grey-scattering": grey_scattering,
+         "gridvolume": grid}
 
 
 def glass_scene(kind, medium, integrator, path=None):
