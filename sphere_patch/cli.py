@@ -19,27 +19,43 @@ COMMANDS = ("sphere_patch.cli", "sphere_patch.accuracy", "sphere_patch.render",
             "sphere_patch.compare")
 
 
+def _topology_text(topo):
+    return (f"{topo['edges']} ({topo['interior']} interior, {topo['boundary']} boundary, "
+            f"{topo['non_manifold']} non-manifold); {topo['components']} component"
+            + ("s" if topo["components"] != 1 else ""))
+
+
 def _info(args):
+    import warnings
+
     from . import mesh as _mesh
 
-    prep = _mesh.load(args.mesh, normals=args.normals)
-    topo = _mesh.edge_topology(prep.faces, prep.valid)
+    # The input as the file has it, by position (UV seams and split normals are no
+    # boundaries), before anything is repaired; then what the repairs made of it.
+    v, f, _, _ = _mesh.read_mesh_file(args.mesh)
+    given = _mesh.position_topology(v, f)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", _mesh.MeshWarning)   # listed below, once each
+        prep = _mesh.load(args.mesh, normals=args.normals)
+    built = _mesh.position_topology(prep.vertices, prep.faces, prep.valid)
     lo, hi = prep.vertices.min(axis=0), prep.vertices.max(axis=0)
     rows = [
         ("file", prep.source),
-        ("faces", f"{len(prep.faces)} ({int((~prep.valid).sum())} degenerate, dropped)"),
-        ("vertices", f"{len(prep.vertices)} after welding ({prep.corners_in} in the file, "
-                     f"{prep.corners_welded} corners welded)"),
-        ("edges", f"{topo['edges']} ({topo['interior']} interior, {topo['boundary']} boundary, "
-                  f"{topo['non_manifold']} non-manifold)"),
-        ("closed", "yes" if topo["boundary"] == 0 and topo["non_manifold"] == 0 else "no"),
+        ("faces", f"{len(f)} in the file; {int(prep.valid.sum())} patches"),
+        ("vertices", f"{len(v)} in the file, {prep.corners_welded} welded (same position and "
+                     f"normal), {prep.corners_split} split off by repairs: {len(prep.vertices)}"),
+        ("input edges", _topology_text(given) + " (by position)"),
+        ("input closed", "yes" if given["closed"] else "no"),
+        ("patch edges", _topology_text(built) + " (by position, after repairs)"),
         ("normals", prep.normal_source),
         ("uv", "per corner" if prep.corner_uv is not None else "none"),
         ("bounding box", f"{lo.round(6).tolist()} .. {hi.round(6).tolist()}"),
+        ("repairs", str(len(prep.repairs)) if prep.repairs else "none"),
     ]
+    rows += [("", f"- {r}") for r in prep.repairs]
     width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
+    for k, val in rows:
+        print(f"{k:<{width}}  {val}")
 
 
 def _tessellate(args):
@@ -50,10 +66,13 @@ def _tessellate(args):
     max_error = args.max_error
     if args.max_error_rel is not None:
         max_error = args.max_error_rel * float(np.linalg.norm(np.ptp(m.vertices, axis=0)))
+    # Watertight unless asked otherwise: the two sides of a sharp edge share its vertices
+    # (a closed input gives a closed file); --split-sharp keeps each side's own normals.
+    watertight = not args.split_sharp
     if max_error is None:
-        out = m.tessellate(args.segments or 4)
+        out = m.tessellate(args.segments or 4, watertight=watertight)
     else:
-        out = m.tessellate(max_error=max_error)
+        out = m.tessellate(max_error=max_error, watertight=watertight)
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     out.export(args.output)
     dt = time.perf_counter() - t0
@@ -95,6 +114,9 @@ def register(sub):
     p.add_argument("--normals", choices=("file", "gouraud"), default="file")
     p.add_argument("--crease-angle", type=float, metavar="DEG",
                    help="sharp, crack-free edges where faces meet at more than DEG degrees")
+    p.add_argument("--split-sharp", action="store_true",
+                   help="keep the two sides of sharp edges as separate vertices with their own "
+                        "normals (sharp shading; the file is then closed only by position)")
     p.set_defaults(func=_tessellate)
 
 

@@ -56,6 +56,10 @@ class PreparedMesh:
         File name, or "<arrays>".
     corners_in : int
         Vertex count before welding.
+    welded : int
+        Input vertices merged into others by welding (before any repair adds split corners:
+        ``len(vertices)`` can exceed ``corners_in - welded`` by the corners that crease and
+        fold repairs split off).
     sharp_mode : bool
         True when edges whose two faces see different normals at an end are made sharp
         (straight common boundary, :mod:`sphere_patch.creases`): set by ``crease_angle``,
@@ -76,6 +80,7 @@ class PreparedMesh:
     normal_source: str
     source: str
     corners_in: int
+    welded: int = 0
     sharp_mode: bool = False
     sharp_boundaries: bool = False
     crease_angle: float | None = None
@@ -83,8 +88,14 @@ class PreparedMesh:
 
     @property
     def corners_welded(self) -> int:
-        """How many input vertices were merged into others by welding."""
-        return self.corners_in - len(self.vertices)
+        """How many input vertices were merged into others by welding (never negative: the
+        corners that repairs split off afterwards are :attr:`corners_split`)."""
+        return self.welded
+
+    @property
+    def corners_split(self) -> int:
+        """Vertices added after welding by crease and fold repairs (split corners)."""
+        return len(self.vertices) - (self.corners_in - self.welded)
 
     @property
     def bbox_diagonal(self) -> float:
@@ -482,6 +493,7 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
     corners_in = len(vertices)
     if weld_vertices:
         vertices, faces, normals, _ = weld(vertices, faces, normals)
+    welded = corners_in - len(vertices)
 
     if repair:
         flip, conflicts = consistent_winding(vertices, faces, valid, normals)
@@ -530,7 +542,8 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
                           stacklevel=3)
     return PreparedMesh(vertices=vertices, faces=faces, normals=normals, valid=valid,
                         corner_uv=corner_uv, normal_source=normal_source or "given",
-                        source=source, corners_in=corners_in, sharp_mode=sharp_mode,
+                        source=source, corners_in=corners_in, welded=welded,
+                        sharp_mode=sharp_mode,
                         sharp_boundaries=bool(sharp_boundaries), crease_angle=crease_angle,
                         repairs=tuple(repairs))
 
@@ -561,6 +574,39 @@ def edge_topology(faces, valid=None):
     _, count = np.unique(e, axis=0, return_counts=True)
     return {"edges": int(len(count)), "boundary": int(np.sum(count == 1)),
             "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2))}
+
+
+def position_topology(vertices, faces, valid=None):
+    """The topology of a mesh by *position*: vertices with bit-identical coordinates are one
+    vertex, whatever their normals or texture coordinates (UV seams, split corners and the
+    fold repair's split corners are not boundaries).
+
+    Returns a dict: ``edges``, ``boundary`` (used by one face), ``interior`` (two),
+    ``non_manifold`` (three or more), ``components`` (faces connected across edges, any
+    number of faces per edge) and ``closed`` (no boundary and no non-manifold edge: every
+    edge used by exactly two faces, trimesh's ``is_watertight``)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from .creases import face_edges, position_ids
+
+    face, _, a, b = face_edges(faces, valid)
+    pos = position_ids(vertices)
+    pa, pb = pos[a], pos[b]
+    key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
+    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    # Components: a graph of faces and edges (each face slot links its face to its edge).
+    nf, ne = len(faces), len(count)
+    graph = coo_matrix((np.ones(len(face)), (face, nf + inv)), shape=(nf + ne, nf + ne))
+    _, label = connected_components(graph, directed=False)
+    used = np.unique(face)
+    components = len(np.unique(label[used]))
+    topo = {"edges": int(ne), "boundary": int(np.sum(count == 1)),
+            "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2)),
+            "components": int(components)}
+    topo["closed"] = topo["boundary"] == 0 and topo["non_manifold"] == 0
+    return topo
 
 
 def interior_edges(faces, valid=None):

@@ -144,7 +144,7 @@ class PatchMesh:
         return dr1.numpy().T.copy(), dr2.numpy().T.copy()
 
     # -- tessellation --------------------------------------------------------------------
-    def tessellate(self, segments=None, *, max_error=None):
+    def tessellate(self, segments=None, *, max_error=None, watertight=False):
         """The smooth surface as a triangle mesh (a ``trimesh.Trimesh``, the surface normals
         as vertex normals), crack-free: points shared by patches are shared vertices, so a
         closed input gives a closed output. Exactly one of:
@@ -156,16 +156,25 @@ class PatchMesh:
             units) of the surface, edges shared by patches of different levels matched
             (:func:`sphere_patch.tessellate.adaptive_levels`; the sampled bound is in
             ``metadata["error_bound"]``, the level of each patch in ``metadata["levels"]``).
+
+        The two sides of a sharp edge (creases, split corners, folds the repairs split) are
+        separate vertices at bit-identical positions, each with its own side's normal, so a
+        renderer shades the edge sharp. ``watertight=True`` makes them one vertex (normal:
+        the normalised mean of the sides'), so a closed input gives an output that is closed
+        by vertex index too (what ``sphere-patch tessellate`` writes).
         """
         import trimesh
 
-        from .tessellate import tessellate
+        from .tessellate import tessellate, weld_points
 
         if segments is None and max_error is None:
             raise ValueError("give segments or max_error")
         t = tessellate(self, segments=segments, max_error=max_error)
         meta = {"levels": t.plan.levels, "max_error": t.max_error, "error_bound": t.error_bound}
-        return trimesh.Trimesh(t.vertices, t.faces, vertex_normals=t.normals, process=False,
+        vertices, faces, normals = t.vertices, t.faces, t.normals
+        if watertight:
+            vertices, faces, normals = weld_points(t)
+        return trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False,
                                metadata=meta)
 
     # -- ray intersection ----------------------------------------------------------------

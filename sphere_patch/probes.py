@@ -59,3 +59,96 @@ def kernel_slips(scene, o, d):
     with np.errstate(invalid="ignore"):                          # inf - inf where missed
         slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
     return slip, cos, exact.mask
+
+
+#: A pinhole: a ray aimed at a point of the surface (or just inside a closed one) that misses,
+#: or hits beyond its target by more than this fraction of the bounding-box diagonal.
+PINHOLE_SLACK = 1e-4
+
+#: Rays crossing the surface at |cos| >= this (ray against surface normal at the target) are
+#: transversal; below it, grazing.
+TRANSVERSAL_COS = 0.05
+
+
+def pinhole_rays(m, rays, seed, closed):
+    """``rays`` rays from a sphere of twice the diagonal around ``m`` aimed at points of the
+    smooth surface: 30 % at vertices, 30 % at edge points, the rest at interior points, half
+    of those (when ``closed``, the mesh being closed by position) 1e-3 of the diagonal just
+    inside along the surface normal. Near a sharp edge "just inside" is at most 0.1 x the
+    distance to the edge (a point 1e-3 of the diagonal below one face of a convex crease can
+    lie above the other face).
+
+    Returns (origins (n, 3), unit directions (n, 3), distance to the target (n,), |cos| between
+    ray and surface normal at the target's surface point (n,)). Dropped (degenerate) faces
+    get no rays, so n can be a little below ``rays``."""
+    rng = np.random.default_rng(seed)
+    ok = np.flatnonzero(m.valid)
+    nv, ne = 3 * rays // 10, 3 * rays // 10
+    ni = rays - nv - ne
+    faces = rng.choice(ok, rays)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
+    bary[:nv] = np.eye(3)[rng.integers(0, 3, nv)]                 # vertices
+    e = rng.integers(0, 3, ne)                                     # edge e: corners e, e+1
+    t = rng.random(ne)
+    be = np.zeros((ne, 3))
+    be[np.arange(ne), e], be[np.arange(ne), (e + 1) % 3] = 1.0 - t, t
+    bary[nv:nv + ne] = be
+    D = m.prepared.bbox_diagonal
+    depth = np.zeros(rays)
+    if closed:
+        inside = np.arange(rays) >= nv + ne + ni // 2
+        depth[inside] = 1e-3 * D
+        if m.sharp is not None:
+            P = m.vertices[m.faces[faces]]
+            area2 = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+            for k in range(3):
+                i, j, opp = k, (k + 1) % 3, (k + 2) % 3
+                height = area2 / np.linalg.norm(P[:, j] - P[:, i], axis=1)
+                depth = np.where(inside & m.sharp[faces, k],
+                                 np.minimum(depth, 0.1 * bary[:, opp] * height), depth)
+    normal = m.normal(faces, bary)
+    target = m.evaluate(faces, bary) - depth[:, None] * normal
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o = rng.normal(size=(rays, 3))
+    o = centre + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = target - o
+    L = np.linalg.norm(d, axis=1)
+    d /= L[:, None]
+    return o, d, L, np.abs(np.einsum("ij,ij->i", normal, d))
+
+
+def api_pinholes(m, o, d, L):
+    """(n,) bool: the float64 NumPy API (``PatchMesh.intersect``) misses the ray or hits it
+    beyond its target ``L`` by more than ``PINHOLE_SLACK`` of the diagonal."""
+    hit = m.intersect(o, d)
+    bad_values = hit.mask & ~(np.isfinite(hit.point).all(axis=1) & np.isfinite(hit.normal).all(axis=1))
+    if bad_values.any():
+        raise FloatingPointError(f"{int(bad_values.sum())} hits with non-finite point or normal")
+    with np.errstate(invalid="ignore"):
+        return ~hit.mask | (hit.t > L + PINHOLE_SLACK * m.prepared.bbox_diagonal)
+
+
+def kernel_pinholes(scene, o, d, L):
+    """The same test through the renderer's float32 kernel (the walk of ``spherepatch_path``)
+    in the Mitsuba ``scene`` whose one ``spherepatch`` shape is probed: the rays rounded to
+    float32 (which moves them by ~1e-7 of the distance, far below the slack), the target
+    distance that of the float64 ray. Returns (n,) bool."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .integrator import scene_geometry
+    from .intersect import INVALID, trace
+    from .plugins import shape_class
+
+    geo = scene_geometry(scene, shape_class())
+    D = geo.shapes[0].patch_mesh.prepared.bbox_diagonal
+    o32 = np.asarray(o, np.float32)
+    d32 = np.asarray(d, np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    hit = (res.patch != INVALID).numpy()
+    t = res.t.numpy().astype(np.float64)
+    if not np.isfinite(t[hit]).all():
+        raise FloatingPointError("non-finite t on a kernel hit")
+    with np.errstate(invalid="ignore"):
+        return ~hit | (t > L + PINHOLE_SLACK * D)

@@ -615,6 +615,26 @@ def tessellate(patch_mesh, segments=None, max_error=None) -> Tessellation:
                         max_error=None if max_error is None else float(max_error))
 
 
+def weld_points(tess: Tessellation):
+    """The tessellation with one vertex per surface point: ``(vertices, faces, normals)``.
+    The plan keeps the two sides of a sharp edge as separate vertices (own normals) at one
+    point; here they merge, each point's normal the normalised mean of its vertices' (one
+    side's where they cancel, at a fold of a non-orientable input), so that patches that
+    share an edge share its vertices and a closed input gives a closed mesh by index."""
+    p = tess.plan
+    point = np.asarray(p.vertex_point, np.int64)
+    P = int(point.max()) + 1 if point.size else 0
+    vertices = np.empty((P, 3))
+    vertices[point] = tess.vertices                  # one point's vertices: identical bits
+    acc = np.stack([np.bincount(point, tess.normals[:, k], P) for k in range(3)], axis=1)
+    length = np.linalg.norm(acc, axis=1, keepdims=True)
+    normals = np.empty((P, 3))
+    normals[point] = tess.normals                    # fallback: one vertex's own normal
+    ok = length[:, 0] > 1e-6
+    normals[ok] = acc[ok] / length[ok]
+    return vertices, point[tess.faces], normals
+
+
 def split_by_uv(tess: Tessellation, corner_uv):
     """The tessellation with texture coordinates carried over from the patches' corners
     (``corner_uv`` (F, 3, 2)): ``(vertices, normals, uv, faces)``, a vertex split in copies

@@ -1,0 +1,100 @@
+"""Pinholes in the smooth surfaces of the real-mesh corpus (``data/corpus``, SOURCES.md).
+
+Per mesh, rays from a sphere of twice the diagonal aimed at vertices, edge points, interior
+points and (closed meshes) points 1e-3 of the diagonal just inside
+(:func:`sphere_patch.probes.pinhole_rays`), traced two ways on the surface the
+``spherepatch`` shape builds from the file (file normals, the automatic repairs):
+
+- the NumPy API, ``PatchMesh.intersect`` (float64);
+- the renderer's float32 kernel, the walk of ``spherepatch_path``.
+
+A pinhole is a miss, or a hit beyond the target by more than 1e-4 of the diagonal; counted
+apart: transversal (|cos| >= 0.05 between ray and surface normal at the target) / grazing.
+
+    .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [mesh names]
+    (output with the defaults, 10^6 rays per mesh: docs/bench/pinholes.txt)
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+
+import sphere_patch as sp
+from sphere_patch.mesh import position_topology, read_mesh_file
+from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_pinholes,
+                                 pinhole_rays)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CORPUS = os.path.join(ROOT, "data", "corpus")
+CHUNK = 250_000          # rays per trace call (bounds one Dr.Jit launch's memory)
+
+
+def corpus_files(names=()):
+    files = sorted(f for f in glob.glob(os.path.join(CORPUS, "*")) if not f.endswith(".md"))
+    if names:
+        files = [f for f in files if os.path.splitext(os.path.basename(f))[0] in names]
+    return files
+
+
+def shape_scene(path, crease_angle=None):
+    import mitsuba as mi
+
+    shape = {"type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"}}
+    if crease_angle is not None:
+        shape["crease_angle"] = float(crease_angle)
+    return mi.load_dict({"type": "scene", "obj": shape})
+
+
+def probe(path, rays, seed=22, crease_angle=None):
+    """Counts for one mesh: dict with faces, closed, repairs, and per API (transversal,
+    grazing) pinholes and the rays traced."""
+    v, f, _, _ = read_mesh_file(path)
+    closed = position_topology(v, f)["closed"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        scene = shape_scene(path, crease_angle)
+    m = scene.shapes()[0].patch_mesh
+    out = {"faces": len(f), "closed": closed, "repairs": len(m.prepared.repairs),
+           "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0}
+    for a in range(0, rays, CHUNK):
+        o, d, L, cos = pinhole_rays(m, min(CHUNK, rays - a), seed + a, closed)
+        steep = cos >= TRANSVERSAL_COS
+        for key, holes in (("api", api_pinholes(m, o, d, L)),
+                           ("kernel", kernel_pinholes(scene, o, d, L))):
+            out[key] += [np.count_nonzero(holes & steep), np.count_nonzero(holes & ~steep)]
+        out["rays"] += len(o)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rays", type=int, default=1_000_000)
+    ap.add_argument("--crease-angle", type=float, default=None)
+    ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
+    args = ap.parse_args(argv)
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    sp.plugins.register()
+    print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}; pinholes "
+          "transversal / grazing")
+    print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) | s |")
+    print("|---|---:|---|---:|---:|---:|---:|")
+    for path in corpus_files(args.names):
+        t0 = time.perf_counter()
+        r = probe(path, args.rays, crease_angle=args.crease_angle)
+        name = os.path.basename(path)
+        print(f"| {name} | {r['faces']} | {'yes' if r['closed'] else 'no'} | {r['repairs']} | "
+              f"{r['api'][0]} / {r['api'][1]} | {r['kernel'][0]} / {r['kernel'][1]} | "
+              f"{time.perf_counter() - t0:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
