@@ -576,6 +576,35 @@ def edge_topology(faces, valid=None):
             "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2))}
 
 
+def _position_edges(vertices, faces, valid):
+    """Face-edge slots matched by position: ``(face (S,), edge id (S,), use count (E,))``."""
+    from .creases import face_edges, position_ids
+
+    face, _, a, b = face_edges(faces, valid)
+    pos = position_ids(vertices)
+    pa, pb = pos[a], pos[b]
+    key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
+    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return face, inv.ravel(), count
+
+
+def position_components(vertices, faces, valid=None):
+    """(F,) component label of every face: faces connected across edges matched by position
+    (any number of faces per edge); -1 on faces left out by ``valid``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    face, edge, count = _position_edges(vertices, faces, valid)
+    # a graph of faces and edges: each face-edge slot links its face to its edge
+    n = len(faces) + len(count)
+    graph = coo_matrix((np.ones(len(face)), (face, len(faces) + edge)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    out = np.full(len(faces), -1, np.int64)
+    used = np.unique(face)
+    _, out[used] = np.unique(label[used], return_inverse=True)
+    return out
+
+
 def position_topology(vertices, faces, valid=None):
     """The topology of a mesh by *position*: vertices with bit-identical coordinates are one
     vertex, whatever their normals or texture coordinates (UV seams, split corners and the
@@ -585,26 +614,11 @@ def position_topology(vertices, faces, valid=None):
     ``non_manifold`` (three or more), ``components`` (faces connected across edges, any
     number of faces per edge) and ``closed`` (no boundary and no non-manifold edge: every
     edge used by exactly two faces, trimesh's ``is_watertight``)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    from .creases import face_edges, position_ids
-
-    face, _, a, b = face_edges(faces, valid)
-    pos = position_ids(vertices)
-    pa, pb = pos[a], pos[b]
-    key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
-    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    # Components: a graph of faces and edges (each face slot links its face to its edge).
-    nf, ne = len(faces), len(count)
-    graph = coo_matrix((np.ones(len(face)), (face, nf + inv)), shape=(nf + ne, nf + ne))
-    _, label = connected_components(graph, directed=False)
-    used = np.unique(face)
-    components = len(np.unique(label[used]))
-    topo = {"edges": int(ne), "boundary": int(np.sum(count == 1)),
+    _, _, count = _position_edges(vertices, faces, valid)
+    label = position_components(vertices, faces, valid)
+    topo = {"edges": int(len(count)), "boundary": int(np.sum(count == 1)),
             "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2)),
-            "components": int(components)}
+            "components": int(label.max() + 1)}
     topo["closed"] = topo["boundary"] == 0 and topo["non_manifold"] == 0
     return topo
 

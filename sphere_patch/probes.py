@@ -74,7 +74,9 @@ def pinhole_rays(m, rays, seed, closed):
     """``rays`` rays from a sphere of twice the diagonal around ``m`` aimed at points of the
     smooth surface: 30 % at vertices, 30 % at edge points, the rest at interior points, half
     of those (when ``closed``, the mesh being closed by position) 1e-3 of the diagonal just
-    inside along the surface normal. Near a sharp edge "just inside" is at most 0.1 x the
+    inside along the surface normal (inside: against the normal where the face's component
+    encloses a positive signed volume with its winding, along it where negative, as in a
+    mesh wound inward). Near a sharp edge "just inside" is at most 0.1 x the
     distance to the edge (a point 1e-3 of the diagonal below one face of a convex crease can
     lie above the other face).
 
@@ -107,6 +109,13 @@ def pinhole_rays(m, rays, seed, closed):
                 depth = np.where(inside & m.sharp[faces, k],
                                  np.minimum(depth, 0.1 * bary[:, opp] * height), depth)
     normal = m.normal(faces, bary)
+    if closed:
+        from .mesh import position_components
+
+        label = position_components(m.vertices, m.faces, m.valid)
+        P = m.vertices[m.faces[m.valid]] - m.vertices.mean(axis=0)
+        vol = np.bincount(label[m.valid], np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2])))
+        depth *= np.where(vol[label[faces]] < 0, -1.0, 1.0)
     target = m.evaluate(faces, bary) - depth[:, None] * normal
     centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
     o = rng.normal(size=(rays, 3))

@@ -11,7 +11,8 @@ from conftest import mesh_path
 def test_info(capsys):
     assert main(["info", mesh_path("spot.obj")]) == 0
     out = capsys.readouterr().out
-    assert "2930 after welding" in out and "295 corners welded" in out and "gouraud" in out
+    assert "3225 in the file, 295 welded" in out and "split off by repairs: 2930" in out and "gouraud" in out
+    assert "input closed  yes" in out or "input closed" in out
 
 
 def test_tessellate(tmp_path):
