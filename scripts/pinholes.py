@@ -10,6 +10,10 @@ points and (closed meshes) points 1e-3 of the diagonal just inside
 
 A pinhole is a miss, or a hit beyond the target by more than 1e-4 of the diagonal; counted
 apart: transversal (|cos| >= 0.05 between ray and surface normal at the target) / grazing.
+Then the other way round, N/4 rays aimed 1e-4 of the diagonal off the surface
+(:func:`sphere_patch.probes.near_miss_rays`): false hits of the kernel, where the exact
+float64 trace of the same float32 rays sees no surface or sees it farther by more than 1e-4
+of the diagonal (a leak must not be closed by seeing surface that is not there).
 
     .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [mesh names]
     (output with the defaults, 10^6 rays per mesh: docs/bench/pinholes.txt)
@@ -28,8 +32,8 @@ import numpy as np
 
 import sphere_patch as sp
 from sphere_patch.mesh import position_topology, read_mesh_file
-from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_pinholes,
-                                 pinhole_rays)
+from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hits,
+                                 kernel_pinholes, near_miss_rays, pinhole_rays)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CORPUS = os.path.join(ROOT, "data", "corpus")
@@ -70,6 +74,11 @@ def probe(path, rays, seed=22, crease_angle=None):
                            ("kernel", kernel_pinholes(scene, o, d, L))):
             out[key] += [np.count_nonzero(holes & steep), np.count_nonzero(holes & ~steep)]
         out["rays"] += len(o)
+    out["false"], out["near"] = 0, 0
+    for a in range(0, rays // 4, CHUNK):
+        o, d = near_miss_rays(m, min(CHUNK, rays // 4 - a), seed + 7 + a)
+        out["false"] += int(np.count_nonzero(kernel_false_hits(scene, o, d)))
+        out["near"] += len(o)
     return out
 
 
@@ -85,14 +94,16 @@ def main(argv=None):
     sp.plugins.register()
     print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}; pinholes "
           "transversal / grazing")
-    print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) | s |")
-    print("|---|---:|---|---:|---:|---:|---:|")
+    print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) "
+          "| kernel false hits | s |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         t0 = time.perf_counter()
         r = probe(path, args.rays, crease_angle=args.crease_angle)
         name = os.path.basename(path)
         print(f"| {name} | {r['faces']} | {'yes' if r['closed'] else 'no'} | {r['repairs']} | "
               f"{r['api'][0]} / {r['api'][1]} | {r['kernel'][0]} / {r['kernel'][1]} | "
+              f"{r['false']} of {r['near']} | "
               f"{time.perf_counter() - t0:.0f} |", flush=True)
 
 

@@ -47,6 +47,12 @@ TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
 #: two patches of an edge both accept rays aimed at the edge, so none slips between them.
 EDGE_TOLERANCE = 1e-5
+#: ... or, where the precision of the solve is coarser (float32 in the renderer), as far as
+#: the root's own uncertainty reaches (:func:`newton_patch`), up to this bound. Past it the
+#: patch's smooth extension parts from the neighbour by ~1e-6 of the patch's size (second
+#: order), far below a float32 root's own error, so no opaque point appears where the
+#: surface is not.
+EDGE_TOLERANCE_MAX = 1e-3
 #: A root converged on the patch's extension at most this far past an edge (barycentric
 #: units) sends the walk to the neighbour across that edge; farther roots are misses.
 ACROSS_MARGIN = 0.05
@@ -273,7 +279,21 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     converged = active & ~gave_up & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
     b3 = 1.0 - b1 - b2
     b_min = dr.minimum(dr.minimum(b1, b2), b3)
-    inside = b_min >= -EDGE_TOLERANCE
+    # The root is known to within the distance accepted above, delta, across the ray; through
+    # the inverse of the cross-ray Jacobian J (the Newton matrix: the tangents seen across the
+    # ray) that is |db1|, |db2| <= row sums of |J^-1| delta, and |db3| <= their sum. A ray
+    # aimed at an edge can thus converge outside both patches of the edge by that much (in
+    # float32, ~1e-5 to 1e-4 on a patch 1/40 of a mesh viewed from two diagonals: each patch
+    # then sent the walk to the other and neither took it). Accepted as inside up to that
+    # uncertainty (at most EDGE_TOLERANCE_MAX); in float64 it is ~1e-10, below EDGE_TOLERANCE.
+    j11, j12 = dr.dot(t1, e1), dr.dot(t2, e1)
+    j21, j22 = dr.dot(t1, e2), dr.dot(t2, e2)
+    det = j11 * j22 - j12 * j21
+    delta = tol + 16.0 * eps * scale
+    spread = (dr.abs(j11) + dr.abs(j12) + dr.abs(j21) + dr.abs(j22)) * delta
+    uncertain = dr.select(dr.abs(det) * EDGE_TOLERANCE_MAX > spread,
+                          spread / dr.maximum(dr.abs(det), 1e-30), EDGE_TOLERANCE_MAX)
+    inside = b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain)
     # A root on the patch's extension lies across the edge opposite the most negative
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),

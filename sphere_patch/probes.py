@@ -161,3 +161,47 @@ def kernel_pinholes(scene, o, d, L):
         raise FloatingPointError("non-finite t on a kernel hit")
     with np.errstate(invalid="ignore"):
         return ~hit | (t > L + PINHOLE_SLACK * D)
+
+
+def near_miss_rays(m, rays, seed, offset=1e-4):
+    """Rays from a sphere of twice the diagonal aimed at points ``offset`` of the diagonal off
+    the smooth surface (along or against its normal, at random): rays that just pass it or
+    cross it nearly tangentially there, where an overly tolerant solver would see surface
+    that is not there. Returns (origins (n, 3), unit directions (n, 3))."""
+    rng = np.random.default_rng(seed)
+    faces = rng.choice(np.flatnonzero(m.valid), rays)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
+    side = rng.choice([-1.0, 1.0], rays) * offset * m.prepared.bbox_diagonal
+    target = m.evaluate(faces, bary) + side[:, None] * m.normal(faces, bary)
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o = rng.normal(size=(rays, 3))
+    o = centre + 2 * m.prepared.bbox_diagonal * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = target - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def kernel_false_hits(scene, o, d):
+    """(n,) bool: the renderer's float32 kernel sees surface where the exact (float64) trace
+    of the same float32 rays sees none: a hit where that trace misses, or a hit before its
+    first hit by more than ``PINHOLE_SLACK`` of the diagonal (the check that no leak was
+    closed by making the surface opaque where it is not)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .integrator import scene_geometry
+    from .intersect import INVALID, trace
+    from .plugins import shape_class
+
+    geo = scene_geometry(scene, shape_class())
+    m = geo.shapes[0].patch_mesh
+    o32 = np.asarray(o, np.float32)
+    d32 = np.asarray(d, np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
+    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    hit = (res.patch != INVALID).numpy()
+    t = res.t.numpy().astype(np.float64)
+    scale = np.linalg.norm(d32.astype(np.float64), axis=1)     # exact.t is in units of d32
+    slack = PINHOLE_SLACK * m.prepared.bbox_diagonal
+    with np.errstate(invalid="ignore"):
+        return hit & (~exact.mask | (t < exact.t * scale - slack))

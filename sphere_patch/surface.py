@@ -285,7 +285,10 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
         A = kap * gg
         B = 2.0 * (kap * dg_ - ng)
         C = kap * dd2 - 2.0 * dr.dot(N[i], d)
-        disc = dr.maximum(B * B - 4.0 * A * C, 0.0)
+        raw_disc = B * B - 4.0 * A * C
+        # Where the guide line misses the sphere (a corner normal far from the face's: the
+        # guide field nearly folds) the clamp takes the point nearest it, t = -2C/B.
+        disc = dr.maximum(raw_disc, 0.0)
         q = -0.5 * (B + dr.select(B >= 0, 1.0, -1.0) * dr.sqrt(disc))
         ok_q = q != 0
         t = dr.select(ok_q, C / dr.select(ok_q, q, 1.0), 0.0)   # root nearest the triangle
@@ -306,6 +309,11 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
                 dB = 2.0 * (dkap * dg_ + kap * (dr.dot(ddm, g) + dr.dot(d, dg[m])) - dr.dot(N[i], dg[m]))
                 dC = dkap * dd2 + 2.0 * kap * dr.dot(d, ddm) - 2.0 * dr.dot(N[i], ddm)
                 dt = -(dA * t * t + dB * t + dC) * inv_den
+                # The implicit derivative holds on the sphere only; where the clamp applies,
+                # the derivative of t = C / q itself, q = -B/2: Newton with the implicit one
+                # there steps the wrong way and loses roots next to the clamped region.
+                dt_clamped = (dC + 0.5 * t * dB) * dr.select(ok_q, 1.0 / dr.select(ok_q, q, 1.0), 0.0)
+                dt = dr.select(raw_disc < 0, dt_clamped, dt)
                 dh[m] += db[i] * t + b[i] * dt
 
     p = P[0] + b[1] * (P[1] - P[0]) + b[2] * (P[2] - P[0])
