@@ -13,8 +13,8 @@ import pytest
 
 import sphere_patch as sp
 from sphere_patch.mesh import position_topology, read_mesh_file
-from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_pinholes,
-                                 pinhole_rays)
+from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hits,
+                                 kernel_pinholes, near_miss_rays, pinhole_rays)
 
 from conftest import ROOT
 from helpers import random_bary
@@ -138,9 +138,12 @@ def test_corpus_with_creases_is_finite(name):
 #: probability 1 - exp(-0.06)(1 + 0.06) = 0.2 %.
 CI_RAYS = 20_000
 
-#: Measured failing at CI_RAYS (seed 22) on the development CPU; the 10^6-ray counts of every
-#: mesh are in docs/bench/pinholes.txt. Root causes not fixed yet (issue 22 report).
-API_LEAKS = {"avocado.obj", "drop.obj", "thingi68254.stl"}
+#: Measured leaking at CI_RAYS (seed 22) on the development CPU, both APIs (counts in
+#: docs/bench/pinholes.txt): drop.obj, surface points of needle patches at its tip (a corner
+#: normal at 63 degrees to the face) outside their own bounding prisms; thingi68254.stl, a
+#: CAD print of needles and non-manifold edges. Root causes not fixed yet (issue 22 report):
+#: expected failures, so the test says when they are.
+KNOWN_LEAKS = {"drop.obj", "thingi68254.stl"}
 
 
 @pytest.fixture(scope="module")
@@ -166,11 +169,39 @@ def _pinholes(mi, name):
     return m, scene, (o, d, L), steep
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_corpus_pinholes_numpy_api(name, mitsuba_variant):
-    if name in API_LEAKS:
-        pytest.xfail("leaks measured in docs/bench/pinholes.txt; root cause open (issue 22)")
-    m, _, (o, d, L), steep = _pinholes(mitsuba_variant, name)
-    holes = api_pinholes(m, o, d, L)
-    assert np.count_nonzero(holes & steep) == 0
-    assert np.count_nonzero(holes & ~steep) <= 1
+def _known(name):
+    return pytest.param(name, marks=pytest.mark.xfail(
+        strict=False, reason="leaks measured in docs/bench/pinholes.txt; root cause open"))
+
+
+@pytest.mark.parametrize("name", [_known(n) if n in KNOWN_LEAKS else n for n in NAMES])
+def test_corpus_pinholes_both_apis(name, mitsuba_variant):
+    """The pinhole test (probes.pinhole_rays) through PatchMesh.intersect (float64) and the
+    renderer's float32 kernel; then near-miss rays (1e-4 of the diagonal off the surface):
+    the kernel sees no surface the exact trace of the same rays does not (no leak closed by
+    making the surface opaque where it is not)."""
+    m, scene, (o, d, L), steep = _pinholes(mitsuba_variant, name)
+    for holes in (api_pinholes(m, o, d, L), kernel_pinholes(scene, o, d, L)):
+        assert np.count_nonzero(holes & steep) == 0
+        assert np.count_nonzero(holes & ~steep) <= 1
+    o, d = near_miss_rays(m, CI_RAYS // 4, seed=29)
+    assert np.count_nonzero(kernel_false_hits(scene, o, d)) == 0
+
+
+def test_tangents_are_the_derivatives_where_a_guide_line_misses_its_sphere():
+    """avocado.obj, patch 590 (a corner normal at 73 degrees to the face): near its edge
+    b2 = 0 the guide line misses corner 2's interpolating sphere and the root is clamped
+    (surface.surface_jet). The analytic tangents there, through the normal, match central
+    differences of r_s (step 1e-6: error ~1e-12 relative, checked to 1e-6); before, the
+    implicit derivative of the unclamped root was used there (an error of 0.5 in the
+    tangent, and Newton lost the roots: a pinhole through the patch)."""
+    m = quiet_load(corpus("avocado.obj"))
+    b = np.array([[0.3113, 0.0202, 0.6685], [0.3122, 0.0192, 0.6686], [0.2917, 0.0417, 0.6666]])
+    f = np.full(len(b), 590)
+    h = 1e-6
+    e1, e2 = np.array([h, 0, -h]), np.array([0, h, -h])
+    t1 = (m.evaluate(f, b + e1) - m.evaluate(f, b - e1)) / (2 * h)
+    t2 = (m.evaluate(f, b + e2) - m.evaluate(f, b - e2)) / (2 * h)
+    n = np.cross(t1, t2)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    assert np.abs(np.einsum("ij,ij->i", n, m.normal(f, b)) - 1).max() < 1e-6
