@@ -48,11 +48,14 @@ TRUST_STEP = 0.25
 #: two patches of an edge both accept rays aimed at the edge, so none slips between them.
 EDGE_TOLERANCE = 1e-5
 #: ... or, where the precision of the solve is coarser (float32 in the renderer), as far as
-#: the root's own uncertainty reaches (:func:`newton_patch`), up to this bound. Past it the
-#: patch's smooth extension parts from the neighbour by ~1e-6 of the patch's size (second
-#: order), far below a float32 root's own error, so no opaque point appears where the
-#: surface is not.
-EDGE_TOLERANCE_MAX = 1e-3
+#: the root's own uncertainty reaches (:func:`newton_patch`), up to this bound, and only
+#: across an edge with a neighbour (:func:`_accept_near`). The hit reported is the root; the
+#: surface point it names (clamped barycentrics) is then at most 1e-4 of the patch's size
+#: away (first order), inside the pinhole slack of 1e-4 of the diagonal for any patch. With
+#: 1e-3 the near-miss check (probes.kernel_false_hits) found surface where there is none
+#: (2 to 4 of 25,000 rays on avocado.obj); with 1e-5 the edge leaks stay (62 of 20,000 rays
+#: on cubes29.obj), with 1e-4 neither.
+EDGE_TOLERANCE_MAX = 1e-4
 #: A root converged on the patch's extension at most this far past an edge (barycentric
 #: units) sends the walk to the neighbour across that edge; farther roots are misses.
 ACROSS_MARGIN = 0.05
@@ -285,7 +288,9 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # aimed at an edge can thus converge outside both patches of the edge by that much (in
     # float32, ~1e-5 to 1e-4 on a patch 1/40 of a mesh viewed from two diagonals: each patch
     # then sent the walk to the other and neither took it). Accepted as inside up to that
-    # uncertainty (at most EDGE_TOLERANCE_MAX); in float64 it is ~1e-10, below EDGE_TOLERANCE.
+    # uncertainty (at most EDGE_TOLERANCE_MAX) where a neighbour lies across that edge
+    # (`near`, settled by _accept_near: past a boundary edge the extension is no surface);
+    # in float64 it is ~1e-10, below EDGE_TOLERANCE.
     j11, j12 = dr.dot(t1, e1), dr.dot(t2, e1)
     j21, j22 = dr.dot(t1, e2), dr.dot(t2, e2)
     det = j11 * j22 - j12 * j21
@@ -293,7 +298,8 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     spread = (dr.abs(j11) + dr.abs(j12) + dr.abs(j21) + dr.abs(j22)) * delta
     uncertain = dr.select(dr.abs(det) * EDGE_TOLERANCE_MAX > spread,
                           spread / dr.maximum(dr.abs(det), 1e-30), EDGE_TOLERANCE_MAX)
-    inside = b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain)
+    inside = b_min >= -EDGE_TOLERANCE
+    near = ~inside & (b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain))
     # A root on the patch's extension lies across the edge opposite the most negative
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
@@ -307,7 +313,21 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     hit = converged & inside
     return NewtonResult(hit=hit, t=t, b1=c1, b2=c2,
                         iterations=it, across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
-                        exit_edge=exit_edge, point=r, dr1=t1, dr2=t2)
+                        exit_edge=exit_edge, point=r, dr1=t1, dr2=t2, near=converged & near)
+
+
+def _accept_near(ps, candidate, res, active):
+    """A root past an edge by no more than its own uncertainty (``res.near``) is a hit
+    where a patch lies across that edge: the ray meets the surface at the edge, and the
+    patch's extension there parts from the neighbour only to second order. Past a boundary
+    edge it stays a miss (the extension is no surface there: a ray passing the boundary
+    would otherwise be stopped by nothing). Updates ``res`` in place."""
+    near = active & res.near
+    across = dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + res.exit_edge, near)
+    take = near & (across != INVALID)
+    res.hit = res.hit | take
+    res.across = res.across & ~take
+    return res
 
 
 @dataclasses.dataclass
@@ -327,6 +347,7 @@ class NewtonResult:
     point: object       # r_s(b1, b2)
     dr1: object         # the tangents there (to first order in the last clamp)
     dr2: object
+    near: object = None  # converged past an edge within its own uncertainty (_accept_near)
 
 
 @dataclasses.dataclass
@@ -524,15 +545,15 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique, far, to_bary = _initial_guesses(
                 ps, candidate, prism, test & ~use_pending, info.x, o, d, t_in, test)
-            res = newton_patch(patch, o, d, e1, e2, first[0], first[1], diameter, test,
-                               iterations)
+            res = _accept_near(ps, candidate, newton_patch(
+                patch, o, d, e1, e2, first[0], first[1], diameter, test, iterations), test)
             newton_its += res.iterations
             # (also where the first run ended on the patch's extension: at grazing incidence
             # that can be a fold of the map rather than the neighbour's root)
             retry = test & ~res.hit & oblique
             if retry:
-                res2 = newton_patch(patch, o, d, e1, e2, second[0], second[1], diameter, retry,
-                                    iterations)
+                res2 = _accept_near(ps, candidate, newton_patch(
+                    patch, o, d, e1, e2, second[0], second[1], diameter, retry, iterations), retry)
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
                     res = res2
@@ -545,8 +566,9 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             nearer = test & res.hit & oblique & (res.t < t_in)
             if farther | nearer:
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
-                res3 = newton_patch(patch, o, d, e1, e2, mid[0], mid[1], diameter,
-                                    farther | nearer, iterations)
+                res3 = _accept_near(ps, candidate, newton_patch(
+                    patch, o, d, e1, e2, mid[0], mid[1], diameter, farther | nearer,
+                    iterations), farther | nearer)
                 newton_its += res3.iterations
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3

@@ -181,10 +181,13 @@ def near_miss_rays(m, rays, seed, offset=1e-4):
 
 
 def kernel_false_hits(scene, o, d):
-    """(n,) bool: the renderer's float32 kernel sees surface where the exact (float64) trace
-    of the same float32 rays sees none: a hit where that trace misses, or a hit before its
-    first hit by more than ``PINHOLE_SLACK`` of the diagonal (the check that no leak was
-    closed by making the surface opaque where it is not)."""
+    """(n,) bool: the renderer's float32 kernel sees surface where there is none: a kernel
+    hit that the exact (float64) trace of the same float32 rays does not confirm (it misses,
+    or hits farther by more than ``PINHOLE_SLACK`` of the diagonal) *and* whose point lies
+    farther than that slack from the surface point it names (its patch at its clamped
+    barycentrics). The second condition keeps grazing rays that touch the surface, which
+    the float64 trace can miss, out of the count: the check is that no leak was closed by
+    making the surface opaque where it is not."""
     import drjit as dr
     import mitsuba as mi
 
@@ -204,4 +207,12 @@ def kernel_false_hits(scene, o, d):
     scale = np.linalg.norm(d32.astype(np.float64), axis=1)     # exact.t is in units of d32
     slack = PINHOLE_SLACK * m.prepared.bbox_diagonal
     with np.errstate(invalid="ignore"):
-        return hit & (~exact.mask | (t < exact.t * scale - slack))
+        unconfirmed = hit & (~exact.mask | (t < exact.t * scale - slack))
+    k = np.flatnonzero(unconfirmed)
+    if len(k):
+        b1, b2 = res.b1.numpy()[k].astype(np.float64), res.b2.numpy()[k].astype(np.float64)
+        named = m.evaluate(res.patch.numpy()[k].astype(np.int64),
+                           np.stack([b1, b2, 1.0 - b1 - b2], axis=1))
+        point = np.asarray(res.point.numpy(), np.float64).T[k]
+        unconfirmed[k] = np.linalg.norm(point - named, axis=1) > slack
+    return unconfirmed
