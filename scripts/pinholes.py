@@ -66,13 +66,16 @@ def probe(path, rays, seed=22, crease_angle=None):
         scene = shape_scene(path, crease_angle)
     m = scene.shapes()[0].patch_mesh
     out = {"faces": len(f), "closed": closed, "repairs": len(m.prepared.repairs),
-           "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0}
+           "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0,
+           "boundary": np.zeros(2, np.int64)}
     for a in range(0, rays, CHUNK):
-        o, d, L, cos = pinhole_rays(m, min(CHUNK, rays - a), seed + a, closed)
+        o, d, L, cos, on_boundary = pinhole_rays(m, min(CHUNK, rays - a), seed + a, closed,
+                                                 return_boundary=True)
         steep = cos >= TRANSVERSAL_COS
-        for key, holes in (("api", api_pinholes(m, o, d, L)),
-                           ("kernel", kernel_pinholes(scene, o, d, L))):
+        for i, (key, holes) in enumerate((("api", api_pinholes(m, o, d, L)),
+                                          ("kernel", kernel_pinholes(scene, o, d, L)))):
             out[key] += [np.count_nonzero(holes & steep), np.count_nonzero(holes & ~steep)]
+            out["boundary"][i] += np.count_nonzero(holes & on_boundary)
         out["rays"] += len(o)
     out["false"], out["near"] = 0, 0
     for a in range(0, rays // 4, CHUNK):
@@ -95,15 +98,15 @@ def main(argv=None):
     print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}; pinholes "
           "transversal / grazing")
     print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) "
-          "| kernel false hits | s |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|")
+          "| of them aimed at the open boundary (API, kernel) | kernel false hits | s |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         t0 = time.perf_counter()
         r = probe(path, args.rays, crease_angle=args.crease_angle)
         name = os.path.basename(path)
         print(f"| {name} | {r['faces']} | {'yes' if r['closed'] else 'no'} | {r['repairs']} | "
               f"{r['api'][0]} / {r['api'][1]} | {r['kernel'][0]} / {r['kernel'][1]} | "
-              f"{r['false']} of {r['near']} | "
+              f"{r['boundary'][0]}, {r['boundary'][1]} | {r['false']} of {r['near']} | "
               f"{time.perf_counter() - t0:.0f} |", flush=True)
 
 

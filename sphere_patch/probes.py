@@ -70,7 +70,7 @@ PINHOLE_SLACK = 1e-4
 TRANSVERSAL_COS = 0.05
 
 
-def pinhole_rays(m, rays, seed, closed):
+def pinhole_rays(m, rays, seed, closed, return_boundary=False):
     """``rays`` rays from a sphere of twice the diagonal around ``m`` aimed at points of the
     smooth surface: 30 % at vertices, 30 % at edge points, the rest at interior points, half
     of those (when ``closed``, the mesh being closed by position) 1e-3 of the diagonal just
@@ -81,8 +81,10 @@ def pinhole_rays(m, rays, seed, closed):
     lie above the other face).
 
     Returns (origins (n, 3), unit directions (n, 3), distance to the target (n,), |cos| between
-    ray and surface normal at the target's surface point (n,)). Dropped (degenerate) faces
-    get no rays, so n can be a little below ``rays``."""
+    ray and surface normal at the target's surface point (n,)) and, with ``return_boundary``,
+    (n,) bool: the target lies on the boundary of an open surface (a vertex or an edge
+    point of an edge with one face, by position), where rounding alone decides on which side
+    of the boundary the ray passes. Dropped (degenerate) faces get no rays."""
     rng = np.random.default_rng(seed)
     ok = np.flatnonzero(m.valid)
     nv, ne = 3 * rays // 10, 3 * rays // 10
@@ -95,6 +97,7 @@ def pinhole_rays(m, rays, seed, closed):
     be = np.zeros((ne, 3))
     be[np.arange(ne), e], be[np.arange(ne), (e + 1) % 3] = 1.0 - t, t
     bary[nv:nv + ne] = be
+    corner = bary[:nv].argmax(axis=1)
     D = m.prepared.bbox_diagonal
     depth = np.zeros(rays)
     if closed:
@@ -123,7 +126,23 @@ def pinhole_rays(m, rays, seed, closed):
     d = target - o
     L = np.linalg.norm(d, axis=1)
     d /= L[:, None]
-    return o, d, L, np.abs(np.einsum("ij,ij->i", normal, d))
+    cos = np.abs(np.einsum("ij,ij->i", normal, d))
+    if not return_boundary:
+        return o, d, L, cos
+    from .creases import position_ids, position_interior_edges
+
+    pf, pl, _ = position_interior_edges(m.vertices, m.faces, m.valid)
+    shared = np.zeros(m.faces.shape, bool)
+    shared[pf[:, 0], pl[:, 0]] = shared[pf[:, 1], pl[:, 1]] = True
+    open_edge = ~shared & m.valid[:, None]
+    pos = position_ids(m.vertices)
+    on_open = np.zeros(pos.max() + 1, bool)
+    f, l = np.nonzero(open_edge)
+    on_open[pos[m.faces[f, l]]] = on_open[pos[m.faces[f, (l + 1) % 3]]] = True
+    boundary = np.zeros(rays, bool)
+    boundary[:nv] = on_open[pos[m.faces[faces[:nv], corner]]]
+    boundary[nv:nv + ne] = open_edge[faces[nv:nv + ne], e]
+    return o, d, L, cos, boundary
 
 
 def api_pinholes(m, o, d, L):
