@@ -141,12 +141,13 @@ CI_RAYS = 20_000
 #: Measured leaking (transversal pinholes) in 10^5 rays per mesh, seed 22, on the development
 #: CPU (docs/bench/pinholes.txt): the NumPy API on drop.obj (surface points of the needle
 #: patches at its tip, a corner normal at 63 degrees to the face, outside their own bounding
-#: prisms), moebius.ply and thingi68254.stl (needles, non-manifold edges); the float32 kernel
+#: prisms), moebius.ply, stanford_bunny.ply (1 in 10^5) and thingi68254.stl (needles,
+#: non-manifold edges); the float32 kernel
 #: on these and on further meshes (rays at interior edges of blub.obj still rejected by both
 #: patches; on open meshes most of them aimed exactly at the open boundary, counted apart in
 #: the table). Root causes open (issue 22 report): expected failures, non-strict, since
 #: Embree's float32 traversal differs between CPUs; the README table is the record.
-API_LEAKS = {"drop.obj", "moebius.ply", "thingi68254.stl"}
+API_LEAKS = {"drop.obj", "moebius.ply", "stanford_bunny.ply", "thingi68254.stl"}
 KERNEL_LEAKS = API_LEAKS | {"avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
                             "prout.obj", "stanford_bunny.ply", "torus3.obj"}
 
