@@ -1,3 +1,4 @@
+import re
 import subprocess
 import sys
 
@@ -12,7 +13,7 @@ def test_info(capsys):
     assert main(["info", mesh_path("spot.obj")]) == 0
     out = capsys.readouterr().out
     assert "3225 in the file, 295 welded" in out and "split off by repairs: 2930" in out and "gouraud" in out
-    assert "input closed  yes" in out or "input closed" in out
+    assert re.search(r"input closed\s+yes", out) and "0 boundary, 0 non-manifold); 1 component" in out
 
 
 def test_tessellate(tmp_path):
