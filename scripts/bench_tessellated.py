@@ -71,7 +71,7 @@ def object_bytes(mi, scene, shape):
         return 4 * sum(dr.width(p[k]) for k in ("vertex_positions", "vertex_normals",
                                                  "vertex_texcoords", "faces")
                        if k in set(p.keys()))
-    from sphere_patch.integrator import scene_geometry
+    from sphere_patch.query import scene_geometry
 
     def nbytes(x):
         if dataclasses.is_dataclass(x):

@@ -32,7 +32,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from .query import SceneGeometry, scene_geometry, smooth_scene  # noqa: F401  (re-exported)
+from .query import smooth_scene
 
 
 def mis_weight(pdf_a, pdf_b):

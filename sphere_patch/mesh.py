@@ -58,6 +58,10 @@ class PreparedMesh:
         File name, or "<arrays>".
     corners_in : int
         Vertex count before welding.
+    welded : int
+        Input vertices merged into others by welding (before any repair adds split corners:
+        ``len(vertices)`` can exceed ``corners_in - welded`` by the corners that crease and
+        fold repairs split off).
     sharp_mode : bool
         True when edges whose two faces see different normals at an end are made sharp
         (straight common boundary, :mod:`sphere_patch.creases`): set by ``crease_angle``,
@@ -78,6 +82,7 @@ class PreparedMesh:
     normal_source: str
     source: str
     corners_in: int
+    welded: int = 0
     sharp_mode: bool = False
     sharp_boundaries: bool = False
     crease_angle: float | None = None
@@ -85,8 +90,14 @@ class PreparedMesh:
 
     @property
     def corners_welded(self) -> int:
-        """How many input vertices were merged into others by welding."""
-        return self.corners_in - len(self.vertices)
+        """How many input vertices were merged into others by welding (never negative: the
+        corners that repairs split off afterwards are :attr:`corners_split`)."""
+        return self.welded
+
+    @property
+    def corners_split(self) -> int:
+        """Vertices added after welding by crease and fold repairs (split corners)."""
+        return len(self.vertices) - (self.corners_in - self.welded)
 
     @property
     def bbox_diagonal(self) -> float:
@@ -469,6 +480,7 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
     corners_in = len(vertices)
     if weld_vertices:
         vertices, faces, normals, _ = weld(vertices, faces, normals)
+    welded = corners_in - len(vertices)
 
     if repair:
         flip, conflicts = consistent_winding(vertices, faces, valid, normals)
@@ -517,7 +529,8 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
                           stacklevel=3)
     return PreparedMesh(vertices=vertices, faces=faces, normals=normals, valid=valid,
                         corner_uv=corner_uv, normal_source=normal_source or "given",
-                        source=source, corners_in=corners_in, sharp_mode=sharp_mode,
+                        source=source, corners_in=corners_in, welded=welded,
+                        sharp_mode=sharp_mode,
                         sharp_boundaries=bool(sharp_boundaries), crease_angle=crease_angle,
                         repairs=tuple(repairs))
 

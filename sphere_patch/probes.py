@@ -43,7 +43,7 @@ def kernel_slips(scene, o, d):
     import drjit as dr
     import mitsuba as mi
 
-    from .integrator import scene_geometry
+    from .query import scene_geometry
     from .intersect import trace
     from .records import INVALID
     from .plugins import shape_class
@@ -60,3 +60,181 @@ def kernel_slips(scene, o, d):
     with np.errstate(invalid="ignore"):                          # inf - inf where missed
         slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
     return slip, cos, exact.mask
+
+
+#: A pinhole: a ray aimed at a point of the surface (or just inside a closed one) that misses,
+#: or hits beyond its target by more than this fraction of the bounding-box diagonal.
+PINHOLE_SLACK = 1e-4
+
+#: Rays crossing the surface at |cos| >= this (ray against surface normal at the target) are
+#: transversal; below it, grazing.
+TRANSVERSAL_COS = 0.05
+
+
+def pinhole_rays(m, rays, seed, closed, return_boundary=False):
+    """``rays`` rays from a sphere of twice the diagonal around ``m`` aimed at points of the
+    smooth surface: 30 % at vertices, 30 % at edge points, the rest at interior points, half
+    of those (when ``closed``, the mesh being closed by position) 1e-3 of the diagonal just
+    inside along the surface normal (inside: against the normal where the face's component
+    encloses a positive signed volume with its winding, along it where negative, as in a
+    mesh wound inward). Near a sharp edge "just inside" is at most 0.1 x the
+    distance to the edge (a point 1e-3 of the diagonal below one face of a convex crease can
+    lie above the other face).
+
+    Returns (origins (n, 3), unit directions (n, 3), distance to the target (n,), |cos| between
+    ray and surface normal at the target's surface point (n,)) and, with ``return_boundary``,
+    (n,) bool: the target lies on the boundary of an open surface (a vertex or an edge
+    point of an edge with one face, by position), where rounding alone decides on which side
+    of the boundary the ray passes. Dropped (degenerate) faces get no rays."""
+    rng = np.random.default_rng(seed)
+    ok = np.flatnonzero(m.valid)
+    nv, ne = 3 * rays // 10, 3 * rays // 10
+    ni = rays - nv - ne
+    faces = rng.choice(ok, rays)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
+    bary[:nv] = np.eye(3)[rng.integers(0, 3, nv)]                 # vertices
+    e = rng.integers(0, 3, ne)                                     # edge e: corners e, e+1
+    t = rng.random(ne)
+    be = np.zeros((ne, 3))
+    be[np.arange(ne), e], be[np.arange(ne), (e + 1) % 3] = 1.0 - t, t
+    bary[nv:nv + ne] = be
+    corner = bary[:nv].argmax(axis=1)
+    D = m.prepared.bbox_diagonal
+    depth = np.zeros(rays)
+    if closed:
+        inside = np.arange(rays) >= nv + ne + ni // 2
+        depth[inside] = 1e-3 * D
+        if m.sharp is not None:
+            P = m.vertices[m.faces[faces]]
+            area2 = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+            for k in range(3):
+                i, j, opp = k, (k + 1) % 3, (k + 2) % 3
+                height = area2 / np.linalg.norm(P[:, j] - P[:, i], axis=1)
+                depth = np.where(inside & m.sharp[faces, k],
+                                 np.minimum(depth, 0.1 * bary[:, opp] * height), depth)
+    normal = m.normal(faces, bary)
+    if closed:
+        from .topology import position_components
+
+        label = position_components(m.vertices, m.faces, m.valid)
+        P = m.vertices[m.faces[m.valid]] - m.vertices.mean(axis=0)
+        vol = np.bincount(label[m.valid], np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2])))
+        depth *= np.where(vol[label[faces]] < 0, -1.0, 1.0)
+    target = m.evaluate(faces, bary) - depth[:, None] * normal
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o = rng.normal(size=(rays, 3))
+    o = centre + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = target - o
+    L = np.linalg.norm(d, axis=1)
+    d /= L[:, None]
+    cos = np.abs(np.einsum("ij,ij->i", normal, d))
+    if not return_boundary:
+        return o, d, L, cos
+    from .topology import position_ids, position_interior_edges
+
+    pf, pl, _ = position_interior_edges(m.vertices, m.faces, m.valid)
+    shared = np.zeros(m.faces.shape, bool)
+    shared[pf[:, 0], pl[:, 0]] = shared[pf[:, 1], pl[:, 1]] = True
+    open_edge = ~shared & m.valid[:, None]
+    pos = position_ids(m.vertices)
+    on_open = np.zeros(pos.max() + 1, bool)
+    f, l = np.nonzero(open_edge)
+    on_open[pos[m.faces[f, l]]] = on_open[pos[m.faces[f, (l + 1) % 3]]] = True
+    boundary = np.zeros(rays, bool)
+    boundary[:nv] = on_open[pos[m.faces[faces[:nv], corner]]]
+    boundary[nv:nv + ne] = open_edge[faces[nv:nv + ne], e]
+    return o, d, L, cos, boundary
+
+
+def api_pinholes(m, o, d, L):
+    """(n,) bool: the float64 NumPy API (``PatchMesh.intersect``) misses the ray or hits it
+    beyond its target ``L`` by more than ``PINHOLE_SLACK`` of the diagonal."""
+    hit = m.intersect(o, d)
+    bad_values = hit.mask & ~(np.isfinite(hit.point).all(axis=1) & np.isfinite(hit.normal).all(axis=1))
+    if bad_values.any():
+        raise FloatingPointError(f"{int(bad_values.sum())} hits with non-finite point or normal")
+    with np.errstate(invalid="ignore"):
+        return ~hit.mask | (hit.t > L + PINHOLE_SLACK * m.prepared.bbox_diagonal)
+
+
+def kernel_pinholes(scene, o, d, L):
+    """The same test through the renderer's float32 kernel (the walk of ``spherepatch_path``)
+    in the Mitsuba ``scene`` whose one ``spherepatch`` shape is probed: the rays rounded to
+    float32 (which moves them by ~1e-7 of the distance, far below the slack), the target
+    distance that of the float64 ray. Returns (n,) bool."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .query import scene_geometry
+    from .intersect import trace
+    from .records import INVALID
+    from .plugins import shape_class
+
+    geo = scene_geometry(scene, shape_class())
+    D = geo.shapes[0].patch_mesh.prepared.bbox_diagonal
+    o32 = np.asarray(o, np.float32)
+    d32 = np.asarray(d, np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    hit = (res.patch != INVALID).numpy()
+    t = res.t.numpy().astype(np.float64)
+    if not np.isfinite(t[hit]).all():
+        raise FloatingPointError("non-finite t on a kernel hit")
+    with np.errstate(invalid="ignore"):
+        return ~hit | (t > L + PINHOLE_SLACK * D)
+
+
+def near_miss_rays(m, rays, seed, offset=1e-4):
+    """Rays from a sphere of twice the diagonal aimed at points ``offset`` of the diagonal off
+    the smooth surface (along or against its normal, at random): rays that just pass it or
+    cross it nearly tangentially there, where an overly tolerant solver would see surface
+    that is not there. Returns (origins (n, 3), unit directions (n, 3))."""
+    rng = np.random.default_rng(seed)
+    faces = rng.choice(np.flatnonzero(m.valid), rays)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
+    side = rng.choice([-1.0, 1.0], rays) * offset * m.prepared.bbox_diagonal
+    target = m.evaluate(faces, bary) + side[:, None] * m.normal(faces, bary)
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o = rng.normal(size=(rays, 3))
+    o = centre + 2 * m.prepared.bbox_diagonal * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = target - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def kernel_false_hits(scene, o, d):
+    """(n,) bool: the renderer's float32 kernel sees surface where there is none: a kernel
+    hit that the exact (float64) trace of the same float32 rays does not confirm (it misses,
+    or hits farther by more than ``PINHOLE_SLACK`` of the diagonal) *and* whose point lies
+    farther than that slack from the surface point it names (its patch at its clamped
+    barycentrics). The second condition keeps grazing rays that touch the surface, which
+    the float64 trace can miss, out of the count: the check is that no leak was closed by
+    making the surface opaque where it is not."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .query import scene_geometry
+    from .intersect import trace
+    from .records import INVALID
+    from .plugins import shape_class
+
+    geo = scene_geometry(scene, shape_class())
+    m = geo.shapes[0].patch_mesh
+    o32 = np.asarray(o, np.float32)
+    d32 = np.asarray(d, np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
+    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    hit = (res.patch != INVALID).numpy()
+    t = res.t.numpy().astype(np.float64)
+    scale = np.linalg.norm(d32.astype(np.float64), axis=1)     # exact.t is in units of d32
+    slack = PINHOLE_SLACK * m.prepared.bbox_diagonal
+    with np.errstate(invalid="ignore"):
+        unconfirmed = hit & (~exact.mask | (t < exact.t * scale - slack))
+    k = np.flatnonzero(unconfirmed)
+    if len(k):
+        b1, b2 = res.b1.numpy()[k].astype(np.float64), res.b2.numpy()[k].astype(np.float64)
+        named = m.evaluate(res.patch.numpy()[k].astype(np.int64),
+                           np.stack([b1, b2, 1.0 - b1 - b2], axis=1))
+        point = np.asarray(res.point.numpy(), np.float64).T[k]
+        unconfirmed[k] = np.linalg.norm(point - named, axis=1) > slack
+    return unconfirmed

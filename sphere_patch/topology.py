@@ -75,3 +75,48 @@ def edge_topology(faces, valid=None):
     _, count = np.unique(e, axis=0, return_counts=True)
     return {"edges": int(len(count)), "boundary": int(np.sum(count == 1)),
             "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2))}
+
+
+def _position_edges(vertices, faces, valid):
+    """Face-edge slots matched by position: ``(face (S,), edge id (S,), use count (E,))``."""
+    face, _, a, b = face_edges(faces, valid)
+    pos = position_ids(vertices)
+    pa, pb = pos[a], pos[b]
+    key = np.stack([np.minimum(pa, pb), np.maximum(pa, pb)], axis=1)
+    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return face, inv.ravel(), count
+
+
+def position_components(vertices, faces, valid=None):
+    """(F,) component label of every face: faces connected across edges matched by position
+    (any number of faces per edge); -1 on faces left out by ``valid``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    face, edge, count = _position_edges(vertices, faces, valid)
+    # a graph of faces and edges: each face-edge slot links its face to its edge
+    n = len(faces) + len(count)
+    graph = coo_matrix((np.ones(len(face)), (face, len(faces) + edge)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    out = np.full(len(faces), -1, np.int64)
+    used = np.unique(face)
+    _, out[used] = np.unique(label[used], return_inverse=True)
+    return out
+
+
+def position_topology(vertices, faces, valid=None):
+    """The topology of a mesh by *position*: vertices with bit-identical coordinates are one
+    vertex, whatever their normals or texture coordinates (UV seams, split corners and the
+    fold repair's split corners are not boundaries).
+
+    Returns a dict: ``edges``, ``boundary`` (used by one face), ``interior`` (two),
+    ``non_manifold`` (three or more), ``components`` (faces connected across edges, any
+    number of faces per edge) and ``closed`` (no boundary and no non-manifold edge: every
+    edge used by exactly two faces, trimesh's ``is_watertight``)."""
+    _, _, count = _position_edges(vertices, faces, valid)
+    label = position_components(vertices, faces, valid)
+    topo = {"edges": int(len(count)), "boundary": int(np.sum(count == 1)),
+            "interior": int(np.sum(count == 2)), "non_manifold": int(np.sum(count > 2)),
+            "components": int(label.max() + 1)}
+    topo["closed"] = topo["boundary"] == 0 and topo["non_manifold"] == 0
+    return topo
