@@ -385,7 +385,10 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     if not derivatives:
         return r, None, None
 
-    # dt/db = -(dF/db at fixed t) / (dF/dt).
+    # dt/db = -(dF/db at fixed t) / (dF/dt). Q once more, as a jet in b at the root: the
+    # Newton loop above carries derivatives in t only (scalars, per step), this one
+    # derivatives in b only (once). One function for both would need jets of second order
+    # in (t, b) in every Newton step, for nothing the loop uses.
     def q_jet(m, rho, vx, t):
         _, ic, nx, sq, T, H = corner[m]
         vt = vx[0] + vx[1] * t

@@ -203,8 +203,11 @@ def check_bound(m, tess, max_error, seed=0):
     hit = m.intersect(v + off * n, -n, 0.0, 2 * off)
     assert np.all(hit.mask)
     # At a crease the ray may meet the other side (at the same point) at a grazing angle,
-    # where a root's error along the ray grows like 1 / |cos|.
-    cos = np.maximum(np.abs(np.einsum("ij,ij->i", hit.normal, n)), 0.01)
+    # where a root's error along the ray grows like 1 / |cos|: a point within 1e-9 diag of
+    # the surface lies up to that over |cos| along the ray from the exact root (no floor on
+    # |cos|: a ray tangent to a patch at a vertex, |cos| ~ 1e-9, may be hit 1e-7 diag off
+    # along itself and still within 1e-16 of the surface).
+    cos = np.maximum(np.abs(np.einsum("ij,ij->i", hit.normal, n)), 1e-300)
     assert np.all(np.abs(hit.t - off) <= 1e-9 * diag / cos)
     return parametric.max(), closest.max(), back.max()
 
