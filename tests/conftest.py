@@ -46,12 +46,18 @@ def teapot():
     return sphere_patch.PatchMesh.load(mesh_path("teapot.obj"))
 
 
+def icosphere_ply(folder, subdivisions):
+    """Write the icosphere of ``subdivisions`` with exact (radial) normals as a PLY in
+    ``folder``; its path."""
+    import trimesh
+
+    v, f, n = icosphere(subdivisions)
+    path = str(folder / f"ico{subdivisions}.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    return path
+
+
 @pytest.fixture(scope="session")
 def ico_file(tmp_path_factory):
     """A PLY of the 320-face icosphere with exact (radial) normals."""
-    import trimesh
-
-    v, f, n = icosphere(2)
-    path = str(tmp_path_factory.mktemp("ico") / "ico.ply")
-    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
-    return path
+    return icosphere_ply(tmp_path_factory.mktemp("ico"), 2)

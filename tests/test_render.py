@@ -167,24 +167,6 @@ def test_every_scene_loads_and_renders_finite(scene_file):
     assert len(shapes) == 1
 
 
-def as_tessellated_under_path(scene_file, folder):
-    """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
-    diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
-    text = open(scene_file, encoding="utf-8").read()
-    for old, new in (('<integrator type="spherepatch_path">', '<integrator type="path">'),
-                     ('<string name="shading" value="$shading"/>', ''),
-                     ('<shape type="spherepatch">', '<shape type="spherepatch">\n<string '
-                      'name="mode" value="tessellated"/><float name="max_error_rel" value="1e-3"/>')):
-        assert text.count(old) == 1, (scene_file, old)
-        text = text.replace(old, new)
-    out = os.path.join(folder, os.path.basename(scene_file))
-    if not os.path.exists(os.path.join(folder, "meshes")):
-        os.symlink(os.path.join(ROOT, "scenes", "meshes"), os.path.join(folder, "meshes"))
-    with open(out, "w", encoding="utf-8") as f:
-        f.write(text)
-    return out
-
-
 @pytest.mark.parametrize("name", ["torus.xml"])
 def test_scene_renders_as_its_tessellation_under_path(name, tmp_path):
     """A shipped scene, per block within noise of the same scene with the shape tessellated

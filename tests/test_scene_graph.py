@@ -16,7 +16,7 @@ from sphere_patch.properties import PropertyError
 from sphere_patch.render import load_scene, render_pass
 from sphere_patch.shape import SceneError
 
-from conftest import icosphere, mesh_path
+from conftest import icosphere, icosphere_ply, mesh_path
 from helpers import studio_scene
 
 mi = pytest.importorskip("mitsuba")
@@ -35,10 +35,7 @@ def variant():
 @pytest.fixture(scope="module")
 def ico80(tmp_path_factory):
     """An 80-face icosphere with exact normals (PLY)."""
-    v, f, n = icosphere(1)
-    path = str(tmp_path_factory.mktemp("ico80") / "ico80.ply")
-    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
-    return path
+    return icosphere_ply(tmp_path_factory.mktemp("ico80"), 1)
 
 
 def load_error_of(load, *args):
