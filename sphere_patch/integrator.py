@@ -117,12 +117,16 @@ def make_integrator_class(shape_class):
                 active_em &= ~smooth.ray_test(shadow, active_em, here)
                 wo = si.to_local(ds.d)
                 bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+                # (polarized variants: the BSDF's Mueller matrix from its local Stokes frames
+                # into the world's, as in Mitsuba's path; the identity otherwise)
+                bsdf_val = si.to_world_mueller(bsdf_val, -wo, si.wi)
                 mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))
                 L += dr.select(active_em, beta * mis_em * bsdf_val * em_weight, 0.0)
 
                 # ------------------------- BSDF sampling --------------------------
                 bs, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(),
                                               active_next)
+                bsdf_weight = si.to_world_mueller(bsdf_weight, -bs.wo, si.wi)
                 ray = si.spawn_ray(si.to_world(bs.wo))
                 departure = here
                 eta *= bs.eta

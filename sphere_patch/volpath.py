@@ -49,6 +49,13 @@ def index_spectrum(spec, idx):
     return m
 
 
+def mueller(spec):
+    """An unpolarized spectrum (a medium's coefficients, a transmittance) as a factor of the
+    throughput: the depolarizer in polarized variants, where the throughput is a Mueller
+    matrix (C++ converts implicitly; Python does not), the spectrum itself otherwise."""
+    return mi.depolarizer(spec) if mi.is_polarized else spec
+
+
 def make_volpath_class(base):
     """The integrator class for the current Mitsuba variant; ``base`` provides the
     constructor's shared parameters (:func:`sphere_patch.integrator.make_integrator_class`)."""
@@ -119,7 +126,7 @@ def make_volpath_class(base):
                 mei.t[active_medium & (si.t < mei.t)] = dr.inf
                 tr, free_flight_pdf = medium.transmittance_eval_pdf(mei, si, is_spectral)
                 tr_pdf = index_spectrum(free_flight_pdf, channel)
-                throughput[is_spectral] *= dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
+                throughput[is_spectral] *= mueller(dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0))
 
                 escaped_medium = active_medium & ~mei.is_valid()
                 active_medium &= mei.is_valid()
@@ -129,7 +136,7 @@ def make_volpath_class(base):
                     index_spectrum(mei.sigma_t, channel) / index_spectrum(mei.combined_extinction, channel))
                 act_null_scatter = null_scatter & active_medium
                 act_medium_scatter = ~act_null_scatter & active_medium
-                throughput[is_spectral & act_null_scatter] *= (
+                throughput[is_spectral & act_null_scatter] *= mueller(
                     mei.sigma_n * index_spectrum(mei.combined_extinction, channel)
                     / index_spectrum(mei.sigma_n, channel))
                 depth[act_medium_scatter] += 1
@@ -144,10 +151,10 @@ def make_volpath_class(base):
                 si.t[act_null_scatter] = si.t - mei.t
                 departure = dr.select(act_null_scatter, smooth.nowhere(), departure)
 
-                throughput[is_spectral & act_medium_scatter] *= (
+                throughput[is_spectral & act_medium_scatter] *= mueller(
                     mei.sigma_s * index_spectrum(mei.combined_extinction, channel)
                     / index_spectrum(mei.sigma_t, channel))
-                throughput[not_spectral & act_medium_scatter] *= mei.sigma_s / mei.sigma_t
+                throughput[not_spectral & act_medium_scatter] *= mueller(mei.sigma_s / mei.sigma_t)
 
                 phase = mei.medium.phase_function()
                 sample_emitters = mei.medium.use_emitter_sampling()
@@ -192,6 +199,9 @@ def make_volpath_class(base):
                 phase_val, phase_pdf = phase.eval_pdf(phase_ctx, mei, ds.d, active_e_medium)
                 wo = si.to_local(ds.d)
                 bsdf_val, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, active_e_surface)
+                # (polarized variants: Mueller matrices into the world's Stokes frames, as in
+                # Mitsuba's volpath; the identity otherwise)
+                bsdf_val = si.to_world_mueller(bsdf_val, -wo, si.wi)
                 value = dr.select(active_e_surface, bsdf_val, phase_val)
                 pdf = dr.select(ds.delta, 0.0, dr.select(active_e_surface, bsdf_pdf, phase_pdf))
                 result[active_e] += throughput * value * mis_weight(ds.pdf, pdf) * emitted
@@ -211,6 +221,7 @@ def make_volpath_class(base):
                 # ---------------------- BSDF sampling -----------------------
                 bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(active_surface),
                                               sampler.next_2d(active_surface), active_surface)
+                bsdf_weight = si.to_world_mueller(bsdf_weight, -bs.wo, si.wi)
                 throughput[active_surface] *= bsdf_weight
                 eta[active_surface] *= bs.eta
                 ray[active_surface] = si.spawn_ray(si.to_world(bs.wo))
@@ -285,7 +296,7 @@ def make_volpath_class(base):
                 free_flight_pdf = dr.select((si_n.t < m.t) | (m.t > remaining_dist), tr,
                                             tr * m.combined_extinction)
                 tr_pdf = index_spectrum(free_flight_pdf, channel)
-                transmittance[is_spectral] *= dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0)
+                transmittance[is_spectral] *= mueller(dr.select(tr_pdf > 0.0, tr / tr_pdf, 0.0))
 
                 # exceeding the segment by medium sampling
                 total_dist[active_medium & (m.t > remaining_dist) & m.is_valid()] = ds.dist
@@ -300,8 +311,8 @@ def make_volpath_class(base):
                 ray.o[active_medium] = m.p
                 departure = dr.select(active_medium, smooth.nowhere(), departure)
                 si_n.t[active_medium] = si_n.t - m.t
-                transmittance[is_spectral] *= m.sigma_n
-                transmittance[not_spectral] *= m.sigma_n / m.combined_extinction
+                transmittance[is_spectral] *= mueller(m.sigma_n)
+                transmittance[not_spectral] *= mueller(m.sigma_n / m.combined_extinction)
 
                 # surfaces on the way: null-BSDF ones let light through
                 intersect = active_surface & needs_intersection
@@ -314,7 +325,8 @@ def make_volpath_class(base):
 
                 active_surface &= si_n.is_valid() & active & ~active_medium
                 bsdf = si_n.bsdf(ray)
-                transmittance[active_surface] *= bsdf.eval_null_transmission(si_n, active_surface)
+                transmittance[active_surface] *= si_n.to_world_mueller(
+                    bsdf.eval_null_transmission(si_n, active_surface), si_n.wi, si_n.wi)
 
                 ray[active_surface] = si_n.spawn_ray(ray.d)
                 departure = dr.select(active_surface, here_n, departure)
