@@ -134,20 +134,23 @@ def make_aov_class():
             if not develop:
                 return mi.TensorXf()
             film = sensor.film()
-            # The raw film: the base channels (R, G, B[, A]), the weight W, then ours in
-            # aov_names() order; developing divides by W (0 where no sample landed).
+            # The raw film: the colour channels (R, G, B[, A]), the weight W, then ours in
+            # aov_names() order; developing divides by W (0 where no sample landed). Ours are
+            # counted from the end: in mono variants the raw film still holds R, G, B while
+            # base_channels_count() is 1 (the developed image's Y).
             raw = film.develop(raw=True)
             base = film.base_channels_count()
-            channel = {name: base + 1 + k for k, name in enumerate(self.names)}
+            h, w, c = raw.shape
+            first = c - len(self.names)        # our first channel; W is the one before
+            channel = {name: first + k for k, name in enumerate(self.names)}
             keep = []
             for name, it in zip(self.nested_names, self.nested):
                 keep += [channel[f"{name}.{c}"] for c in "RGBA"[:base]]
                 keep += [channel[f"{name}.{a}"] for a in it.aov_names()]
             for name, kind in self.types:
                 keep += [channel[f"{name}.{c}"] for c in AOV_TYPES[kind]]
-            h, w, c = raw.shape
             pixel = dr.arange(mi.UInt32, h * w)
-            weight = dr.gather(mi.Float, raw.array, pixel * c + base)
+            weight = dr.gather(mi.Float, raw.array, pixel * c + first - 1)
             index = dr.tile(mi.UInt32(keep), h * w) + dr.repeat(pixel, len(keep)) * c
             inv = dr.repeat(dr.select(weight != 0, dr.rcp(weight), 0.0), len(keep))
             out = mi.TensorXf(dr.gather(mi.Float, raw.array, index) * inv, (h, w, len(keep)))

@@ -77,6 +77,25 @@ def camera(scene):
     return m[:3, 3]
 
 
+def tolerances(ours_scene):
+    """(D, RESIDUAL, the depth bound) of the module docstring for the exact shape of
+    ``ours_scene``."""
+    shape = next(s for s in ours_scene.shapes() if sp.shape.is_exact(s))
+    D = float(shape.hulls.diameter.max())
+    residual = 0.01 * np.sqrt(EPS) * D + 16 * EPS * SCALE
+    ref_err = 8 * EPS * SCALE
+    return D, residual, (residual + ref_err) / COS_MIN
+
+
+def inner_pixels(ref, ref_scene):
+    """Pixels where the reference's camera ray meets the sphere at |cos| > COS_MIN (``ref``:
+    its channels, with ``dd``, ``pp`` and ``gn``)."""
+    view = ref["pp"] - camera(ref_scene)
+    view /= np.maximum(np.linalg.norm(view, axis=-1, keepdims=True), 1e-30)
+    cos = np.abs(np.einsum("hwk,hwk->hw", view, ref["gn"]))
+    return (ref["dd"][..., 0] > 0) & (cos > COS_MIN)
+
+
 @pytest.fixture(scope="module")
 def pair(ico_file):
     return render_pair(ico_file)
@@ -95,19 +114,11 @@ def test_geometry_aovs_equal_the_analytic_sphere(pair):
     1e-4) already exceeds the depth tolerance at the centre."""
     ours, ref, ours_scene, ref_scene = pair
     a, b = channels(ours_scene, ours), channels(ref_scene, ref)
-    shape = next(s for s in ours_scene.shapes() if sp.shape.is_exact(s))
-    D = float(shape.hulls.diameter.max())
-    residual = 0.01 * np.sqrt(EPS) * D + 16 * EPS * SCALE
-    ref_err = 8 * EPS * SCALE
-    t_tol = (residual + ref_err) / COS_MIN
+    D, residual, t_tol = tolerances(ours_scene)
     n_tol = t_tol + residual + 16 * EPS * SCALE / D
 
     hit_a, hit_b = a["dd"][..., 0] > 0, b["dd"][..., 0] > 0
-    cam = camera(ref_scene)
-    view = b["pp"] - cam
-    view /= np.maximum(np.linalg.norm(view, axis=-1, keepdims=True), 1e-30)
-    cos = np.abs(np.einsum("hwk,hwk->hw", view, b["gn"]))
-    inner = hit_b & (cos > COS_MIN)
+    inner = inner_pixels(b, ref_scene)
     assert inner.sum() > 500                                     # the sphere fills the view
     assert np.array_equal(hit_a[inner], hit_b[inner])
     # away from the silhouette on the outside too: misses agree
@@ -223,3 +234,30 @@ def test_spectral_colour_channels_as_in_aov(ico_file):
     x, y = ours[..., :3][hit], ref[..., :3][hit]
     se = np.sqrt(x.var(0) / len(x) + y.var(0) / len(y))
     assert np.all(np.abs(x.mean(0) - y.mean(0)) < 5 * se)
+
+
+@pytest.mark.parametrize("variant_name", ["llvm_ad_mono", "llvm_ad_mono_polarized"])
+def test_mono_variants_as_in_aov(ico_file, variant_name):
+    """Mono variants: the image holds the nested integrator's luminance, then the AOVs, in
+    aov's layout (the raw film keeps R, G, B there while base_channels_count() is 1; reading
+    our channels from that count gave the weight and alpha in place of the depth). Depth per
+    pixel as on the analytic sphere within the module's float32 bound."""
+    mi.set_variant(variant_name)
+    try:
+        def scene(kind, integrator, nested):
+            obj = ({"type": "sphere", "bsdf": BSDF} if kind == "sphere" else
+                   {"type": "spherepatch", "filename": ico_file, "bsdf": BSDF})
+            return studio_scene(obj, {"type": integrator, "aovs": "dd:depth,pp:position,gn:geo_normal",
+                                      "img": {"type": nested, "max_depth": 4}}, floor=False)
+        ref_scene = scene("sphere", "aov", "path")
+        ours_scene = scene("patch", "spherepatch_aov", "spherepatch_path")
+        ref = np.array(mi.render(ref_scene, spp=1, seed=3))
+        ours = np.array(mi.render(ours_scene, spp=1, seed=3))
+        assert ours.shape == ref.shape == (48, 64, 8)
+        assert ours_scene.integrator().aov_names() == ref_scene.integrator().aov_names()
+        a, b = channels(ours_scene, ours), channels(ref_scene, ref)
+        inner = inner_pixels(b, ref_scene)
+        assert inner.sum() > 500
+        assert np.abs(a["dd"] - b["dd"])[inner].max() <= tolerances(ours_scene)[2]
+    finally:
+        mi.set_variant("llvm_ad_rgb")
