@@ -80,6 +80,9 @@ def make_integrator_class(shape_class):
         # ---- the path tracer ----------------------------------------------------------
         @dr.syntax
         def sample(self, scene, sampler, ray, medium=None, active=True):
+            if dr.hint(self.max_depth == 0, mode="scalar"):
+                # as path: nothing, not even the emitters in view, and alpha 0
+                return mi.Spectrum(0.0), mi.Bool(False), []
             smooth = self.smooth(scene)
             bsdf_ctx = mi.BSDFContext()
             max_depth = self.max_depth if self.max_depth >= 0 else 2 ** 31 - 1

@@ -135,6 +135,30 @@ def test_hide_emitters_and_alpha_as_in_path(hide, ico_file):
         assert np.all(ours[..., 3] == 1) and np.all(ref[..., 3] == 1)
 
 
+@pytest.mark.parametrize("ours, theirs", [("spherepatch_path", "path"),
+                                          ("spherepatch_volpath", "volpath")])
+@pytest.mark.parametrize("depth", [0, 1])
+def test_shallow_max_depth_as_in_mitsuba(ours, theirs, depth, ico_file):
+    """max_depth 0 and 1 as Mitsuba's integrators give them, colour and alpha, per pixel (the
+    same camera rays at equal seeds; at depth 1 only emitters are seen, by the camera rays
+    alone, so the two images differ only where a silhouette ray parts).
+    path returns nothing at depth 0, not even the emitters in view, alpha 0; volpath the same
+    image with alpha 1."""
+    bsdf = {"type": "diffuse"}
+    def render(kind, integrator):
+        obj = ({"type": "spherepatch", "filename": ico_file, "bsdf": bsdf} if kind == "patch"
+               else {"type": "sphere", "bsdf": bsdf})
+        scene = studio_scene(obj, {"type": integrator, "max_depth": depth}, pixel_format="rgba")
+        return np.array(mi.render(scene, spp=4, seed=5))
+    a, b = render("patch", ours), render("sphere", theirs)
+    if depth == 0:
+        assert np.all(a[..., :3] == 0) and np.array_equal(a, b)
+    else:
+        assert a[..., :3].max() > 0
+        # (the sphere's silhouette partly covers about 60 of the 3072 pixels: 59 at 1024 spp)
+        assert (np.abs(a - b).max(axis=-1) > 1e-5).sum() <= 60
+
+
 def as_tessellated_under_path(scene_file, folder):
     """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
     diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
