@@ -30,6 +30,23 @@ def scene_parameters(path):
     return set(re.findall(r'<default\s+name="([^"]+)"', text))
 
 
+def set_variant(variant):
+    """``mi.set_variant``, failing with a message that names the variant and what to do (a
+    CUDA variant on a machine without a CUDA device fails inside Dr.Jit otherwise)."""
+    import mitsuba as mi
+
+    if variant not in mi.variants():
+        raise SpherePatchError(f"unknown Mitsuba variant {variant!r}; this Mitsuba has "
+                               f"{', '.join(mi.variants())}")
+    try:
+        mi.set_variant(variant)
+    except (ImportError, RuntimeError) as exc:
+        backend = "a CUDA device and driver" if variant.startswith("cuda") else "its backend"
+        raise SpherePatchError(f"Mitsuba variant {variant!r} cannot be used here: it needs "
+                               f"{backend} ({str(exc).splitlines()[0]}); llvm_ad_rgb runs on "
+                               "the CPU") from exc
+
+
 def load_scene(path, variant="llvm_ad_rgb", spp=None, resolution=None, **params):
     """Load an XML scene with sphere_patch's plugins, overriding declared defaults.
 
@@ -42,7 +59,7 @@ def load_scene(path, variant="llvm_ad_rgb", spp=None, resolution=None, **params)
 
     from . import plugins
 
-    mi.set_variant(variant)
+    set_variant(variant)
     plugins.register()
     declared = scene_parameters(path)
     kwargs = {k: str(v) for k, v in params.items() if v is not None}
@@ -162,6 +179,42 @@ def pass_task(spec, spp, seed, shipped=None):
 def scene_spp_task(spec, shipped=None):
     """Task: the samples per pixel the scene's sampler asks for."""
     return int(spec.load(shipped).sensors()[0].sampler().sample_count())
+
+
+def scene_channels_task(spec, shipped=None):
+    """Task: what names the channels of the scene's image (:func:`image_channels`): whether
+    the variant is monochromatic, whether the film has alpha, the integrator's AOV names."""
+    import mitsuba as mi
+
+    scene = spec.load(shipped)
+    film = scene.sensors()[0].film()
+    alpha = bool(mi.has_flag(film.flags(), mi.FilmFlags.Alpha))
+    return mi.is_monochromatic, alpha, list(scene.integrator().aov_names())
+
+
+def image_channels(mono, alpha, aov_names, count):
+    """Names of the ``count`` channels of the image that ``mi.render`` returns.
+
+    A plain integrator's image is the film's base channels, ``Y`` (mono variants, which drop
+    alpha) or ``R, G, B`` [``A``], then its AOVs. An ``aov`` integrator's (Mitsuba's, or
+    ``spherepatch_aov``) is, per nested integrator ``X``, as many of ``X.R, X.G, X.B, X.A``
+    as the film has base channels (``X.Y`` in mono), then the AOV types. The two layouts
+    never have the same length, so ``count`` tells them apart; None if neither fits."""
+    base = ["Y"] if mono else ["R", "G", "B"] + (["A"] if alpha else [])
+    plain = base + list(aov_names)
+    if len(plain) == count:
+        return plain
+    nested = [n[:-2] for n in aov_names if n.endswith(".A")
+              and all(f"{n[:-2]}.{c}" in aov_names for c in "RGB")]
+    kept = []
+    for n in aov_names:
+        x, _, c = n.rpartition(".")
+        if x in nested and c in "RGBA":
+            if "RGBA".index(c) < len(base):
+                kept.append(f"{x}.Y" if mono else n)
+        else:
+            kept.append(n)
+    return kept if len(kept) == count else None
 
 
 class PassSum:
@@ -345,22 +398,40 @@ def render_passes(runner, spec, plan, store=None, fresh=False, progress=True, on
     return total.mean(), time.perf_counter() - t0, first or 0.0, len(todo)
 
 
-def write_exr(path, image, metadata):
-    """RGB(A) float EXR with string metadata, through the OpenEXR package."""
+def write_exr(path, image, metadata, channels=None):
+    """Float EXR with string metadata, through the OpenEXR package: every channel of
+    ``image`` under its name in ``channels`` (default R, G, B[, A]: 3 or 4 channels)."""
     import OpenEXR
 
     image = np.ascontiguousarray(image, dtype=np.float32)
-    name = "RGBA" if image.shape[2] == 4 else "RGB"
+    if channels is None:
+        channels = ["R", "G", "B", "A"][:image.shape[2]]
+    if len(channels) != image.shape[2]:
+        raise SpherePatchError(f"{path}: {image.shape[2]} image channels for the "
+                               f"{len(channels)} names {channels}")
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     header.update({k: str(v) for k, v in metadata.items()})
-    with OpenEXR.File(header, {name: image[:, :, :3] if name == "RGB" else image}) as f:
+    layers = {name: np.ascontiguousarray(image[:, :, k]) for k, name in enumerate(channels)}
+    with OpenEXR.File(header, layers) as f:
         f.write(os.fspath(path))
 
 
+def display_channels(image, names):
+    """The channels of ``image`` a PNG shows: R, G, B (or the nested image's ``X.R, X.G, X.B``,
+    or one grey ``Y``/``X.Y``) where there are such, else the first (or first three)."""
+    for k in range(len(names)):
+        x, _, c = names[k].rpartition(".")
+        if c == "R" and names[k + 1:k + 3] == [f"{x}.G" if x else "G", f"{x}.B" if x else "B"]:
+            return image[..., k:k + 3]
+        if c == "Y" and f"{x}.X" not in names:
+            return image[..., k:k + 1]
+    return image[..., :3] if image.shape[-1] >= 3 else image[..., :1]
+
+
 def srgb8(image):
-    """8-bit sRGB encoding (IEC 61966-2-1) of the linear RGB of ``image`` (..., >= 3),
-    clipped to [0, 1]."""
-    rgb = np.clip(image[..., :3], 0.0, None)
+    """8-bit sRGB encoding (IEC 61966-2-1) of the linear RGB of ``image`` (..., >= 3), or of
+    its one grey channel (..., 1), clipped to [0, 1]."""
+    rgb = np.clip(image[..., :1] if image.shape[-1] == 1 else image[..., :3], 0.0, None)
     srgb = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1 / 2.4) - 0.055)
     return (np.clip(srgb, 0, 1) * 255 + 0.5).astype(np.uint8)
 
@@ -369,7 +440,8 @@ def tonemap_png(path, image):
     """sRGB-encoded 8-bit PNG of the linear image (clipped), through pillow."""
     from PIL import Image
 
-    Image.fromarray(srgb8(image)).save(path)
+    encoded = srgb8(image)
+    Image.fromarray(encoded[..., 0] if encoded.shape[-1] == 1 else encoded).save(path)
 
 
 def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_rgb",
@@ -394,6 +466,7 @@ def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_
     if runner.in_process:
         spec.load(shipped)   # before the clock starts: the passes' time is the render's
     spp_total = int(spp) if spp is not None else runner.call(scene_spp_task, spec, shipped)
+    channels = runner.call(scene_channels_task, spec, shipped)
     plan = PassPlan.of(spp_total, min(passes, spp_total), seed)
     store = PassStore(output, render_state(spec, plan))
     image, seconds, first, rendered = render_passes(runner, spec, plan, store, fresh, progress,
@@ -406,9 +479,14 @@ def render_file(scene_path, output, spp=None, resolution=None, variant="llvm_ad_
             "variant": variant, "seed": plan.seed, "passes": plan.passes,
             "renderer": "sphere-patch spherepatch_path"}
     os.makedirs(os.path.dirname(os.path.abspath(output)) or ".", exist_ok=True)
-    write_exr(output, image, meta)
+    names = image_channels(*channels, image.shape[2])
+    if names is None:
+        names = [f"C{k}" for k in range(image.shape[2])]
+        print(f"warning: {scene_path}: channels of the integrator's image not recognised; "
+              f"written as {names[0]}..{names[-1]}")
+    write_exr(output, image, meta, names)
     png = os.path.splitext(output)[0] + ".png"
-    tonemap_png(png, image)
+    tonemap_png(png, display_channels(image, names))
     store.remove()
     if rendered:
         rate = w * h * plan.spp_pass * rendered / seconds

@@ -27,3 +27,23 @@ def test_missing_file_is_a_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sphere_patch.cli", "info", str(tmp_path / "x.obj")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "x.obj: no such file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_unusable_variant_is_a_clear_error(tmp_path):
+    """An unknown variant, and a CUDA variant where no CUDA device is (each in its own
+    process: a failed CUDA initialisation is not undone), fail with the variant named and no
+    traceback."""
+    import os
+
+    from conftest import ROOT
+
+    scene = os.path.join(ROOT, "scenes", "icosphere.xml")
+    for variant, message in (("llvm_ad_nothing", "unknown Mitsuba variant 'llvm_ad_nothing'"),
+                             ("cuda_ad_rgb", "needs a CUDA device")):
+        r = subprocess.run([sys.executable, "-m", "sphere_patch.cli", "render", scene, "-o",
+                            str(tmp_path / "x.exr"), "--variant", variant, "--spp", "1",
+                            "--resolution", "8x6", "--passes", "1"],
+                           capture_output=True, text=True)
+        if variant.startswith("cuda") and r.returncode == 0:
+            continue                                   # a machine with a CUDA device
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr

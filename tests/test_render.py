@@ -321,6 +321,42 @@ def test_render_command_writes_exr_and_png(tmp_path):
     assert (tmp_path / "ico.png").exists()
 
 
+def test_render_command_writes_every_channel(tmp_path):
+    """An aov scene's EXR holds each channel of the image under Mitsuba's name (the nested
+    image, then the AOVs: they were dropped, all but the first three); a mono variant's holds
+    Y, and its PNG is grey (writing it failed)."""
+    import OpenEXR
+    from PIL import Image
+
+    from sphere_patch.cli import main
+
+    folder = os.path.join(ROOT, "scenes")
+    text = open(os.path.join(folder, "icosphere.xml")).read()
+    text = text.replace('value="meshes/', f'value="{folder}/meshes/')
+    start, end = text.index("<integrator"), text.index("</integrator>") + len("</integrator>")
+    aov = ('<integrator type="spherepatch_aov"><string name="aovs" value="dd:depth,nn:sh_normal"/>'
+           '<integrator type="spherepatch_path" name="img"/></integrator>')
+    scene = tmp_path / "aov.xml"
+    scene.write_text(text[:start] + aov + text[end:])
+    args = ["--spp", "2", "--resolution", "32x24", "--passes", "1"]
+    assert main(["render", str(scene), "-o", str(tmp_path / "aov.exr")] + args) == 0
+    with OpenEXR.File(str(tmp_path / "aov.exr")) as f:
+        channels = {k: np.array(v.pixels) for k, v in f.channels().items()}
+    # (OpenEXR reads the layer img's R, G, B as one array "img")
+    assert sorted(channels) == ["dd.T", "img", "nn.X", "nn.Y", "nn.Z"]
+    depth = channels["dd.T"]
+    assert depth.shape == (24, 32) and depth.max() > 3         # the sphere and the floor
+    # means of two unit normals: at most 1, and near 1 where both samples met one surface
+    # (the sphere's normal turns by ~0.1 rad across a pixel here)
+    length = np.linalg.norm(np.stack([channels[f"nn.{c}"] for c in "XYZ"], axis=-1), axis=-1)
+    assert np.all(length < 1 + 1e-5) and np.median(length) > 0.99
+    mono = tmp_path / "mono.exr"
+    assert main(["render", str(scene), "-o", str(mono), "--variant", "llvm_ad_mono"] + args) == 0
+    with OpenEXR.File(str(mono)) as f:
+        assert sorted(f.channels()) == ["dd.T", "img.Y", "nn.X", "nn.Y", "nn.Z"]
+    assert Image.open(tmp_path / "mono.png").mode == "L"
+
+
 def uv_texture(flip_v=False):
     """A bitmap whose red channel is u and green channel v (blue 0.5): every texture
     coordinate reads back as a colour, so a mirrored, swapped or shifted uv map changes it."""
