@@ -378,6 +378,12 @@ def make_classes(mi):
                     emitter = obj
                 elif isinstance(obj, mi.BSDF):
                     bsdf = obj
+                elif isinstance(obj, mi.Sensor):
+                    # Mitsuba would give it to the scene, sampling rays from the shape's
+                    # (here: the stand-in's flat) surface; ours is never handed over
+                    raise SceneError(f"{where}: a sensor nested in a spherepatch shape "
+                                     f"({name!r}) is not supported; nest it in a mesh, "
+                                     "rectangle or sphere of the same placement")
                 else:
                     continue   # left unqueried: Mitsuba reports it as unreferenced
                 props.mark_queried(name)

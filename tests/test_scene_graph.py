@@ -249,6 +249,17 @@ def test_exact_spherepatch_in_a_shapegroup_is_refused_at_load(ico80, tmp_path):
         mi.load_file(str(xml), parallel=False)
 
 
+@pytest.mark.parametrize("mode", ["exact", "tessellated"])
+def test_a_sensor_nested_in_a_spherepatch_is_refused(ico80, mode):
+    """A Mitsuba shape hands a nested sensor (an irradiancemeter) to the scene; ours is not
+    handed over (the scene had no sensor, or the next one), so it is refused, named."""
+    extra = {} if mode == "exact" else {"mode": "tessellated", "max_error_rel": 1e-3}
+    msg = load_error({"type": "scene", "s": {
+        "type": "spherepatch", "filename": ico80, **extra,
+        "meter": {"type": "irradiancemeter", "film": {"type": "hdrfilm", "width": 1, "height": 1}}}})
+    assert "sensor nested in a spherepatch shape ('meter')" in msg
+
+
 def test_tessellated_spherepatch_in_a_shapegroup_still_loads(ico80):
     scene = mi.load_dict(group_scene(ico80, mode="tessellated", max_error_rel=1e-3))
     lo, hi = np.array(scene.bbox().min), np.array(scene.bbox().max)
