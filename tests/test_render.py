@@ -351,7 +351,10 @@ def test_render_command_writes_every_channel(tmp_path):
     length = np.linalg.norm(np.stack([channels[f"nn.{c}"] for c in "XYZ"], axis=-1), axis=-1)
     assert np.all(length < 1 + 1e-5) and np.median(length) > 0.99
     mono = tmp_path / "mono.exr"
-    assert main(["render", str(scene), "-o", str(mono), "--variant", "llvm_ad_mono"] + args) == 0
+    try:
+        assert main(["render", str(scene), "-o", str(mono), "--variant", "llvm_ad_mono"] + args) == 0
+    finally:
+        mi.set_variant("llvm_ad_rgb")        # the command set the variant of this process
     with OpenEXR.File(str(mono)) as f:
         assert sorted(f.channels()) == ["dd.T", "img.Y", "nn.X", "nn.Y", "nn.Z"]
     assert Image.open(tmp_path / "mono.png").mode == "L"
