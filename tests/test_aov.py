@@ -206,6 +206,17 @@ def test_without_nested_integrators(ico_file):
     assert ours.shape == ref.shape
 
 
+def nested_pair(ico_file, aovs):
+    """(reference, ours) scenes in the current variant: ``aovs`` and a nested image, by aov
+    and path on the analytic sphere, and by ours on the icosphere."""
+    def scene(obj, integrator, nested):
+        return studio_scene(obj, {"type": integrator, "aovs": aovs,
+                                  "img": {"type": nested, "max_depth": 4}}, floor=False)
+    return (scene({"type": "sphere", "bsdf": BSDF}, "aov", "path"),
+            scene({"type": "spherepatch", "filename": ico_file, "bsdf": BSDF},
+                  "spherepatch_aov", "spherepatch_path"))
+
+
 def test_spectral_colour_channels_as_in_aov(ico_file):
     """llvm_ad_spectral: the albedo AOV and the nested image are converted from spectra to
     sRGB as aov converts them (the CIE integral over the sampled wavelengths, normalised by
@@ -215,14 +226,9 @@ def test_spectral_colour_channels_as_in_aov(ico_file):
     within 5 standard errors. Power: a missing normalisation is a factor ~107."""
     mi.set_variant("llvm_ad_spectral")
     try:
-        def scene(kind, integrator, nested):
-            obj = ({"type": "sphere", "bsdf": BSDF} if kind == "sphere" else
-                   {"type": "spherepatch", "filename": ico_file, "bsdf": BSDF})
-            return studio_scene(obj, {"type": integrator, "aovs": "al:albedo,dd:depth",
-                                      "img": {"type": nested, "max_depth": 4}}, floor=False)
-        ref = np.array(mi.render(scene("sphere", "aov", "path"), spp=4, seed=3))
-        ours = np.array(mi.render(scene("patch", "spherepatch_aov", "spherepatch_path"),
-                                  spp=4, seed=3))
+        ref_scene, ours_scene = nested_pair(ico_file, "al:albedo,dd:depth")
+        ref = np.array(mi.render(ref_scene, spp=4, seed=3))
+        ours = np.array(mi.render(ours_scene, spp=4, seed=3))
     finally:
         mi.set_variant("llvm_ad_rgb")
     assert ours.shape == ref.shape
@@ -244,13 +250,7 @@ def test_mono_variants_as_in_aov(ico_file, variant_name):
     pixel as on the analytic sphere within the module's float32 bound."""
     mi.set_variant(variant_name)
     try:
-        def scene(kind, integrator, nested):
-            obj = ({"type": "sphere", "bsdf": BSDF} if kind == "sphere" else
-                   {"type": "spherepatch", "filename": ico_file, "bsdf": BSDF})
-            return studio_scene(obj, {"type": integrator, "aovs": "dd:depth,pp:position,gn:geo_normal",
-                                      "img": {"type": nested, "max_depth": 4}}, floor=False)
-        ref_scene = scene("sphere", "aov", "path")
-        ours_scene = scene("patch", "spherepatch_aov", "spherepatch_path")
+        ref_scene, ours_scene = nested_pair(ico_file, "dd:depth,pp:position,gn:geo_normal")
         ref = np.array(mi.render(ref_scene, spp=1, seed=3))
         ours = np.array(mi.render(ours_scene, spp=1, seed=3))
         assert ours.shape == ref.shape == (48, 64, 8)

@@ -4,15 +4,13 @@ In a polarized variant a BSDF returns a Mueller matrix in its local Stokes frame
 Mitsuba's ``path`` and ``volpath`` rotate it into the world's (``to_world_mueller``) before
 multiplying it into the throughput. Without that rotation two polarizers are combined as if
 their axes were parallel whatever their placement: the crossed pair below lets half the
-light through instead of none."""
+light through instead of none. (Media in a polarized variant: tests/test_volpath.py.)"""
 
 import numpy as np
 import pytest
 
 import sphere_patch as sp
 
-from helpers import T_LIMIT, block_t, passes
-from test_volpath import glass_scene, scattering
 
 mi = pytest.importorskip("mitsuba")
 
@@ -64,15 +62,3 @@ def test_crossed_polarizers_as_mitsuba(ours, theirs):
         assert np.abs(a - b).max() < 1e-5
         assert abs(a.mean() - 0.5 * np.cos(np.radians(angle)) ** 2) < 1e-4
 
-
-def test_glass_sphere_with_a_medium(ico_file):
-    """A dielectric icosphere spherepatch (the sphere exactly) holding a scattering medium
-    renders under spherepatch_volpath as Mitsuba's sphere under volpath, in the polarized
-    variant (unpolarized medium coefficients as depolarizers in the Mueller throughput).
-    Power: clear glass is told apart."""
-    ref = passes(glass_scene("sphere", scattering(), "volpath"), 4, 0)
-    ours = passes(glass_scene("patch", scattering(), "spherepatch_volpath", ico_file), 4, 1000)
-    assert np.all(np.isfinite(ours))
-    assert np.abs(block_t(ours, ref)).max() < T_LIMIT
-    clear = passes(glass_scene("sphere", None, "volpath"), 4, 3000)
-    assert np.abs(block_t(clear, ref)).max() > T_LIMIT

@@ -134,14 +134,18 @@ def test_hide_emitters_and_alpha_as_in_volpath(ico_file):
     assert sky.sum() > 100 and np.all(ours.mean(axis=0)[sky] == 0)
 
 
-def test_spectral_variant(ico_file):
+@pytest.mark.parametrize("variant_name, medium", [("llvm_ad_spectral", absorbing),
+                                                   ("llvm_ad_mono_polarized", scattering)])
+def test_other_variants(ico_file, variant_name, medium):
     """The absorbing glass in llvm_ad_spectral (hero-wavelength free-flight sampling,
-    spectral upsampling of the RGB coefficients) as Mitsuba's volpath renders it. Power:
-    clear glass is told apart."""
-    mi.set_variant("llvm_ad_spectral")
+    spectral upsampling of the RGB coefficients), and the scattering glass in
+    llvm_ad_mono_polarized (the media's unpolarized coefficients as depolarizers in the
+    Mueller throughput: without them it failed inside Dr.Jit), as Mitsuba's volpath renders
+    them. Power: clear glass is told apart."""
+    mi.set_variant(variant_name)
     try:
-        ref = passes(glass_scene("sphere", absorbing(), "volpath"), 4, 0)
-        ours = passes(glass_scene("patch", absorbing(), "spherepatch_volpath", ico_file), 4, 1000)
+        ref = passes(glass_scene("sphere", medium(), "volpath"), 4, 0)
+        ours = passes(glass_scene("patch", medium(), "spherepatch_volpath", ico_file), 4, 1000)
         assert np.all(np.isfinite(ours))
         assert np.abs(block_t(ours, ref)).max() < T_LIMIT
         clear = passes(glass_scene("sphere", None, "volpath"), 4, 3000)
