@@ -24,7 +24,9 @@ stand-in mesh that Mitsuba holds of them.
 Like Mitsuba's ``path``: emitter sampling and BSDF sampling combined by multiple importance
 sampling (power heuristic), Russian roulette on the throughput, any BSDF, emitter, sensor,
 film and sampler. Visibility is tested with the same kernel as the camera rays, so shadows
-are cast by the smooth surface. Area emitters on ``spherepatch`` shapes are refused at load.
+are cast by the smooth surface. Area emitters on ``spherepatch`` shapes emit from the smooth
+surface and are sampled on it by area (:meth:`sphere_patch.query.SmoothScene.sample_emitter_direction`),
+with the same pdf on both sides of the MIS.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ def make_integrator_class(shape_class):
 
                 # ------------------------ direct emission -------------------------
                 ds = mi.DirectionSample3f(scene, si=si, ref=si_prev)
-                em_pdf = scene.pdf_emitter_direction(si_prev, ds, ~bsdf_delta_prev)
+                em_pdf = smooth.pdf_emitter_direction(si_prev, ds, ~bsdf_delta_prev, at=here)
                 mis = mis_weight(bsdf_pdf_prev, em_pdf)
                 # (not `visible = active; visible &= ...`: &= would change `active` in place)
                 visible = active & (depth > 0) if self.hide else active
@@ -111,10 +113,10 @@ def make_integrator_class(shape_class):
 
                 # ------------------------ emitter sampling ------------------------
                 active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
-                ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), False, active_em)
+                # (the visibility test leaves from this patch: `here`)
+                ds, em_weight = smooth.sample_emitter_direction(si, sampler.next_2d(), True,
+                                                                active_em, departure=here)
                 active_em &= ds.pdf != 0.0
-                shadow = si.spawn_ray_to(ds.p)
-                active_em &= ~smooth.ray_test(shadow, active_em, here)
                 wo = si.to_local(ds.d)
                 bsdf_val, bsdf_pdf = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
                 mis_em = dr.select(ds.delta, 1.0, mis_weight(ds.pdf, bsdf_pdf))

@@ -31,7 +31,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import sheets
+from . import emission, sheets
 from .intersect import Origin, trace
 from .patchset import PatchSet, build_patch_set, hull_scene, local_frame_origin, patch_arrays
 from .records import INTERNAL, INVALID
@@ -47,6 +47,11 @@ class SceneGeometry:
     patch_shape: object     # UInt32 per patch: its shape index
     patch_offset: object    # UInt32 per shape: its first row of the scene's table
     corner_uv: object       # Float per patch x 6
+    emitting: list = dataclasses.field(default_factory=list)  # emission.EmittingShape each
+    patch_pmf: object = None           # Float per patch: P(f) within its emitting shape, or 0
+    shape_emitter_pmf: object = None   # Float per shape: Mitsuba's pmf of choosing its emitter
+    emitter_slot: object = None        # UInt32 per scene emitter: its index in ``emitting``,
+                                       # INVALID for emitters not on a smooth shape
 
 
 def scene_geometry(scene, shape_class):
@@ -101,10 +106,29 @@ def scene_geometry(scene, shape_class):
     ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch,
                          hull_scene(hull_list), max(s.hulls.diameter.max() for s in shapes),
                          mi.Float, blockers, frame, shape_count=len(shapes))
-    return SceneGeometry(ps=ps, shapes=shapes,
-                         patch_shape=pooled(mi.UInt32(np.concatenate(shape_idx))),
-                         patch_offset=mi.UInt32(np.array(offsets, np.uint32)),
-                         corner_uv=pooled(mi.Float(np.concatenate(uvs).ravel())))
+    geo = SceneGeometry(ps=ps, shapes=shapes,
+                        patch_shape=pooled(mi.UInt32(np.concatenate(shape_idx))),
+                        patch_offset=mi.UInt32(np.array(offsets, np.uint32)),
+                        corner_uv=pooled(mi.Float(np.concatenate(uvs).ravel())))
+    emitting, pmf = emission.emitting_shapes(scene, shapes, offsets, mi)
+    if emitting:
+        # Mitsuba's probability of choosing each emitter (uniform, or by sampling_weight)
+        count = len(scene.emitters())
+        # (uniform choice: a literal of width 1, hence the zeros of full width)
+        choice = np.array(scene.pdf_emitter(mi.UInt32(np.arange(count, dtype=np.uint32)))
+                          + dr.zeros(mi.Float, count))
+        per_shape = np.zeros(len(shapes))
+        slot = np.full(count, INVALID, np.uint32)
+        diameter = np.array(ps.diameter, np.float64)
+        for j, em in enumerate(emitting):
+            per_shape[em.shape] = choice[em.index] if count > 1 else 1.0
+            slot[em.index] = j
+            em.diameter = float(diameter[em.first:em.first + shapes[em.shape].patch_mesh.face_count].max())
+        geo.emitting = emitting
+        geo.patch_pmf = pooled(mi.Float(pmf))
+        geo.shape_emitter_pmf = mi.Float(per_shape)
+        geo.emitter_slot = mi.UInt32(slot)
+    return geo
 
 
 class SmoothScene:
@@ -172,24 +196,30 @@ class SmoothScene:
 
     def _patch_interaction(self, ray, res, active):
         """The surface interaction at kernel hits on patches (as Mitsuba fills a mesh's)."""
-        geo = self.geometry
-        patch_id = res.patch
-        b1, b2 = res.b1, res.b2
-        b3 = 1.0 - b1 - b2
-        p, t1, t2 = mi.Point3f(res.point), mi.Vector3f(res.dr1), mi.Vector3f(res.dr2)
+        t1, t2 = mi.Vector3f(res.dr1), mi.Vector3f(res.dr2)
         if self.exact_jet:
-            _, t1, t2 = geo.ps.table.fetch(patch_id, active).jet(b1, b2)
+            _, t1, t2 = self.geometry.ps.table.fetch(res.patch, active).jet(res.b1, res.b2)
             t1, t2 = mi.Vector3f(t1), mi.Vector3f(t2)
+        si = self._interaction(res.patch, res.b1, res.b2, mi.Point3f(res.point), t1, t2,
+                               ray.d, ray.time, ray.wavelengths, active)
+        si.t = dr.select(active, res.t, dr.inf)
+        return si
+
+    def _interaction(self, patch_id, b1, b2, p, t1, t2, d, time, wavelengths, active):
+        """The surface interaction at the point ``p`` = r_s(b1, b2) of patch ``patch_id``
+        (world coordinates) with tangents ``t1``, ``t2``, seen along direction ``d``; ``t``
+        left unset."""
+        geo = self.geometry
+        b3 = 1.0 - b1 - b2
         n = dr.cross(t1, t2)
         length = dr.norm(n)
         # tangents parallel (a fold of the surface): face the ray
-        n = dr.select(length > 0, n / dr.select(length > 0, length, 1.0), -ray.d)
+        n = dr.select(length > 0, n / dr.select(length > 0, length, 1.0), -d)
         si = dr.zeros(mi.SurfaceInteraction3f)
-        si.t = dr.select(active, res.t, dr.inf)
         si.p = p
         si.n = n
-        si.time = ray.time
-        si.wavelengths = ray.wavelengths
+        si.time = time
+        si.wavelengths = wavelengths
         idx = dr.gather(mi.UInt32, geo.patch_shape, patch_id, active)
         # the face of the shape's own mesh, as Mitsuba numbers a mesh's triangles
         si.prim_index = patch_id - dr.gather(mi.UInt32, geo.patch_offset, idx, active)
@@ -212,12 +242,169 @@ class SmoothScene:
             sh = n
         si.sh_frame = mi.Frame3f(sh)
         si.initialize_sh_frame()
-        si.wi = si.to_local(-ray.d)
+        si.wi = si.to_local(-d)
         shape_ptr = dr.zeros(mi.ShapePtr)
         for k, shape in enumerate(geo.shapes):
             shape_ptr = dr.select(idx == k, mi.ShapePtr(shape), shape_ptr)
         si.shape = shape_ptr
         return si
+
+    # ---- emitters ----------------------------------------------------------------------
+    def sample_emitter_direction(self, ref, sample, test_visibility=False, active=True,
+                                 departure=None):
+        """``(ds, weight)`` as Mitsuba's ``scene.sample_emitter_direction``: one of the
+        scene's emitters chosen as Mitsuba chooses it (``scene.sample_emitter``: uniformly,
+        or by ``sampling_weight``), then a direction towards it from ``ref``; ``weight`` is
+        the emitted radiance over the pdf (solid angle, the choice included), zero where the
+        emitter faces away. Emitters on exact-mode ``spherepatch`` shapes are sampled on the
+        smooth surface by area (:mod:`sphere_patch.emission`), never by the stand-in mesh
+        Mitsuba holds of them; the others by Mitsuba. ``test_visibility``: zero (weight and
+        pdf) where the smooth scene blocks the segment (:meth:`spawn_ray_to`); ``departure``:
+        where ``ref`` lies on a patch (from :meth:`ray_intersect`)."""
+        active = mi.Bool(active)
+        geo = self.geometry
+        if geo is None or not geo.emitting:
+            ds, weight = self.scene.sample_emitter_direction(ref, sample, False, active)
+        else:
+            ds, weight = self._sample_emitters(ref, sample, active)
+        if test_visibility:
+            visible = active & (ds.pdf != 0.0)
+            occluded = self.ray_test(self.spawn_ray_to(ref, ds, visible), visible, departure)
+            weight[occluded] = 0.0
+            ds.pdf[occluded] = 0.0
+        return ds, weight
+
+    def pdf_emitter_direction(self, ref, ds, active=True, at=None):
+        """The pdf (solid angle at ``ref``, the emitter's choice included) with which
+        :meth:`sample_emitter_direction` draws ``ds``, a direction sample made from a
+        surface interaction that :meth:`ray_intersect` returned; ``at``: the departure
+        returned with it (where it lies on a patch: the smooth emitters' pdf needs the
+        barycentrics), required in a scene with emitting smooth shapes."""
+        active = mi.Bool(active)
+        geo = self.geometry
+        if geo is None or not geo.emitting:
+            return self.scene.pdf_emitter_direction(ref, ds, active)
+        if at is None:
+            raise ValueError("pdf_emitter_direction: this scene has emitting spherepatch "
+                             "shapes; pass at=, the departure of the interaction")
+        on_patch = active & (at.patch != INVALID)
+        on_patch &= dr.gather(mi.Float, geo.patch_pmf, at.patch, on_patch) > 0.0
+        pdf = self.scene.pdf_emitter_direction(ref, ds, active & ~on_patch)
+        patch = geo.ps.table.fetch(at.patch, on_patch)
+        *_, J = emission.surface_element(patch, at.b1, at.b2)
+        return dr.select(on_patch, self._patch_pdf(at.patch, J, ds, on_patch), pdf)
+
+    def spawn_ray_to(self, ref, ds, active=True):
+        """The shadow ray from ``ref`` to the emitter sample ``ds`` (``ref.spawn_ray_to``),
+        stopping short of a sample on a smooth patch by :meth:`_shadow_margin`, so that the
+        kernel's root at the sample (float32, on the ray only to within its acceptance
+        tolerance) does not block it."""
+        ray = ref.spawn_ray_to(ds.p)
+        geo = self.geometry
+        if geo is None or not geo.emitting:
+            return ray
+        on_patch = mi.Bool(False)
+        diameter = mi.Float(0.0)
+        for em in geo.emitting:
+            mine = mi.Bool(active) & (ds.emitter == mi.EmitterPtr(em.emitter))
+            on_patch |= mine
+            diameter = dr.select(mine, em.diameter, diameter)
+        margin = self._shadow_margin(ray.o, ds, diameter)
+        ray.maxt = dr.select(on_patch, dr.maximum(ray.maxt - margin, 0.5 * ray.maxt), ray.maxt)
+        return ray
+
+    def _shadow_margin(self, o, ds, diameter):
+        """How far before a sample ``ds`` on a patch (of diameter at most ``diameter``) a
+        shadow ray from ``o`` must stop.
+
+        The kernel accepts a root r within delta = 0.01 sqrt(eps) D + 16 eps s of the ray
+        (``intersect.newton_patch``'s acceptance; eps the float32 epsilon, s the largest
+        coordinate of the ray's origin and r in the prisms' frame) and reports t, the
+        projection of r on the ray. The sample lies on the surface to within the rounding
+        of r_s in float32 (a few eps s) and of its world position (eps |p| per coordinate,
+        under 16 eps |p|). Two surface points within delta' of one ray, where the surface
+        crosses the ray at |cos| = c, lie within delta' / c of each other along it (the
+        surface locally a plane; curvature enters at second order). So the root at the
+        sample lies within (delta + 16 eps |p|) / c of ds.dist: the margin is twice that.
+        Where that exceeds half the distance (c below ~1e-5 for a unit scene), the ray stops
+        at half way (the sample then counts as occluded by its own surface if the root
+        there falls short: a sliver of grazing directions weighted by c, ~1e-5 of the
+        light)."""
+        geo = self.geometry
+        eps = dr.epsilon(mi.Float)
+        frame = mi.Vector3f(*map(float, geo.ps.frame_origin))
+        s_local = dr.maximum(dr.max(dr.abs(ds.p - frame)), dr.max(dr.abs(o - frame)))
+        delta = 0.01 * dr.sqrt(eps) * diameter + 16.0 * eps * (s_local + dr.max(dr.abs(ds.p)))
+        c = dr.abs(dr.dot(ds.d, ds.n))
+        return dr.select(c > 0, 2.0 * delta / dr.select(c > 0, c, 1.0), dr.inf)
+
+    def _sample_emitters(self, ref, sample, active):
+        """Mitsuba's emitter choice, then its own sampling or ours on the smooth ones."""
+        scene, geo = self.scene, self.geometry
+        many = len(scene.emitters()) > 1
+        if many:
+            index, choice_weight, x = scene.sample_emitter(sample.x, active)
+        else:   # Mitsuba's single-emitter branch: the sample is used as it is
+            index, choice_weight, x = mi.UInt32(0), mi.Float(1.0), mi.Float(sample.x)
+        sample = mi.Point2f(x, sample.y)
+        slot = dr.gather(mi.UInt32, geo.emitter_slot, index, active)
+        on_patch = active & (slot != INVALID)
+        other = active & ~on_patch
+        emitter = dr.gather(mi.EmitterPtr, scene.emitters_dr(), index, other)
+        ds, weight = emitter.sample_direction(ref, sample, other)
+        if many:
+            ds.pdf *= scene.pdf_emitter(index, other)
+            weight *= choice_weight
+        ds_p, weight_p = self._sample_patches(ref, slot, sample, on_patch)
+        return dr.select(on_patch, ds_p, ds), dr.select(on_patch, weight_p, weight)
+
+    def _sample_patches(self, ref, slot, sample, active):
+        """A direction from ``ref`` to a point of the emitting smooth shape ``slot`` (an
+        index into ``geometry.emitting``), drawn by area: the patch f by P(f) (``sample.y``,
+        reused), the barycentrics uniformly (``square_to_uniform_triangle``), as Mitsuba's
+        mesh draws a triangle and a point on it, but on r_s."""
+        geo = self.geometry
+        width = dr.width(sample.x)
+        patch = dr.zeros(mi.UInt32, width)
+        y = mi.Float(sample.y)
+        emitter = dr.zeros(mi.EmitterPtr, width)
+        for j, em in enumerate(geo.emitting):
+            mine = active & (slot == j)
+            f, y_j = em.distribution.sample_reuse(sample.y, mine)
+            patch[mine] = f + em.first
+            y[mine] = y_j
+            emitter = dr.select(mine, mi.EmitterPtr(em.emitter), emitter)
+        b = mi.warp.square_to_uniform_triangle(mi.Point2f(sample.x, y))
+        b1, b2 = b.x, b.y
+        r, t1, t2, J = emission.surface_element(geo.ps.table.fetch(patch, active), b1, b2)
+        p = mi.Point3f(r) + mi.Vector3f(*map(float, geo.ps.frame_origin))
+        d = p - ref.p
+        dist = dr.norm(d)
+        d = d / dr.select(dist > 0, dist, 1.0)
+        t1, t2 = mi.Vector3f(t1), mi.Vector3f(t2)
+        si = self._interaction(patch, b1, b2, p, t1, t2, d, ref.time, ref.wavelengths, active)
+        ds = dr.zeros(mi.DirectionSample3f, width)
+        ds.p, ds.n, ds.uv, ds.time = si.p, si.n, si.uv, ref.time
+        ds.d, ds.dist = d, dist
+        ds.delta = mi.Bool(False)
+        ds.emitter = emitter
+        ds.pdf = self._patch_pdf(patch, J, ds, active)
+        value = emitter.eval(si, active & (ds.pdf > 0.0))
+        weight = dr.select(active & (ds.pdf > 0.0), value / dr.select(ds.pdf > 0.0, ds.pdf, 1.0), 0.0)
+        return ds, weight
+
+    def _patch_pdf(self, patch, J, ds, active):
+        """Solid-angle pdf of the sample ``ds`` at a point of ``patch`` with area element
+        ``J``: Mitsuba's pmf of the emitter times p_A = P(f) 2 / J (the position's density
+        per unit area, :mod:`sphere_patch.emission`) times dist^2 / |cos|."""
+        geo = self.geometry
+        shape = dr.gather(mi.UInt32, geo.patch_shape, patch, active)
+        choice = dr.gather(mi.Float, geo.shape_emitter_pmf, shape, active)
+        p_area = choice * dr.gather(mi.Float, geo.patch_pmf, patch, active) * 2.0 \
+            / dr.select(J > 0, J, 1.0)
+        c = dr.abs(dr.dot(ds.d, ds.n))
+        ok = active & (J > 0) & (c > 0)
+        return dr.select(ok, p_area * dr.square(ds.dist) / dr.select(ok, c, 1.0), 0.0)
 
 
 def smooth_scene(scene, cache, shading="true", exact_jet=False):

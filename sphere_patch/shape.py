@@ -32,8 +32,10 @@ mode             string    "exact" (traced by spherepatch_path, default) or "tes
 max_error        float     tessellated: largest distance mesh - surface, scene units
 max_error_rel    float     tessellated: the same as a fraction of the bounding-box diagonal
                            (one of the two, not both)
-bsdf             BSDF      nested or referenced (default: Mitsuba's diffuse, 0.5)
-emitter          emitter   tessellated mode only (an area light on the mesh)
+bsdf             BSDF      nested or referenced (default: Mitsuba's diffuse, 0.5; black
+                           on an emitter, as Mitsuba's)
+emitter          emitter   an area light on the surface (exact mode: sampled on the smooth
+                           surface by area, sphere_patch.emission)
 interior,        medium    media inside/outside the surface (spherepatch_volpath; volpath
                            in tessellated mode)
 exterior
@@ -370,19 +372,18 @@ def make_classes(mi):
                                          f"'exterior', got {name!r}")
                     media[name] = obj
                 elif isinstance(obj, mi.Emitter):
-                    if self.mode == "exact":
-                        raise SceneError(f"{where}: an emitter on a spherepatch shape in exact "
-                                         "mode is not supported (area lights on the smooth "
-                                         "surface have no sampling routine yet); use "
-                                         "mode=\"tessellated\", a mesh or an analytic emitter")
                     emitter = obj
                 elif isinstance(obj, mi.BSDF):
                     bsdf = obj
                 else:
                     continue   # left unqueried: Mitsuba reports it as unreferenced
                 props.mark_queried(name)
-            if bsdf is None:   # as every Mitsuba shape: a diffuse BSDF of reflectance 0.5
-                bsdf = mi.load_dict({"type": "diffuse"})
+            if bsdf is None:
+                # as every Mitsuba shape: a diffuse BSDF of reflectance 0.5, or 0 (black)
+                # on an emitter (src/render/shape.cpp)
+                bsdf = mi.load_dict({"type": "diffuse", "reflectance": 0.0}
+                                    if emitter is not None
+                                    else {"type": "diffuse"})
             self.user_bsdf = bsdf
             self.filename = filename
             self.where = where
@@ -419,7 +420,7 @@ def make_classes(mi):
             if self.mode == "tessellated":
                 self._init_tessellated(name, error, emitter, media, where)
             else:
-                self._init_exact(name, media)
+                self._init_exact(name, emitter, media)
             if props.id():   # the scene's name for it (mi.traverse keys, references)
                 self.set_id(props.id())
 
@@ -450,13 +451,18 @@ def make_classes(mi):
             self.hulls = build_hulls(self.patch_mesh.translated(-self.hulls_origin)
                                      if self.hulls_origin.any() else self.patch_mesh)
 
-        def _init_exact(self, name, media):
+        def _init_exact(self, name, emitter, media):
             """The exact mode's world mesh: bounds only; the prisms in a scene of their own.
-            It carries the user's BSDF and media, which the query layer's interactions
-            (:mod:`sphere_patch.query`) reach through ``si.shape`` as on any mesh."""
+            It carries the user's BSDF, emitter and media, which the query layer's
+            interactions (:mod:`sphere_patch.query`) reach through ``si.shape`` as on any
+            mesh. The emitter is sampled on the smooth surface by the query layer; Mitsuba's
+            own sampling of it would draw points of the degenerate triangle (NaN), which no
+            integrator of ours calls and Mitsuba's are refused (:func:`check_integrator`)."""
             self._build_hulls()
             inner = mi.Properties()
             inner["bsdf"] = self.user_bsdf
+            if emitter is not None:
+                inner["emitter"] = emitter
             for key, medium in media.items():
                 inner[key] = medium
             # What the world scene holds of the shape: the corners of its prisms' bounding

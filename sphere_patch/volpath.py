@@ -171,8 +171,8 @@ def make_volpath_class(base):
                 if self.hide:
                     active_e &= depth != 0
                 ds = mi.DirectionSample3f(scene, si, last_scatter_event)
-                emitter_pdf = scene.pdf_emitter_direction(last_scatter_event, ds,
-                                                          active_e & ~count_direct)
+                emitter_pdf = smooth.pdf_emitter_direction(last_scatter_event, ds,
+                                                           active_e & ~count_direct, at=here)
                 emitted = emitter.eval(si, active_e)
                 contrib = dr.select(count_direct, throughput * emitted,
                                     throughput * mis_weight(last_scatter_direction_pdf, emitter_pdf)
@@ -242,12 +242,12 @@ def make_volpath_class(base):
             ref = dr.zeros(mi.Interaction3f)
             ref[active_medium] = mi.Interaction3f(mei)
             ref[active_surface] = mi.Interaction3f(si)
-            ds, emitter_val = scene.sample_emitter_direction(ref, sampler.next_2d(active),
-                                                             False, active)
+            ds, emitter_val = smooth.sample_emitter_direction(ref, sampler.next_2d(active),
+                                                              False, active)
             emitter_val[ds.pdf == 0.0] = 0.0
             active &= ds.pdf != 0.0
 
-            ray = ref.spawn_ray_to(ds.p)
+            ray = smooth.spawn_ray_to(ref, ds, active)
             max_dist = mi.Float(ray.maxt)
             # leaving through the current medium's boundary
             medium = dr.select(active, medium, dr.zeros(mi.MediumPtr))
