@@ -290,9 +290,13 @@ class SmoothScene:
         on_patch = active & (at.patch != INVALID)
         on_patch &= dr.gather(mi.Float, geo.patch_pmf, at.patch, on_patch) > 0.0
         pdf = self.scene.pdf_emitter_direction(ref, ds, active & ~on_patch)
+        # the area element and the normal at the hit from the surface's jet there, as the
+        # sampler has them (si.n may come from Newton's last iterate, 1e-3 rad off)
         patch = geo.ps.table.fetch(at.patch, on_patch)
-        *_, J = emission.surface_element(patch, at.b1, at.b2)
-        return dr.select(on_patch, self._patch_pdf(at.patch, J, ds, on_patch), pdf)
+        _, t1, t2, J = emission.surface_element(patch, at.b1, at.b2)
+        pdf_patch = self._patch_pdf(at.patch, mi.Vector3f(t1), mi.Vector3f(t2), J, ds.d,
+                                    ds.dist, on_patch)
+        return dr.select(on_patch, pdf_patch, pdf)
 
     def spawn_ray_to(self, ref, ds, active=True):
         """The shadow ray from ``ref`` to the emitter sample ``ds`` (``ref.spawn_ray_to``),
@@ -388,23 +392,26 @@ class SmoothScene:
         ds.d, ds.dist = d, dist
         ds.delta = mi.Bool(False)
         ds.emitter = emitter
-        ds.pdf = self._patch_pdf(patch, J, ds, active)
+        ds.pdf = self._patch_pdf(patch, t1, t2, J, d, dist, active)
         value = emitter.eval(si, active & (ds.pdf > 0.0))
         weight = dr.select(active & (ds.pdf > 0.0), value / dr.select(ds.pdf > 0.0, ds.pdf, 1.0), 0.0)
         return ds, weight
 
-    def _patch_pdf(self, patch, J, ds, active):
-        """Solid-angle pdf of the sample ``ds`` at a point of ``patch`` with area element
-        ``J``: Mitsuba's pmf of the emitter times p_A = P(f) 2 / J (the position's density
-        per unit area, :mod:`sphere_patch.emission`) times dist^2 / |cos|."""
+    def _patch_pdf(self, patch, t1, t2, J, d, dist, active):
+        """Solid-angle pdf of a direction ``d`` to the point at distance ``dist`` of
+        ``patch`` with tangents ``t1``, ``t2`` and area element ``J`` there: Mitsuba's pmf
+        of the emitter times p_A = P(f) 2 / J (the position's density per unit area,
+        :mod:`sphere_patch.emission`) times dist^2 / |cos|, cos against the unit normal
+        along t1 x t2."""
         geo = self.geometry
         shape = dr.gather(mi.UInt32, geo.patch_shape, patch, active)
         choice = dr.gather(mi.Float, geo.shape_emitter_pmf, shape, active)
-        p_area = choice * dr.gather(mi.Float, geo.patch_pmf, patch, active) * 2.0 \
-            / dr.select(J > 0, J, 1.0)
-        c = dr.abs(dr.dot(ds.d, ds.n))
-        ok = active & (J > 0) & (c > 0)
-        return dr.select(ok, p_area * dr.square(ds.dist) / dr.select(ok, c, 1.0), 0.0)
+        ok = active & (J > 0)
+        safe_J = dr.select(ok, J, 1.0)
+        p_area = choice * dr.gather(mi.Float, geo.patch_pmf, patch, active) * 2.0 / safe_J
+        c = dr.abs(dr.dot(d, dr.normalize(dr.cross(t1, t2))))
+        ok &= c > 0
+        return dr.select(ok, p_area * dr.square(dist) / dr.select(ok, c, 1.0), 0.0)
 
 
 def smooth_scene(scene, cache, shading="true", exact_jet=False):

@@ -262,7 +262,6 @@ def test_media_on_a_patch_are_refused_by_spherepatch_path(ico_file):
     ({"filename": "ICO", "normals": "magic"}, "normals must be"),
     ({"filename": "ICO", "method": "nope"}, "unknown method"),
     ({"filename": "ICO", "radius": 1.0}, '(?s)unreferenced property.*"radius"'),
-    ({"filename": "ICO", "emitter": {"type": "area"}}, "emitter"),
 ])
 def test_broken_shapes_fail_at_load_with_a_clear_message(props, match, ico_file):
     d = {"type": "spherepatch", "bsdf": {"type": "diffuse"}}

@@ -1,7 +1,7 @@
 """Issue 7: real files, sharp edges, boundaries, hostile geometry and bad scene input.
 
 Item 5 (bad scene input) is mostly in test_render.py: test_broken_shapes_fail_at_load_with_a_clear_message
-(missing file, missing filename, unknown normals/method value, an unreferenced property, emitter) and
+(missing file, missing filename, unknown normals/method value, an unreferenced property) and
 test_scalar_variant_is_refused_clearly; the crease_angle property is tested here."""
 
 import warnings
