@@ -99,6 +99,9 @@ def make_integrator_class(shape_class):
 
             while dr.hint(active, label="spherepatch_path"):
                 si, here = smooth.ray_intersect(ray, active, departure)
+                if self.hide:
+                    # as path: camera rays see through area emitters
+                    si, here = smooth.skip_area_emitters(ray, si, here, active & (depth == 0))
                 bsdf = si.bsdf(ray)
 
                 # ------------------------ direct emission -------------------------

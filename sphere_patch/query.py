@@ -250,6 +250,24 @@ class SmoothScene:
         return si
 
     # ---- emitters ----------------------------------------------------------------------
+    @dr.syntax
+    def skip_area_emitters(self, ray, si, here, active=True):
+        """``(si, here)`` with area emitters made transparent, as Mitsuba's path and volpath
+        treat camera rays under ``hide_emitters`` (``Integrator::skip_area_emitters``):
+        where ``active`` and ``si`` (the hit of ``ray``, ``here`` its departure) lies on a
+        shape with an emitter, the first interaction beyond it, and beyond any further
+        emitting shapes, along ``ray`` (``t`` measured from ``ray.o``); elsewhere ``si``."""
+        skip = mi.Bool(active) & si.is_valid() & (si.emitter(self.scene) != None)  # noqa: E711
+        t = mi.Float(si.t)                    # along ray, to the interaction being skipped
+        while skip:
+            si_n, here_n = self.ray_intersect(si.spawn_ray(ray.d), skip, here)
+            si_n.t = si_n.t + t
+            si[skip] = si_n
+            here = dr.select(skip, here_n, here)
+            t = dr.select(skip, si_n.t, t)
+            skip &= si.is_valid() & (si.emitter(self.scene) != None)  # noqa: E711
+        return si, here
+
     def sample_emitter_direction(self, ref, sample, test_visibility=False, active=True,
                                  departure=None):
         """``(ds, weight)`` as Mitsuba's ``scene.sample_emitter_direction``: one of the

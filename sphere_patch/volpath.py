@@ -112,6 +112,9 @@ def make_volpath_class(base):
                 ray.maxt[active_medium & medium.is_homogeneous() & mei.is_valid()] = mei.t
                 intersect = needs_intersection & active_medium
                 si_m, here_m = smooth.ray_intersect(ray, intersect, departure)
+                if self.hide:   # as volpath: rays of the first segment see through area emitters
+                    si_m, here_m = smooth.skip_area_emitters(ray, si_m, here_m,
+                                                             intersect & (depth == 0))
                 si[intersect] = si_m
                 here = dr.select(intersect, here_m, here)
                 needs_intersection &= ~active_medium
@@ -160,6 +163,9 @@ def make_volpath_class(base):
                 active_surface |= escaped_medium
                 intersect = active_surface & needs_intersection
                 si_s, here_s = smooth.ray_intersect(ray, intersect, departure)
+                if self.hide:
+                    si_s, here_s = smooth.skip_area_emitters(ray, si_s, here_s,
+                                                             intersect & (depth == 0))
                 si[intersect] = si_s
                 here = dr.select(intersect, here_s, here)
 

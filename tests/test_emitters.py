@@ -20,7 +20,7 @@ mi = pytest.importorskip("mitsuba")
 dr = pytest.importorskip("drjit")
 
 #: The emitting sphere: centre, radius, radiance.
-CENTRE, RADIUS = np.array([0.0, 0.0, -0.3]), 0.5
+CENTRE, RADIUS = np.array([0.0, 0.0, 0.2]), 0.5
 RADIANCE = [4.0, 3.0, 2.0]
 
 
@@ -52,9 +52,10 @@ def light(kind, path=None):
 
 
 def lit_scene(kind, integrator, path=None, fog=None, hide=False):
-    """The emitting sphere above a diffuse floor (a gap of 0.2), seen by the camera with the
+    """The emitting sphere above a diffuse floor (a gap of 0.7), seen by the camera with the
     floor it lights, and a dim sky (so that Mitsuba chooses between two emitters); ``fog``:
-    the camera, sphere and floor inside a scattering medium (a null sphere bounds it)."""
+    a scattering medium of that density around the sphere (a null sphere of radius 1.2
+    bounds it)."""
     T = mi.ScalarTransform4f
     d = {"type": "scene",
          "integrator": {"type": integrator, "max_depth": 4, "hide_emitters": hide},
@@ -68,10 +69,9 @@ def lit_scene(kind, integrator, path=None, fog=None, hide=False):
                    "to_world": T().translate([0, 0, -1]).scale(4)},
          "sky": {"type": "constant", "radiance": {"type": "rgb", "value": [0.05] * 3}}}
     if fog is not None:
-        d["fog"] = {"type": "homogeneous", "sigma_t": fog, "albedo": 0.8}
-        d["bound"] = {"type": "sphere", "radius": 7.0, "bsdf": {"type": "null"},
-                      "interior": {"type": "ref", "id": "fog"}}
-        d["sensor"]["medium"] = {"type": "ref", "id": "fog"}
+        d["bound"] = {"type": "sphere", "radius": 1.2, "center": CENTRE.tolist(),
+                      "bsdf": {"type": "null"},
+                      "interior": {"type": "homogeneous", "sigma_t": fog, "albedo": 0.8}}
     return mi.load_dict(d, parallel=False)
 
 
@@ -196,27 +196,37 @@ def test_emitting_spherepatch_lights_as_an_emitting_sphere(ico0, monkeypatch):
     emitter sampling and BSDF sampling under MIS) renders as Mitsuba's emitting sphere.
     hide_emitters hides it as path does. Power: the flat triangle's area element in the pdf
     (sampling and MIS alike) is told apart."""
-    ref = passes(lit_scene("sphere", "spherepatch_path"), 4, 0)
-    ours = passes(lit_scene("patch", "spherepatch_path", ico0), 4, 1000)
+    # (16 spp a pass: a pass costs mostly its tracing in Python, not its samples)
+    ref = passes(lit_scene("sphere", "spherepatch_path"), 16, 0)
+    ours = passes(lit_scene("patch", "spherepatch_path", ico0), 16, 1000)
     assert np.all(np.isfinite(ours))
     assert np.abs(block_t(ours, ref)).max() < T_LIMIT
-    hidden_ref = np.array(mi.render(lit_scene("sphere", "path", hide=True), spp=4))
-    hidden = np.array(mi.render(lit_scene("patch", "spherepatch_path", ico0, hide=True), spp=4))
-    seen = ref.mean(axis=0).mean(axis=-1) > 2.0          # the sphere seen directly
-    assert seen.sum() > 20 and np.all(hidden[seen] < 0.5) and np.all(hidden_ref[seen] < 0.5)
+    # hide_emitters: camera rays see through area emitters, as in Mitsuba's path (and prb:
+    # Integrator::skip_area_emitters), so the floor behind the sphere shows where it stood
+    hidden_ref = passes(lit_scene("sphere", "path", hide=True), 4, 3000)
+    hidden = passes(lit_scene("patch", "spherepatch_path", ico0, hide=True), 4, 4000)
+    assert np.abs(block_t(hidden, hidden_ref)).max() < T_LIMIT
+    seen = np.all(np.abs(ref - np.array(RADIANCE)).max(axis=-1) < 1e-6, axis=0)  # all sphere
+    assert seen.sum() > 20
+    # (emission merely dropped at depth 0 would leave all those pixels black: the sphere's
+    # BSDF is black, Mitsuba's default on an emitter; seen through, the floor shows in many)
+    for image in (hidden, hidden_ref):
+        behind = image.mean(axis=0)[seen].max(axis=-1)
+        assert (behind > 0).mean() > 0.2, (behind > 0).mean()
     monkeypatch.setattr(emission, "surface_element", flat_element)
-    flat = passes(lit_scene("patch", "spherepatch_path", ico0), 4, 2000)
+    flat = passes(lit_scene("patch", "spherepatch_path", ico0), 16, 2000)
     assert np.abs(block_t(flat, ref)).max() > T_LIMIT
 
 
 def test_emitting_spherepatch_in_a_fog_under_volpath(ico0):
-    """spherepatch_volpath: the same scene inside a scattering fog (emitter sampling from
-    medium vertices through the fog, the shadow rays' transmittance up to the smooth
-    surface) renders as Mitsuba's volpath with the emitting sphere. Power: the fog half as
-    dense is told apart."""
-    ref = passes(lit_scene("sphere", "volpath", fog=0.3), 4, 0)
-    ours = passes(lit_scene("patch", "spherepatch_volpath", ico0, fog=0.3), 4, 1000)
+    """spherepatch_volpath: the same scene with the sphere in a ball of scattering fog
+    (emitter sampling from medium vertices, the shadow rays' ratio tracking through the fog
+    and its null boundary up to the smooth surface) renders as Mitsuba's volpath with the
+    emitting sphere. Power: the fog half as dense is told apart (|t| ~ 35; the flat area
+    element, |t| ~ 10, is left to the spherepatch_path test, for time)."""
+    ref = passes(lit_scene("sphere", "volpath", fog=0.6), 16, 0)
+    ours = passes(lit_scene("patch", "spherepatch_volpath", ico0, fog=0.6), 16, 1000)
     assert np.all(np.isfinite(ours))
     assert np.abs(block_t(ours, ref)).max() < T_LIMIT
-    thinner = passes(lit_scene("sphere", "volpath", fog=0.15), 4, 2000)
+    thinner = passes(lit_scene("sphere", "volpath", fog=0.3), 16, 2000)
     assert np.abs(block_t(thinner, ref)).max() > T_LIMIT
