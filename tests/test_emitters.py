@@ -141,6 +141,35 @@ def test_samples_lie_on_the_smooth_surface_with_the_pdf_of_their_hits(ico0):
     assert np.all(np.isfinite(np.array(weight)))
 
 
+def test_shadow_rays_are_not_blocked_by_the_sample_itself(ico0):
+    """A shadow ray to a sample on the smooth surface stops short of it by the derived
+    margin (SmoothScene._shadow_margin), not only by Mitsuba's ShadowEpsilon (8.9e-4) of the
+    distance. From 1e-3 R above the sphere the samples that face the point lie 5e-4 R to
+    0.05 R away, where ShadowEpsilon of that (2e-7 to 2e-5) falls below the error of the
+    kernel's root at the sample (up to its acceptance, ~3e-6, over |cos|). Power: without
+    the margin 55 of 534 such samples (of 2e6) were blocked by their own surface; here 1e6
+    samples, ~270 facing: none may be."""
+    scene = lit_scene("patch", "spherepatch_path", ico0)
+    smooth = scene.integrator().smooth(scene)
+    rng = np.random.default_rng(3)
+    n = 1000000
+    u = rng.normal(size=(n, 3))
+    u[:, 2] = np.abs(u[:, 2])
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    ref = dr.zeros(mi.Interaction3f, n)
+    ref.p = mi.Point3f(*[mi.Float(c) for c in
+                         (CENTRE + u * RADIUS * (1 + 1e-3)).T.astype(np.float32)])
+    sample = mi.Point2f(mi.Float(rng.random(n, np.float32)), mi.Float(rng.random(n, np.float32)))
+    ds, weight = smooth.sample_emitter_direction(ref, sample, True, True)
+    ds0, weight0 = smooth.sample_emitter_direction(ref, sample, False, True)
+    area_light = mi.EmitterPtr(scene.shapes()[[type(s).__name__ for s in scene.shapes()].index(
+        "SpherePatchShape")].emitter())
+    facing = np.einsum("ij,ij->i", np.array(ds0.n).T, np.array(ds0.d).T) < 0
+    facing &= (np.array(weight0).max(axis=0) > 0) & np.array(ds0.emitter == area_light)
+    assert facing.sum() > 150
+    assert np.all(np.array(weight).max(axis=0)[facing] > 0)
+
+
 def area_estimate(ds, mine):
     """Monte Carlo estimate of the emitter's area: the mean of 1{area light} / p_A over all
     samples, p_A = pdf |cos| / dist^2 (the pdf per unit area, with the emitter's choice
