@@ -53,6 +53,7 @@ INTERACTION = (INTEGRATOR, "sphere_patch/query.py")
 INTERSECT = "sphere_patch/intersect.py"
 RENDER = "tests/test_render.py"
 CLAIMS = "tests/test_claims.py"
+EMITTERS = "tests/test_emitters.py"
 
 MUTANTS = [
     # ---- integrator ---------------------------------------------------------------------
@@ -108,8 +109,8 @@ MUTANTS = [
            "rr_depth ignored (Russian roulette always from depth 5)"),
     # ---- shape -------------------------------------------------------------------------
     Mutant("standin_default_bsdf", "sphere_patch/shape.py",
-           'inner["bsdf"] = self.user_bsdf\n            for key, medium in media.items():',
-           'inner["bsdf"] = mi.load_dict({"type": "diffuse"})\n            for key, medium in media.items():',
+           'self._build_hulls()\n            inner = mi.Properties()\n            inner["bsdf"] = self.user_bsdf',
+           'self._build_hulls()\n            inner = mi.Properties()\n            inner["bsdf"] = mi.load_dict({"type": "diffuse"})',
            (f"{CLAIMS}::test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets",),
            "the exact shape's stand-in mesh carries Mitsuba's default BSDF, not the user's"),
     # ---- volpath and aov ---------------------------------------------------------------
@@ -149,6 +150,22 @@ MUTANTS = [
            "CONVERGED = 3e5\n",
            ("tests/test_intersect.py::test_sphere_million_rays",),
            "Newton stops once its step is below 3e5 sqrt(eps) (4.5e-3 of the patch)"),
+    # ---- area emitters on the smooth surface --------------------------------------------
+    Mutant("area_element_flat", "sphere_patch/emission.py",
+           "return r, t1, t2, dr.norm(dr.cross(t1, t2))",
+           "return r, t1, t2, dr.norm(dr.cross(patch.p[0] - patch.p[2], patch.p[1] - patch.p[2]))",
+           (EMITTERS, "-k", "density or lights"),
+           "emitter sampling's pdf with the flat triangle's area element, not the patch's"),
+    Mutant("emitter_choice_pmf_dropped", "sphere_patch/query.py",
+           "per_shape[em.shape] = choice[em.index] if count > 1 else 1.0",
+           "per_shape[em.shape] = 1.0",
+           (EMITTERS, "-k", "density or lights"),
+           "a smooth emitter's pdf without Mitsuba's probability of choosing it"),
+    Mutant("shadow_margin_dropped", "sphere_patch/query.py",
+           "margin = self._shadow_margin(ray.o, ds, diameter)",
+           "margin = mi.Float(0.0)",
+           (EMITTERS, "-k", "blocked"),
+           "shadow rays to a smooth emitter stop only ShadowEpsilon short of the sample"),
     # ---- construction and mesh preparation ----------------------------------------------
     Mutant("support_curvature_half", "sphere_patch/surface.py",
            'return 2.0 * np.einsum("...k,...k->...", n_i, e)',
