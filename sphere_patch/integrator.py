@@ -13,7 +13,8 @@ stand-in mesh that Mitsuba holds of them.
    - Depth from which Russian roulette starts. (Default: 5)
  * - hide_emitters
    - |bool|
-   - Hide directly visible emitters. (Default: false)
+   - Hide directly visible emitters (camera rays see through area emitters, as in Mitsuba
+     3.9's ``path`` and ``volpath``). (Default: false)
  * - shading
    - |string|
    - Shading normal on spherepatch surfaces: ``"true"``, the normal of the smooth surface

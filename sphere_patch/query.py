@@ -20,8 +20,16 @@ an opaque *departure* for the rays spawned from it, and both queries take one
 (:meth:`~SmoothScene.nowhere` for rays that leave no patch: camera rays, rays from a medium
 or an emitter). An integrator only passes it along with the ray.
 
-The geometry (one :class:`~sphere_patch.patchset.PatchSet` of all exact-mode shapes) is
-built once per scene and cached by the integrator (:func:`smooth_scene`)."""
+Emitters: :meth:`~SmoothScene.sample_emitter_direction` and
+:meth:`~SmoothScene.pdf_emitter_direction` are Mitsuba's ``scene.`` methods of those names on
+the smooth scene: area emitters on exact-mode shapes are sampled on the smooth surface by
+area (:mod:`sphere_patch.emission`), the others by Mitsuba; :meth:`~SmoothScene.spawn_ray_to`
+is the shadow ray to such a sample and :meth:`~SmoothScene.skip_area_emitters` makes area
+emitters transparent to camera rays (``hide_emitters``).
+
+The geometry (one :class:`~sphere_patch.patchset.PatchSet` of all exact-mode shapes, and the
+tables of their emitters) is built once per scene and cached by the integrator
+(:func:`smooth_scene`)."""
 
 from __future__ import annotations
 

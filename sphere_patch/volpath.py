@@ -13,7 +13,8 @@ scene and may bound media.
    - Depth from which Russian roulette starts. (Default: 5)
  * - hide_emitters
    - |bool|
-   - Hide directly visible emitters. (Default: false)
+   - Hide directly visible emitters (camera rays see through area emitters, as in Mitsuba
+     3.9's ``path`` and ``volpath``). (Default: false)
  * - shading
    - |string|
    - Shading normal on spherepatch surfaces, as in ``spherepatch_path``. (Default: "true")
@@ -25,7 +26,9 @@ events (where the medium asks for it), the transmittance to the emitter estimate
 tracking through media and null-interface surfaces; BSDF and phase-function sampling,
 combined with emitter sampling by multiple importance sampling; Russian roulette;
 ``interior``/``exterior`` media on any shape (``spherepatch`` ones included), the sensor's
-medium, and shapes with a ``null`` BSDF that only bound a medium. One emitter sample per
+medium, and shapes with a ``null`` BSDF that only bound a medium; area emitters on
+``spherepatch`` shapes, sampled on the smooth surface by area (the query layer's
+``sample_emitter_direction``), the shadow rays' transmittance tracked up to the surface. One emitter sample per
 vertex serves both a surface and a medium vertex (``volpath`` draws them in two branches of
 the same loop), which changes the order of the random numbers, not the estimate.
 """
