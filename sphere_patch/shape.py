@@ -506,9 +506,10 @@ def make_classes(mi):
 
         # ---- mi.traverse: the shape as a Mitsuba user sees it --------------------------
         def traverse(self, callback):
-            """Exact mode, like a native mesh: ``bsdf`` (its parameters), ``to_world``, the
-            control mesh's ``vertex_positions`` and ``vertex_normals`` (float32, x y z per
-            vertex as the file stores them, before welding and ``to_world``; normals empty
+            """Exact mode, like a native mesh: ``bsdf`` and ``emitter`` (their parameters),
+            ``to_world``, the control mesh's ``vertex_positions`` and ``vertex_normals``
+            (float32, x y z per vertex as the file stores them, before welding and
+            ``to_world``; normals empty
             where the file has none and the surface uses Gouraud normals) and ``faces``
             (read-only). Not the prisms. Tessellated mode: the tessellation's own mesh
             buffers and BSDF, as Mitsuba traverses any mesh."""
@@ -516,6 +517,8 @@ def make_classes(mi):
                 return super().traverse(callback)
             flags = mi.ParamFlags
             callback.put("bsdf", self.user_bsdf, flags.Differentiable)
+            if self.emitter() is not None:   # as Mitsuba's shapes list theirs
+                callback.put("emitter", self.emitter(), flags.Differentiable)
             callback.put("to_world", self._control["to_world"], flags.NonDifferentiable)
             for key in ("vertex_positions", "vertex_normals"):
                 callback.put(key, self._control[key], flags.NonDifferentiable)

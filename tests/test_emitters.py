@@ -259,3 +259,21 @@ def test_emitting_spherepatch_in_a_fog_under_volpath(ico0):
     assert np.abs(block_t(ours, ref)).max() < T_LIMIT
     thinner = passes(lit_scene("sphere", "volpath", fog=0.3), 16, 2000)
     assert np.abs(block_t(thinner, ref)).max() > T_LIMIT
+
+
+def test_traverse_exposes_the_emitter(ico0):
+    """mi.traverse lists the emitter of an exact-mode shape as Mitsuba lists a mesh's
+    (``light.emitter.radiance.value``), and params.update() after changing it changes what
+    the shape emits: the sphere seen directly takes the new radiance exactly (its pixels
+    see the emitter and nothing else: the shape's BSDF is black)."""
+    scene = lit_scene("patch", "spherepatch_path", ico0)
+    params = mi.traverse(scene)
+    key = "light.emitter.radiance.value"
+    assert key in params
+    before = np.array(mi.render(scene, spp=1))
+    params[key] = mi.Color3f(1.0, 2.0, 0.5)
+    params.update()
+    after = np.array(mi.render(scene, spp=1))
+    seen = np.all(np.abs(before - np.array(RADIANCE)) < 1e-6, axis=-1)
+    assert seen.sum() > 20
+    assert np.allclose(after[seen], [1.0, 2.0, 0.5], rtol=1e-6)
