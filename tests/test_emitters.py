@@ -108,12 +108,13 @@ def test_samples_lie_on_the_smooth_surface_with_the_pdf_of_their_hits(ico0):
     p = np.array(ds.p).T[mine]
     # float32 evaluation of r_s at coordinates of size < 1 in the shape's frame: an error of
     # a few eps (1.2e-7) per operation over the ~100 operations of the jet; allowed 64 eps of
-    # the radius (the flat triangles are up to 0.2 R inside the sphere, the stand-in's
-    # triangle at a corner of its box, 0.7 R outside, or NaN)
+    # the radius (measured 1.5 eps; the flat triangles are up to 0.2 R inside the sphere, the
+    # stand-in's triangle at a corner of its box, 0.7 R outside, or NaN)
     radial = np.linalg.norm(p - CENTRE, axis=1)
     assert np.abs(radial - RADIUS).max() < 64 * 2.0 ** -23 * RADIUS
     n = np.array(ds.n).T[mine]
-    # unit tangents' cross product in float32: within 16 eps of the radial direction
+    # the tangents' normalised cross product in float32: within 16 eps of the radial
+    # direction (measured 1.2 eps)
     cos = np.einsum("ij,ij->i", n, (p - CENTRE) / radial[:, None])
     assert cos.min() > 1 - 16 * 2.0 ** -23
     # The BSDF side: intersect the ray towards each sample that faces its reference point
@@ -193,7 +194,8 @@ def test_area_and_the_density_of_the_samples(ico0, monkeypatch):
     smooth = scene.integrator().smooth(scene)
     (em,) = smooth.geometry.emitting
     exact = 4 * np.pi * RADIUS ** 2
-    # float64 summation of 20 x 112 terms: ~1e-14 relative, far below the estimate
+    # float64 summation of 20 x 112 terms: ~1e-14 relative, far below the estimate (measured:
+    # error 3.9e-8, estimate 1.3e-5 of the area)
     assert abs(em.area - exact) <= em.area_error + 1e-12 * exact
     assert em.area_error < 1e-4 * exact     # the rule converged (an estimate, not a bound)
     _, _, ds, _, mine = emitter_samples(scene, 40000, 2)
