@@ -89,10 +89,14 @@ def emitter_samples(scene, n, seed):
     ref.p = mi.Point3f(*[mi.Float(c) for c in ref_p.T.astype(np.float32)])
     sample = mi.Point2f(mi.Float(rng.random(n, np.float32)), mi.Float(rng.random(n, np.float32)))
     ds, weight = smooth.sample_emitter_direction(ref, sample, False, True)
-    area_light = scene.shapes()[[type(s).__name__ for s in scene.shapes()].index(
-        "SpherePatchShape")].emitter()
-    mine = np.array(ds.emitter == mi.EmitterPtr(area_light))
+    mine = np.array(ds.emitter == area_light_of(scene))
     return smooth, ref, ds, weight, mine
+
+
+def area_light_of(scene):
+    """The emitter of the scene's spherepatch shape, as an ``mi.EmitterPtr``."""
+    shape = next(s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape")
+    return mi.EmitterPtr(shape.emitter())
 
 
 def test_samples_lie_on_the_smooth_surface_with_the_pdf_of_their_hits(ico0):
@@ -103,6 +107,7 @@ def test_samples_lie_on_the_smooth_surface_with_the_pdf_of_their_hits(ico0):
     hit (the BSDF side of the MIS) is the sample's pdf."""
     scene = lit_scene("patch", "spherepatch_path", ico0)
     smooth, ref, ds, weight, mine = emitter_samples(scene, 20000, 1)
+    area_light = area_light_of(scene)
     # Mitsuba chooses between the two emitters (sky, area light) uniformly
     assert 0.45 < mine.mean() < 0.55
     p = np.array(ds.p).T[mine]
@@ -112,6 +117,14 @@ def test_samples_lie_on_the_smooth_surface_with_the_pdf_of_their_hits(ico0):
     # stand-in's triangle at a corner of its box, 0.7 R outside, or NaN)
     radial = np.linalg.norm(p - CENTRE, axis=1)
     assert np.abs(radial - RADIUS).max() < 64 * 2.0 ** -23 * RADIUS
+    # Power: Mitsuba's own sampling of the same emitter (the stand-in mesh) fails the check
+    sample = mi.Point2f(*[mi.Float(x) for x in np.random.default_rng(4).random((2, 20000),
+                                                                             np.float32)])
+    ds_mitsuba, _ = scene.sample_emitter_direction(ref, sample, False, True)
+    p_mitsuba = np.array(ds_mitsuba.p).T[np.array(ds_mitsuba.emitter == area_light)]
+    assert len(p_mitsuba) > 1000
+    assert not np.any(np.abs(np.linalg.norm(p_mitsuba - CENTRE, axis=1) - RADIUS)
+                      < 64 * 2.0 ** -23 * RADIUS)        # (NaN compares false)
     n = np.array(ds.n).T[mine]
     # the tangents' normalised cross product in float32: within 16 eps of the radial
     # direction (measured 1.2 eps)
@@ -163,8 +176,7 @@ def test_shadow_rays_are_not_blocked_by_the_sample_itself(ico0):
     sample = mi.Point2f(mi.Float(rng.random(n, np.float32)), mi.Float(rng.random(n, np.float32)))
     ds, weight = smooth.sample_emitter_direction(ref, sample, True, True)
     ds0, weight0 = smooth.sample_emitter_direction(ref, sample, False, True)
-    area_light = mi.EmitterPtr(scene.shapes()[[type(s).__name__ for s in scene.shapes()].index(
-        "SpherePatchShape")].emitter())
+    area_light = area_light_of(scene)
     facing = np.einsum("ij,ij->i", np.array(ds0.n).T, np.array(ds0.d).T) < 0
     facing &= (np.array(weight0).max(axis=0) > 0) & np.array(ds0.emitter == area_light)
     assert facing.sum() > 150
@@ -205,19 +217,6 @@ def test_area_and_the_density_of_the_samples(ico0, monkeypatch):
     _, _, ds, _, mine = emitter_samples(scene, 40000, 2)
     est_flat, se_flat = area_estimate(ds, mine)
     assert abs(est_flat - exact) > 6 * se_flat, (est_flat, exact)
-
-
-def test_stand_in_mesh_is_never_sampled(ico0):
-    """What the query layer avoids: Mitsuba's own sampling of the area light draws points of
-    the stand-in mesh's degenerate triangle (no valid sample). The samples above lie on the
-    sphere, so nothing of ours calls it."""
-    scene = lit_scene("patch", "spherepatch_path", ico0)
-    ref = dr.zeros(mi.Interaction3f, 64)
-    ref.p = mi.Point3f(0.0, -3.0, 0.0)
-    ds, weight = scene.sample_emitter_direction(ref, mi.Point2f(0.75, 0.5), False, True)
-    p = np.array(ds.p).T
-    on_sphere = np.abs(np.linalg.norm(p - CENTRE, axis=1) - RADIUS) < 1e-3   # NaN: False
-    assert not on_sphere.any()
 
 
 # ---- rendering ----------------------------------------------------------------------------
