@@ -26,8 +26,9 @@ Like Mitsuba's ``path``: emitter sampling and BSDF sampling combined by multiple
 sampling (power heuristic), Russian roulette on the throughput, any BSDF, emitter, sensor,
 film and sampler. Visibility is tested with the same kernel as the camera rays, so shadows
 are cast by the smooth surface. Area emitters on ``spherepatch`` shapes emit from the smooth
-surface and are sampled on it by area (:meth:`sphere_patch.query.SmoothScene.sample_emitter_direction`),
-with the same pdf on both sides of the MIS.
+surface and are sampled on it by area
+(:meth:`sphere_patch.query.SmoothScene.sample_emitter_direction`), with the same pdf on both
+sides of the MIS.
 """
 
 from __future__ import annotations

@@ -131,7 +131,8 @@ def scene_geometry(scene, shape_class):
         for j, em in enumerate(emitting):
             per_shape[em.shape] = choice[em.index] if count > 1 else 1.0
             slot[em.index] = j
-            em.diameter = float(diameter[em.first:em.first + shapes[em.shape].patch_mesh.face_count].max())
+            rows = slice(em.first, em.first + shapes[em.shape].patch_mesh.face_count)
+            em.diameter = float(diameter[rows].max())
         geo.emitting = emitting
         geo.patch_pmf = pooled(mi.Float(pmf))
         geo.shape_emitter_pmf = mi.Float(per_shape)
@@ -419,8 +420,9 @@ class SmoothScene:
         ds.delta = mi.Bool(False)
         ds.emitter = emitter
         ds.pdf = self._patch_pdf(patch, t1, t2, J, d, dist, active)
-        value = emitter.eval(si, active & (ds.pdf > 0.0))
-        weight = dr.select(active & (ds.pdf > 0.0), value / dr.select(ds.pdf > 0.0, ds.pdf, 1.0), 0.0)
+        ok = active & (ds.pdf > 0.0)
+        value = emitter.eval(si, ok)      # zero where the emitter faces away (area: one-sided)
+        weight = dr.select(ok, value / dr.select(ok, ds.pdf, 1.0), 0.0)
         return ds, weight
 
     def _patch_pdf(self, patch, t1, t2, J, d, dist, active):

@@ -28,9 +28,10 @@ combined with emitter sampling by multiple importance sampling; Russian roulette
 ``interior``/``exterior`` media on any shape (``spherepatch`` ones included), the sensor's
 medium, and shapes with a ``null`` BSDF that only bound a medium; area emitters on
 ``spherepatch`` shapes, sampled on the smooth surface by area (the query layer's
-``sample_emitter_direction``), the shadow rays' transmittance tracked up to the surface. One emitter sample per
-vertex serves both a surface and a medium vertex (``volpath`` draws them in two branches of
-the same loop), which changes the order of the random numbers, not the estimate.
+``sample_emitter_direction``), the shadow rays' transmittance tracked up to the surface.
+One emitter sample per vertex serves both a surface and a medium vertex (``volpath`` draws
+them in two branches of the same loop), which changes the order of the random numbers, not
+the estimate.
 """
 
 from __future__ import annotations
