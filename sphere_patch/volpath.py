@@ -13,7 +13,8 @@ scene and may bound media.
    - Depth from which Russian roulette starts. (Default: 5)
  * - hide_emitters
    - |bool|
-   - Hide directly visible emitters. (Default: false)
+   - Hide directly visible emitters (camera rays see through area emitters, as in Mitsuba
+     3.9's ``path`` and ``volpath``). (Default: false)
  * - shading
    - |string|
    - Shading normal on spherepatch surfaces, as in ``spherepatch_path``. (Default: "true")
@@ -25,9 +26,12 @@ events (where the medium asks for it), the transmittance to the emitter estimate
 tracking through media and null-interface surfaces; BSDF and phase-function sampling,
 combined with emitter sampling by multiple importance sampling; Russian roulette;
 ``interior``/``exterior`` media on any shape (``spherepatch`` ones included), the sensor's
-medium, and shapes with a ``null`` BSDF that only bound a medium. One emitter sample per
-vertex serves both a surface and a medium vertex (``volpath`` draws them in two branches of
-the same loop), which changes the order of the random numbers, not the estimate.
+medium, and shapes with a ``null`` BSDF that only bound a medium; area emitters on
+``spherepatch`` shapes, sampled on the smooth surface by area (the query layer's
+``sample_emitter_direction``), the shadow rays' transmittance tracked up to the surface.
+One emitter sample per vertex serves both a surface and a medium vertex (``volpath`` draws
+them in two branches of the same loop), which changes the order of the random numbers, not
+the estimate.
 """
 
 from __future__ import annotations
@@ -119,6 +123,9 @@ def make_volpath_class(base):
                 ray.maxt[active_medium & medium.is_homogeneous() & mei.is_valid()] = mei.t
                 intersect = needs_intersection & active_medium
                 si_m, here_m = smooth.ray_intersect(ray, intersect, departure)
+                if self.hide:   # as volpath: rays of the first segment see through area emitters
+                    si_m, here_m = smooth.skip_area_emitters(ray, si_m, here_m,
+                                                             intersect & (depth == 0))
                 si[intersect] = si_m
                 here = dr.select(intersect, here_m, here)
                 needs_intersection &= ~active_medium
@@ -167,6 +174,9 @@ def make_volpath_class(base):
                 active_surface |= escaped_medium
                 intersect = active_surface & needs_intersection
                 si_s, here_s = smooth.ray_intersect(ray, intersect, departure)
+                if self.hide:
+                    si_s, here_s = smooth.skip_area_emitters(ray, si_s, here_s,
+                                                             intersect & (depth == 0))
                 si[intersect] = si_s
                 here = dr.select(intersect, here_s, here)
 
@@ -178,8 +188,8 @@ def make_volpath_class(base):
                 if self.hide:
                     active_e &= depth != 0
                 ds = mi.DirectionSample3f(scene, si, last_scatter_event)
-                emitter_pdf = scene.pdf_emitter_direction(last_scatter_event, ds,
-                                                          active_e & ~count_direct)
+                emitter_pdf = smooth.pdf_emitter_direction(last_scatter_event, ds,
+                                                           active_e & ~count_direct, at=here)
                 emitted = emitter.eval(si, active_e)
                 contrib = dr.select(count_direct, throughput * emitted,
                                     throughput * mis_weight(last_scatter_direction_pdf, emitter_pdf)
@@ -253,12 +263,12 @@ def make_volpath_class(base):
             ref = dr.zeros(mi.Interaction3f)
             ref[active_medium] = mi.Interaction3f(mei)
             ref[active_surface] = mi.Interaction3f(si)
-            ds, emitter_val = scene.sample_emitter_direction(ref, sampler.next_2d(active),
-                                                             False, active)
+            ds, emitter_val = smooth.sample_emitter_direction(ref, sampler.next_2d(active),
+                                                              False, active)
             emitter_val[ds.pdf == 0.0] = 0.0
             active &= ds.pdf != 0.0
 
-            ray = ref.spawn_ray_to(ds.p)
+            ray = smooth.spawn_ray_to(ref, ds, active)
             max_dist = mi.Float(ray.maxt)
             # leaving through the current medium's boundary
             medium = dr.select(active, medium, dr.zeros(mi.MediumPtr))
