@@ -17,7 +17,7 @@ control mesh (its vertex normals) as native meshes through Mitsuba's ``path``. H
 best of --repeat renders after a warm-up, the three methods of a setup one after another.
 
 Per mesh, in fresh processes (the ``floor`` setup; each prints its phases and its peak
-resident memory, ``getrusage`` max RSS):
+resident memory, :func:`peak_rss_mb`):
 
 - ``smooth cold``: a new ``HOME`` (so an empty Dr.Jit kernel cache, ``~/.drjit``) and an
   empty preprocessing cache (:mod:`sphere_patch.cache`): what a first-time user waits for;
@@ -156,13 +156,28 @@ def nbytes(x):
     return 4 * dr.width(x) if dr.is_array_v(x) else 0
 
 
+def peak_rss_mb():
+    """This process's peak resident memory: ``VmHWM`` of its own address space (Linux).
+    (``getrusage``'s ``ru_maxrss`` keeps the parent's peak across fork and exec, so a child
+    of a large process would report at least the parent's size.)"""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def child(args):
     """One fresh process: import, load, (smooth: build the scene's geometry), render once;
     prints a RESULT line of JSON."""
     t0 = time.perf_counter()
     import numpy as np
 
-    import sphere_patch as sp   # noqa: F401  (configures libLLVM, registers the plugins)
+    if args.child == "smooth":   # (the native processes are Mitsuba's alone; the libLLVM
+        import sphere_patch   # noqa: F401   sphere_patch found is in DRJIT_LIBLLVM_PATH)
     import mitsuba as mi
 
     mi.set_variant(args.variant)
@@ -189,7 +204,7 @@ def child(args):
     t_render = time.perf_counter()
     out.update(import_s=t_import - t0, load_s=t_load - t_import, geometry_s=t_geo - t_load,
                render_s=t_render - t_geo, finite=bool(np.isfinite(img).all()),
-               max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+               max_rss_mb=peak_rss_mb())
     print("RESULT " + json.dumps(out), flush=True)
 
 

@@ -9,8 +9,9 @@ and resolution), rendered in one process with:
 3. the control mesh (vertex normals) through Mitsuba's ``path``.
 
 Times are the best of --repeat renders after a warm-up; the first render's time (JIT
-compilation included) is reported separately, and so is that of a second process, which
-finds Dr.Jit's kernel cache on disk. Not a test: run it by hand.
+compilation included) is reported separately, and so is a second process's time from its
+start to its image (the preprocessing cache and Dr.Jit's kernel cache on disk, filled by this
+one), beside Mitsuba's own load and render of the tessellation from a PLY file. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240]
 """
@@ -25,8 +26,6 @@ import tempfile
 import time
 
 import numpy as np
-
-import sphere_patch as sp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPOT = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
@@ -85,16 +84,42 @@ def timed_renders(mi, scene, spp, repeat):
 
 
 def child(args):
-    """Second process: time of the first render of the smooth scene (kernel cache on disk)."""
+    """A second process: import, load and first render of the smooth scene (its parent has
+    filled the preprocessing cache and Dr.Jit's kernel cache), or with ``--child-ply`` of the
+    scene holding that PLY mesh under Mitsuba's ``path`` (Mitsuba's own load and render).
+    Prints the three phases' times."""
+    t0 = time.perf_counter()
     import mitsuba as mi
 
+    if not args.child_ply:
+        import sphere_patch  # noqa: F401  (registers the plugins)
     mi.set_variant(args.variant)
+    t1 = time.perf_counter()
     w, h = args.res
-    obj = {"type": "spherepatch", "filename": SPOT, "to_world": placement(mi), "bsdf": BSDF}
-    scene = mi.load_dict(scene_dict(mi, obj, "spherepatch_path", w, h, args.max_depth))
-    t0 = time.perf_counter()
+    if args.child_ply:
+        obj, integrator = {"type": "ply", "filename": args.child_ply, "bsdf": BSDF}, "path"
+    else:
+        obj = {"type": "spherepatch", "filename": SPOT, "to_world": placement(mi), "bsdf": BSDF}
+        integrator = "spherepatch_path"
+    scene = mi.load_dict(scene_dict(mi, obj, integrator, w, h, args.max_depth))
+    t2 = time.perf_counter()
     np.array(mi.render(scene, spp=args.spp, seed=0))
-    print(f"CHILD_FIRST {time.perf_counter() - t0:.3f}")
+    t3 = time.perf_counter()
+    print(f"CHILD {t1 - t0:.3f} {t2 - t1:.3f} {t3 - t2:.3f}")
+
+
+def second_process(args, ply=None):
+    """Wall time of a :func:`child` process from its start to its image, and its phases."""
+    cmd = [sys.executable, __file__, "--child", "--spp", str(args.spp), "--resolution",
+           args.resolution, "--max-depth", str(args.max_depth), "--variant", args.variant]
+    t0 = time.perf_counter()
+    out = subprocess.run(cmd + (["--child-ply", ply] if ply else []), capture_output=True,
+                         text=True)
+    total = time.perf_counter() - t0
+    line = [l for l in out.stdout.splitlines() if l.startswith("CHILD ")]
+    if not line:
+        return None
+    return (total, *map(float, line[0].split()[1:]))
 
 
 def main():
@@ -105,6 +130,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--child-ply", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.res = tuple(int(x) for x in args.resolution.split("x"))
     if args.child:
@@ -112,6 +138,8 @@ def main():
 
     import drjit as dr
     import mitsuba as mi
+
+    import sphere_patch as sp
 
     mi.set_variant(args.variant)
     w, h = args.res
@@ -143,12 +171,29 @@ def main():
     r2 = times["smooth surface, spherepatch_path"] / times["control mesh, path"]
     print(f"\ntime ratio smooth / 8-segment tessellation: {r:.2f} (target <= 2)")
     print(f"time ratio smooth / control mesh: {r2:.2f}")
-    out = subprocess.run([sys.executable, __file__, "--child", "--spp", str(args.spp),
-                          "--resolution", args.resolution, "--max-depth", str(args.max_depth),
-                          "--variant", args.variant], capture_output=True, text=True)
-    line = [l for l in out.stdout.splitlines() if l.startswith("CHILD_FIRST")]
-    if line:
-        print(f"first render of the smooth scene in a second process: {float(line[0].split()[1]):.2f} s")
+    # Mitsuba's own load and render of the tessellation, from a PLY file (in world space)
+    import trimesh
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ply = os.path.join(tmp, "tess8.ply")
+        M = np.array(T.matrix, dtype=np.float64).reshape(4, 4)
+        n = np.asarray(tess.vertex_normals) @ np.linalg.inv(M[:3, :3])
+        trimesh.Trimesh(np.asarray(tess.vertices) @ M[:3, :3].T + M[:3, 3], np.asarray(tess.faces),
+                        vertex_normals=n / np.linalg.norm(n, axis=1, keepdims=True),
+                        process=False).export(ply)
+        second_process(args, ply)   # (its kernels into Dr.Jit's cache, as the smooth ones are)
+        runs = {"smooth surface, spherepatch_path": second_process(args),
+                "8-segment tessellation (PLY), path": second_process(args, ply)}
+    print("\nsecond process, from its start to its image (s; the preprocessing and kernel caches "
+          "filled by this one):")
+    print("| scene | total | import | load | first render |")
+    print("|---|---|---|---|---|")
+    for name, run in runs.items():
+        if run is not None:
+            print(f"| {name} | {run[0]:.2f} | {run[1]:.2f} | {run[2]:.2f} | {run[3]:.2f} |")
+    if None not in runs.values():
+        gap = runs["smooth surface, spherepatch_path"][0] - runs["8-segment tessellation (PLY), path"][0]
+        print(f"second process, smooth - Mitsuba on the tessellation: {gap:.2f} s (target <= 2)")
 
 
 if __name__ == "__main__":
