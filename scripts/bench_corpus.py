@@ -29,7 +29,7 @@ resident memory, :func:`peak_rss_mb`):
   warm (Mitsuba's own load-and-render time).
 
 "total" is the wall time of the whole child process (interpreter, imports, load, render),
-measured here. Then per quantity min / median / max over the meshes, and the issue's
+measured here, "CPU" its user + system time (what a loaded machine stretches less). Then per quantity min / median / max over the meshes, and the issue's
 targets. Not a test: run it by hand. The default is the full measurement (every corpus
 mesh, all setups, 160x120, 16 spp); a short run:
 
@@ -215,18 +215,20 @@ def run_child(args, kind, mesh_path, vertices_path, home, cache):
            "--child-mesh", mesh_path, "--child-vertices", vertices_path,
            "--spp", str(args.spp), "--resolution", args.resolution,
            "--max-depth", str(args.max_depth), "--variant", args.variant]
-    t0 = time.perf_counter()
+    from bench_render import child_cpu
+
+    r0, t0 = child_cpu(), time.perf_counter()
     try:
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {args.timeout} s"}
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, child_cpu() - r0
     line = [l for l in p.stdout.splitlines() if l.startswith("RESULT ")]
     if p.returncode != 0 or not line:
         tail = (p.stderr.strip().splitlines() or ["(no output)"])[-1]
         return {"error": f"exit {p.returncode}: {tail[:300]}"}
     out = json.loads(line[0][len("RESULT "):])
-    out["total_s"] = total
+    out["total_s"], out["cpu_s"] = total, cpu
     return out
 
 
@@ -341,14 +343,16 @@ def report_mesh(row, setups, log):
         f"patch, {fmt(get(row, 'smooth cold', 'shell_bytes_per_patch'), '.0f')} bytes per patch "
         f"(kernel arrays {fmt(get(row, 'smooth cold', 'kernel_bytes_per_patch'), '.0f')}); "
         f"8-segment tessellation: 64 triangles, {row['tess_bytes_per_patch']:.0f} bytes per patch")
-    log("| process (floor setup) | total (s) | import | load | geometry | first render | peak RSS (MB) |")
-    log("|---|---:|---:|---:|---:|---:|---:|")
+    log("| process (floor setup) | total (s) | import | load | geometry | first render | "
+        "CPU (s) | peak RSS (MB) |")
+    log("|---|---:|---:|---:|---:|---:|---:|---:|")
     for label in ("smooth cold", "smooth warm", "native tess", "native control"):
         c = row.get(label)
         if c is None or "error" in c:
             continue
         log(f"| {label} | {c['total_s']:.2f} | {c['import_s']:.2f} | {c['load_s']:.2f} | "
-            f"{c['geometry_s']:.2f} | {c['render_s']:.2f} | {c['max_rss_mb']:.0f} |")
+            f"{c['geometry_s']:.2f} | {c['render_s']:.2f} | {fmt(c.get('cpu_s'))} | "
+            f"{c['max_rss_mb']:.0f} |")
     log("| setup | smooth first / hot (s) | tess first / hot (s) | control first / hot (s) "
         "| smooth / tess | smooth / control |")
     log("|---|---|---|---|---:|---:|")
@@ -372,8 +376,8 @@ def summary(rows, setups, log):
         c = r.get("smooth cold")
         return None if c is None or "error" in c else c["load_s"] + c["geometry_s"]
 
-    def second_gap(r, native):
-        a, b = get(r, "smooth warm", "total_s"), get(r, native, "total_s")
+    def second_gap(r, native, what="total_s"):
+        a, b = get(r, "smooth warm", what), get(r, native, what)
         return None if a is None or b is None else a - b
 
     log("\n## Summary over the meshes")
@@ -401,6 +405,8 @@ def summary(rows, setups, log):
     for native in ("native tess", "native control"):
         log(f"| second process: smooth warm - {native} (s), meshes <= {FIRST_PIXEL_FACES} faces | "
             f"{stats([second_gap(r, native) for r in small])} |")
+        log(f"| the same in CPU time (s) | "
+            f"{stats([second_gap(r, native, 'cpu_s') for r in small])} |")
     for label in ("smooth warm", "native tess", "native control"):
         log(f"| peak RSS (MB), {label} | {stats([get(r, label, 'max_rss_mb') for r in rows])} |")
 

@@ -6,7 +6,7 @@ warm-up (so JIT compilation is excluded; it is reported separately). Prints rays
 ratios. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_intersect.py [--rays 4194304] [--variant llvm_ad_rgb]
-                                                [--heap]
+                                                [--heap] [--method smooth] [--no-build]
 
 ``--heap`` copies the kernel's packed tables back into arrays built from NumPy (ordinary heap
 memory instead of Dr.Jit's pool, see ``sphere_patch.surface.pooled``), to see what the pool
@@ -198,6 +198,8 @@ def main():
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--heap", action="store_true",
                     help="kernel tables in heap memory instead of Dr.Jit's pool")
+    ap.add_argument("--method", default="paper", help="the surface construction (paper, smooth)")
+    ap.add_argument("--no-build", action="store_true", help="skip the preprocessing benchmark")
     args = ap.parse_args()
     import drjit as dr
     import mitsuba as mi
@@ -207,12 +209,15 @@ def main():
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
           f"variant {args.variant}; drjit {dr.__version__}, mitsuba {mi.__version__}")
     rng = np.random.default_rng(0)
-    spot = sp.PatchMesh.load(os.path.join(ROOT, "scenes", "meshes", "spot.obj"))
-    bench_case(mi, dr, "spot.obj", spot, args.rays, args.repeat, rng, args.heap)
-    v, f, n = torus_mesh()
-    bench_case(mi, dr, "torus 12x8", sp.PatchMesh(v, f, n), args.rays, args.repeat, rng,
+    spot = sp.PatchMesh.load(os.path.join(ROOT, "scenes", "meshes", "spot.obj"),
+                             method=args.method)
+    bench_case(mi, dr, f"spot.obj, method={args.method}", spot, args.rays, args.repeat, rng,
                args.heap)
-    bench_build(mi, spot)
+    v, f, n = torus_mesh()
+    bench_case(mi, dr, f"torus 12x8, method={args.method}", sp.PatchMesh(v, f, n, method=args.method),
+               args.rays, args.repeat, rng, args.heap)
+    if not args.no_build:
+        bench_build(mi, spot)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ compilation included) is reported separately, and so is a second process's time 
 start to its image (the preprocessing cache and Dr.Jit's kernel cache on disk, filled by this
 one), beside Mitsuba's own load and render of the tessellation from a PLY file. Not a test: run it by hand.
 
-    .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240]
+    .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240] [--smooth-method] [--second-only]
 """
 
 from __future__ import annotations
@@ -112,14 +112,23 @@ def second_process(args, ply=None):
     """Wall time of a :func:`child` process from its start to its image, and its phases."""
     cmd = [sys.executable, __file__, "--child", "--spp", str(args.spp), "--resolution",
            args.resolution, "--max-depth", str(args.max_depth), "--variant", args.variant]
-    t0 = time.perf_counter()
+    r0, t0 = child_cpu(), time.perf_counter()
     out = subprocess.run(cmd + (["--child-ply", ply] if ply else []), capture_output=True,
                          text=True)
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, child_cpu() - r0
     line = [l for l in out.stdout.splitlines() if l.startswith("CHILD ")]
     if not line:
         return None
-    return (total, *map(float, line[0].split()[1:]))
+    return (total, *map(float, line[0].split()[1:]), cpu)
+
+
+def child_cpu():
+    """CPU seconds (user + system) of the waited-for children so far: a child's share of
+    the cores, which a loaded machine stretches less than its wall time."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def main():
@@ -129,6 +138,10 @@ def main():
     ap.add_argument("--max-depth", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--smooth-method", action="store_true",
+                    help="also render the surface of method=\"smooth\" (same scene)")
+    ap.add_argument("--second-only", action="store_true",
+                    help="only the second-process figures (no hot renders)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--child-ply", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -156,8 +169,16 @@ def main():
         "control mesh, path": (
             native_mesh(mi, pm.vertices, pm.faces, pm.normals, T), "path", pm.face_count),
     }
+    if args.smooth_method:   # the tangent-continuous construction, same scene
+        cases["method=smooth surface, spherepatch_path"] = (
+            {"type": "spherepatch", "filename": SPOT, "to_world": T, "bsdf": BSDF,
+             "method": "smooth"}, "spherepatch_path", pm.face_count)
     print(f"variant {args.variant}, {w}x{h}, {args.spp} spp, max_depth {args.max_depth}, "
-          f"{os.cpu_count()} cores; drjit {dr.__version__}, mitsuba {mi.__version__}")
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; drjit {dr.__version__}, "
+          f"mitsuba {mi.__version__}")
+    if args.second_only:   # the caches filled by a child instead of the hot renders here
+        second_process(args)
+        return second_processes(args, T, tess)
     print("| scene | triangles / patches | first render (s, with JIT) | render (s) | M samples/s |")
     print("|---|---|---|---|---|")
     times = {}
@@ -171,7 +192,15 @@ def main():
     r2 = times["smooth surface, spherepatch_path"] / times["control mesh, path"]
     print(f"\ntime ratio smooth / 8-segment tessellation: {r:.2f} (target <= 2)")
     print(f"time ratio smooth / control mesh: {r2:.2f}")
-    # Mitsuba's own load and render of the tessellation, from a PLY file (in world space)
+    if args.smooth_method:
+        r3 = times["method=smooth surface, spherepatch_path"] / times["smooth surface, spherepatch_path"]
+        print(f"time ratio method=smooth / method=paper: {r3:.2f} (target <= 1.3)")
+    second_processes(args, T, tess)
+
+
+def second_processes(args, T, tess):
+    """Time a second process of the smooth scene and one of Mitsuba's own load and render of
+    the tessellation ``tess`` (placed by ``T``) from a PLY file; print the table."""
     import trimesh
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,14 +215,16 @@ def main():
                 "8-segment tessellation (PLY), path": second_process(args, ply)}
     print("\nsecond process, from its start to its image (s; the preprocessing and kernel caches "
           "filled by this one):")
-    print("| scene | total | import | load | first render |")
-    print("|---|---|---|---|---|")
+    print("| scene | total | import | load | first render | CPU time (user + system) |")
+    print("|---|---|---|---|---|---|")
     for name, run in runs.items():
         if run is not None:
-            print(f"| {name} | {run[0]:.2f} | {run[1]:.2f} | {run[2]:.2f} | {run[3]:.2f} |")
+            print(f"| {name} | {run[0]:.2f} | {run[1]:.2f} | {run[2]:.2f} | {run[3]:.2f} | "
+                  f"{run[4]:.2f} |")
     if None not in runs.values():
-        gap = runs["smooth surface, spherepatch_path"][0] - runs["8-segment tessellation (PLY), path"][0]
-        print(f"second process, smooth - Mitsuba on the tessellation: {gap:.2f} s (target <= 2)")
+        a, b = runs["smooth surface, spherepatch_path"], runs["8-segment tessellation (PLY), path"]
+        print(f"second process, smooth - Mitsuba on the tessellation: {a[0] - b[0]:.2f} s wall, "
+              f"{a[4] - b[4]:.2f} s CPU (target <= 2 s)")
 
 
 if __name__ == "__main__":
