@@ -115,12 +115,38 @@ def read_mesh_file(path: str | os.PathLike):
     (corners split at UV seams), ``normals`` None when the file has none, ``uv`` None when it
     has no texture coordinates. Several meshes in one file (a GLB scene, OBJ groups) are
     concatenated with their scene transforms applied.
+
+    Kept in :mod:`sphere_patch.cache`, keyed by the file's bytes and its extension (which
+    picks trimesh's reader): a second process reading the same file neither imports trimesh
+    (about 0.6 s) nor parses the file again.
     """
-    import trimesh
+    from .cache import cached
 
     source = os.fspath(path)
     if not os.path.isfile(source):
         raise MeshError(source, "no such file")
+    try:
+        with open(source, "rb") as f:
+            data = np.frombuffer(f.read(), np.uint8)
+    except OSError as exc:
+        raise MeshError(source, f"cannot read mesh ({exc.strerror})") from exc
+
+    def build():
+        v, f, n, uv = _read_with_trimesh(source)
+        out = {"vertices": v, "faces": f}
+        if n is not None:
+            out["normals"] = n
+        if uv is not None:
+            out["uv"] = uv
+        return out
+
+    out = cached("mesh-file", [os.path.splitext(source)[1].lower(), data], build)
+    return out["vertices"], out["faces"], out.get("normals"), out.get("uv")
+
+
+def _read_with_trimesh(source):
+    import trimesh
+
     try:
         # load_scene keeps the normals stored in the file; load_mesh recomputes them.
         scene = trimesh.load_scene(source, process=False)
@@ -401,6 +427,69 @@ GUIDE_MIN_COS = 1e-2
 def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
             normal_source=None, weld_vertices=True, crease_angle=None,
             sharp_boundaries=False, repair=True) -> PreparedMesh:
+    """Validate, weld, repair and give normals to a mesh given as arrays (see
+    :func:`_prepare` for the parameters).
+
+    Kept in :mod:`sphere_patch.cache`, keyed by every argument, when the arrays are numeric
+    (anything else goes to :func:`_prepare`, which says what is wrong with it): a second
+    process preparing the same mesh does no welding or repairs and imports neither trimesh
+    nor SciPy. The MeshWarnings that preparing issued are stored with the result and issued
+    again on every hit, so a cached mesh warns as a fresh one does."""
+    from .cache import cached
+
+    kwargs = dict(source=source, normal_source=normal_source, weld_vertices=weld_vertices,
+                  crease_angle=crease_angle, sharp_boundaries=sharp_boundaries, repair=repair)
+    arrays = [vertices, faces, normals, uv]
+    numeric = all(a is None or (isinstance(a, np.ndarray) and a.dtype.kind in "biuf")
+                  for a in arrays)
+    if not numeric:
+        return _prepare(vertices, faces, normals, uv, **kwargs)
+    issued = []
+
+    def build():
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            prep = _prepare(vertices, faces, normals, uv, **kwargs)
+        for w in caught:   # the others again as they came; MeshWarnings below, hit or miss
+            if not issubclass(w.category, MeshWarning):
+                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+        issued[:] = [str(w.message) for w in caught if issubclass(w.category, MeshWarning)]
+        return _prepared_arrays(prep, issued)
+
+    out = cached("prepared-mesh", [[a if a is not None else "none" for a in arrays], kwargs],
+                 build)
+    for message in out["warnings"]:
+        warnings.warn(str(message), MeshWarning, stacklevel=2)
+    return _prepared_from_arrays(out)
+
+
+def _prepared_arrays(prep, issued):
+    """A :class:`PreparedMesh` and the MeshWarnings its preparation issued, as the numeric
+    and string arrays :mod:`sphere_patch.cache` stores."""
+    out = {f.name: getattr(prep, f.name) for f in dataclasses.fields(prep)}
+    if out["corner_uv"] is None:
+        del out["corner_uv"]
+    out["crease_angle"] = np.nan if prep.crease_angle is None else prep.crease_angle
+    out["repairs"] = np.array(prep.repairs, dtype=str)
+    out["warnings"] = np.array(issued, dtype=str)
+    return out
+
+
+def _prepared_from_arrays(a):
+    crease = float(a["crease_angle"])
+    return PreparedMesh(vertices=a["vertices"], faces=a["faces"], normals=a["normals"],
+                        valid=a["valid"], corner_uv=a.get("corner_uv"),
+                        normal_source=str(a["normal_source"]), source=str(a["source"]),
+                        corners_in=int(a["corners_in"]), welded=int(a["welded"]),
+                        sharp_mode=bool(a["sharp_mode"]),
+                        sharp_boundaries=bool(a["sharp_boundaries"]),
+                        crease_angle=None if np.isnan(crease) else crease,
+                        repairs=tuple(str(r) for r in a["repairs"]))
+
+
+def _prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
+             normal_source=None, weld_vertices=True, crease_angle=None,
+             sharp_boundaries=False, repair=True) -> PreparedMesh:
     """Validate, weld, repair and give normals to a mesh given as arrays.
 
     Parameters

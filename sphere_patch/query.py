@@ -91,10 +91,13 @@ def scene_geometry(scene, shape_class):
         uvs.append(np.asarray(uv, np.float64).reshape(-1, 6))
         patch_off += pm.face_count
         prism_off += len(h.patch)
-    table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
+    # (one shape, the usual case: its arrays as they are; a copy of them takes a second on
+    # a 14k-patch mesh, in the second process whose start the disk cache is for)
+    join = (lambda parts: parts[0]) if len(shapes) == 1 else np.concatenate
+    table = {key: join([t[key] for t in tables]) for key in tables[0]}
     table_class = shapes[0].patch_mesh._table_class
-    arrays = {key: np.concatenate([per[key] for per in per_shape]) for key in per_shape[0]}
-    prism_patch = np.concatenate(prism_patch)
+    arrays = {key: join([per[key] for per in per_shape]) for key in per_shape[0]}
+    prism_patch = join(prism_patch)
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
     blockers = [(np.array(s.bbox().min) - frame, np.array(s.bbox().max) - frame)
                 for s in every if not any(s is t for t in shapes)]

@@ -104,3 +104,74 @@ def test_least_recently_used_entries_go_first(store, monkeypatch):
     assert builds == [0, 1, 2] and len(list(store.glob("*.npz"))) == 2
     assert entry(1)["x"][0] == 1 and builds == [0, 1, 2]
     assert entry(0)["x"][0] == 0 and builds == [0, 1, 2, 0]
+
+
+def _prepared_fields(prep):
+    import dataclasses
+
+    return {f.name: getattr(prep, f.name) for f in dataclasses.fields(prep)}
+
+
+def _same_prepared(a, b):
+    fa, fb = _prepared_fields(a), _prepared_fields(b)
+    for k in fa:
+        if isinstance(fa[k], np.ndarray):
+            assert fb[k].dtype == fa[k].dtype and np.array_equal(fa[k], fb[k]), k
+        else:
+            assert type(fb[k]) is type(fa[k]) and fb[k] == fa[k], k
+
+
+def test_prepared_mesh_hit_is_the_miss_and_warns_the_same(store, monkeypatch):
+    """A hit of ``mesh.prepare`` gives the PreparedMesh of the miss (every field: value,
+    dtype, Python type) and issues the same MeshWarnings; the key a downstream entry takes
+    from it (``PatchMesh.cache_key``) is the same, so a hit upstream never turns into a miss
+    downstream. A mesh with a duplicate and a degenerate face (two repairs, two warnings)."""
+    import sphere_patch as sp
+    from sphere_patch import mesh
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.2], [2, 0, 0]], float)
+    f = np.array([[0, 1, 2], [1, 3, 2], [2, 1, 0], [1, 4, 1]])
+    calls = []
+    real = mesh._prepare
+    monkeypatch.setattr(mesh, "_prepare", lambda *a, **k: calls.append(1) or real(*a, **k))
+    runs = []
+    for _ in range(2):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            prep = mesh.prepare(v, f, None, source="m")
+        runs.append((prep, [str(w.message) for w in caught if w.category is sp.MeshWarning]))
+    assert len(calls) == 1                                   # the second was a hit
+    (a, wa), (b, wb) = runs
+    assert len(wa) >= 2 and wa == wb and len(a.repairs) >= 2
+    _same_prepared(a, b)
+    key = lambda p: cache.key("k", sp.PatchMesh(None, None, _prepared=p).cache_key())
+    assert key(a) == key(b)
+
+
+def test_a_second_process_reads_the_mesh_file_without_trimesh(store, tmp_path):
+    """The file read (``mesh.read_mesh_file``) and its preparation come from the cache in a
+    second process: it imports no trimesh, and prepares the arrays a process without the
+    cache prepares (their digest)."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    path = os.path.join(ROOT, "data", "corpus", "noisy_sphere.obj")
+    code = ("import sys, hashlib, numpy as np, sphere_patch as sp\n"
+            f"m = sp.PatchMesh.load({path!r})\n"
+            "h = hashlib.sha256()\n"
+            "for a in (m.vertices, m.faces, m.normals, m.valid): h.update(np.ascontiguousarray(a).tobytes())\n"
+            "print(h.hexdigest(), 'trimesh' in sys.modules)\n")
+
+    def run(cache_dir):
+        env = dict(os.environ, SPHERE_PATCH_CACHE=cache_dir)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, check=True)
+        digest, imported = out.stdout.split()
+        return digest, imported == "True"
+
+    first, second, uncached = run(str(store)), run(str(store)), run("off")
+    assert first[1] and uncached[1]          # a miss (and no cache) reads with trimesh
+    assert not second[1]                     # a hit does not import it
+    assert first[0] == second[0] == uncached[0]
