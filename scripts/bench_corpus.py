@@ -276,8 +276,11 @@ def bench_mesh(args, path, work, log):
     # normals, uint32 faces
     row["tess_bytes_per_patch"] = 4 * (2 * tess.vertices.size + tess.faces.size) / F
 
+    # this mesh's own preprocessing cache (the shared default is trimmed by whatever else
+    # runs), filled by the fresh processes; the hot renders below reuse it
+    cache = os.path.join(d, "cache")
     if not args.no_children:
-        home, cache = os.path.join(d, "home"), os.path.join(d, "cache")
+        home = os.path.join(d, "home")
         os.makedirs(home)
         for kind, label in (("smooth", "smooth cold"), ("smooth", "smooth warm")):
             row[label] = run_child(args, kind, path, vpath, home, cache)
@@ -287,8 +290,7 @@ def bench_mesh(args, path, work, log):
             if not os.listdir(native_home):   # first use: fill Dr.Jit's kernel cache
                 run_child(args, "native", ply, vpath, native_home, cache)
             row[label] = run_child(args, "native", ply, vpath, native_home, cache)
-        # the hot renders below reuse what the children cached (preprocessing is timed there)
-        os.environ["SPHERE_PATCH_CACHE"] = cache
+    os.environ["SPHERE_PATCH_CACHE"] = cache
 
     w, h = args.res
     I = mi.ScalarTransform4f()

@@ -9,7 +9,8 @@ and resolution), rendered in one process with:
 3. the control mesh (vertex normals) through Mitsuba's ``path``.
 
 Times are the best of --repeat renders after a warm-up; the first render's time (JIT
-compilation included) is reported separately, and so is a second process's time from its
+compilation and preprocessing included: the run has a preprocessing cache of its own, empty
+at its start, unless SPHERE_PATCH_CACHE names one) is reported separately, and so is a second process's time from its
 start to its image (the preprocessing cache and Dr.Jit's kernel cache on disk, filled by this
 one), beside Mitsuba's own load and render of the tessellation from a PLY file. Not a test: run it by hand.
 
@@ -148,7 +149,22 @@ def main():
     args.res = tuple(int(x) for x in args.resolution.split("x"))
     if args.child:
         return child(args)
+    # A preprocessing cache of this run's own (unless one is named): the shared default is
+    # trimmed, least recently used first, by whatever else runs, which could evict the entries
+    # between the processes timed here. Dr.Jit's kernel cache (~/.drjit) is not trimmed.
+    own = "SPHERE_PATCH_CACHE" not in os.environ
+    if own:
+        os.environ["SPHERE_PATCH_CACHE"] = tempfile.mkdtemp(prefix="bench_render_cache_")
+    try:
+        run(args)
+    finally:
+        if own:
+            import shutil
 
+            shutil.rmtree(os.environ.pop("SPHERE_PATCH_CACHE"), ignore_errors=True)
+
+
+def run(args):
     import drjit as dr
     import mitsuba as mi
 
