@@ -31,7 +31,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import sheets
 from .intersect import Origin, trace
 from .patchset import PatchSet, build_patch_set, hull_scene, local_frame_origin, patch_arrays
 from .records import INTERNAL, INVALID
@@ -77,7 +76,10 @@ def scene_geometry(scene, shape_class):
         # patch ids become rows of the scene's concatenated table
         for key in ("neighbor", "wall_patch"):
             per[key] = np.where(per[key] >= INTERNAL, per[key], per[key] + patch_off).astype(np.uint32)
-        per["stars"] = sheets.star_keys(pm.faces, pm.valid, patch_off)
+        # the star keys p K + q (K = 2^32) of patch_arrays, its patch ids moved by patch_off:
+        # sheets.star_keys(pm.faces, pm.valid, patch_off) without building them again (and
+        # without importing SciPy, 1.4 s of a second process's start)
+        per["stars"] = per["stars"] + np.int64(patch_off) * (2 ** 32 + 1)
         per["patch_first"] = per["patch_first"] + prism_off
         per["face_prism"] = per["face_prism"] + prism_off
         per_shape.append(per)

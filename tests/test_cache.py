@@ -175,3 +175,57 @@ def test_a_second_process_reads_the_mesh_file_without_trimesh(store, tmp_path):
     assert first[1] and uncached[1]          # a miss (and no cache) reads with trimesh
     assert not second[1]                     # a hit does not import it
     assert first[0] == second[0] == uncached[0]
+
+
+SECOND_PROCESS = r"""
+import json, os, sys, time
+import drjit as dr
+import sphere_patch, mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+dr.set_flag(dr.JitFlag.KernelHistory, True)
+T = mi.ScalarTransform4f
+scene = mi.load_dict({
+    "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 3},
+    "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
+               "film": {"type": "hdrfilm", "width": 24, "height": 16}},
+    "obj": {"type": "spherepatch", "filename": sys.argv[1]},
+    "floor": {"type": "rectangle", "to_world": T().translate([0, 0, -1]).scale(5)},
+    "sky": {"type": "constant"}})
+img = mi.render(scene, spp=2, seed=0)
+dr.eval(img)
+kernels = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+print(json.dumps({"compiled": [k["operation_count"] for k in kernels if not k.get("cache_hit")],
+                  "kernels": max(k["operation_count"] for k in kernels),
+                  "entries": sorted(os.listdir(os.environ["SPHERE_PATCH_CACHE"])),
+                  "modules": [m for m in ("trimesh", "scipy") if m in sys.modules]}))
+"""
+
+
+def test_a_second_process_builds_nothing(store, tmp_path, ico_file):
+    """What a second process rendering the same scene does (issue 19: its first pixel within
+    2 s of Mitsuba's own load and render): every preprocessing step is a cache hit (no new
+    entry), Dr.Jit's kernel cache (in a HOME of the test's own) is hit by every kernel of
+    the walk and the render (no literal that changes between processes is baked into one),
+    and neither trimesh nor SciPy is imported. The first process, with both caches empty,
+    does all of these. (Left to compile: copy and scatter kernels of a few operations, whose
+    code states the alignment of the NumPy buffer they read, 1 or 64 bytes, which differs
+    between processes; each takes milliseconds. The render's kernel has thousands.)"""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, SPHERE_PATCH_CACHE=str(store), HOME=str(tmp_path / "home"))
+    os.makedirs(env["HOME"])
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, ico_file], env=env,
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first, second = run(), run()
+    big = 100   # operations: more than any copy or scatter kernel, far fewer than the walk's
+    assert second["kernels"] > 10 * big               # the render's kernel is in the history
+    assert max(first["compiled"]) > 10 * big and first["entries"] and "trimesh" in first["modules"]
+    assert second["entries"] == first["entries"]      # every entry hit, none written
+    assert max(second["compiled"], default=0) < big, second["compiled"]
+    assert second["modules"] == []
