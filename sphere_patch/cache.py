@@ -62,7 +62,9 @@ def _feed(h, value):
     if isinstance(value, np.ndarray):
         a = np.ascontiguousarray(value)
         h.update(f"a{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
+        # the buffer itself, the bytes tobytes() would copy (a second process hashes the
+        # prisms' arrays, some 100 MB, before it reads its first entry)
+        h.update(a.reshape(-1).view(np.uint8) if a.size else b"")
     elif isinstance(value, (list, tuple)):
         h.update(f"l{len(value)}".encode())
         for v in value:
