@@ -103,6 +103,11 @@ def scene_geometry(scene, shape_class):
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
     blockers = [(np.array(s.bbox().min) - frame, np.array(s.bbox().max) - frame)
                 for s in every if not any(s is t for t in shapes)]
+    # in a canonical order (the walk analysis treats them as a set): Mitsuba's parallel
+    # loading lists the shapes in the order their constructors finish, which varies between
+    # processes, and the analysis's cache entry is keyed by this list (a second process
+    # would build it again)
+    blockers.sort(key=lambda box: (tuple(box[0]), tuple(box[1])))
     ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch,
                          hull_scene(hull_list), max(s.hulls.diameter.max() for s in shapes),
                          mi.Float, blockers, frame, shape_count=len(shapes))

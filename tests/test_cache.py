@@ -229,3 +229,33 @@ def test_a_second_process_builds_nothing(store, tmp_path, ico_file):
     assert second["entries"] == first["entries"]      # every entry hit, none written
     assert max(second["compiled"], default=0) < big, second["compiled"]
     assert second["modules"] == []
+
+
+def test_the_walk_analysis_is_hit_whatever_order_the_scene_lists_its_shapes(store, ico_file):
+    """Mitsuba's parallel loading lists a scene's shapes in the order their constructors
+    finish, which varies between loads; the walk analysis (keyed by the boxes of the other
+    shapes) must be a hit for the same scene listed in another order. Two scenes that list
+    the same two rectangles in opposite orders (serial loads, so the order is the dict's):
+    the second builds no entry."""
+    import mitsuba as mi
+
+    import sphere_patch  # noqa: F401
+
+    mi.set_variant("llvm_ad_rgb")
+    T = mi.ScalarTransform4f
+    a = {"type": "rectangle", "to_world": T().translate([0, 0, -1.5]).scale(4)}
+    b = {"type": "rectangle", "to_world": T().translate([0, 3, 0]).scale(0.5)}
+
+    def load(first, second):
+        scene = mi.load_dict({"type": "scene", "integrator": {"type": "spherepatch_path"},
+                              "first": first, "second": second,
+                              "obj": {"type": "spherepatch", "filename": ico_file}},
+                             parallel=False)
+        scene.integrator().smooth(scene)
+        return [s.bbox().min.z for s in scene.shapes()], sorted(p.name for p in store.iterdir())
+
+    order_ab, entries_ab = load(a, b)
+    order_ba, entries_ba = load(b, a)
+    assert order_ab != order_ba                       # the lists differ ...
+    assert entries_ba == entries_ab                   # ... the entries are the same, all hits
+    assert any(e.startswith("sheet-spreads") for e in entries_ab)
