@@ -13,7 +13,10 @@ Per mesh, in three setups, each framed from the mesh's bounding box:
 the same scene (rough plastic, equal spp, max_depth and resolution) rendered in this process
 with three methods: the mesh as a ``spherepatch`` through ``spherepatch_path`` (the smooth
 surface), its 8-segment tessellation (64 triangles per patch, the surface's normals) and the
-control mesh (its vertex normals) as native meshes through Mitsuba's ``path``. Hot render =
+control mesh (its vertex normals) as native meshes through Mitsuba's ``path``; and, a part
+swapped out, the tessellation through ``spherepatch_path`` ("tess-ours": our integrator on a
+scene without smooth shapes, which renders as ``path`` does), which splits the smooth
+surface's extra time into the walk's and the integrator's shares. Hot render =
 best of --repeat renders after a warm-up, the three methods of a setup one after another.
 
 Per mesh, in fresh processes (the ``floor`` setup; each prints its phases and its peak
@@ -299,6 +302,11 @@ def bench_mesh(args, path, work, log):
         "tess": (lambda: native_mesh(mi, np.asarray(tess.vertices), np.asarray(tess.faces),
                                      np.asarray(tess.vertex_normals), I), "path"),
         "control": (lambda: native_mesh(mi, pm.vertices, ctrl_faces, pm.normals, I), "path"),
+        # a part swapped out: the tessellation under our integrator (which renders a scene
+        # without spherepatch shapes as path does), so smooth / tess-ours is the walk's
+        # share and tess-ours / tess the integrator's
+        "tess-ours": (lambda: native_mesh(mi, np.asarray(tess.vertices), np.asarray(tess.faces),
+                                          np.asarray(tess.vertex_normals), I), "spherepatch_path"),
     }
     for setup in args.setups:
         for method, (obj, integrator) in methods.items():
@@ -332,8 +340,8 @@ def get(row, *keys):
     return v
 
 
-def ratio(row, setup, against):
-    a, b = get(row, f"{setup} smooth", "hot_s"), get(row, f"{setup} {against}", "hot_s")
+def ratio(row, setup, against, method="smooth"):
+    a, b = get(row, f"{setup} {method}", "hot_s"), get(row, f"{setup} {against}", "hot_s")
     return None if a is None or b is None else a / b
 
 
@@ -356,13 +364,15 @@ def report_mesh(row, setups, log):
             f"{c['geometry_s']:.2f} | {c['render_s']:.2f} | {fmt(c.get('cpu_s'))} | "
             f"{c['max_rss_mb']:.0f} |")
     log("| setup | smooth first / hot (s) | tess first / hot (s) | control first / hot (s) "
-        "| smooth / tess | smooth / control |")
-    log("|---|---|---|---|---:|---:|")
+        "| tess-ours first / hot (s) | smooth / tess | smooth / control | smooth / tess-ours "
+        "| tess-ours / tess |")
+    log("|---|---|---|---|---|---:|---:|---:|---:|")
     for s in setups:
         cells = [f"{fmt(get(row, f'{s} {m}', 'first_s'))} / {fmt(get(row, f'{s} {m}', 'hot_s'), '.3f')}"
-                 for m in ("smooth", "tess", "control")]
+                 for m in ("smooth", "tess", "control", "tess-ours")]
         log(f"| {s} | {' | '.join(cells)} | {fmt(ratio(row, s, 'tess'))} | "
-            f"{fmt(ratio(row, s, 'control'))} |")
+            f"{fmt(ratio(row, s, 'control'))} | {fmt(ratio(row, s, 'tess-ours'))} | "
+            f"{fmt(ratio(row, s, 'tess', 'tess-ours'))} |")
 
 
 def summary(rows, setups, log):
@@ -391,6 +401,10 @@ def summary(rows, setups, log):
     for s in setups:
         log(f"| hot render smooth / control mesh, {s} | "
             f"{stats([ratio(r, s, 'control') for r in rows])} |")
+    log(f"| the walk's share: smooth / tessellation under spherepatch_path, every setup | "
+        f"{stats([ratio(r, s, 'tess-ours') for r in rows for s in setups])} |")
+    log(f"| the integrator's share: tessellation under spherepatch_path / under path | "
+        f"{stats([ratio(r, s, 'tess', 'tess-ours') for r in rows for s in setups])} |")
     all_tess = [ratio(r, s, "tess") for r in rows for s in setups]
     log(f"| hot render smooth / tessellation, every mesh and setup | {stats(all_tess)} |")
     log(f"| shell triangles per patch | "
