@@ -308,6 +308,9 @@ def bench_mesh(args, path, work, log):
         "tess-ours": (lambda: native_mesh(mi, np.asarray(tess.vertices), np.asarray(tess.faces),
                                           np.asarray(tess.vertex_normals), I), "spherepatch_path"),
     }
+    if args.smooth_method:   # the tangent-continuous construction, same scene
+        methods["method-smooth"] = (lambda: dict(smooth_object(path), method="smooth"),
+                                    "spherepatch_path")
     for setup in args.setups:
         for method, (obj, integrator) in methods.items():
             try:
@@ -373,6 +376,10 @@ def report_mesh(row, setups, log):
         log(f"| {s} | {' | '.join(cells)} | {fmt(ratio(row, s, 'tess'))} | "
             f"{fmt(ratio(row, s, 'control'))} | {fmt(ratio(row, s, 'tess-ours'))} | "
             f"{fmt(ratio(row, s, 'tess', 'tess-ours'))} |")
+    for s in setups:
+        if get(row, f"{s} method-smooth", "hot_s") is not None:
+            log(f"{s}: method=smooth hot {get(row, f'{s} method-smooth', 'hot_s'):.3f} s, "
+                f"{ratio(row, s, 'smooth', 'method-smooth'):.2f}x method=paper")
 
 
 def summary(rows, setups, log):
@@ -405,6 +412,9 @@ def summary(rows, setups, log):
         f"{stats([ratio(r, s, 'tess-ours') for r in rows for s in setups])} |")
     log(f"| the integrator's share: tessellation under spherepatch_path / under path | "
         f"{stats([ratio(r, s, 'tess', 'tess-ours') for r in rows for s in setups])} |")
+    smooth_paper = [ratio(r, s, "smooth", "method-smooth") for r in rows for s in setups]
+    if any(x is not None for x in smooth_paper):
+        log(f"| hot render method=smooth / method=paper, every setup | {stats(smooth_paper)} |")
     all_tess = [ratio(r, s, "tess") for r in rows for s in setups]
     log(f"| hot render smooth / tessellation, every mesh and setup | {stats(all_tess)} |")
     log(f"| shell triangles per patch | "
@@ -455,6 +465,8 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--timeout", type=float, default=900, help="per fresh process (s)")
+    ap.add_argument("--smooth-method", action="store_true",
+                    help='also render method="smooth" (hot renders; ratio to "paper")')
     ap.add_argument("--no-children", action="store_true",
                     help="hot renders only (no fresh processes: no preprocessing, first-render "
                          "or memory figures)")
