@@ -444,22 +444,19 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
                   for a in arrays)
     if not numeric:
         return _prepare(vertices, faces, normals, uv, **kwargs)
-    issued = []
+    built = []
 
     def build():
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            prep = _prepare(vertices, faces, normals, uv, **kwargs)
-        for w in caught:   # the others again as they came; MeshWarnings below, hit or miss
-            if not issubclass(w.category, MeshWarning):
-                warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        issued[:] = [str(w.message) for w in caught if issubclass(w.category, MeshWarning)]
+        issued = []   # (no catch_warnings: its global state is not thread-safe, and Mitsuba
+        prep = _prepare(vertices, faces, normals, uv, issued=issued, **kwargs)   # loads
+        built.append(True)                                           # shapes on threads)
         return _prepared_arrays(prep, issued)
 
     out = cached("prepared-mesh", [[a if a is not None else "none" for a in arrays], kwargs],
                  build)
-    for message in out["warnings"]:
-        warnings.warn(str(message), MeshWarning, stacklevel=2)
+    if not built:   # a hit: the warnings that preparing it issued
+        for message in out["warnings"]:
+            warnings.warn(str(message), MeshWarning, stacklevel=2)
     return _prepared_from_arrays(out)
 
 
@@ -489,8 +486,9 @@ def _prepared_from_arrays(a):
 
 def _prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
              normal_source=None, weld_vertices=True, crease_angle=None,
-             sharp_boundaries=False, repair=True) -> PreparedMesh:
-    """Validate, weld, repair and give normals to a mesh given as arrays.
+             sharp_boundaries=False, repair=True, issued=None) -> PreparedMesh:
+    """Validate, weld, repair and give normals to a mesh given as arrays. ``issued``, a list:
+    the text of every MeshWarning issued is appended to it, in order.
 
     Parameters
     ----------
@@ -608,14 +606,19 @@ def _prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
             _warn(source, repairs, msg)
         if len(vertices) > nv:
             sharp_mode = True
+    split_warning = None
     if not sharp_mode and (given or not weld_vertices):
         split = _creases.sharp_edges(vertices, faces, valid).any(axis=1).sum()
         if split:
-            warnings.warn(f"{source}: {int(split)} faces have an edge whose two faces give "
-                          "different normals to one of its ends (split corners): the paper's "
-                          "patches crack there. Pass crease_angle (180 to only join split "
-                          "corners) to make such edges sharp and crack-free", MeshWarning,
-                          stacklevel=3)
+            split_warning = (f"{source}: {int(split)} faces have an edge whose two faces give "
+                             "different normals to one of its ends (split corners): the paper's "
+                             "patches crack there. Pass crease_angle (180 to only join split "
+                             "corners) to make such edges sharp and crack-free")
+            warnings.warn(split_warning, MeshWarning, stacklevel=3)
+    if issued is not None:   # every _warn is one of the repairs; the split corners come last
+        issued.extend(f"{source}: {message}" for message in repairs)
+        if split_warning is not None:
+            issued.append(split_warning)
     return PreparedMesh(vertices=vertices, faces=faces, normals=normals, valid=valid,
                         corner_uv=corner_uv, normal_source=normal_source or "given",
                         source=source, corners_in=corners_in, welded=welded,

@@ -259,3 +259,22 @@ def test_the_walk_analysis_is_hit_whatever_order_the_scene_lists_its_shapes(stor
     assert order_ab != order_ba                       # the lists differ ...
     assert entries_ba == entries_ab                   # ... the entries are the same, all hits
     assert any(e.startswith("sheet-spreads") for e in entries_ab)
+
+
+def test_prepared_mesh_hit_warns_of_split_corners_as_the_miss(store):
+    """The warning that is not a repair (split corners: given normals that differ at one
+    position, which crack the paper's patches) is issued on a hit as on the miss. Two faces
+    over one edge whose corners are split, each side with its own normal."""
+    import sphere_patch as sp
+    from sphere_patch import mesh
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.3]], float)
+    n = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0.6, 0.8], [0, 0.6, 0.8], [0, 0, 1]])
+    f = np.array([[0, 1, 2], [3, 5, 4]])
+    runs = []
+    for _ in range(2):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            mesh.prepare(v, f, n, source="split")
+        runs.append([str(w.message) for w in caught if w.category is sp.MeshWarning])
+    assert any("split corners" in m for m in runs[0]) and runs[1] == runs[0]
