@@ -115,12 +115,38 @@ def read_mesh_file(path: str | os.PathLike):
     (corners split at UV seams), ``normals`` None when the file has none, ``uv`` None when it
     has no texture coordinates. Several meshes in one file (a GLB scene, OBJ groups) are
     concatenated with their scene transforms applied.
+
+    Kept in :mod:`sphere_patch.cache`, keyed by the file's bytes and its extension (which
+    picks trimesh's reader): a second process reading the same file neither imports trimesh
+    (about 0.6 s) nor parses the file again.
     """
-    import trimesh
+    from .cache import cached
 
     source = os.fspath(path)
     if not os.path.isfile(source):
         raise MeshError(source, "no such file")
+    try:
+        with open(source, "rb") as f:
+            data = np.frombuffer(f.read(), np.uint8)
+    except OSError as exc:
+        raise MeshError(source, f"cannot read mesh ({exc.strerror})") from exc
+
+    def build():
+        v, f, n, uv = _read_with_trimesh(source)
+        out = {"vertices": v, "faces": f}
+        if n is not None:
+            out["normals"] = n
+        if uv is not None:
+            out["uv"] = uv
+        return out
+
+    out = cached("mesh-file", [os.path.splitext(source)[1].lower(), data], build)
+    return out["vertices"], out["faces"], out.get("normals"), out.get("uv")
+
+
+def _read_with_trimesh(source):
+    import trimesh
+
     try:
         # load_scene keeps the normals stored in the file; load_mesh recomputes them.
         scene = trimesh.load_scene(source, process=False)
@@ -401,7 +427,68 @@ GUIDE_MIN_COS = 1e-2
 def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
             normal_source=None, weld_vertices=True, crease_angle=None,
             sharp_boundaries=False, repair=True) -> PreparedMesh:
-    """Validate, weld, repair and give normals to a mesh given as arrays.
+    """Validate, weld, repair and give normals to a mesh given as arrays (see
+    :func:`_prepare` for the parameters).
+
+    Kept in :mod:`sphere_patch.cache`, keyed by every argument, when the arrays are numeric
+    (anything else goes to :func:`_prepare`, which says what is wrong with it): a second
+    process preparing the same mesh does no welding or repairs and imports neither trimesh
+    nor SciPy. The MeshWarnings that preparing issued are stored with the result and issued
+    again on every hit, so a cached mesh warns as a fresh one does."""
+    from .cache import cached
+
+    kwargs = dict(source=source, normal_source=normal_source, weld_vertices=weld_vertices,
+                  crease_angle=crease_angle, sharp_boundaries=sharp_boundaries, repair=repair)
+    arrays = [vertices, faces, normals, uv]
+    numeric = all(a is None or (isinstance(a, np.ndarray) and a.dtype.kind in "biuf")
+                  for a in arrays)
+    if not numeric:
+        return _prepare(vertices, faces, normals, uv, **kwargs)
+    built = []
+
+    def build():
+        issued = []   # (no catch_warnings: its global state is not thread-safe, and Mitsuba
+        prep = _prepare(vertices, faces, normals, uv, issued=issued, **kwargs)   # loads
+        built.append(True)                                           # shapes on threads)
+        return _prepared_arrays(prep, issued)
+
+    out = cached("prepared-mesh", [[a if a is not None else "none" for a in arrays], kwargs],
+                 build)
+    if not built:   # a hit: the warnings that preparing it issued
+        for message in out["warnings"]:
+            warnings.warn(str(message), MeshWarning, stacklevel=2)
+    return _prepared_from_arrays(out)
+
+
+def _prepared_arrays(prep, issued):
+    """A :class:`PreparedMesh` and the MeshWarnings its preparation issued, as the numeric
+    and string arrays :mod:`sphere_patch.cache` stores."""
+    out = {f.name: getattr(prep, f.name) for f in dataclasses.fields(prep)}
+    if out["corner_uv"] is None:
+        del out["corner_uv"]
+    out["crease_angle"] = np.nan if prep.crease_angle is None else prep.crease_angle
+    out["repairs"] = np.array(prep.repairs, dtype=str)
+    out["warnings"] = np.array(issued, dtype=str)
+    return out
+
+
+def _prepared_from_arrays(a):
+    crease = float(a["crease_angle"])
+    return PreparedMesh(vertices=a["vertices"], faces=a["faces"], normals=a["normals"],
+                        valid=a["valid"], corner_uv=a.get("corner_uv"),
+                        normal_source=str(a["normal_source"]), source=str(a["source"]),
+                        corners_in=int(a["corners_in"]), welded=int(a["welded"]),
+                        sharp_mode=bool(a["sharp_mode"]),
+                        sharp_boundaries=bool(a["sharp_boundaries"]),
+                        crease_angle=None if np.isnan(crease) else crease,
+                        repairs=tuple(str(r) for r in a["repairs"]))
+
+
+def _prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
+             normal_source=None, weld_vertices=True, crease_angle=None,
+             sharp_boundaries=False, repair=True, issued=None) -> PreparedMesh:
+    """Validate, weld, repair and give normals to a mesh given as arrays. ``issued``, a list:
+    the text of every MeshWarning issued is appended to it, in order.
 
     Parameters
     ----------
@@ -519,14 +606,19 @@ def prepare(vertices, faces, normals=None, uv=None, *, source="<arrays>",
             _warn(source, repairs, msg)
         if len(vertices) > nv:
             sharp_mode = True
+    split_warning = None
     if not sharp_mode and (given or not weld_vertices):
         split = _creases.sharp_edges(vertices, faces, valid).any(axis=1).sum()
         if split:
-            warnings.warn(f"{source}: {int(split)} faces have an edge whose two faces give "
-                          "different normals to one of its ends (split corners): the paper's "
-                          "patches crack there. Pass crease_angle (180 to only join split "
-                          "corners) to make such edges sharp and crack-free", MeshWarning,
-                          stacklevel=3)
+            split_warning = (f"{source}: {int(split)} faces have an edge whose two faces give "
+                             "different normals to one of its ends (split corners): the paper's "
+                             "patches crack there. Pass crease_angle (180 to only join split "
+                             "corners) to make such edges sharp and crack-free")
+            warnings.warn(split_warning, MeshWarning, stacklevel=3)
+    if issued is not None:   # every _warn is one of the repairs; the split corners come last
+        issued.extend(f"{source}: {message}" for message in repairs)
+        if split_warning is not None:
+            issued.append(split_warning)
     return PreparedMesh(vertices=vertices, faces=faces, normals=normals, valid=valid,
                         corner_uv=corner_uv, normal_source=normal_source or "given",
                         source=source, corners_in=corners_in, welded=welded,

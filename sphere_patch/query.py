@@ -39,7 +39,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import emission, sheets
+from . import emission
 from .intersect import Origin, trace
 from .patchset import PatchSet, build_patch_set, hull_scene, local_frame_origin, patch_arrays
 from .records import INTERNAL, INVALID
@@ -90,7 +90,10 @@ def scene_geometry(scene, shape_class):
         # patch ids become rows of the scene's concatenated table
         for key in ("neighbor", "wall_patch"):
             per[key] = np.where(per[key] >= INTERNAL, per[key], per[key] + patch_off).astype(np.uint32)
-        per["stars"] = sheets.star_keys(pm.faces, pm.valid, patch_off)
+        # the star keys p K + q (K = 2^32) of patch_arrays, its patch ids moved by patch_off:
+        # sheets.star_keys(pm.faces, pm.valid, patch_off) without building them again (and
+        # without importing SciPy, 1.4 s of a second process's start)
+        per["stars"] = per["stars"] + np.int64(patch_off) * (2 ** 32 + 1)
         per["patch_first"] = per["patch_first"] + prism_off
         per["face_prism"] = per["face_prism"] + prism_off
         per_shape.append(per)
@@ -104,13 +107,21 @@ def scene_geometry(scene, shape_class):
         uvs.append(np.asarray(uv, np.float64).reshape(-1, 6))
         patch_off += pm.face_count
         prism_off += len(h.patch)
-    table = {key: np.concatenate([t[key] for t in tables]) for key in tables[0]}
+    # (one shape, the usual case: its arrays as they are; a copy of them takes a second on
+    # a 14k-patch mesh, in the second process whose start the disk cache is for)
+    join = (lambda parts: parts[0]) if len(shapes) == 1 else np.concatenate
+    table = {key: join([t[key] for t in tables]) for key in tables[0]}
     table_class = shapes[0].patch_mesh._table_class
-    arrays = {key: np.concatenate([per[key] for per in per_shape]) for key in per_shape[0]}
-    prism_patch = np.concatenate(prism_patch)
+    arrays = {key: join([per[key] for per in per_shape]) for key in per_shape[0]}
+    prism_patch = join(prism_patch)
     # the walk's early stop: isolation among all spherepatch prisms and from the other shapes
     blockers = [(np.array(s.bbox().min) - frame, np.array(s.bbox().max) - frame)
                 for s in every if not any(s is t for t in shapes)]
+    # in a canonical order (the walk analysis treats them as a set): Mitsuba's parallel
+    # loading lists the shapes in the order their constructors finish, which varies between
+    # processes, and the analysis's cache entry is keyed by this list (a second process
+    # would build it again)
+    blockers.sort(key=lambda box: (tuple(box[0]), tuple(box[1])))
     ps = build_patch_set(table_class.from_numpy(table, mi.Float), arrays, prism_patch,
                          hull_scene(hull_list), max(s.hulls.diameter.max() for s in shapes),
                          mi.Float, blockers, frame, shape_count=len(shapes))
