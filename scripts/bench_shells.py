@@ -1,0 +1,193 @@
+"""Where the walk's time goes, per shell: camera, bounce and shadow rays over shells of
+different subdivision, against Mitsuba's Embree on the 8-segment tessellation.
+
+For each mesh and each shell (``auto``: the per-patch choice of
+:func:`sphere_patch.hulls.choose_subdivisions`; an integer k: ``build_hulls(m,
+subdivisions=k)``, k x k prisms on every patch), the same rays, in one process:
+
+- ``camera``: rays from a sphere of 1.5 diagonals around the mesh aimed at points of its
+  bounding box (as ``scripts/bench_intersect.py``);
+- ``bounce``: from the camera rays' hits, cosine-distributed directions about the true
+  normal on the side the camera ray came from, spawned as Mitsuba's ``spawn_ray`` spawns them
+  (the origin moved off along the normal by (1 + max|p|) RayEpsilon) and told their
+  departure (:class:`sphere_patch.intersect.Origin`), as the integrators do;
+- ``shadow``: from the same hits towards a point light above the mesh (``any_hit``), spawned
+  on the light's side likewise.
+
+Per case: rays/s of the walk (``trace``) and of Embree over the tessellation for the same
+rays (``ray_intersect_preliminary``; ``ray_test`` for shadow rays), their ratio, and per ray
+the walk's steps, prism crossings and Newton iterations. Per shell also what one Embree query
+over the shell alone costs (camera rays), against the tessellation. Times: best of
+--repeat after a warm-up. Not a test: run it by hand; output in ``docs/bench/bench_shells.txt``.
+
+    .venv/bin/python scripts/bench_shells.py [--meshes spot,avocado] [--shells auto,1,2]
+                                              [--rays 524288]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import warnings
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "scripts"))
+
+import sphere_patch as sp  # noqa: E402
+
+#: Mitsuba's RayEpsilon for float32 (math::RayEpsilon = 1500 eps), spawn_ray's offset unit
+RAY_EPSILON = 1500 * 2.0 ** -24
+
+
+def mesh_path(name):
+    if name == "spot":
+        return os.path.join(ROOT, "scenes", "meshes", "spot.obj")
+    hits = [f for f in os.listdir(os.path.join(ROOT, "data", "corpus"))
+            if os.path.splitext(f)[0] == name]
+    if not hits:
+        raise SystemExit(f"no mesh {name!r} in data/corpus")
+    return os.path.join(ROOT, "data", "corpus", hits[0])
+
+
+def spawn(p, n, d):
+    """Mitsuba's spawn_ray origin: p moved off along n to d's side."""
+    side = np.sign(np.einsum("ij,ij->i", n, d))[:, None]
+    return p + side * n * ((1.0 + np.abs(p).max(axis=1)) * RAY_EPSILON)[:, None]
+
+
+def rays_of(m, n, rng):
+    """Camera rays, and the bounce and shadow rays from their hits (float64 NumPy), with
+    the hits' patch and barycentrics."""
+    import bench_intersect as bi
+
+    lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
+    o, d = bi.random_rays(rng, lo, hi, n)
+    hit = m.intersect(o, d)
+    ok = np.isfinite(hit.t)
+    p, face, bary = hit.point[ok], hit.face[ok], hit.bary[ok]
+    nrm = hit.normal[ok]
+    nrm = np.where((np.einsum("ij,ij->i", nrm, d[ok]) > 0)[:, None], -nrm, nrm)   # ray's side
+    u = rng.normal(size=nrm.shape)
+    bounce = nrm + u / np.linalg.norm(u, axis=1, keepdims=True)   # cosine-distributed
+    bounce /= np.linalg.norm(bounce, axis=1, keepdims=True)
+    light = 0.5 * (lo + hi) + np.array([0.3, -0.4, 1.0]) * np.linalg.norm(hi - lo)
+    to_light = light - p
+    dist = np.linalg.norm(to_light, axis=1)
+    to_light /= dist[:, None]
+    return {"camera": (o, d, None, None),
+            "bounce": (spawn(p, nrm, bounce), bounce, np.inf, (face, bary, nrm)),
+            "shadow": (spawn(p, nrm, to_light), to_light, dist * (1 - 1e-4), (face, bary, nrm))}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--meshes", default="spot,avocado,blub")
+    ap.add_argument("--shells", default="auto,1,2")
+    ap.add_argument("--rays", type=int, default=2 ** 19)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--output", default=os.path.join(ROOT, "docs", "bench", "bench_shells.txt"))
+    args = ap.parse_args()
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant(args.variant)
+    import bench_intersect as bi
+    from sphere_patch.hulls import build_hulls
+    from sphere_patch.intersect import Origin, trace
+    from sphere_patch.records import INVALID
+    from sphere_patch.tracer import Tracer
+
+    lines = [f"$ .venv/bin/python scripts/bench_shells.py {' '.join(sys.argv[1:])}".rstrip(),
+             f"variant {args.variant}, {os.cpu_count()} cores, load average "
+             f"{os.getloadavg()[0]:.1f} at the start; drjit {dr.__version__}, mitsuba {mi.__version__}"]
+
+    def say(s=""):
+        print(s, flush=True)
+        lines.append(s)
+
+    say(lines[-1])
+    for name in args.meshes.split(","):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            m = sp.PatchMesh.load(mesh_path(name))
+        rng = np.random.default_rng(0)
+        rays = rays_of(m, args.rays, rng)
+        tess = m.tessellate(8)
+        fine = bi.native_scene(mi, np.asarray(tess.vertices), np.asarray(tess.faces))
+        say(f"\n## {name}: {m.face_count} patches; {args.rays} camera rays, "
+            f"{len(rays['bounce'][0])} bounce and shadow rays")
+        say("| shell | triangles / patch | rays | walk Mrays/s | tess Mrays/s | walk / tess time | "
+            "steps | crossings | Newton its |")
+        say("|---|---:|---|---:|---:|---:|---:|---:|---:|")
+        for shell in args.shells.split(","):
+            k = None if shell == "auto" else int(shell)
+            h = build_hulls(m, subdivisions=k)
+            tracer = Tracer(m, hulls=h, double=False)
+            ps = tracer.patchset
+            tri = len(h.faces) / m.face_count
+            for kind, (o, d, tmax, origin) in rays.items():
+                O = mi.Point3f(o.T.astype(np.float32))
+                D = mi.Vector3f(d.T.astype(np.float32))
+                T = mi.Float(np.full(len(o), np.inf if tmax is None else tmax, np.float32))
+                dep = None
+                if origin is not None:
+                    face, bary, nrm = origin
+                    dep = Origin(patch=mi.UInt32(face.astype(np.uint32)),
+                                 b1=mi.Float(bary[:, 0].astype(np.float32)),
+                                 b2=mi.Float(bary[:, 1].astype(np.float32)),
+                                 normal=mi.Vector3f(nrm.T.astype(np.float32)))
+                shadow = kind == "shadow"
+                out = {}
+
+                def walk():
+                    r = trace(tracer.scene, ps, O, D, mi.Float(0.0), T, True, any_hit=shadow,
+                              origin=dep)
+                    dr.eval(r.t, r.patch, r.b1, r.b2, r.steps, r.crossings, r.newton_iterations)
+                    dr.sync_thread()
+                    out["r"] = r
+
+                def native():
+                    ray = mi.Ray3f(O, D)
+                    ray.maxt = T
+                    if shadow:
+                        dr.eval(fine.ray_test(ray))
+                    else:
+                        si = fine.ray_intersect_preliminary(ray, coherent=False)
+                        dr.eval(si.t, si.prim_index)
+                    dr.sync_thread()
+
+                t_walk = bi.best_time(walk, args.repeat)
+                t_nat = bi.best_time(native, args.repeat)
+                r = out["r"]
+                say(f"| {shell} | {tri:.1f} | {kind} | {len(o) / t_walk / 1e6:.2f} | "
+                    f"{len(o) / t_nat / 1e6:.2f} | {t_walk / t_nat:.2f} | "
+                    f"{r.steps.numpy().mean():.2f} | {r.crossings.numpy().mean():.2f} | "
+                    f"{r.newton_iterations.numpy().mean():.2f} |")
+            o, d = rays["camera"][:2]
+            ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
+
+            def query(scene):
+                def run():
+                    si = scene.ray_intersect_preliminary(ray, coherent=False)
+                    dr.eval(si.t, si.prim_index)
+                    dr.sync_thread()
+                return run
+
+            t_shell, t_tess = bi.best_time(query(tracer.scene), args.repeat), \
+                bi.best_time(query(fine), args.repeat)
+            say(f"| {shell} | | Embree over the shell alone (camera rays) | "
+                f"{len(o) / t_shell / 1e6:.2f} | {len(o) / t_tess / 1e6:.2f} | "
+                f"{t_shell / t_tess:.2f} | | | |")
+    say(f"\nload average {os.getloadavg()[0]:.1f} at the end")
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
