@@ -449,6 +449,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     active = mi.Bool(active)
     tmin = Float(tmin)
     t_cur = Float(tmin)                # loop state: where the next Embree query starts
+    finished = mi.UInt32(INVALID)      # loop state: a patch the ray meets nowhere ahead
     if origin is not None:
         t_cur = _ball_exit(ps, origin, o, d, t_cur, active)
     # prisms holding the walk's start are left within `reach`: go at least that far
@@ -506,7 +507,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # back into the patch's shell elsewhere tests it again (a second root).
         again = (candidate == last) & (use_pending | (prism == last_prism) |
                                        (wall & (wall_neighbor == INTERNAL)))
-        test = (candidate != INVALID) & ~again
+        test = (candidate != INVALID) & ~again & (candidate != finished)
         across = mi.UInt32(INVALID)
         stop = mi.Bool(False)
         behind = mi.Bool(False)
@@ -531,8 +532,10 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # the root found lies before the crossing, the ray may have entered the shell
             # unseen (Embree can let a grazing ray slip through a cap sheet at an edge
             # between its triangles, float32): look again from half a prism before it.
+            # (A root behind tmin, as a ray leaving the patch finds its origin, has no
+            # nearer one that could count.)
             farther = test & res.hit & oblique & (res.t - t_in > 0.5 * far)
-            nearer = test & res.hit & oblique & (res.t < t_in)
+            nearer = test & res.hit & oblique & (res.t < t_in) & (res.t >= tmin)
             if farther | nearer:
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
                 res3 = _solve(ps, candidate, patch, ray, mid, diameter, farther | nearer, iterations)
@@ -540,6 +543,15 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3
             behind = res.hit & (res.t < tmin)
+            # That root behind tmin is where the line crosses the patch's sheet; a line
+            # steeper than the patch's normal cone (records' patch rows) crosses it at most
+            # once (a graph over the plane normal to the cone's axis): nowhere ahead, so the
+            # patch is not tested again (a ray leaving a patch would test it at every
+            # crossing of its prisms).
+            if behind:
+                cone = ps.records.cone(ps.prism_count + candidate, behind)
+                once = behind & (dr.abs(dr.dot(mi.Vector3f(d), cone.axis)) > cone.sin)
+                finished = dr.select(once, candidate, finished)
             found = res.hit & (res.t >= tmin) & (res.t < best.t)
             if found:
                 best = BestHit.of(res, candidate)

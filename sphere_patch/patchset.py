@@ -101,7 +101,8 @@ def patch_arrays(patch_mesh, hulls):
     and ``patch_guess`` (F, 12) (:func:`~sphere_patch.records.guess_maps` of its level set
     at its mean offset); per prism ``wall_patch`` (Q, 3), ``prism_guess`` (Q, 12),
     ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3) and
-    ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
+    ``cone_half`` (Q,), the patches' normal cones ``patch_cone`` (F, 4: axis, half-angle;
+    :func:`~sphere_patch.sheets.patch_cones`), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
     (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`). Kept in
     :mod:`sphere_patch.cache`."""
     import dataclasses
@@ -148,6 +149,7 @@ def _patch_arrays(patch_mesh, hulls):
     else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
         axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
         planes, convex = np.zeros((Q, 8, 4)), np.zeros(Q, dtype=bool)
+    patch_axis, patch_half = sheets.patch_cones(axis, half, hulls.patch, F)
     return {"diameter": diameter, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
@@ -155,6 +157,7 @@ def _patch_arrays(patch_mesh, hulls):
             "prism_diameter": hulls.diameter,
             "ball": np.concatenate([centre, radius[:, None]], axis=1),
             "cone_axis": axis, "cone_half": half, "planes": planes, "convex": convex,
+            "patch_cone": np.concatenate([patch_axis, patch_half[:, None]], axis=1),
             "corners": hulls.corners,
             "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
@@ -180,6 +183,9 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
               "patch": np.asarray(prism_patch, dtype=np.uint32),
               "walls": np.asarray(a["wall_patch"], np.uint32).reshape(Q, 3),
               **sheets.stop_fields(a, prism_patch, blockers)}
+    # the patch rows' cone packet: each patch's own normal cone (sheets.patch_cones)
+    fields["cone_axis"] = np.concatenate([fields["cone_axis"], a["patch_cone"][:, :3]])
+    fields["sin_stop"] = np.concatenate([fields["sin_stop"], sheets.sin_of(a["patch_cone"][:, 3])])
     prisms = PackedRows.from_rows(pack_prisms(Q + len(a["diameter"]), fields), mi.Float)
     face_prism = np.asarray(a["face_prism"], np.uint64)
     if len(face_prism) and face_prism.max() >= 2 ** 29:

@@ -2,7 +2,7 @@
 
 Every prism q (:mod:`sphere_patch.hulls`, k^2 per patch) has one record of eight packets of
 four float32 values (:class:`~sphere_patch.surface.PackedRows`, so one packet is one
-gather); rows Q + f after the Q prism rows hold patch f's guess map only. :data:`PRISM_FIELDS`
+gather); rows Q + f after the Q prism rows hold patch f's guess map and its normal cone only. :data:`PRISM_FIELDS`
 is the one definition of what sits where: :func:`pack_prisms` writes the fields by name and
 :class:`PrismRecords` reads them by name, so no other code knows a packet or lane number.
 
@@ -14,7 +14,8 @@ plane   unit normal (3), offset of the plane through the         :func:`guess_ma
 map1    x -> b1 of the projection onto that plane: coefficients  :func:`guess_maps`
         (3), constant
 map2    likewise x -> b2                                         :func:`guess_maps`
-cone    axis of the normals (3), sin(stop_q)                     :mod:`sphere_patch.sheets`
+cone    axis of the normals (3), sin(stop_q); in patch rows the  :mod:`sphere_patch.sheets`
+        patch's own normal cone (axis, sin of its half-angle)
 ball    centre (3), radius of a ball holding the prism           :mod:`sphere_patch.sheets`
 clear   clearance thresholds W (3), sin(alpha_q)                 :mod:`sphere_patch.sheets`
 info    diameter, sin(spread_q), k << 16 | local index (bits),   :mod:`sphere_patch.patchset`

@@ -111,6 +111,31 @@ def normal_cones(patch_mesh, hulls, steps=NORMAL_STEPS, grow=CONE_GROW):
     return axis, CONE_WIDEN * half + CONE_PAD
 
 
+def patch_cones(axis, half, prism_patch, face_count):
+    """Axis (F, 3) and half-angle (F,) of a cone holding the normal cones (``axis``, ``half``
+    per prism, :func:`normal_cones`) of every prism of each patch: the mean of its prisms'
+    axes, and the largest angle to a prism's axis plus that prism's half-angle (each prism's
+    cone lies inside). pi/2 (no cone) for a patch without prisms or whose cone reaches past
+    :data:`MAX_SPREAD`.
+
+    The walk uses it for a ray that found a patch's root behind its start (a ray leaving
+    that patch, :func:`sphere_patch.intersect.trace`): a line steeper than the cone against
+    the plane normal to its axis meets the patch's sheet (a graph over that plane) at most
+    once, so it meets that patch nowhere ahead."""
+    F = face_count
+    total = np.zeros((F, 3))
+    np.add.at(total, prism_patch, axis)
+    length = np.linalg.norm(total, axis=1, keepdims=True)
+    mean = np.where(length > 0, total / np.maximum(length, 1e-300), 0.0)
+    cos = np.clip(np.einsum("qk,qk->q", axis, mean[prism_patch]), -1.0, 1.0)
+    out = np.zeros(F)
+    has = np.zeros(F, dtype=bool)
+    has[prism_patch] = True
+    np.maximum.at(out, prism_patch, np.arccos(cos) + half)
+    out = np.where(has & (length[:, 0] > 0) & (out < MAX_SPREAD), out, np.pi / 2)
+    return mean, out
+
+
 def star_keys(faces, valid, offset=0):
     """Sorted keys ``p * K + q`` (K = 2^32) of the pairs of patches that share a vertex (each
     patch with itself included), patch ids shifted by ``offset``."""
