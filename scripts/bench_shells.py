@@ -16,8 +16,11 @@ subdivisions=k)``, k x k prisms on every patch), the same rays, in one process:
 
 Per case: rays/s of the walk (``trace``) and of Embree over the tessellation for the same
 rays (``ray_intersect_preliminary``; ``ray_test`` for shadow rays), their ratio, and per ray
-the walk's steps, prism crossings and Newton iterations. Per shell also what one Embree query
-over the shell alone costs (camera rays), against the tessellation. Times: best of
+the walk's steps, prism crossings and Newton iterations, and their mean over packets of 16
+rays (in launch order) of the packet's largest: the LLVM backend runs a loop for a SIMD
+packet while any of its lanes runs, so a walk costs about its packet maximum, not its mean.
+Per shell also what one Embree query over the shell alone costs (camera rays), against the
+tessellation. Times: best of
 --repeat after a warm-up. Not a test: run it by hand; output in ``docs/bench/bench_shells.txt``.
 
     .venv/bin/python scripts/bench_shells.py [--meshes spot,avocado] [--shells auto,1,2]
@@ -41,6 +44,10 @@ import sphere_patch as sp  # noqa: E402
 
 #: Mitsuba's RayEpsilon for float32 (math::RayEpsilon = 1500 eps), spawn_ray's offset unit
 RAY_EPSILON = 1500 * 2.0 ** -24
+#: Lanes of one SIMD packet of Dr.Jit's LLVM backend on AVX-512 (8 on AVX2); the "packet
+#: max" columns take the steps and Newton iterations over groups of this many rays in
+#: launch order
+PACKET = 16
 
 
 def mesh_path(name):
@@ -57,6 +64,13 @@ def spawn(p, n, d):
     """Mitsuba's spawn_ray origin: p moved off along n to d's side."""
     side = np.sign(np.einsum("ij,ij->i", n, d))[:, None]
     return p + side * n * ((1.0 + np.abs(p).max(axis=1)) * RAY_EPSILON)[:, None]
+
+
+def packet_max(x, width=PACKET):
+    """Mean over groups of ``width`` consecutive lanes of their largest value: what a SIMD
+    packet of the LLVM backend runs (a loop goes on while any of its lanes does)."""
+    x = x[:len(x) // width * width].reshape(-1, width)
+    return float(x.max(axis=1).mean()) if len(x) else float("nan")
 
 
 def rays_of(m, n, rng):
@@ -110,7 +124,7 @@ def main():
         print(s, flush=True)
         lines.append(s)
 
-    say(lines[-1])
+    print(lines[-1], flush=True)
     for name in args.meshes.split(","):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -122,8 +136,8 @@ def main():
         say(f"\n## {name}: {m.face_count} patches; {args.rays} camera rays, "
             f"{len(rays['bounce'][0])} bounce and shadow rays")
         say("| shell | triangles / patch | rays | walk Mrays/s | tess Mrays/s | walk / tess time | "
-            "steps | crossings | Newton its |")
-        say("|---|---:|---|---:|---:|---:|---:|---:|---:|")
+            "steps | crossings | Newton its | steps, packet max | Newton its, packet max |")
+        say("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
         for shell in args.shells.split(","):
             k = None if shell == "auto" else int(shell)
             h = build_hulls(m, subdivisions=k)
@@ -164,10 +178,11 @@ def main():
                 t_walk = bi.best_time(walk, args.repeat)
                 t_nat = bi.best_time(native, args.repeat)
                 r = out["r"]
+                steps, its = r.steps.numpy(), r.newton_iterations.numpy()
                 say(f"| {shell} | {tri:.1f} | {kind} | {len(o) / t_walk / 1e6:.2f} | "
                     f"{len(o) / t_nat / 1e6:.2f} | {t_walk / t_nat:.2f} | "
-                    f"{r.steps.numpy().mean():.2f} | {r.crossings.numpy().mean():.2f} | "
-                    f"{r.newton_iterations.numpy().mean():.2f} |")
+                    f"{steps.mean():.2f} | {r.crossings.numpy().mean():.2f} | "
+                    f"{its.mean():.2f} | {packet_max(steps):.2f} | {packet_max(its):.2f} |")
             o, d = rays["camera"][:2]
             ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
 
@@ -182,7 +197,7 @@ def main():
                 bi.best_time(query(fine), args.repeat)
             say(f"| {shell} | | Embree over the shell alone (camera rays) | "
                 f"{len(o) / t_shell / 1e6:.2f} | {len(o) / t_tess / 1e6:.2f} | "
-                f"{t_shell / t_tess:.2f} | | | |")
+                f"{t_shell / t_tess:.2f} | | | | | |")
     say(f"\nload average {os.getloadavg()[0]:.1f} at the end")
     if args.output:
         with open(args.output, "w") as f:
