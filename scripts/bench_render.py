@@ -13,6 +13,11 @@ compilation included) is reported separately, and so is that of a second process
 finds Dr.Jit's kernel cache on disk. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240]
+                                             [--subdivisions K]
+
+``--subdivisions K`` gives the smooth shape's prisms k = K on every patch (``build_hulls(m,
+subdivisions=K)``) instead of the per-patch choice, to measure what the shell's coarseness
+costs a render (the shape itself has no such property).
 """
 
 from __future__ import annotations
@@ -84,9 +89,23 @@ def timed_renders(mi, scene, spp, repeat):
     return first, best, img
 
 
+def fixed_subdivisions(k):
+    """Make every shape built from here on use ``build_hulls(m, subdivisions=k)`` (None:
+    the per-patch choice)."""
+    if k is None:
+        return
+    import functools
+
+    from sphere_patch import hulls
+
+    hulls.build_hulls = functools.partial(hulls.build_hulls, subdivisions=int(k))
+
+
 def child(args):
     """Second process: time of the first render of the smooth scene (kernel cache on disk)."""
     import mitsuba as mi
+
+    fixed_subdivisions(args.subdivisions)
 
     mi.set_variant(args.variant)
     w, h = args.res
@@ -104,6 +123,8 @@ def main():
     ap.add_argument("--max-depth", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--subdivisions", type=int, default=None,
+                    help="k x k prisms on every patch of the smooth shape")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.res = tuple(int(x) for x in args.resolution.split("x"))
@@ -114,6 +135,7 @@ def main():
     import mitsuba as mi
 
     mi.set_variant(args.variant)
+    fixed_subdivisions(args.subdivisions)
     w, h = args.res
     T = placement(mi)
     pm = sp.PatchMesh.load(SPOT)
@@ -129,7 +151,8 @@ def main():
             native_mesh(mi, pm.vertices, pm.faces, pm.normals, T), "path", pm.face_count),
     }
     print(f"variant {args.variant}, {w}x{h}, {args.spp} spp, max_depth {args.max_depth}, "
-          f"{os.cpu_count()} cores; drjit {dr.__version__}, mitsuba {mi.__version__}")
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; shell subdivisions "
+          f"{args.subdivisions or 'per patch'}; drjit {dr.__version__}, mitsuba {mi.__version__}")
     print("| scene | triangles / patches | first render (s, with JIT) | render (s) | M samples/s |")
     print("|---|---|---|---|---|")
     times = {}
@@ -143,9 +166,10 @@ def main():
     r2 = times["smooth surface, spherepatch_path"] / times["control mesh, path"]
     print(f"\ntime ratio smooth / 8-segment tessellation: {r:.2f} (target <= 2)")
     print(f"time ratio smooth / control mesh: {r2:.2f}")
+    extra = [] if args.subdivisions is None else ["--subdivisions", str(args.subdivisions)]
     out = subprocess.run([sys.executable, __file__, "--child", "--spp", str(args.spp),
                           "--resolution", args.resolution, "--max-depth", str(args.max_depth),
-                          "--variant", args.variant], capture_output=True, text=True)
+                          "--variant", args.variant] + extra, capture_output=True, text=True)
     line = [l for l in out.stdout.splitlines() if l.startswith("CHILD_FIRST")]
     if line:
         print(f"first render of the smooth scene in a second process: {float(line[0].split()[1]):.2f} s")

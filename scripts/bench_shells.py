@@ -102,6 +102,8 @@ def main():
     ap.add_argument("--meshes", default="spot,avocado,blub")
     ap.add_argument("--shells", default="auto,1,2")
     ap.add_argument("--rays", type=int, default=2 ** 19)
+    ap.add_argument("--levels", default=None,
+                    help="the levels the auto shell chooses among (hulls.LEVELS), e.g. 1,2,3,4")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--output", default=os.path.join(ROOT, "docs", "bench", "bench_shells.txt"))
@@ -111,6 +113,10 @@ def main():
 
     mi.set_variant(args.variant)
     import bench_intersect as bi
+    from sphere_patch import hulls
+
+    if args.levels:
+        hulls.LEVELS = tuple(int(x) for x in args.levels.split(","))
     from sphere_patch.hulls import build_hulls
     from sphere_patch.intersect import Origin, trace
     from sphere_patch.records import INVALID

@@ -241,7 +241,11 @@ def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
     ``subdivisions`` is given, that k for all. Kept in :mod:`sphere_patch.cache`."""
     from .cache import cached_dataclass
 
-    return cached_dataclass(Hulls, "hulls", [patch_mesh.cache_key(), subdivisions, samples],
+    # (the choice's module settings too: a benchmark may set them at run time, which the
+    # cache's hash of the source would not see)
+    choice = [LEVELS, THICKNESS, MAX_PRISMS] if subdivisions is None else []
+    return cached_dataclass(Hulls, "hulls", [patch_mesh.cache_key(), subdivisions, samples,
+                                             *choice],
                             lambda: _build_hulls(patch_mesh, subdivisions, samples))
 
 
