@@ -113,3 +113,17 @@ def test_prisms_are_thin_and_wound_outwards(spot):
             assert np.allclose(winding_numbers(centres[mine], shells(h, h.patch[mine])), 1.0)
         thick.append(np.median(h.offsets.sum(axis=1)))
     assert thick[1] < 0.5 * thick[0] and thick[2] < 0.6 * thick[1]
+
+
+def test_the_cache_sees_the_choice_s_settings(tmp_path, monkeypatch):
+    """The prisms' cache entry is keyed by the settings of the per-patch choice of k too
+    (benchmarks set them at run time, which the hash of the source does not see): built
+    again with LEVELS = (1,), every patch gets one prism, not the entry of the default."""
+    from sphere_patch import hulls
+
+    monkeypatch.setenv("SPHERE_PATCH_CACHE", str(tmp_path))
+    v, f, n = icosphere(1)
+    m = sp.PatchMesh(v, f, n)
+    assert hulls.build_hulls(m).subdivisions.max() > 1
+    monkeypatch.setattr(hulls, "LEVELS", (1,))
+    assert np.all(hulls.build_hulls(m).subdivisions == 1)
