@@ -110,8 +110,19 @@ def patch_arrays(patch_mesh, hulls):
     from .cache import cached
 
     hull_arrays = {f.name: getattr(hulls, f.name) for f in dataclasses.fields(hulls)}
-    return cached("patch-arrays", [patch_mesh.cache_key(), hull_arrays],
-                  lambda: _patch_arrays(patch_mesh, hulls))
+
+    def build():   # what the prisms hold already is not stored a second time
+        a = _patch_arrays(patch_mesh, hulls)
+        return {key: value for key, value in a.items() if key not in FROM_HULLS}
+
+    a = cached("patch-arrays", [patch_mesh.cache_key(), hull_arrays], build)
+    return {**a, **{key: getattr(hulls, field) for key, field in FROM_HULLS.items()}}
+
+
+#: Arrays of :func:`patch_arrays` that are fields of the prisms (key -> Hulls field): taken
+#: from them, not kept in the cache entry (a copy read back from it would hold them twice)
+FROM_HULLS = {"corners": "corners", "face_prism": "face_prism", "face_kind": "face_kind",
+              "prism_diameter": "diameter", "prism_level": "subdivisions"}
 
 
 def _patch_arrays(patch_mesh, hulls):
