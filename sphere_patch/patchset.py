@@ -102,8 +102,9 @@ def patch_arrays(patch_mesh, hulls):
     at its mean offset); per prism ``wall_patch`` (Q, 3), ``prism_guess`` (Q, 12),
     ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3) and
     ``cone_half`` (Q,), the patches' normal cones ``patch_cone`` (F, 4: axis, half-angle;
-    :func:`~sphere_patch.sheets.patch_cones`), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
-    (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`). Kept in
+    :func:`~sphere_patch.sheets.patch_cones`), the ``corners`` (Q, 6, 3) and triangles
+    ``prism_faces`` (Q, 8, 3) of the prisms, and the vertex ``stars``
+    (:mod:`sphere_patch.sheets`). Kept in
     :mod:`sphere_patch.cache`."""
     import dataclasses
 
@@ -122,7 +123,8 @@ def patch_arrays(patch_mesh, hulls):
 #: Arrays of :func:`patch_arrays` that are fields of the prisms (key -> Hulls field): taken
 #: from them, not kept in the cache entry (a copy read back from it would hold them twice)
 FROM_HULLS = {"corners": "corners", "face_prism": "face_prism", "face_kind": "face_kind",
-              "prism_diameter": "diameter", "prism_level": "subdivisions"}
+              "prism_diameter": "diameter", "prism_level": "subdivisions",
+              "prism_faces": "prism_faces"}
 
 
 def _patch_arrays(patch_mesh, hulls):
@@ -156,10 +158,8 @@ def _patch_arrays(patch_mesh, hulls):
     Q = len(hulls.patch)
     if Q <= sheets.MAX_PRISMS:
         axis, half = sheets.normal_cones(patch_mesh, hulls)
-        planes, convex = sheets.prism_planes(hulls)
     else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
         axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
-        planes, convex = np.zeros((Q, 8, 4)), np.zeros(Q, dtype=bool)
     patch_axis, patch_half = sheets.patch_cones(axis, half, hulls.patch, F)
     return {"diameter": diameter, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
@@ -167,7 +167,7 @@ def _patch_arrays(patch_mesh, hulls):
             "patch_guess": guess_maps(level_set, np.broadcast_to(np.eye(3), (F, 3, 3))),
             "prism_diameter": hulls.diameter,
             "ball": np.concatenate([centre, radius[:, None]], axis=1),
-            "cone_axis": axis, "cone_half": half, "planes": planes, "convex": convex,
+            "cone_axis": axis, "cone_half": half, "prism_faces": hulls.prism_faces,
             "patch_cone": np.concatenate([patch_axis, patch_half[:, None]], axis=1),
             "corners": hulls.corners,
             "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,

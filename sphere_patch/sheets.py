@@ -181,10 +181,15 @@ def prism_planes(hulls):
     each prism is nearly convex (no corner outside the plane of one of its triangles by more
     than :data:`CONVEX_TOL` of its size). Degenerate triangles get a zero plane, which
     separates nothing."""
-    tri = hulls.prism_triangles()
+    return planes_of(hulls.corners, hulls.prism_faces)
+
+
+def planes_of(corners, prism_faces):
+    """:func:`prism_planes` of prisms given by their ``corners`` (Q, 6, 3) and triangles
+    ``prism_faces`` (Q, 8, 3) (:class:`~sphere_patch.hulls.Hulls` fields)."""
+    tri = corners[np.arange(len(corners))[:, None, None], prism_faces]
     n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
     n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
-    corners = hulls.corners
     side = np.einsum("qfk,qck->qfc", n, corners)
     offset = side.max(axis=2)       # each plane through the farthest corner: H_q holds q
     excess = offset - np.einsum("qfk,qfk->qf", n, tri[:, :, 0])
@@ -238,7 +243,10 @@ def _sheet_spreads(a, prism_patch, blockers):
     if Q == 0 or Q > MAX_PRISMS:   # (the scene's prisms together)
         clear[:, 3] = never
         return never, never, clear
-    planes, corners, convex = a["planes"], a["corners"], a["convex"]
+    # (the face planes are computed here, where a cache hit of this analysis never needs
+    # them, rather than stored with the kernel arrays: 256 bytes per prism)
+    corners = a["corners"]
+    planes, convex = planes_of(corners, a["prism_faces"])
     # q's own piece may leave q by the second-order gap between its flat walls and the
     # curved guide surfaces between prisms of a patch, far less than this
     margin = SEPARATION_MARGIN * a["prism_diameter"]

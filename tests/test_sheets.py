@@ -51,6 +51,7 @@ def test_stop_spreads_bound_the_normals_they_claim(name, request):
     centre, radius = a["ball"][:, :3], a["ball"][:, 3]
     stars = np.sort(a["stars"])
     margin = sheets.SEPARATION_MARGIN * a["prism_diameter"]
+    planes, _ = sheets.prism_planes(h)
     tree = cKDTree(x)
     checked = cleared = 0
     for q0 in range(0, len(radius), 20000):   # batches of prisms
@@ -69,7 +70,7 @@ def test_stop_spreads_bound_the_normals_they_claim(name, request):
         assert np.all(in_star[ball]), name
         assert np.all(angle[ball] <= spread[qq][ball] + 1e-9), name
         # in the prism, grown by the margin
-        side = np.einsum("pfk,pk->pf", a["planes"][qq, :, :3], x[pts]) - a["planes"][qq, :, 3]
+        side = np.einsum("pfk,pk->pf", planes[qq, :, :3], x[pts]) - planes[qq, :, 3]
         inside = np.all(side <= margin[qq, None], axis=1) & (stop[qq] < np.pi / 2)
         assert np.all(in_star[inside]), name
         assert np.all(angle[inside] <= stop[qq][inside] + 1e-9), name
