@@ -9,17 +9,10 @@ and resolution), rendered in one process with:
 3. the control mesh (vertex normals) through Mitsuba's ``path``.
 
 Times are the best of --repeat renders after a warm-up; the first render's time (JIT
-compilation and preprocessing included: the run has a preprocessing cache of its own, empty
-at its start, unless SPHERE_PATCH_CACHE names one) is reported separately, and so is a second process's time from its
-start to its image (the preprocessing cache and Dr.Jit's kernel cache on disk, filled by this
-one), beside Mitsuba's own load and render of the tessellation from a PLY file. Not a test: run it by hand.
+compilation included) is reported separately, and so is that of a second process, which
+finds Dr.Jit's kernel cache on disk. Not a test: run it by hand.
 
-    .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240] [--smooth-method] [--second-only]
-                                             [--subdivisions K]
-
-``--subdivisions K`` gives the smooth shape's prisms k = K on every patch (``build_hulls(m,
-subdivisions=K)``) instead of the per-patch choice, to measure what the shell's coarseness
-costs a render (the shape itself has no such property).
+    .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240]
 """
 
 from __future__ import annotations
@@ -32,6 +25,8 @@ import tempfile
 import time
 
 import numpy as np
+
+import sphere_patch as sp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPOT = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
@@ -89,67 +84,17 @@ def timed_renders(mi, scene, spp, repeat):
     return first, best, img
 
 
-def fixed_subdivisions(k):
-    """Make every shape built from here on use ``build_hulls(m, subdivisions=k)`` (None:
-    the per-patch choice)."""
-    if k is None:
-        return
-    import functools
-
-    from sphere_patch import hulls
-
-    hulls.build_hulls = functools.partial(hulls.build_hulls, subdivisions=int(k))
-
-
 def child(args):
-    """A second process: import, load and first render of the smooth scene (its parent has
-    filled the preprocessing cache and Dr.Jit's kernel cache), or with ``--child-ply`` of the
-    scene holding that PLY mesh under Mitsuba's ``path`` (Mitsuba's own load and render).
-    Prints the three phases' times."""
-    t0 = time.perf_counter()
+    """Second process: time of the first render of the smooth scene (kernel cache on disk)."""
     import mitsuba as mi
 
-    if not args.child_ply:
-        import sphere_patch  # noqa: F401  (registers the plugins)
-        fixed_subdivisions(args.subdivisions)
     mi.set_variant(args.variant)
-    t1 = time.perf_counter()
     w, h = args.res
-    if args.child_ply:
-        obj, integrator = {"type": "ply", "filename": args.child_ply, "bsdf": BSDF}, "path"
-    else:
-        obj = {"type": "spherepatch", "filename": SPOT, "to_world": placement(mi), "bsdf": BSDF}
-        integrator = "spherepatch_path"
-    scene = mi.load_dict(scene_dict(mi, obj, integrator, w, h, args.max_depth))
-    t2 = time.perf_counter()
+    obj = {"type": "spherepatch", "filename": SPOT, "to_world": placement(mi), "bsdf": BSDF}
+    scene = mi.load_dict(scene_dict(mi, obj, "spherepatch_path", w, h, args.max_depth))
+    t0 = time.perf_counter()
     np.array(mi.render(scene, spp=args.spp, seed=0))
-    t3 = time.perf_counter()
-    print(f"CHILD {t1 - t0:.3f} {t2 - t1:.3f} {t3 - t2:.3f}")
-
-
-def second_process(args, ply=None):
-    """Wall time of a :func:`child` process from its start to its image, and its phases."""
-    cmd = [sys.executable, __file__, "--child", "--spp", str(args.spp), "--resolution",
-           args.resolution, "--max-depth", str(args.max_depth), "--variant", args.variant]
-    if args.subdivisions is not None:
-        cmd += ["--subdivisions", str(args.subdivisions)]
-    r0, t0 = child_cpu(), time.perf_counter()
-    out = subprocess.run(cmd + (["--child-ply", ply] if ply else []), capture_output=True,
-                         text=True)
-    total, cpu = time.perf_counter() - t0, child_cpu() - r0
-    line = [l for l in out.stdout.splitlines() if l.startswith("CHILD ")]
-    if not line:
-        return None
-    return (total, *map(float, line[0].split()[1:]), cpu)
-
-
-def child_cpu():
-    """CPU seconds (user + system) of the waited-for children so far: a child's share of
-    the cores, which a loaded machine stretches less than its wall time."""
-    import resource
-
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
+    print(f"CHILD_FIRST {time.perf_counter() - t0:.3f}")
 
 
 def main():
@@ -159,41 +104,16 @@ def main():
     ap.add_argument("--max-depth", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--variant", default="llvm_ad_rgb")
-    ap.add_argument("--smooth-method", action="store_true",
-                    help="also render the surface of method=\"smooth\" (same scene)")
-    ap.add_argument("--second-only", action="store_true",
-                    help="only the second-process figures (no hot renders)")
-    ap.add_argument("--subdivisions", type=int, default=None,
-                    help="k x k prisms on every patch of the smooth shape")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--child-ply", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.res = tuple(int(x) for x in args.resolution.split("x"))
     if args.child:
         return child(args)
-    # A preprocessing cache of this run's own (unless one is named): the shared default is
-    # trimmed, least recently used first, by whatever else runs, which could evict the entries
-    # between the processes timed here. Dr.Jit's kernel cache (~/.drjit) is not trimmed.
-    own = "SPHERE_PATCH_CACHE" not in os.environ
-    if own:
-        os.environ["SPHERE_PATCH_CACHE"] = tempfile.mkdtemp(prefix="bench_render_cache_")
-    try:
-        run(args)
-    finally:
-        if own:
-            import shutil
 
-            shutil.rmtree(os.environ.pop("SPHERE_PATCH_CACHE"), ignore_errors=True)
-
-
-def run(args):
     import drjit as dr
     import mitsuba as mi
 
-    import sphere_patch as sp
-
     mi.set_variant(args.variant)
-    fixed_subdivisions(args.subdivisions)
     w, h = args.res
     T = placement(mi)
     pm = sp.PatchMesh.load(SPOT)
@@ -208,17 +128,8 @@ def run(args):
         "control mesh, path": (
             native_mesh(mi, pm.vertices, pm.faces, pm.normals, T), "path", pm.face_count),
     }
-    if args.smooth_method:   # the tangent-continuous construction, same scene
-        cases["method=smooth surface, spherepatch_path"] = (
-            {"type": "spherepatch", "filename": SPOT, "to_world": T, "bsdf": BSDF,
-             "method": "smooth"}, "spherepatch_path", pm.face_count)
     print(f"variant {args.variant}, {w}x{h}, {args.spp} spp, max_depth {args.max_depth}, "
-          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; drjit {dr.__version__}, "
-          f"mitsuba {mi.__version__}"
-          + (f"; k = {args.subdivisions} on every patch" if args.subdivisions else ""))
-    if args.second_only:   # the caches filled by a child instead of the hot renders here
-        second_process(args)
-        return second_processes(args, T, tess)
+          f"{os.cpu_count()} cores; drjit {dr.__version__}, mitsuba {mi.__version__}")
     print("| scene | triangles / patches | first render (s, with JIT) | render (s) | M samples/s |")
     print("|---|---|---|---|---|")
     times = {}
@@ -232,39 +143,12 @@ def run(args):
     r2 = times["smooth surface, spherepatch_path"] / times["control mesh, path"]
     print(f"\ntime ratio smooth / 8-segment tessellation: {r:.2f} (target <= 2)")
     print(f"time ratio smooth / control mesh: {r2:.2f}")
-    if args.smooth_method:
-        r3 = times["method=smooth surface, spherepatch_path"] / times["smooth surface, spherepatch_path"]
-        print(f"time ratio method=smooth / method=paper: {r3:.2f} (target <= 1.3)")
-    second_processes(args, T, tess)
-
-
-def second_processes(args, T, tess):
-    """Time a second process of the smooth scene and one of Mitsuba's own load and render of
-    the tessellation ``tess`` (placed by ``T``) from a PLY file; print the table."""
-    import trimesh
-
-    with tempfile.TemporaryDirectory() as tmp:
-        ply = os.path.join(tmp, "tess8.ply")
-        M = np.array(T.matrix, dtype=np.float64).reshape(4, 4)
-        n = np.asarray(tess.vertex_normals) @ np.linalg.inv(M[:3, :3])
-        trimesh.Trimesh(np.asarray(tess.vertices) @ M[:3, :3].T + M[:3, 3], np.asarray(tess.faces),
-                        vertex_normals=n / np.linalg.norm(n, axis=1, keepdims=True),
-                        process=False).export(ply)
-        second_process(args, ply)   # (its kernels into Dr.Jit's cache, as the smooth ones are)
-        runs = {"smooth surface, spherepatch_path": second_process(args),
-                "8-segment tessellation (PLY), path": second_process(args, ply)}
-    print("\nsecond process, from its start to its image (s; the preprocessing and kernel caches "
-          "filled by this one):")
-    print("| scene | total | import | load | first render | CPU time (user + system) |")
-    print("|---|---|---|---|---|---|")
-    for name, run in runs.items():
-        if run is not None:
-            print(f"| {name} | {run[0]:.2f} | {run[1]:.2f} | {run[2]:.2f} | {run[3]:.2f} | "
-                  f"{run[4]:.2f} |")
-    if None not in runs.values():
-        a, b = runs["smooth surface, spherepatch_path"], runs["8-segment tessellation (PLY), path"]
-        print(f"second process, smooth - Mitsuba on the tessellation: {a[0] - b[0]:.2f} s wall, "
-              f"{a[4] - b[4]:.2f} s CPU (target <= 2 s)")
+    out = subprocess.run([sys.executable, __file__, "--child", "--spp", str(args.spp),
+                          "--resolution", args.resolution, "--max-depth", str(args.max_depth),
+                          "--variant", args.variant], capture_output=True, text=True)
+    line = [l for l in out.stdout.splitlines() if l.startswith("CHILD_FIRST")]
+    if line:
+        print(f"first render of the smooth scene in a second process: {float(line[0].split()[1]):.2f} s")
 
 
 if __name__ == "__main__":
