@@ -101,16 +101,30 @@ def patch_arrays(patch_mesh, hulls):
     and ``patch_guess`` (F, 12) (:func:`~sphere_patch.records.guess_maps` of its level set
     at its mean offset); per prism ``wall_patch`` (Q, 3), ``prism_guess`` (Q, 12),
     ``prism_diameter`` (Q,), ``ball`` (Q, 4), the normal cones ``cone_axis`` (Q, 3) and
-    ``cone_half`` (Q,), the face ``planes`` (Q, 8, 4), ``convex`` (Q,) and ``corners``
-    (Q, 6, 3) of the prisms, and the vertex ``stars`` (:mod:`sphere_patch.sheets`). Kept in
+    ``cone_half`` (Q,), the patches' normal cones ``patch_cone`` (F, 4: axis, half-angle;
+    :func:`~sphere_patch.sheets.patch_cones`), the ``corners`` (Q, 6, 3) and triangles
+    ``prism_faces`` (Q, 8, 3) of the prisms, and the vertex ``stars``
+    (:mod:`sphere_patch.sheets`). Kept in
     :mod:`sphere_patch.cache`."""
     import dataclasses
 
     from .cache import cached
 
     hull_arrays = {f.name: getattr(hulls, f.name) for f in dataclasses.fields(hulls)}
-    return cached("patch-arrays", [patch_mesh.cache_key(), hull_arrays],
-                  lambda: _patch_arrays(patch_mesh, hulls))
+
+    def build():   # what the prisms hold already is not stored a second time
+        a = _patch_arrays(patch_mesh, hulls)
+        return {key: value for key, value in a.items() if key not in FROM_HULLS}
+
+    a = cached("patch-arrays", [patch_mesh.cache_key(), hull_arrays], build)
+    return {**a, **{key: getattr(hulls, field) for key, field in FROM_HULLS.items()}}
+
+
+#: Arrays of :func:`patch_arrays` that are fields of the prisms (key -> Hulls field): taken
+#: from them, not kept in the cache entry (a copy read back from it would hold them twice)
+FROM_HULLS = {"corners": "corners", "face_prism": "face_prism", "face_kind": "face_kind",
+              "prism_diameter": "diameter", "prism_level": "subdivisions",
+              "prism_faces": "prism_faces"}
 
 
 def _patch_arrays(patch_mesh, hulls):
@@ -144,17 +158,17 @@ def _patch_arrays(patch_mesh, hulls):
     Q = len(hulls.patch)
     if Q <= sheets.MAX_PRISMS:
         axis, half = sheets.normal_cones(patch_mesh, hulls)
-        planes, convex = sheets.prism_planes(hulls)
     else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
         axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
-        planes, convex = np.zeros((Q, 8, 4)), np.zeros(Q, dtype=bool)
+    patch_axis, patch_half = sheets.patch_cones(axis, half, hulls.patch, F)
     return {"diameter": diameter, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
             "patch_guess": guess_maps(level_set, np.broadcast_to(np.eye(3), (F, 3, 3))),
             "prism_diameter": hulls.diameter,
             "ball": np.concatenate([centre, radius[:, None]], axis=1),
-            "cone_axis": axis, "cone_half": half, "planes": planes, "convex": convex,
+            "cone_axis": axis, "cone_half": half, "prism_faces": hulls.prism_faces,
+            "patch_cone": np.concatenate([patch_axis, patch_half[:, None]], axis=1),
             "corners": hulls.corners,
             "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
@@ -180,6 +194,9 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
               "patch": np.asarray(prism_patch, dtype=np.uint32),
               "walls": np.asarray(a["wall_patch"], np.uint32).reshape(Q, 3),
               **sheets.stop_fields(a, prism_patch, blockers)}
+    # the patch rows' cone packet: each patch's own normal cone (sheets.patch_cones)
+    fields["cone_axis"] = np.concatenate([fields["cone_axis"], a["patch_cone"][:, :3]])
+    fields["sin_stop"] = np.concatenate([fields["sin_stop"], sheets.sin_of(a["patch_cone"][:, 3])])
     prisms = PackedRows.from_rows(pack_prisms(Q + len(a["diameter"]), fields), mi.Float)
     face_prism = np.asarray(a["face_prism"], np.uint64)
     if len(face_prism) and face_prism.max() >= 2 ** 29:

@@ -111,6 +111,31 @@ def normal_cones(patch_mesh, hulls, steps=NORMAL_STEPS, grow=CONE_GROW):
     return axis, CONE_WIDEN * half + CONE_PAD
 
 
+def patch_cones(axis, half, prism_patch, face_count):
+    """Axis (F, 3) and half-angle (F,) of a cone holding the normal cones (``axis``, ``half``
+    per prism, :func:`normal_cones`) of every prism of each patch: the mean of its prisms'
+    axes, and the largest angle to a prism's axis plus that prism's half-angle (each prism's
+    cone lies inside). pi/2 (no cone) for a patch without prisms or whose cone reaches past
+    :data:`MAX_SPREAD`.
+
+    The walk uses it for a ray that found a patch's root behind its start (a ray leaving
+    that patch, :func:`sphere_patch.intersect.trace`): a line steeper than the cone against
+    the plane normal to its axis meets the patch's sheet (a graph over that plane) at most
+    once, so it meets that patch nowhere ahead."""
+    F = face_count
+    total = np.zeros((F, 3))
+    np.add.at(total, prism_patch, axis)
+    length = np.linalg.norm(total, axis=1, keepdims=True)
+    mean = np.where(length > 0, total / np.maximum(length, 1e-300), 0.0)
+    cos = np.clip(np.einsum("qk,qk->q", axis, mean[prism_patch]), -1.0, 1.0)
+    out = np.zeros(F)
+    has = np.zeros(F, dtype=bool)
+    has[prism_patch] = True
+    np.maximum.at(out, prism_patch, np.arccos(cos) + half)
+    out = np.where(has & (length[:, 0] > 0) & (out < MAX_SPREAD), out, np.pi / 2)
+    return mean, out
+
+
 def star_keys(faces, valid, offset=0):
     """Sorted keys ``p * K + q`` (K = 2^32) of the pairs of patches that share a vertex (each
     patch with itself included), patch ids shifted by ``offset``."""
@@ -156,10 +181,15 @@ def prism_planes(hulls):
     each prism is nearly convex (no corner outside the plane of one of its triangles by more
     than :data:`CONVEX_TOL` of its size). Degenerate triangles get a zero plane, which
     separates nothing."""
-    tri = hulls.prism_triangles()
+    return planes_of(hulls.corners, hulls.prism_faces)
+
+
+def planes_of(corners, prism_faces):
+    """:func:`prism_planes` of prisms given by their ``corners`` (Q, 6, 3) and triangles
+    ``prism_faces`` (Q, 8, 3) (:class:`~sphere_patch.hulls.Hulls` fields)."""
+    tri = corners[np.arange(len(corners))[:, None, None], prism_faces]
     n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
     n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-300)
-    corners = hulls.corners
     side = np.einsum("qfk,qck->qfc", n, corners)
     offset = side.max(axis=2)       # each plane through the farthest corner: H_q holds q
     excess = offset - np.einsum("qfk,qfk->qf", n, tri[:, :, 0])
@@ -213,7 +243,10 @@ def _sheet_spreads(a, prism_patch, blockers):
     if Q == 0 or Q > MAX_PRISMS:   # (the scene's prisms together)
         clear[:, 3] = never
         return never, never, clear
-    planes, corners, convex = a["planes"], a["corners"], a["convex"]
+    # (the face planes are computed here, where a cache hit of this analysis never needs
+    # them, rather than stored with the kernel arrays: 256 bytes per prism)
+    corners = a["corners"]
+    planes, convex = planes_of(corners, a["prism_faces"])
     # q's own piece may leave q by the second-order gap between its flat walls and the
     # curved guide surfaces between prisms of a patch, far less than this
     margin = SEPARATION_MARGIN * a["prism_diameter"]
