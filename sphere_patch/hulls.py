@@ -69,6 +69,9 @@ MARGIN_ABS = 1e-4
 HULL_GROWTH = 1e-3
 #: Longest corner push of the mitred offset, in units of the offset.
 MAX_MITRE = 64.0
+#: ... and at a patch corner of a shell cut k x k, k > 1 (:func:`_acute_corners`): the full
+#: mitre of corners of 60 degrees or more.
+MAX_CORNER_MITRE = 2.0
 #: The caps' offset along a guide is the gap over the cosine between guide and cap normal,
 #: that cosine taken at least this large.
 MIN_COS = 0.1
@@ -337,6 +340,40 @@ def _deviations(patch_mesh, fids, h, k, samples):
     return corners_b, P, N, H, d_plus, d_minus, pad
 
 
+def _acute_corners(u, weights, k):
+    """The in-plane pushes ``u`` (F, G, 3) of a patch's grid points (``weights`` (G, 3), the
+    integer barycentrics of :func:`grid_weights`, k > 1) with the mitre at an acute patch
+    corner cut to :data:`MAX_CORNER_MITRE`, and the pushes of the corner's two neighbours on
+    its edges lengthened to make up for it.
+
+    Why: the mitre at a corner of angle alpha is 1 / sin(alpha / 2) long; at a needle's tip
+    (drop.obj: 2 degrees) it moved the corner of the shell more than a sub-triangle away
+    from the patch, tilting the caps of its prism off the surface (pinholes at the tip).
+    The cut is safe because the curved wall over a patch edge is ruled by the edge's guide
+    lines, ``W(t, s) = p(t) + s vg(t)`` with p and vg linear in t: along a sub-edge, the
+    level curves of the prism (s linear in t) are parabolas in t, off their chords by
+    ``4 g t (1 - t)`` at most (g the sub-triangle's gap, t in [0, 1] along the sub-edge).
+    A wall pushed out by ``c g`` at the corner end (c = |cut| / |mitre| <= 1, how far the
+    cut mitre still moves each wall) and ``f g`` at the other stays outside that parabola
+    when the line from c g to f g lies above it: ``4 g t^2 + (f g - c g - 4 g) t + c g >= 0``
+    for all t, i.e. a discriminant ``(f - c - 4)^2 <= 16 c``, ``f >= (2 - sqrt c)^2`` (1 for
+    a full mitre, 4 where the corner does not move). k = 1 patches (both ends of a sub-edge
+    patch corners) keep the full mitre."""
+    length = np.linalg.norm(u, axis=2)                         # (F, G)
+    corner = weights.max(axis=1) == k                          # (G,) the patch corners
+    cut = corner[None, :] & (length > MAX_CORNER_MITRE)
+    c = np.where(cut, MAX_CORNER_MITRE / np.maximum(length, 1e-300), 1.0)
+    f_corner = (2.0 - np.sqrt(c)) ** 2                         # (F, G), 1 where not cut
+    u = np.where(cut[..., None], u * c[..., None], u)
+    factor = np.ones_like(length)
+    on_edge = (weights == 0).any(axis=1)
+    for a in range(3):   # corner a's neighbours on its two edges: weight k - 1 on a
+        g = np.flatnonzero(corner & (weights[:, a] == k))[0]
+        nb = on_edge & (weights[:, a] == k - 1)
+        factor[:, nb] = np.maximum(factor[:, nb], f_corner[:, [g]])
+    return u * factor[..., None]
+
+
 def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
     ``k * samples`` steps."""
@@ -391,7 +428,7 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     u = np.where(two[None, :, None], 2.0 * S / np.maximum(S2, 1e-300)[..., None], S)
     ulen = np.linalg.norm(u, axis=2, keepdims=True)
     u = np.where(ulen > MAX_MITRE, MAX_MITRE * u / np.maximum(ulen, 1e-300), u)
-    push = at_vertices(gap)[..., None] * u
+    push = at_vertices(gap)[..., None] * (u if k == 1 else _acute_corners(u, grid_weights(k), k))
     top, bottom = top + push, bottom + push
 
     # Grow about each patch's centre by HULL_GROWTH, and by at least a few float32 ulps of

@@ -67,8 +67,11 @@ ACROSS_MARGIN = 0.05
 #: At most this many consecutive jumps across edges (a ray skimming past a ridge can be met
 #: by the extensions of patch after patch; the skipped neighbour is always one or two away).
 MAX_HOPS = 2
-#: Upper bound on the steps of the candidate walk per ray (termination guarantee).
-MAX_STEPS = 64
+#: Upper bound on the steps of the candidate walk per ray (termination guarantee). A ray
+#: near the tip of drop.obj (a fan of ~100 needle patches around one vertex) crosses 40 to
+#: 70 prism walls, each one or two steps, before its target: 64 steps ended those walks
+#: early (misses); the bound costs only the rays that need it.
+MAX_STEPS = 256
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (extent + max|x|): a
 #: few float32 ulps, so Embree does not report the same triangle again but nearby crossings
 #: are still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken
