@@ -522,8 +522,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations)
             newton_its += res.iterations
             # (also where the first run ended on the patch's extension: at grazing incidence
-            # that can be a fold of the map rather than the neighbour's root)
-            retry = test & ~res.hit & oblique
+            # that can be a fold of the map rather than the neighbour's root; and at any
+            # incidence where the patch folds back near that edge: thingi68254.stl, a ray at
+            # |cos| 0.98 through a patch's shell near its edge, whose first guess led Newton
+            # to a root on the extension while the patch's own lay 0.03 inside)
+            retry = test & ~res.hit & (oblique | res.across)
             if retry:
                 res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations)
                 newton_its += res2.iterations
@@ -534,7 +537,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # the root found lies before the crossing, the ray may have entered the shell
             # unseen (Embree can let a grazing ray slip through a cap sheet at an edge
             # between its triangles, float32): look again from half a prism before it.
-            farther = test & res.hit & oblique & (res.t - t_in > 0.5 * far)
+            farther = test & res.hit & (res.t - t_in > 0.5 * far)
             nearer = test & res.hit & oblique & (res.t < t_in)
             if farther | nearer:
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
@@ -542,6 +545,28 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 newton_its += res3.iterations
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3
+            # Parity: the ray enters the shell on one side of the surface (the sign of the
+            # entry point's offset from the surface point at its mapped barycentrics, along
+            # the normal); its first root crosses the surface away from that side. A root
+            # found crossing towards it is a second (or later) one: the ray met the patch
+            # before (thingi68254.stl, a transversal ray at |cos| 0.71 on a patch that
+            # folds back near its edge, the first guess next to the second root). Look
+            # again from the entry and from halfway to the root; keep the nearest root.
+            later = test & res.hit & (res.t > t_in)
+            if later:
+                b_in = to_bary(t_in)
+                r_in, u1, u2 = patch.jet(b_in[0], b_in[1])
+                side = dr.dot(o + t_in * d - r_in, dr.cross(u1, u2))
+                later &= side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0
+            for frac in (0.0, 0.5):
+                if later:
+                    res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
+                                  diameter, later, iterations)
+                    newton_its += res4.iterations
+                    nearer4 = later & res4.hit & (res4.t >= tmin) & (res4.t < res.t)
+                    if nearer4:
+                        res = res4
+                    later &= ~nearer4
             behind = res.hit & (res.t < tmin)
             found = res.hit & (res.t >= tmin) & (res.t < best.t)
             if found:
