@@ -40,11 +40,7 @@ def kernel_slips(scene, o, d):
     local coordinate on the way, origins within 2 diagonals, across the surface: that over
     |cos| along the ray). Returns (slip (n,) bool, |cos| at the exact hit (n,), exact hit
     (n,) bool)."""
-    import drjit as dr
-    import mitsuba as mi
-
     from .query import scene_geometry
-    from .intersect import trace
     from .records import INVALID
     from .plugins import shape_class
 
@@ -52,7 +48,7 @@ def kernel_slips(scene, o, d):
     m = geo.shapes[0].patch_mesh
     o32, d32 = np.asarray(o, np.float32), np.asarray(d, np.float32)
     exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
-    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    res = _traced(scene, geo.ps, o32, d32)
     hit, t = (res.patch != INVALID).numpy(), res.t.numpy().astype(np.float64)
     scale = np.linalg.norm(d32.astype(np.float64), axis=1)        # exact.t is in units of d32
     cos = np.abs(np.einsum("ij,ij->i", np.nan_to_num(exact.normal), d32 / scale[:, None]))
@@ -60,6 +56,20 @@ def kernel_slips(scene, o, d):
     with np.errstate(invalid="ignore"):                          # inf - inf where missed
         slip = exact.mask & (~hit | ((t - exact.t * scale) * cos > delta))
     return slip, cos, exact.mask
+
+
+def _traced(scene, ps, o32, d32):
+    """The renderer's kernel on float32 rays (n, 3), every output the probes read evaluated
+    in one launch: read one by one (``.numpy()`` each), the lazily evaluated walk ran, and
+    was compiled, once per output (most of the time of scripts/pinholes.py)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .intersect import trace
+
+    res = trace(scene, ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    dr.eval(res.t, res.patch, res.b1, res.b2, res.point)
+    return res
 
 
 #: A pinhole: a ray aimed at a point of the surface (or just inside a closed one) that misses,
@@ -162,11 +172,7 @@ def kernel_pinholes(scene, o, d, L):
     in the Mitsuba ``scene`` whose one ``spherepatch`` shape is probed: the rays rounded to
     float32 (which moves them by ~1e-7 of the distance, far below the slack), the target
     distance that of the float64 ray. Returns (n,) bool."""
-    import drjit as dr
-    import mitsuba as mi
-
     from .query import scene_geometry
-    from .intersect import trace
     from .records import INVALID
     from .plugins import shape_class
 
@@ -175,7 +181,7 @@ def kernel_pinholes(scene, o, d, L):
     o32 = np.asarray(o, np.float32)
     d32 = np.asarray(d, np.float32)
     d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
-    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    res = _traced(scene, geo.ps, o32, d32)
     hit = (res.patch != INVALID).numpy()
     t = res.t.numpy().astype(np.float64)
     if not np.isfinite(t[hit]).all():
@@ -209,11 +215,7 @@ def kernel_false_hits(scene, o, d):
     barycentrics). The second condition keeps grazing rays that touch the surface, which
     the float64 trace can miss, out of the count: the check is that no leak was closed by
     making the surface opaque where it is not."""
-    import drjit as dr
-    import mitsuba as mi
-
     from .query import scene_geometry
-    from .intersect import trace
     from .records import INVALID
     from .plugins import shape_class
 
@@ -223,7 +225,7 @@ def kernel_false_hits(scene, o, d):
     d32 = np.asarray(d, np.float32)
     d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
     exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
-    res = trace(scene, geo.ps, mi.Point3f(o32.T), mi.Vector3f(d32.T), 0.0, mi.Float(dr.inf), True)
+    res = _traced(scene, geo.ps, o32, d32)
     hit = (res.patch != INVALID).numpy()
     t = res.t.numpy().astype(np.float64)
     scale = np.linalg.norm(d32.astype(np.float64), axis=1)     # exact.t is in units of d32
