@@ -471,6 +471,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     # The rest of the loop state:
     last = mi.UInt32(INVALID)          # the patch tested last
     last_prism = mi.UInt32(INVALID)    # the prism it was tested from (INVALID: from a queue)
+    last_missed = mi.Bool(False)       # that test found no root on the patch (nor across)
     hops = mi.UInt32(0)                # consecutive jumps across patch edges
     pending = mi.UInt32(INVALID)       # a patch queued for testing at t_pending
     t_pending = Float(0.0)             # the crossing that queued it
@@ -506,13 +507,19 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         # The patch just tested is not tested again where the walk only leaves the prism it
         # was tested from, or passes into the next prism of the same patch; a ray that comes
-        # back into the patch's shell elsewhere tests it again (a second root).
+        # back into the patch's shell elsewhere tests it again (a second root). Into the
+        # next prism of a patch whose last test found nothing the test is repeated, from
+        # that prism's guess: the internal walls crossed are those of independent prisms
+        # (hulls._loose_prisms), whose patches have a corner normal near their plane, where
+        # Newton's basin is small (moebius.ply, patch 1433, n . N = 0.10: the first of 12
+        # prisms crossed gave up after 5 iterations, the others were skipped: a pinhole).
         again = (candidate == last) & (use_pending | (prism == last_prism) |
-                                       (wall & (wall_neighbor == INTERNAL)))
+                                       (wall & (wall_neighbor == INTERNAL) & ~last_missed))
         test = (candidate != INVALID) & ~again
         across = mi.UInt32(INVALID)
         stop = mi.Bool(False)
         behind = mi.Bool(False)
+        missed = mi.Bool(False)
         if test:
             patch = ps.table.fetch(candidate, test)
             diameter = dr.gather(Float, ps.diameter, candidate, test)
@@ -568,6 +575,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                         res = res4
                     later &= ~nearer4
             behind = res.hit & (res.t < tmin)
+            missed = ~res.hit
             found = res.hit & (res.t >= tmin) & (res.t < best.t)
             if found:
                 best = BestHit.of(res, candidate)
@@ -588,6 +596,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # the root behind tmin (a ray leaving the patch finds its origin): another start,
         # from a crossing further on, can find a second root of the same patch.
         last = dr.select(test & ~behind, candidate, last)
+        last_missed = dr.select(test, missed, last_missed)
         last_prism = dr.select(test | again, dr.select(use_pending, INVALID, prism), last_prism)
         hops = dr.select(across != INVALID, hops + 1, dr.select(hit, 0, hops))
         queued = wall & (wall_neighbor != INTERNAL)
