@@ -81,7 +81,7 @@ PINHOLE_SLACK = 1e-4
 TRANSVERSAL_COS = 0.05
 
 
-def pinhole_rays(m, rays, seed, closed, return_boundary=False):
+def pinhole_rays(m, rays, seed, closed, return_boundary=False, rim_inset=False):
     """``rays`` rays from a sphere of twice the diagonal around ``m`` aimed at points of the
     smooth surface: 30 % at vertices, 30 % at edge points, the rest at interior points, half
     of those (when ``closed``, the mesh being closed by position) 1e-3 of the diagonal just
@@ -95,7 +95,11 @@ def pinhole_rays(m, rays, seed, closed, return_boundary=False):
     ray and surface normal at the target's surface point (n,)) and, with ``return_boundary``,
     (n,) bool: the target lies on the boundary of an open surface (a vertex or an edge
     point of an edge with one face, by position), where rounding alone decides on which side
-    of the boundary the ray passes. Dropped (degenerate) faces get no rays."""
+    of the boundary the ray passes. Dropped (degenerate) faces get no rays.
+
+    With ``rim_inset`` those boundary probes aim instead at points :func:`rim_inset_of` (in
+    barycentrics) inside the rim, where float32 rounding no longer decides: the same rays
+    otherwise (same seed, same origins)."""
     rng = np.random.default_rng(seed)
     ok = np.flatnonzero(m.valid)
     nv, ne = 3 * rays // 10, 3 * rays // 10
@@ -110,6 +114,16 @@ def pinhole_rays(m, rays, seed, closed, return_boundary=False):
     bary[nv:nv + ne] = be
     corner = bary[:nv].argmax(axis=1)
     D = m.prepared.bbox_diagonal
+    boundary = _on_open_boundary(m, faces, nv, ne, corner, e)
+    if rim_inset and boundary.any():
+        beta = rim_inset_of(m)[faces]
+        rim = np.flatnonzero(boundary)
+        vert, edge = rim[rim < nv], rim[rim >= nv]
+        bary[vert] = beta[vert, None]                  # beta inside both edges at the corner
+        bary[vert, corner[vert]] = 1.0 - 2.0 * beta[vert]
+        opp = (e[edge - nv] + 2) % 3                  # beta off the open edge, towards its corner
+        bary[edge] *= (1.0 - beta[edge])[:, None]
+        bary[edge, opp] = beta[edge]
     depth = np.zeros(rays)
     if closed:
         inside = np.arange(rays) >= nv + ne + ni // 2
@@ -140,6 +154,12 @@ def pinhole_rays(m, rays, seed, closed, return_boundary=False):
     cos = np.abs(np.einsum("ij,ij->i", normal, d))
     if not return_boundary:
         return o, d, L, cos
+    return o, d, L, cos, boundary
+
+
+def _on_open_boundary(m, faces, nv, ne, corner, e):
+    """(n,) bool: probe targets on the open boundary by position (vertex probes ``:nv`` at
+    corners ``corner``, edge probes ``nv:nv + ne`` on edges ``e``)."""
     from .topology import position_ids, position_interior_edges
 
     pf, pl, _ = position_interior_edges(m.vertices, m.faces, m.valid)
@@ -150,10 +170,45 @@ def pinhole_rays(m, rays, seed, closed, return_boundary=False):
     on_open = np.zeros(pos.max() + 1, bool)
     f, l = np.nonzero(open_edge)
     on_open[pos[m.faces[f, l]]] = on_open[pos[m.faces[f, (l + 1) % 3]]] = True
-    boundary = np.zeros(rays, bool)
+    boundary = np.zeros(len(faces), bool)
     boundary[:nv] = on_open[pos[m.faces[faces[:nv], corner]]]
     boundary[nv:nv + ne] = open_edge[faces[nv:nv + ne], e]
-    return o, d, L, cos, boundary
+    return boundary
+
+
+def rim_inset_of(m):
+    """(F,) barycentric distance inside the rim of an open surface at which a transversal
+    probe (|cos| >= TRANSVERSAL_COS) must hit, for the float32 kernel as for the float64 API:
+
+    - the kernel rounds the ray to float32 in the frame of the prisms (centred on the mesh
+      when it sits far off, :func:`~sphere_patch.patchset.local_frame_origin`), where its
+      points have coordinates up to X = |centre| + 2 D (origins 2 D from the centre) and the
+      target lies at most 3 D along it: origin and unit direction each move by
+      sqrt(3) 2^-24 of their size, so the ray passes its target displaced by at most
+      sqrt(3) 2^-24 (X + 3 D) across; 16 2^-24 (X + 3 D) is taken (a margin of 4.6 for the
+      float32 arithmetic of the walk, o + t d and the Newton residual, a few ulps each);
+    - across the surface at |cos| that moves the crossing by delta / |cos| along it, at
+      most delta / TRANSVERSAL_COS; over the face's smallest height h that is
+      delta / (TRANSVERSAL_COS h) in barycentrics;
+    - the float32 root itself is uncertain by up to intersect.EDGE_TOLERANCE_MAX in
+      barycentrics (its acceptance window past edges with a neighbour; past a boundary edge
+      nothing is accepted): twice that is added.
+
+    A ray aimed at the rim itself passes on the side its rounding picks, on a native
+    Mitsuba mesh as here: such probes are counted apart, not required to hit."""
+    from .intersect import EDGE_TOLERANCE_MAX
+    from .patchset import local_frame_origin
+
+    D = m.prepared.bbox_diagonal
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    X = np.abs(centre - local_frame_origin(m.vertices)).max() + 2.0 * D
+    delta = 16.0 * 2.0 ** -24 * (X + 3.0 * D)
+    P = m.vertices[m.faces]
+    area2 = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1)
+    longest = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+    h = area2 / np.maximum(longest, 1e-300)
+    beta = 2.0 * EDGE_TOLERANCE_MAX + delta / (TRANSVERSAL_COS * np.maximum(h, 1e-300))
+    return np.minimum(beta, 0.1)            # (needles: at most a tenth of the way in)
 
 
 def api_pinholes(m, o, d, L):
