@@ -140,17 +140,82 @@ def test_corpus_with_creases_is_finite(name):
 CI_RAYS = 20_000
 
 #: Measured leaking (transversal pinholes) in 10^5 rays per mesh, seed 22, on the development
-#: CPU (docs/bench/pinholes.txt): the NumPy API on drop.obj (surface points of the needle
-#: patches at its tip, a corner normal at 63 degrees to the face, outside their own bounding
-#: prisms), moebius.ply, stanford_bunny.ply (1 in 10^5) and thingi68254.stl (needles,
-#: non-manifold edges); the float32 kernel
-#: on these and on further meshes (rays at interior edges of blub.obj still rejected by both
-#: patches; on open meshes most of them aimed exactly at the open boundary, counted apart in
-#: the table). Root causes open (issue 22 report): expected failures, non-strict, since
-#: Embree's float32 traversal differs between CPUs; the README table is the record.
-API_LEAKS = {"drop.obj", "moebius.ply", "stanford_bunny.ply", "thingi68254.stl"}
-KERNEL_LEAKS = API_LEAKS | {"avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
+#: CPU (docs/bench/pinholes.txt): the NumPy API on thingi68254.stl (9 of the 32 rays of
+#: 10^5 still leak after the fixes of API_FIXED: single roots in small Newton basins on its
+#: folded patches, the guesses of the prisms crossed outside them); the float32 kernel on
+#: further meshes (rays at interior edges of blub.obj still rejected by both patches; on
+#: open meshes most of them aimed exactly at the open boundary, counted apart in the
+#: table). drop.obj, moebius.ply and stanford_bunny.ply pass here since the fixes of
+#: API_FIXED. Expected failures, non-strict, since Embree's float32 traversal differs
+#: between CPUs; the README table is the record.
+API_LEAKS = {"thingi68254.stl"}
+KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
                             "prout.obj", "stanford_bunny.ply", "torus3.obj"}
+
+
+#: Rays that leaked through the float64 API before issue 22's second round of fixes, as
+#: indices into ``pinhole_rays(m, 100_000, seed=22, closed)`` (the run of
+#: docs/bench/pinholes.txt at 10^5 rays; found with scripts/pinholes.py), and what fixed them:
+#:
+#: - drop.obj: rays aimed within 0.1 of the tip of its fan of ~100 needle patches (a tip
+#:   angle of 2 degrees, the tip's normal at n . N = 0.45). The 64x mitre at the tip
+#:   corner moved the shell's corner 1.6 (a sub-triangle length) off the patch, tilting the
+#:   caps of the tip prisms off the surface: the targets lay outside every prism
+#:   (hulls._acute_corners). Then the rays that cross 40 to 70 prism walls of the fan before
+#:   their target ran out of walk steps (intersect.MAX_STEPS 64 -> 256).
+#: - thingi68254.stl: patches that fold back near an edge (a CAD part with Gouraud normals,
+#:   n . N 0.5 to 0.7): transversal rays meet them twice in one prism and Newton from the
+#:   prism's guess found the second root (a parity check in intersect.trace now looks
+#:   again from the entry), or ended on the extension past an edge while the root lay 0.03
+#:   inside (retried from the second guess).
+#: - moebius.ply: patch 1433 (a corner normal at n . N = 0.10, independent prisms): the
+#:   first of its 12 prisms crossed gave up after 5 Newton iterations and the walk skipped
+#:   the others (now tested again in the next prism of a patch whose test found nothing).
+API_FIXED = {
+    "drop.obj": [5660, 32853, 33691, 34394, 46831, 47717, 50856, 51356, 53606, 55361, 57634],
+    "thingi68254.stl": [33747, 33914, 36021, 39968, 40476, 42799, 44630, 50201, 51497, 54496,
+                        68140, 70417, 72472, 77622, 80954, 85432, 86771, 87763, 91015, 92876,
+                        93952, 97398, 97582],
+    "moebius.ply": [68625, 96451],
+}
+
+
+@pytest.mark.parametrize("name", sorted(API_FIXED))
+def test_fixed_api_leaks_stay_fixed(name, mitsuba_variant):
+    """The rays of API_FIXED hit within the pinhole slack of their target (a handful of
+    rays per mesh: the whole 10^5-ray set is generated, ~1 s, and these are traced)."""
+    scene, m = _scene(mitsuba_variant, name)
+    v, f, _, _ = read_mesh_file(corpus(name))
+    o, d, L, cos = pinhole_rays(m, 100_000, seed=22, closed=position_topology(v, f)["closed"])
+    idx = np.array(API_FIXED[name])
+    holes = api_pinholes(m, o[idx], d[idx], L[idx])
+    assert not holes.any(), idx[holes]
+
+
+def test_acute_patch_corner_keeps_the_shell_on_the_patch():
+    """drop.obj's tip: surface samples 0.01 to 0.1 (barycentric) from the tip of every
+    tenth patch of its fan lie inside that patch's shell (winding number 1). With the full
+    mitre at the tip corner (64 x the gap: 1.6, a sub-triangle's length) 61 % of them lay
+    outside (10 of the 12 needle pinholes; mutant: MAX_CORNER_MITRE = 64). Not yet held:
+    the last 0.01 (46 of 47 samples there lie outside their own shell, as before the cut;
+    issue 22 report)."""
+    from sphere_patch.hulls import build_hulls
+    from test_hulls import shells, winding_numbers
+
+    m = quiet_load(corpus("drop.obj"))
+    tip = int(np.argmax(m.vertices[:, 1]))                        # the drop points along +y
+    fan = np.flatnonzero((m.faces == tip).any(axis=1) & m.valid)
+    assert len(fan) > 50
+    h = build_hulls(m)
+    rng = np.random.default_rng(5)
+    for face in fan[::10]:
+        corner = int(np.flatnonzero(m.faces[face] == tip)[0])
+        b = rng.dirichlet([1.0, 1.0, 1.0], 200) * 0.1             # within 0.1 of the tip
+        b[:, corner] += 0.9
+        b = b[b[:, corner] < 0.99]                                 # ... but 0.01 off it
+        pts = m.evaluate(np.full(len(b), face), b)
+        sh = shells(h, np.full(len(b), face))
+        assert np.all(winding_numbers(pts, sh) > 1.0 - 1e-6), face
 
 
 @pytest.fixture(scope="module")
