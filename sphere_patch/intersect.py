@@ -149,7 +149,6 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     strikes = mi.UInt32(0)
     prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
-    by_step = mi.Bool(False)      # ended on a step below `converged`
     gave_up = mi.Bool(False)      # ended pushed out of the patch
     Array3 = type(patch.p[0])
     r = dr.zeros(Array3, dr.width(b1))            # the last jet, at the iterate before b
@@ -185,7 +184,6 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         b1, b2 = n1, n2
         # Quadratic convergence: once the step is below sqrt(eps) the next would be below eps.
         small = size < converged
-        by_step |= small
         # (a stalled residual may have stalled at rounding level: that one is checked below)
         gave_up |= (strikes >= 2) & ~small
         done |= small | (det == 0) | (strikes >= 2) | stalled
@@ -195,12 +193,15 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
     # linear convergence at grazing incidence, where the ray is nearly tangent.
     tol = 0.01 * dr.sqrt(eps) * diameter
-    # After a step below `converged` the surface at b is the last jet moved along its
-    # tangents, to second order in that step (~1e-10 relative): no new evaluation. Where the
-    # residual stalled or the budget ran out (slow convergence at grazing incidence),
-    # evaluate it.
+    # The surface at the final b is evaluated afresh, also after a step below `converged`:
+    # moving the last jet along its tangents is second order in that step only where the
+    # jet is smooth, and it is not where a guide line misses an interpolating sphere (the
+    # root clamped, surface.surface_jet) near a corner normal almost in the face's plane.
+    # There the moved point lay 2.4e-3 of the diagonal off r_s(b), inside the acceptance
+    # tolerance of the ray: a hit on no surface (moebius.ply, patch 1449, n . N = 0.05;
+    # kernel_false_hits). One jet per converged candidate.
     r = r + t1 * db1 + t2 * db2
-    if active & ~by_step & ~gave_up:
+    if active & ~gave_up:
         r, t1, t2 = patch.jet(b1, b2)
     v = r - o
     t = dr.dot(v, d)
