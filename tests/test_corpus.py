@@ -293,6 +293,24 @@ def test_render_kernel_sees_no_surface_where_there_is_none(name, mitsuba_variant
     assert np.count_nonzero(kernel_false_hits(scene, o, d)) == 0
 
 
+#: Near-miss rays (indices into ``near_miss_rays(m, 250_000, seed=29)``, the first chunk of
+#: scripts/pinholes.py at 10^6 rays) on which the float32 kernel saw surface that is not
+#: there: Newton's last jet moved along its tangents (not evaluated afresh) lay up to
+#: 2.4e-3 of the diagonal off r_s where the jet is clamped near a corner normal almost in
+#: the face's plane (moebius.ply patch 1449, n . N = 0.05). The thingi68254.stl rays did so
+#: before this round too.
+FALSE_HITS_FIXED = {"moebius.ply": [71991], "thingi68254.stl": [13898, 93188, 93557]}
+
+
+@pytest.mark.parametrize("name", sorted(FALSE_HITS_FIXED))
+def test_fixed_kernel_false_hits_stay_fixed(name, mitsuba_variant):
+    """The rays of FALSE_HITS_FIXED: no kernel hit off the surface."""
+    scene, m = _scene(mitsuba_variant, name)
+    o, d = near_miss_rays(m, 250_000, seed=29)
+    idx = np.array(FALSE_HITS_FIXED[name])
+    assert not kernel_false_hits(scene, o[idx], d[idx]).any()
+
+
 def test_tangents_are_the_derivatives_where_a_guide_line_misses_its_sphere():
     """avocado.obj, patch 590 (a corner normal at 73 degrees to the face): near its edge
     b2 = 0 the guide line misses corner 2's interpolating sphere and the root is clamped
