@@ -149,6 +149,11 @@ CI_RAYS = 20_000
 #: API_FIXED. Expected failures, non-strict, since Embree's float32 traversal differs
 #: between CPUs; the README table is the record.
 API_LEAKS = {"thingi68254.stl"}
+#: Of the kernel's, avocado, bunny_simple, drop, mixed_faring, moebius, prout and torus3 pass
+#: at CI_RAYS on the development CPU since this round, but leak 7 to 40 per million
+#: transversally in the 10^6-ray run (docs/bench/pinholes.txt; on the open meshes partly at
+#: the rim): a pass at 20,000 rays is the seed's luck there (exp(-20000 r): 45 % to 87 %),
+#: so they stay non-strict until the rate is 0.
 KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
                             "prout.obj", "stanford_bunny.ply", "torus3.obj"}
 
