@@ -150,10 +150,11 @@ CI_RAYS = 20_000
 #: between CPUs; the README table is the record.
 API_LEAKS = {"thingi68254.stl"}
 #: Of the kernel's, avocado, bunny_simple, drop, mixed_faring, moebius, prout and torus3 pass
-#: at CI_RAYS on the development CPU since this round, but leak 7 to 40 per million
-#: transversally in the 10^6-ray run (docs/bench/pinholes.txt; on the open meshes partly at
-#: the rim): a pass at 20,000 rays is the seed's luck there (exp(-20000 r): 45 % to 87 %),
-#: so they stay non-strict until the rate is 0.
+#: at CI_RAYS on the development CPU since this round, but in the 10^6-ray run
+#: (docs/bench/pinholes.txt) leak transversally 7 (bunny_simple) to 40 (torus3) per million,
+#: and mixed_faring, moebius and prout 97 to 1683, most of those aimed at the rim (the
+#: table does not split the rest): a pass at 20,000 rays is the seed's luck there
+#: (exp(-20000 r): 45 % at 40 per million), so they stay non-strict until the rate is 0.
 KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
                             "prout.obj", "stanford_bunny.ply", "torus3.obj"}
 
