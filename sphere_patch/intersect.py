@@ -67,8 +67,11 @@ ACROSS_MARGIN = 0.05
 #: At most this many consecutive jumps across edges (a ray skimming past a ridge can be met
 #: by the extensions of patch after patch; the skipped neighbour is always one or two away).
 MAX_HOPS = 2
-#: Upper bound on the steps of the candidate walk per ray (termination guarantee).
-MAX_STEPS = 64
+#: Upper bound on the steps of the candidate walk per ray (termination guarantee). A ray
+#: near the tip of drop.obj (a fan of ~100 needle patches around one vertex) crosses 40 to
+#: 70 prism walls, each one or two steps, before its target: 64 steps ended those walks
+#: early (misses); the bound costs only the rays that need it.
+MAX_STEPS = 256
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (extent + max|x|): a
 #: few float32 ulps, so Embree does not report the same triangle again but nearby crossings
 #: are still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken
@@ -146,7 +149,6 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     strikes = mi.UInt32(0)
     prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
-    by_step = mi.Bool(False)      # ended on a step below `converged`
     gave_up = mi.Bool(False)      # ended pushed out of the patch
     Array3 = type(patch.p[0])
     r = dr.zeros(Array3, dr.width(b1))            # the last jet, at the iterate before b
@@ -182,7 +184,6 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         b1, b2 = n1, n2
         # Quadratic convergence: once the step is below sqrt(eps) the next would be below eps.
         small = size < converged
-        by_step |= small
         # (a stalled residual may have stalled at rounding level: that one is checked below)
         gave_up |= (strikes >= 2) & ~small
         done |= small | (det == 0) | (strikes >= 2) | stalled
@@ -192,12 +193,15 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
     # linear convergence at grazing incidence, where the ray is nearly tangent.
     tol = 0.01 * dr.sqrt(eps) * diameter
-    # After a step below `converged` the surface at b is the last jet moved along its
-    # tangents, to second order in that step (~1e-10 relative): no new evaluation. Where the
-    # residual stalled or the budget ran out (slow convergence at grazing incidence),
-    # evaluate it.
+    # The surface at the final b is evaluated afresh, also after a step below `converged`:
+    # moving the last jet along its tangents is second order in that step only where the
+    # jet is smooth, and it is not where a guide line misses an interpolating sphere (the
+    # root clamped, surface.surface_jet) near a corner normal almost in the face's plane.
+    # There the moved point lay 2.4e-3 of the diagonal off r_s(b), inside the acceptance
+    # tolerance of the ray: a hit on no surface (moebius.ply, patch 1449, n . N = 0.05;
+    # kernel_false_hits). One jet per converged candidate.
     r = r + t1 * db1 + t2 * db2
-    if active & ~by_step & ~gave_up:
+    if active & ~gave_up:
         r, t1, t2 = patch.jet(b1, b2)
     v = r - o
     t = dr.dot(v, d)
@@ -469,6 +473,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     # The rest of the loop state:
     last = mi.UInt32(INVALID)          # the patch tested last
     last_prism = mi.UInt32(INVALID)    # the prism it was tested from (INVALID: from a queue)
+    last_missed = mi.Bool(False)       # that test found no root on the patch (nor across)
     hops = mi.UInt32(0)                # consecutive jumps across patch edges
     pending = mi.UInt32(INVALID)       # a patch queued for testing at t_pending
     t_pending = Float(0.0)             # the crossing that queued it
@@ -504,13 +509,19 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         # The patch just tested is not tested again where the walk only leaves the prism it
         # was tested from, or passes into the next prism of the same patch; a ray that comes
-        # back into the patch's shell elsewhere tests it again (a second root).
+        # back into the patch's shell elsewhere tests it again (a second root). Into the
+        # next prism of a patch whose last test found nothing the test is repeated, from
+        # that prism's guess: the internal walls crossed are those of independent prisms
+        # (hulls._loose_prisms), whose patches have a corner normal near their plane, where
+        # Newton's basin is small (moebius.ply, patch 1433, n . N = 0.10: the first of 12
+        # prisms crossed gave up after 5 iterations, the others were skipped: a pinhole).
         again = (candidate == last) & (use_pending | (prism == last_prism) |
-                                       (wall & (wall_neighbor == INTERNAL)))
+                                       (wall & (wall_neighbor == INTERNAL) & ~last_missed))
         test = (candidate != INVALID) & ~again & (candidate != finished)
         across = mi.UInt32(INVALID)
         stop = mi.Bool(False)
         behind = mi.Bool(False)
+        missed = mi.Bool(False)
         if test:
             patch = ps.table.fetch(candidate, test)
             diameter = dr.gather(Float, ps.diameter, candidate, test)
@@ -520,8 +531,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations)
             newton_its += res.iterations
             # (also where the first run ended on the patch's extension: at grazing incidence
-            # that can be a fold of the map rather than the neighbour's root)
-            retry = test & ~res.hit & oblique
+            # that can be a fold of the map rather than the neighbour's root; and at any
+            # incidence where the patch folds back near that edge: thingi68254.stl, a ray at
+            # |cos| 0.98 through a patch's shell near its edge, whose first guess led Newton
+            # to a root on the extension while the patch's own lay 0.03 inside)
+            retry = test & ~res.hit & (oblique | res.across)
             if retry:
                 res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations)
                 newton_its += res2.iterations
@@ -534,7 +548,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # between its triangles, float32): look again from half a prism before it.
             # (A root behind tmin, as a ray leaving the patch finds its origin, has no
             # nearer one that could count.)
-            farther = test & res.hit & oblique & (res.t - t_in > 0.5 * far)
+            farther = test & res.hit & (res.t - t_in > 0.5 * far)
             nearer = test & res.hit & oblique & (res.t < t_in) & (res.t >= tmin)
             if farther | nearer:
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
@@ -542,6 +556,28 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 newton_its += res3.iterations
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3
+            # Parity: the ray enters the shell on one side of the surface (the sign of the
+            # entry point's offset from the surface point at its mapped barycentrics, along
+            # the normal); its first root crosses the surface away from that side. A root
+            # found crossing towards it is a second (or later) one: the ray met the patch
+            # before (thingi68254.stl, a transversal ray at |cos| 0.71 on a patch that
+            # folds back near its edge, the first guess next to the second root). Look
+            # again from the entry and from halfway to the root; keep the nearest root.
+            later = test & res.hit & (res.t > t_in)
+            if later:
+                b_in = to_bary(t_in)
+                r_in, u1, u2 = patch.jet(b_in[0], b_in[1])
+                side = dr.dot(o + t_in * d - r_in, dr.cross(u1, u2))
+                later &= side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0
+            for frac in (0.0, 0.5):
+                if later:
+                    res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
+                                  diameter, later, iterations)
+                    newton_its += res4.iterations
+                    nearer4 = later & res4.hit & (res4.t >= tmin) & (res4.t < res.t)
+                    if nearer4:
+                        res = res4
+                    later &= ~nearer4
             behind = res.hit & (res.t < tmin)
             # That root behind tmin is where the line crosses the patch's sheet; a line
             # steeper than the patch's normal cone (records' patch rows) crosses it at most
@@ -552,6 +588,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 cone = ps.records.cone(ps.prism_count + candidate, behind)
                 once = behind & (dr.abs(dr.dot(mi.Vector3f(d), cone.axis)) > cone.sin)
                 finished = dr.select(once, candidate, finished)
+            missed = ~res.hit
             found = res.hit & (res.t >= tmin) & (res.t < best.t)
             if found:
                 best = BestHit.of(res, candidate)
@@ -572,6 +609,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # the root behind tmin (a ray leaving the patch finds its origin): another start,
         # from a crossing further on, can find a second root of the same patch.
         last = dr.select(test & ~behind, candidate, last)
+        last_missed = dr.select(test, missed, last_missed)
         last_prism = dr.select(test | again, dr.select(use_pending, INVALID, prism), last_prism)
         hops = dr.select(across != INVALID, hops + 1, dr.select(hit, 0, hops))
         queued = wall & (wall_neighbor != INTERNAL)
