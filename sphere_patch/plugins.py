@@ -127,6 +127,11 @@ def _checked_load(load):
     def load_checked(*args, **kwargs):
         from .shape import check_instancing
 
+        # Serial unless asked otherwise: Mitsuba's parallel loading constructs Python shapes
+        # on its worker threads, and a spherepatch shape's construction evaluates Dr.Jit
+        # kernels there, which crashed (a segfault in Dr.Jit, seen twice under load on the
+        # corpus meshes). The scene is the same either way.
+        kwargs.setdefault("parallel", False)
         return check_instancing(load(*args, **kwargs))
 
     load_checked.__doc__ = load.__doc__

@@ -298,3 +298,19 @@ def test_render_overrides_a_sensor_without_defaults(ico80, tmp_path):
     assert main(["render", str(plain), "-o", str(out), "--spp", "2", "--resolution", "40x20",
                  "--passes", "1"]) == 0
     assert out.exists()
+
+
+def test_loaders_are_serial_unless_asked():
+    """mi.load_* after import sphere_patch pass parallel=False unless the caller says
+    otherwise (a spherepatch built on Mitsuba's loader threads crashed inside Dr.Jit)."""
+    from sphere_patch import plugins
+
+    seen = []
+    def load(d, **kwargs):
+        seen.append(kwargs.get("parallel"))
+        return mi.load_dict.__wrapped__(d, **kwargs)
+    checked = plugins._checked_load(load)
+    checked({"type": "scene"})
+    checked({"type": "scene"}, parallel=True)
+    assert seen == [False, True]
+    assert hasattr(mi.load_dict, "__wrapped__") and hasattr(mi.load_file, "__wrapped__")
