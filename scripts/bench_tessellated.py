@@ -22,7 +22,6 @@ in the latter only. Not a test: run it by hand.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import resource
@@ -73,12 +72,7 @@ def object_bytes(mi, scene, shape):
                        if k in set(p.keys()))
     from sphere_patch.query import scene_geometry
 
-    def nbytes(x):
-        if dataclasses.is_dataclass(x):
-            return sum(nbytes(getattr(x, f.name)) for f in dataclasses.fields(x))
-        if isinstance(x, (list, tuple)):
-            return sum(nbytes(y) for y in x)
-        return 4 * dr.width(x) if dr.is_array_v(x) else 0
+    from bench_corpus import nbytes
 
     geo = scene_geometry(scene, type(shape))
     return nbytes(geo.ps) + 4 * (shape.hulls.vertices.size + shape.hulls.faces.size)

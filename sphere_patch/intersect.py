@@ -39,6 +39,9 @@ from .surface import array4_type, array_types, surface_normal
 #: Newton iterations per candidate (the loop stops earlier when converged; see the benchmark
 #: for the count actually needed).
 NEWTON_ITERATIONS = 12
+#: A root is accepted within ACCEPT_SQRT_EPS sqrt(eps) of the patch diameter (plus 16 eps of
+#: the coordinates) of the ray (newton_patch; the query layer's shadow margin uses it too).
+ACCEPT_SQRT_EPS = 0.01
 #: Iterates stay within the triangle enlarged by this much in barycentric units.
 CLAMP_MARGIN = 0.1
 #: From the fourth iteration on, Newton stops when the residual shrinks by less than this
@@ -192,7 +195,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     eps = dr.epsilon(type(b1))
     # Converged Newton lands at rounding level; the sqrt(eps) term admits the slower,
     # linear convergence at grazing incidence, where the ray is nearly tangent.
-    tol = 0.01 * dr.sqrt(eps) * diameter
+    tol = ACCEPT_SQRT_EPS * dr.sqrt(eps) * diameter
     # The surface at the final b is evaluated afresh, also after a step below `converged`:
     # moving the last jet along its tangents is second order in that step only where the
     # jet is smooth, and it is not where a guide line misses an interpolating sphere (the

@@ -40,7 +40,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import emission
-from .intersect import Origin, trace
+from .intersect import ACCEPT_SQRT_EPS, Origin, trace
 from .patchset import PatchSet, build_patch_set, hull_scene, local_frame_origin, patch_arrays
 from .records import INTERNAL, INVALID
 from .surface import pooled
@@ -376,7 +376,7 @@ class SmoothScene:
         eps = dr.epsilon(mi.Float)
         frame = mi.Vector3f(*map(float, geo.ps.frame_origin))
         s_local = dr.maximum(dr.max(dr.abs(ds.p - frame)), dr.max(dr.abs(o - frame)))
-        delta = 0.01 * dr.sqrt(eps) * diameter + 16.0 * eps * (s_local + dr.max(dr.abs(ds.p)))
+        delta = ACCEPT_SQRT_EPS * dr.sqrt(eps) * diameter + 16.0 * eps * (s_local + dr.max(dr.abs(ds.p)))
         c = dr.abs(dr.dot(ds.d, ds.n))
         return dr.select(c > 0, 2.0 * delta / dr.select(c > 0, c, 1.0), dr.inf)
 
