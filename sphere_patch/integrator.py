@@ -82,8 +82,18 @@ def make_integrator_class(shape_class):
                     f"rr_depth={self.rr_depth}, shading={self.shading!r}]")
 
         # ---- the path tracer ----------------------------------------------------------
-        @dr.syntax
         def sample(self, scene, sampler, ray, medium=None, active=True):
+            # Recorded once per ``mi.render`` call: the loop's state holds what it writes
+            # (its read-only names are outside it, ``exclude``), but some of it can stay
+            # unchanged, depending on the scene (``eta`` under BSDFs that never refract,
+            # the ``duv_dx`` of ``si_prev``): Dr.Jit's OptimizeLoops would then record the
+            # whole loop a second time without them, the walk and its Newton loops
+            # included (twice the Python tracing time per call; no faster kernel).
+            with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):
+                return self._sample(scene, sampler, ray, medium, active)
+
+        @dr.syntax
+        def _sample(self, scene, sampler, ray, medium, active):
             if dr.hint(self.max_depth == 0, mode="scalar"):
                 # as path: nothing, not even the emitters in view, and alpha 0
                 return mi.Spectrum(0.0), mi.Bool(False), []
@@ -102,9 +112,10 @@ def make_integrator_class(shape_class):
             bsdf_delta_prev = mi.Bool(True)
             departure = smooth.nowhere()     # where the ray leaves a patch (camera rays: none)
 
-            while dr.hint(active, label="spherepatch_path"):
+            while dr.hint(active, label="spherepatch_path",
+                          exclude=[bsdf_ctx, max_depth, scene, self, smooth]):
                 si, here = smooth.ray_intersect(ray, active, departure)
-                if self.hide:
+                if dr.hint(self.hide, mode="scalar"):
                     # as path: camera rays see through area emitters
                     si, here = smooth.skip_area_emitters(ray, si, here, active & (depth == 0))
                 bsdf = si.bsdf(ray)

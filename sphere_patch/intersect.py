@@ -160,7 +160,9 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     db1 = dr.zeros(type(b1), dr.width(b1))        # b minus that iterate
     db2 = dr.zeros(type(b1), dr.width(b1))
     converged = CONVERGED * dr.sqrt(dr.epsilon(type(b1)))
-    while ~done & (it < iterations):
+    # (the rays, the patch and the bounds are read, never written: outside the loop state,
+    # so Dr.Jit records the body once instead of twice, :mod:`sphere_patch.integrator`)
+    while dr.hint(~done & (it < iterations), exclude=[o, e1, e2, patch, converged, iterations]):
         r, t1, t2 = patch.jet(b1, b2)
         v = r - o
         g1, g2 = dr.dot(v, e1), dr.dot(v, e2)
@@ -486,7 +488,10 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     walking = mi.Bool(active)          # lanes still walking
     if dr.hint(any_hit, mode="scalar"):
         walking &= ~other_pi.is_valid()
-    while walking:
+    # The ray, the tables and the bounds are read, never written, in the loop and its `if`s:
+    # outside their state (`exclude`), or Dr.Jit, finding them unchanged, records the body
+    # a second time without them (OptimizeLoops), and every nested loop with it.
+    while dr.hint(walking, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
         # Either test the neighbour queued by the last wall crossing, or find the next
         # crossing. Neighbouring prisms can share a wall exactly (coplanar normals along an
         # edge, as on spheres and cylinders); Embree then reports one of the two coincident
@@ -525,7 +530,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         stop = mi.Bool(False)
         behind = mi.Bool(False)
         missed = mi.Bool(False)
-        if test:
+        if dr.hint(test, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
             patch = ps.table.fetch(candidate, test)
             diameter = dr.gather(Float, ps.diameter, candidate, test)
             t_in = dr.maximum(t_c, tmin)
@@ -539,7 +544,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # |cos| 0.98 through a patch's shell near its edge, whose first guess led Newton
             # to a root on the extension while the patch's own lay 0.03 inside)
             retry = test & ~res.hit & (oblique | res.across)
-            if retry:
+            if dr.hint(retry, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations)
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
@@ -553,11 +558,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # nearer one that could count.)
             farther = test & res.hit & (res.t - t_in > 0.5 * far)
             nearer = test & res.hit & oblique & (res.t < t_in) & (res.t >= tmin)
-            if farther | nearer:
+            if dr.hint(farther | nearer, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
                 res3 = _solve(ps, candidate, patch, ray, mid, diameter, farther | nearer, iterations)
                 newton_its += res3.iterations
-                if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
+                if dr.hint(res3.hit & (res3.t >= tmin) & (res3.t < res.t), exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                     res = res3
             # Parity: the ray enters the shell on one side of the surface (the sign of the
             # entry point's offset from the surface point at its mapped barycentrics, along
@@ -567,13 +572,13 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # folds back near its edge, the first guess next to the second root). Look
             # again from the entry and from halfway to the root; keep the nearest root.
             later = test & res.hit & (res.t > t_in)
-            if later:
+            if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 b_in = to_bary(t_in)
                 r_in, u1, u2 = patch.jet(b_in[0], b_in[1])
                 side = dr.dot(o + t_in * d - r_in, dr.cross(u1, u2))
                 later &= side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0
             for frac in (0.0, 0.5):
-                if later:
+                if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                     res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
                                   diameter, later, iterations)
                     newton_its += res4.iterations
@@ -587,7 +592,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # once (a graph over the plane normal to the cone's axis): nowhere ahead, so the
             # patch is not tested again (a ray leaving a patch would test it at every
             # crossing of its prisms).
-            if behind:
+            if dr.hint(behind, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 cone = ps.records.cone(ps.prism_count + candidate, behind)
                 once = behind & (dr.abs(dr.dot(mi.Vector3f(d), cone.axis)) > cone.sin)
                 finished = dr.select(once, candidate, finished)
@@ -598,7 +603,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # Converged just past one of its edges: the ray meets the neighbour there, whose
             # prism crossing may have been too close to this one to be reported.
             go_across = res.across & (res.t >= tmin) & (res.t < best.t)
-            if go_across:
+            if dr.hint(go_across, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 across = dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + res.exit_edge, go_across)
                 # Both extensions past a ridge can meet a ray that passes over it; going back
                 # to the patch that sent us here would only repeat the pair.
@@ -606,7 +611,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         # The best hit so far is final once the walk, past `reach`, crosses a prism of its
         # patch through which the ray meets the sheet only once (:mod:`sphere_patch.sheets`).
         check = is_useful & ~use_pending & (t_c >= t_reach) & (best.patch == crossed)
-        if check:
+        if dr.hint(check, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
             stop = _final(ps, prism, best.b1, best.b2, best.point, o + t_c * d, d, check)
         # A patch just tested is not tested again at its next crossing, unless Newton found
         # the root behind tmin (a ray leaving the patch finds its origin): another start,
