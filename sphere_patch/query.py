@@ -279,7 +279,7 @@ class SmoothScene:
         emitting shapes, along ``ray`` (``t`` measured from ``ray.o``); elsewhere ``si``."""
         skip = mi.Bool(active) & si.is_valid() & (si.emitter(self.scene) != None)  # noqa: E711
         t = mi.Float(si.t)                    # along ray, to the interaction being skipped
-        while skip:
+        while dr.hint(skip, exclude=[ray, self]):    # (read-only: outside the loop state)
             si_n, here_n = self.ray_intersect(si.spawn_ray(ray.d), skip, here)
             si_n.t = si_n.t + t
             si[skip] = si_n

@@ -74,8 +74,9 @@ def make_volpath_class(base):
             return (f"SpherePatchVolpathIntegrator[max_depth={self.max_depth}, "
                     f"rr_depth={self.rr_depth}, shading={self.shading!r}]")
 
+        # (``sample``, the base class's, records this with OptimizeLoops off: one recording)
         @dr.syntax
-        def sample(self, scene, sampler, ray, medium=None, active=True):
+        def _sample(self, scene, sampler, ray, medium, active):
             smooth = self.smooth(scene)
             max_depth = self.max_depth if self.max_depth >= 0 else 2 ** 32 - 1
             ctx = mi.BSDFContext()
@@ -103,7 +104,9 @@ def make_volpath_class(base):
             last_scatter_direction_pdf = mi.Float(1.0)
             active = mi.Bool(active)
 
-            while dr.hint(active, label="spherepatch_volpath"):
+            # (read-only names outside the loop state: one recording, the base class's sample)
+            while dr.hint(active, label="spherepatch_volpath",
+                          exclude=[ctx, max_depth, phase_ctx, scene, self, smooth]):
                 # ------------------ termination of paths --------------------
                 active &= dr.any(mi.unpolarized_spectrum(throughput) != 0.0)
                 q = dr.minimum(dr.max(mi.unpolarized_spectrum(throughput)) * dr.square(eta), 0.95)
@@ -123,7 +126,8 @@ def make_volpath_class(base):
                 ray.maxt[active_medium & medium.is_homogeneous() & mei.is_valid()] = mei.t
                 intersect = needs_intersection & active_medium
                 si_m, here_m = smooth.ray_intersect(ray, intersect, departure)
-                if self.hide:   # as volpath: rays of the first segment see through area emitters
+                # as volpath: rays of the first segment see through area emitters
+                if dr.hint(self.hide, mode="scalar"):
                     si_m, here_m = smooth.skip_area_emitters(ray, si_m, here_m,
                                                              intersect & (depth == 0))
                 si[intersect] = si_m
@@ -174,7 +178,7 @@ def make_volpath_class(base):
                 active_surface |= escaped_medium
                 intersect = active_surface & needs_intersection
                 si_s, here_s = smooth.ray_intersect(ray, intersect, departure)
-                if self.hide:
+                if dr.hint(self.hide, mode="scalar"):
                     si_s, here_s = smooth.skip_area_emitters(ray, si_s, here_s,
                                                              intersect & (depth == 0))
                 si[intersect] = si_s
@@ -185,7 +189,7 @@ def make_volpath_class(base):
                 count_direct = ray_from_camera | specular_chain
                 emitter = si.emitter(scene)
                 active_e = active_surface & (emitter != None)  # noqa: E711
-                if self.hide:
+                if dr.hint(self.hide, mode="scalar"):
                     active_e &= depth != 0
                 ds = mi.DirectionSample3f(scene, si, last_scatter_event)
                 emitter_pdf = smooth.pdf_emitter_direction(last_scatter_event, ds,
@@ -280,7 +284,8 @@ def make_volpath_class(base):
             here_n = smooth.nowhere()                  # where si_n lies on a patch
             needs_intersection = mi.Bool(True)
             transmittance = mi.Spectrum(1.0)
-            while dr.hint(active, label="spherepatch_volpath_nee"):
+            while dr.hint(active, label="spherepatch_volpath_nee",
+                          exclude=[channel, ds, max_dist, smooth]):
                 remaining_dist = max_dist - total_dist
                 ray.maxt = remaining_dist
                 active &= remaining_dist > 0.0
