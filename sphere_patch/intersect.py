@@ -160,8 +160,8 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     db1 = dr.zeros(type(b1), dr.width(b1))        # b minus that iterate
     db2 = dr.zeros(type(b1), dr.width(b1))
     converged = CONVERGED * dr.sqrt(dr.epsilon(type(b1)))
-    # (the rays, the patch and the bounds are read, never written: outside the loop state,
-    # so Dr.Jit records the body once instead of twice, :mod:`sphere_patch.integrator`)
+    # (the ray, the patch and the bounds are read, never written: outside the loop state,
+    # or Dr.Jit records the body a second time without them; tests/test_recording.py)
     while dr.hint(~done & (it < iterations), exclude=[o, e1, e2, patch, converged, iterations]):
         r, t1, t2 = patch.jet(b1, b2)
         v = r - o
@@ -562,7 +562,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
                 res3 = _solve(ps, candidate, patch, ray, mid, diameter, farther | nearer, iterations)
                 newton_its += res3.iterations
-                if dr.hint(res3.hit & (res3.t >= tmin) & (res3.t < res.t), exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
+                nearer3 = res3.hit & (res3.t >= tmin) & (res3.t < res.t)
+                if dr.hint(nearer3, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                     res = res3
             # Parity: the ray enters the shell on one side of the surface (the sign of the
             # entry point's offset from the surface point at its mapped barycentrics, along
