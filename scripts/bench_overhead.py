@@ -30,7 +30,8 @@ max_depth 6), in one process, three cases:
 Not a test: run it by hand, on a machine as idle as can be had (read the ratios, which come
 from one process, before the absolute times):
 
-    .venv/bin/python scripts/bench_overhead.py [--repeat 3] [--freeze] [--output docs/bench/bench_overhead.txt]
+    .venv/bin/python scripts/bench_overhead.py [--repeat 3] [--freeze | --freeze-only]
+                                               [--label TEXT] [--output docs/bench/bench_overhead.txt]
 
 Output goes to stdout and, with --output, to that file (appended, the command at the top of
 the section).
@@ -132,25 +133,26 @@ def python_split(mi, scene, spp):
     return sample, bodies, calls
 
 
-def freeze_run(dr, mi, scene, spp, calls=4):
+def freeze_run(dr, mi, scene, spp, calls=6):
     """``dr.freeze`` of ``mi.render`` with the smooth scene's geometry as an input: the
-    seconds of each of ``calls`` calls (seeds 1, 2, ...), its recordings, and the largest
-    difference from the unfrozen image of the same seed."""
+    seconds of each of ``calls`` frozen calls in a row (seeds 1, 2, ... as ``mi.UInt32``:
+    an opaque input, not a Python int, which would be a new key each call), its recordings,
+    then the largest difference from the unfrozen images of the same seeds."""
     integrator = scene.integrator()
     geometry = integrator.smooth(scene).geometry
     # (the integrator's cache holds the scene: a cycle that Dr.Jit's traversal of the scene
-    # for the frozen function's inputs would follow forever; it is rebuilt after)
+    # for the frozen function's inputs would follow forever)
     cache = integrator._geometry
     integrator._geometry = _Opaque(cache)
     try:
         frozen = dr.freeze(lambda scene, geometry, seed: mi.render(scene, spp=spp, seed=seed))
-        times, diff = [], 0.0
+        times, images = [], []
         for k in range(calls):
             t0 = time.perf_counter()
-            img = np.array(frozen(scene, geometry, mi.UInt32(k + 1)))
+            images.append(np.array(frozen(scene, geometry, mi.UInt32(k + 1))))
             times.append(time.perf_counter() - t0)
-            ref = np.array(mi.render(scene, spp=spp, seed=k + 1))
-            diff = max(diff, float(np.abs(img - ref).max()))
+        diff = max(float(np.abs(img - np.array(mi.render(scene, spp=spp, seed=k + 1))).max())
+                   for k, img in enumerate(images))
         return times, frozen.n_recordings, diff
     finally:
         integrator._geometry = cache
@@ -176,6 +178,7 @@ def main():
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--freeze", action="store_true", help="also time dr.freeze(mi.render)")
+    ap.add_argument("--freeze-only", action="store_true", help="only that (section 3)")
     ap.add_argument("--label", default="", help="a line saying what tree was measured")
     ap.add_argument("--output", help="append the report to this file")
     args = ap.parse_args()
@@ -199,7 +202,25 @@ def main():
         f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start; "
         f"drjit {dr.__version__}, mitsuba {mi.__version__}")
     all_scenes = scenes(mi, sorted({(w, h) for w, h, _ in SIZES}))
+    if not args.freeze_only:
+        sections(args, dr, mi, all_scenes, say)
+    if args.freeze or args.freeze_only:
+        say("\n3. dr.freeze(mi.render), the smooth scene's geometry an input: 6 calls in a row "
+            "(s), recordings, largest difference from the unfrozen images of the same seeds")
+        for w, h, spp in (SIZES[0], SIZES[-1]):
+            scene = all_scenes["smooth"][w, h]
+            times, recordings, diff = freeze_run(dr, mi, scene, spp)
+            plain = hot_time(mi, scene, spp, args.repeat)
+            say(f"{w}x{h}x{spp}: frozen " + ", ".join(f"{x:.4f}" for x in times)
+                + f"; {recordings} recordings; unfrozen hot {plain:.4f}; max |diff| {diff:.2e}")
+    say(f"(load average {os.getloadavg()[0]:.1f} at the end)")
+    if args.output:
+        with open(args.output, "a") as f:
+            f.write("\n".join(lines) + "\n\n")
 
+
+def sections(args, dr, mi, all_scenes, say):
+    """Sections 1 (the line fit) and 2 (one hot call taken apart)."""
     say("\n1. hot render time (s, best of %d after a warm-up) against n = pixels x spp; "
         "line fit t = a + b n" % args.repeat)
     say("| case | " + " | ".join(f"{w}x{h}x{s}" for w, h, s in SIZES)
@@ -233,20 +254,6 @@ def main():
             f"{execution:.1f} | {'all' if hits else 'NOT all'} | "
             f"{sample:.4f} | {bodies} | {calls} |")
     say("(path's sample() is C++: no Python time, no recordings of ours)")
-
-    if args.freeze:
-        say("\n3. dr.freeze(mi.render), the smooth scene's geometry an input: calls 1-4 (s), "
-            "recordings, largest difference from the unfrozen image of the same seed")
-        for w, h, spp in (SIZES[0], SIZES[-1]):
-            scene = all_scenes["smooth"][w, h]
-            times, recordings, diff = freeze_run(dr, mi, scene, spp)
-            plain = hot_time(mi, scene, spp, args.repeat)
-            say(f"{w}x{h}x{spp}: frozen " + ", ".join(f"{x:.4f}" for x in times)
-                + f"; {recordings} recordings; unfrozen hot {plain:.4f}; max |diff| {diff:.2e}")
-    say(f"(load average {os.getloadavg()[0]:.1f} at the end)")
-    if args.output:
-        with open(args.output, "a") as f:
-            f.write("\n".join(lines) + "\n\n")
 
 
 if __name__ == "__main__":
