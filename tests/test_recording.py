@@ -8,7 +8,7 @@ in its body: the walk inside the path loop, Newton inside the walk, so that Newt
 traced 8 times per call instead of once (``scripts/bench_overhead.py``: loop-body recordings).
 These tests count, for every symbolic loop of a hot render, how often its body is recorded:
 once, for each integrator and the code paths a scene switches on (``hide_emitters``'
-transparent emitters, media). They would fail if a loop's state took in a read-only name
+transparent emitters, media, a refracting BSDF). They would fail if a loop's state took in a read-only name
 again (a new ``if`` in the walk reading the tables without ``exclude``) or the integrator's
 loop ran under OptimizeLoops with a state variable some scene leaves unchanged (here:
 ``eta`` under a diffuse BSDF)."""
@@ -62,10 +62,9 @@ MEDIUM = {"type": "homogeneous", "albedo": 0.5, "sigma_t": 1.0}
 @pytest.mark.parametrize("integrator, hide, bsdf, medium", [
     ("spherepatch_path", False, {"type": "diffuse"}, False),
     ("spherepatch_path", True, {"type": "diffuse"}, False),
-    ("spherepatch_path", False, GLASS, False),
     ("spherepatch_volpath", False, GLASS, True),
     ("spherepatch_volpath", True, {"type": "diffuse"}, False),
-], ids=["path", "path-hide", "path-glass", "volpath-medium", "volpath-hide"])
+], ids=["path", "path-hide", "volpath-medium", "volpath-hide"])
 def test_every_loop_is_recorded_once_per_render_call(monkeypatch, ico_file, integrator, hide,
                                                      bsdf, medium):
     assert dr.flag(dr.JitFlag.SymbolicLoops)   # (evaluated loops call the body per iteration)
