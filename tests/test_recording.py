@@ -8,10 +8,13 @@ in its body: the walk inside the path loop, Newton inside the walk, so that Newt
 traced 8 times per call instead of once (``scripts/bench_overhead.py``: loop-body recordings).
 These tests count, for every symbolic loop of a hot render, how often its body is recorded:
 once, for each integrator and the code paths a scene switches on (``hide_emitters``'
-transparent emitters, media, a refracting BSDF). They would fail if a loop's state took in a read-only name
-again (a new ``if`` in the walk reading the tables without ``exclude``) or the integrator's
-loop ran under OptimizeLoops with a state variable some scene leaves unchanged (here:
-``eta`` under a diffuse BSDF)."""
+transparent emitters, media, a refracting BSDF). They would fail if a loop's state took in a
+read-only name again (one defined before the walk's loop and read in it, not in its
+``exclude``), or if the integrator's loop ran under OptimizeLoops, with state that some scenes
+leave unchanged (``si_prev``'s ``duv_dx``, zero on every surface; ``eta`` under a diffuse
+BSDF). Both fail here: the tree before these changes (main at 302307a: every loop recorded
+twice, 45 recordings of loops in one call) and OptimizeLoops left on around the integrator's
+loop alone (its loop recorded twice)."""
 
 import drjit as dr
 import numpy as np
