@@ -42,8 +42,11 @@ import numpy as np
 import sphere_patch as sp
 from sphere_patch.mesh import read_mesh_file
 from sphere_patch.topology import position_topology
-from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hits,
-                                 kernel_pinholes, near_miss_rays, pinhole_rays)
+from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, api_pinholes,
+                                 flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                 kernel_false_hits, kernel_pinholes, mitsuba_mesh_scene,
+                                 mitsuba_pinholes, near_miss_rays, pinhole_rays,
+                                 rounded_ray_pinholes)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CORPUS = os.path.join(ROOT, "data", "corpus")
@@ -79,7 +82,7 @@ def probe(path, rays, seed=22, crease_angle=None):
     out = {"faces": len(f), "closed": closed, "repairs": len(m.prepared.repairs),
            "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0,
            "boundary": np.zeros(2, np.int64), "inset": np.zeros((2, 2), np.int64),
-           "rim_rays": 0}
+           "rim_rays": 0, "rounded": np.zeros(2, np.int64), "kernel_only": np.zeros(2, np.int64)}
     for a in range(0, rays, CHUNK):
         n = min(CHUNK, rays - a)
         o, d, L, cos, on_boundary = pinhole_rays(m, n, seed + a, closed, return_boundary=True)
@@ -88,6 +91,11 @@ def probe(path, rays, seed=22, crease_angle=None):
                                           ("kernel", kernel_pinholes(scene, o, d, L)))):
             out[key] += [np.count_nonzero(holes & steep), np.count_nonzero(holes & ~steep)]
             out["boundary"][i] += np.count_nonzero(holes & on_boundary)
+        k = np.flatnonzero(holes)      # the kernel's: does the float32 ray itself still meet?
+        rounded = np.zeros(n, bool)
+        rounded[k] = rounded_ray_pinholes(m, o[k], d[k], L[k])
+        for key, sel in (("rounded", holes & rounded), ("kernel_only", holes & ~rounded)):
+            out[key] += [np.count_nonzero(sel & steep), np.count_nonzero(sel & ~steep)]
         out["rays"] += len(o)
         if on_boundary.any():   # the same rays, boundary probes moved inside the rim
             o, d, L, cos = (x[on_boundary] for x in
@@ -104,22 +112,67 @@ def probe(path, rays, seed=22, crease_angle=None):
     return out
 
 
+def native_probe(path, rays, segments, seed=22):
+    """The reference: Mitsuba's own float32 trace of a native mesh under the same probe,
+    the mesh the file's triangles (``segments`` 0) or the smooth surface tessellated
+    (``PatchMesh.tessellate(segments)``), the rays aimed at points of those triangles
+    (:func:`sphere_patch.probes.flat_pinhole_rays`). Embree's traversal is watertight:
+    a miss there is the ray's float32 rounding or Embree's float32 arithmetic, which the
+    float64 trace of the same float32 rays (probes.flat_rounded_ray_pinholes) tells apart."""
+    v, f, _, _ = read_mesh_file(path)
+    closed = position_topology(v, f)["closed"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        m = sp.PatchMesh.load(path)
+        if segments:
+            t = m.tessellate(segments)
+            V, F = np.asarray(t.vertices), np.asarray(t.faces)
+        else:
+            V, F = m.vertices, m.faces[m.valid]
+    V = V.astype(np.float32).astype(np.float64)        # the positions Mitsuba holds
+    scene = mitsuba_mesh_scene(V, F)
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    out = {"triangles": len(F), "closed": closed, "rays": 0, "boundary": 0,
+           **{k: np.zeros(2, np.int64) for k in ("mitsuba", "rounded", "tracer_only")}}
+    for a in range(0, rays, CHUNK):
+        n = min(CHUNK, rays - a)
+        o, d, L, cos, on_boundary = flat_pinhole_rays(V, F, n, seed + a, closed,
+                                                      return_boundary=True)
+        steep = cos >= TRANSVERSAL_COS
+        holes = mitsuba_pinholes(scene, o, d, L, D)
+        k = np.flatnonzero(holes)
+        rounded = np.zeros(n, bool)
+        rounded[k] = flat_rounded_ray_pinholes(V, F, o[k], d[k], L[k], D)
+        for key, sel in (("mitsuba", holes), ("rounded", holes & rounded),
+                         ("tracer_only", holes & ~rounded)):
+            out[key] += [np.count_nonzero(sel & steep), np.count_nonzero(sel & ~steep)]
+        out["boundary"] += np.count_nonzero(holes & on_boundary)
+        out["rays"] += n
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rays", type=int, default=1_000_000)
     ap.add_argument("--crease-angle", type=float, default=None)
+    ap.add_argument("--native", type=int, default=None, metavar="SEGMENTS",
+                    help="instead: the reference, native Mitsuba meshes (0: the file's "
+                         "triangles; N: PatchMesh.tessellate(N)) under the same probe")
     ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
     args = ap.parse_args(argv)
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
     sp.plugins.register()
+    if args.native is not None:
+        return native_table(args)
     print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}; pinholes "
           "transversal / grazing")
     print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) "
+          "| of the kernel's: the float32 ray holes in float64 too | kernel-only "
           "| of them aimed at the open boundary (API, kernel) | those moved inside the rim: "
           "API, kernel | kernel false hits | s |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         t0 = time.perf_counter()
         r = probe(path, args.rays, crease_angle=args.crease_angle)
@@ -128,8 +181,28 @@ def main(argv=None):
         inset = (f"{a1} / {a2}, {k1} / {k2} of {r['rim_rays']}" if r["rim_rays"] else "-")
         print(f"| {name} | {r['faces']} | {'yes' if r['closed'] else 'no'} | {r['repairs']} | "
               f"{r['api'][0]} / {r['api'][1]} | {r['kernel'][0]} / {r['kernel'][1]} | "
+              f"{r['rounded'][0]} / {r['rounded'][1]} | "
+              f"{r['kernel_only'][0]} / {r['kernel_only'][1]} | "
               f"{r['boundary'][0]}, {r['boundary'][1]} | {inset} | {r['false']} of {r['near']} | "
               f"{time.perf_counter() - t0:.0f} |", flush=True)
+
+
+def native_table(args):
+    what = ("the file's triangles" if args.native == 0
+            else f"PatchMesh.tessellate({args.native})")
+    print(f"{args.rays} rays per mesh; native Mitsuba meshes ({what}), rays aimed at their "
+          f"triangles, pinholes transversal / grazing (|cos| against the face normal, "
+          f"{TRANSVERSAL_COS}; slack {PINHOLE_SLACK} of the diagonal)")
+    print("| mesh | triangles | closed | Mitsuba (float32, Embree) | of them: the float32 ray "
+          "holes in float64 too | Mitsuba-only | of them aimed at the open boundary | s |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|")
+    for path in corpus_files(args.names):
+        t0 = time.perf_counter()
+        r = native_probe(path, args.rays, args.native)
+        (m1, m2), (r1, r2), (o1, o2) = r["mitsuba"], r["rounded"], r["tracer_only"]
+        print(f"| {os.path.basename(path)} | {r['triangles']} | "
+              f"{'yes' if r['closed'] else 'no'} | {m1} / {m2} | {r1} / {r2} | {o1} / {o2} | "
+              f"{r['boundary']} | {time.perf_counter() - t0:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

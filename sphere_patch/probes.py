@@ -101,18 +101,8 @@ def pinhole_rays(m, rays, seed, closed, return_boundary=False, rim_inset=False):
     barycentrics) inside the rim, where float32 rounding no longer decides: the same rays
     otherwise (same seed, same origins)."""
     rng = np.random.default_rng(seed)
-    ok = np.flatnonzero(m.valid)
-    nv, ne = 3 * rays // 10, 3 * rays // 10
+    faces, bary, nv, ne, corner, e = _probe_targets(rng, m.valid, rays)
     ni = rays - nv - ne
-    faces = rng.choice(ok, rays)
-    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
-    bary[:nv] = np.eye(3)[rng.integers(0, 3, nv)]                 # vertices
-    e = rng.integers(0, 3, ne)                                     # edge e: corners e, e+1
-    t = rng.random(ne)
-    be = np.zeros((ne, 3))
-    be[np.arange(ne), e], be[np.arange(ne), (e + 1) % 3] = 1.0 - t, t
-    bary[nv:nv + ne] = be
-    corner = bary[:nv].argmax(axis=1)
     D = m.prepared.bbox_diagonal
     boundary = _on_open_boundary(m, faces, nv, ne, corner, e)
     if rim_inset and boundary.any():
@@ -138,23 +128,53 @@ def pinhole_rays(m, rays, seed, closed, return_boundary=False, rim_inset=False):
                                  np.minimum(depth, 0.1 * bary[:, opp] * height), depth)
     normal = m.normal(faces, bary)
     if closed:
-        from .topology import position_components
-
-        label = position_components(m.vertices, m.faces, m.valid)
-        P = m.vertices[m.faces[m.valid]] - m.vertices.mean(axis=0)
-        vol = np.bincount(label[m.valid], np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2])))
-        depth *= np.where(vol[label[faces]] < 0, -1.0, 1.0)
+        depth *= _inward_sign(m.vertices, m.faces, m.valid, faces)
     target = m.evaluate(faces, bary) - depth[:, None] * normal
-    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
-    o = rng.normal(size=(rays, 3))
+    o, d, L, cos = _rays_from_sphere(rng, m.vertices, D, target, normal)
+    if not return_boundary:
+        return o, d, L, cos
+    return o, d, L, cos, boundary
+
+
+def _probe_targets(rng, valid, rays):
+    """Where the probes of :func:`pinhole_rays` aim, in (face, barycentrics): 30 % at a
+    corner, 30 % on an edge, the rest inside, on faces drawn uniformly from ``valid``.
+    Returns (faces (n,), bary (n, 3), nv, ne, the vertex probes' corners (nv,), the edge
+    probes' edges (ne,): edge e runs from corner e to e + 1)."""
+    nv, ne = 3 * rays // 10, 3 * rays // 10
+    faces = rng.choice(np.flatnonzero(valid), rays)
+    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
+    bary[:nv] = np.eye(3)[rng.integers(0, 3, nv)]                 # vertices
+    e = rng.integers(0, 3, ne)                                     # edge e: corners e, e+1
+    t = rng.random(ne)
+    be = np.zeros((ne, 3))
+    be[np.arange(ne), e], be[np.arange(ne), (e + 1) % 3] = 1.0 - t, t
+    bary[nv:nv + ne] = be
+    return faces, bary, nv, ne, bary[:nv].argmax(axis=1), e
+
+
+def _inward_sign(vertices, faces, valid, face_ids):
+    """(n,) +1 where "inside" of face ``face_ids`` is against its winding's normal (its
+    component, by position, encloses a positive signed volume), -1 where along it."""
+    from .topology import position_components
+
+    label = position_components(vertices, faces, valid)
+    P = vertices[faces[valid]] - vertices.mean(axis=0)
+    vol = np.bincount(label[valid], np.einsum("ij,ij->i", P[:, 0], np.cross(P[:, 1], P[:, 2])))
+    return np.where(vol[label[face_ids]] < 0, -1.0, 1.0)
+
+
+def _rays_from_sphere(rng, vertices, D, target, normal):
+    """Rays from random points of the sphere of radius 2 ``D`` around the bounding-box
+    centre of ``vertices`` to ``target`` (n, 3). Returns (origins, unit directions,
+    distances, |cos| against ``normal`` (n, 3))."""
+    centre = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+    o = rng.normal(size=(len(target), 3))
     o = centre + 2 * D * o / np.linalg.norm(o, axis=1, keepdims=True)
     d = target - o
     L = np.linalg.norm(d, axis=1)
     d /= L[:, None]
-    cos = np.abs(np.einsum("ij,ij->i", normal, d))
-    if not return_boundary:
-        return o, d, L, cos
-    return o, d, L, cos, boundary
+    return o, d, L, np.abs(np.einsum("ij,ij->i", normal, d))
 
 
 def _on_open_boundary(m, faces, nv, ne, corner, e):
@@ -222,6 +242,28 @@ def api_pinholes(m, o, d, L):
         return ~hit.mask | (hit.t > L + PINHOLE_SLACK * m.prepared.bbox_diagonal)
 
 
+def rounded_rays(o, d):
+    """The float32 rays the probes give the renderer: origins rounded, directions rounded
+    and normalised in float32 (as a Mitsuba ``Ray3f`` built from them holds them).
+    Returns (o32 (n, 3), d32 (n, 3)) float32."""
+    o32 = np.asarray(o, np.float32)
+    d32 = np.asarray(d, np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    return o32, d32
+
+
+def rounded_ray_pinholes(m, o, d, L):
+    """(n,) bool: the exact (float64) trace of the float32 rays of :func:`rounded_rays`
+    is a pinhole (:func:`api_pinholes`, the target distance ``L`` of the float64 ray):
+    the ray itself, once rounded to float32, no longer meets the surface within the slack
+    of where it was aimed, whatever traces it. The rounding moves a ray aimed from 2
+    diagonals off by ~3e-7 of the diagonal across; a line that close to tangent can truly
+    pass the surface (or meet it only farther on). ``t`` is in units of the float32
+    direction, of norm 1 within 2^-23: 3 diagonals x 2^-23, far below the slack."""
+    o32, d32 = rounded_rays(o, d)
+    return api_pinholes(m, o32.astype(np.float64), d32.astype(np.float64), L)
+
+
 def kernel_pinholes(scene, o, d, L):
     """The same test through the renderer's float32 kernel (the walk of ``spherepatch_path``)
     in the Mitsuba ``scene`` whose one ``spherepatch`` shape is probed: the rays rounded to
@@ -233,9 +275,7 @@ def kernel_pinholes(scene, o, d, L):
 
     geo = scene_geometry(scene, shape_class())
     D = geo.shapes[0].patch_mesh.prepared.bbox_diagonal
-    o32 = np.asarray(o, np.float32)
-    d32 = np.asarray(d, np.float32)
-    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    o32, d32 = rounded_rays(o, d)
     res = _traced(scene, geo.ps, o32, d32)
     hit = (res.patch != INVALID).numpy()
     t = res.t.numpy().astype(np.float64)
@@ -276,9 +316,7 @@ def kernel_false_hits(scene, o, d):
 
     geo = scene_geometry(scene, shape_class())
     m = geo.shapes[0].patch_mesh
-    o32 = np.asarray(o, np.float32)
-    d32 = np.asarray(d, np.float32)
-    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    o32, d32 = rounded_rays(o, d)
     exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
     res = _traced(scene, geo.ps, o32, d32)
     hit = (res.patch != INVALID).numpy()
@@ -295,3 +333,159 @@ def kernel_false_hits(scene, o, d):
         point = np.asarray(res.point.numpy(), np.float64).T[k]
         unconfirmed[k] = np.linalg.norm(point - named, axis=1) > slack
     return unconfirmed
+
+
+# -- the reference: Mitsuba's own triangle meshes under the same probe ------------------------
+
+def flat_pinhole_rays(vertices, faces, rays, seed, closed, return_boundary=False):
+    """The probes of :func:`pinhole_rays` on the triangles themselves, the geometry of a
+    native Mitsuba mesh: aimed at vertices, edge points and interior points of the flat
+    faces (the same draw of faces and barycentrics), half of the interior ones (``closed``)
+    1e-3 of the diagonal inside against the face normal, at most 0.1 x the distance to the
+    face's nearest edge (every edge of a triangle mesh is a crease; see pinhole_rays).
+    ``vertices`` as the renderer holds them (float32 values). Returns (origins, unit
+    directions, distances to the target, |cos| against the face normal) and, with
+    ``return_boundary``, the probes aimed at the open boundary, as pinhole_rays."""
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    P = V[F]
+    n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    area2 = np.linalg.norm(n, axis=1)
+    valid = area2 > 0
+    rng = np.random.default_rng(seed)
+    fid, bary, nv, ne, corner, e = _probe_targets(rng, valid, rays)
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    normal = n[fid] / area2[fid, None]
+    depth = np.zeros(rays)
+    if closed:
+        ni = rays - nv - ne
+        inside = np.arange(rays) >= nv + ne + ni // 2
+        depth[inside] = 1e-3 * D
+        Q = P[fid]
+        for k in range(3):
+            i, j, opp = k, (k + 1) % 3, (k + 2) % 3
+            height = area2[fid] / np.linalg.norm(Q[:, j] - Q[:, i], axis=1)
+            depth = np.where(inside, np.minimum(depth, 0.1 * bary[:, opp] * height), depth)
+        depth *= _inward_sign(V, F, valid, fid)
+    target = np.einsum("ij,ijk->ik", bary, P[fid]) - depth[:, None] * normal
+    o, d, L, cos = _rays_from_sphere(rng, V, D, target, normal)
+    unit = np.zeros_like(n)
+    unit[valid] = n[valid] / area2[valid, None]
+    cos[:nv + ne] = _cone_cos(V, F, valid, unit, fid[:nv + ne], nv, corner, e, d[:nv + ne])
+    if not return_boundary:
+        return o, d, L, cos
+    from types import SimpleNamespace
+
+    mesh = SimpleNamespace(vertices=V, faces=F, valid=valid)
+    return o, d, L, cos, _on_open_boundary(mesh, fid, nv, ne, corner, e)
+
+
+def _cone_cos(V, F, valid, unit, fid, nv, corner, e, d):
+    """|cos| of rays ``d`` aimed at a vertex (the first ``nv``, at corner ``corner`` of face
+    ``fid``) or an edge point (the rest, edge ``e``) of a triangle mesh, against the normal
+    cone there: the smallest |n . d| over the faces meeting at that vertex (by position) or
+    edge, and 0 where their signs differ. A ray aimed at a convex crease that enters through
+    one face and leaves through the other only touches the surface there (its rounding
+    decides whether it meets it), however steep it is against either face alone."""
+    from .topology import position_ids, position_interior_edges
+
+    pos = position_ids(V)
+    c_lo = np.abs(np.einsum("ij,ij->i", unit[fid], d))
+    sign = np.sign(np.einsum("ij,ij->i", unit[fid], d))
+    # vertices: every valid face with a corner at the position (pairs probe x fan face)
+    vf = np.repeat(np.flatnonzero(valid), 3)
+    vp = pos[F[valid].ravel()]
+    order = np.argsort(vp, kind="stable")
+    vf, vp = vf[order], vp[order]
+    start = np.searchsorted(vp, np.arange(pos.max() + 1))
+    count = np.bincount(vp, minlength=pos.max() + 1)
+    pv = pos[F[fid[:nv], corner]]
+    cnt = count[pv]
+    first = np.repeat(start[pv] - np.cumsum(cnt) + cnt, cnt) + np.arange(cnt.sum())
+    probe = np.repeat(np.arange(nv), cnt)
+    c = np.einsum("ij,ij->i", unit[vf[first]], d[probe]) * sign[probe]
+    lo = np.full(nv, np.inf)
+    np.minimum.at(lo, probe, c)
+    c_lo[:nv] = lo
+    # edges: the face across the edge by position, where it has one
+    pf, pl, _ = position_interior_edges(V, F, valid)
+    other = np.full(F.shape, -1)
+    other[pf[:, 0], pl[:, 0]], other[pf[:, 1], pl[:, 1]] = pf[:, 1], pf[:, 0]
+    k = np.arange(nv, len(fid))
+    across = other[fid[k], e]
+    has = across >= 0
+    c = np.einsum("ij,ij->i", unit[across[has]], d[k[has]]) * sign[k[has]]
+    c_lo[k[has]] = np.minimum(c_lo[k[has]], c)
+    # c is n . d with the aimed face's sign (its own: |n . d|): all of one sign iff the
+    # smallest is positive
+    return np.maximum(c_lo, 0.0)
+
+
+def mitsuba_mesh_scene(vertices, faces):
+    """A Mitsuba scene of one native ``Mesh`` of these triangles (positions rounded to
+    float32, as any Mitsuba mesh holds them), traced by Embree."""
+    import mitsuba as mi
+
+    mesh = mi.Mesh("native", len(vertices), len(faces), has_vertex_normals=False)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    params.update()
+    return mi.load_dict({"type": "scene", "mesh": mesh})
+
+
+def mitsuba_pinholes(scene, o, d, L, D):
+    """(n,) bool: Mitsuba's own float32 trace (``scene.ray_intersect_preliminary``, Embree's
+    watertight traversal) of the rays of :func:`rounded_rays` misses, or hits beyond ``L``
+    by more than ``PINHOLE_SLACK`` of the diagonal ``D``."""
+    import mitsuba as mi
+
+    o32, d32 = rounded_rays(o, d)
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o32.T), mi.Vector3f(d32.T)))
+    hit = pi.is_valid().numpy()
+    t = pi.t.numpy().astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        return ~hit | (t > L + PINHOLE_SLACK * D)
+
+
+def flat_rounded_ray_pinholes(vertices, faces, o, d, L, D, reach=0.01):
+    """(n,) bool: the exact (float64) trace of the float32 rays of :func:`rounded_rays`
+    against the triangles (``vertices`` as float32 values) near the target is a pinhole:
+    no crossing at 0 < t <= L + slack with a triangle that comes within ``reach`` of the
+    diagonal of the ray's target (``L`` along the float64 ray). Moller-Trumbore in float64:
+    it rounds at 1e-16 of the coordinates, 10^9 below the ray's float32 displacement, so the
+    answer is the rounded ray's own (on an edge to 1e-16, where either face may answer).
+    Crossings farther than ``reach`` before the target are not looked for: a ray Mitsuba
+    saw pass there too would have to slip past a second edge. Candidates from a KD-tree of
+    the centroids (no loop over rays)."""
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, np.float32).astype(np.float64)
+    P = V[np.asarray(faces, np.int64)]
+    c = P.mean(axis=1)
+    r = np.linalg.norm(P - c[:, None], axis=2).max(axis=1)       # bounding sphere radius
+    o32, d32 = rounded_rays(o, d)
+    o64, d64 = o32.astype(np.float64), d32.astype(np.float64)
+    L = np.asarray(L, np.float64)
+    target = np.asarray(o, np.float64) + L[:, None] * np.asarray(d, np.float64)
+    near = cKDTree(c).query_ball_point(target, reach * D + r.max())
+    cnt = np.array([len(x) for x in near], np.int64)
+    ti = np.concatenate([np.asarray(x, np.int64) for x in near]) if cnt.sum() else np.zeros(0, np.int64)
+    ri = np.repeat(np.arange(len(o64)), cnt)
+    keep = np.linalg.norm(c[ti] - target[ri], axis=1) <= reach * D + r[ti]
+    ti, ri = ti[keep], ri[keep]
+    Q, ro, rd = P[ti], o64[ri], d64[ri]
+    e1, e2 = Q[:, 1] - Q[:, 0], Q[:, 2] - Q[:, 0]
+    pv = np.cross(rd, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        tv = ro - Q[:, 0]
+        u = np.einsum("ij,ij->i", tv, pv) * inv
+        qv = np.cross(tv, e1)
+        v = np.einsum("ij,ij->i", rd, qv) * inv
+        t = np.einsum("ij,ij->i", e2, qv) * inv
+        ok = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    best = np.full(len(o64), np.inf)
+    np.minimum.at(best, ri[ok], t[ok])
+    return ~(best <= L + PINHOLE_SLACK * D)
