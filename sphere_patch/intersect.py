@@ -409,11 +409,20 @@ def _ball_exit(ps: PatchSet, origin: Origin, o, d, t_cur, active):
     return dr.select(once, dr.maximum(t_cur, Float(t_exit)), t_cur)
 
 
-def _solve(ps, candidate, patch, ray, b, diameter, active, iterations):
+def _solve(ps, candidate, patch, ray, b, diameter, active, iterations, t_base=0.0):
     """:func:`newton_patch` of ``ray`` = (o, d, e1, e2) on patch ``candidate`` from
-    barycentrics b = (b1, b2), a root just past an edge settled by :func:`_accept_near`."""
+    barycentrics b = (b1, b2), a root just past an edge settled by :func:`_accept_near`.
+
+    Newton measures the ray from its point at ``t_base`` (where it meets the candidate's
+    prism), not from o: the residual r_s - o rounds at an ulp of the distance to o, and a
+    grazing ray turns that across-ray error into one along it over |cos| (float32, rays
+    from 2 diagonals: roots on the right patch 1e-4 to 9e-4 of the diagonal beyond the
+    target at |cos| 1e-4 to 4e-3, cuboid.obj and noisy_sphere.obj). The point itself
+    rounds at an ulp of coordinates near the mesh, moving the ray by that much."""
     o, d, e1, e2 = ray
-    res = newton_patch(patch, o, d, e1, e2, b[0], b[1], diameter, active, iterations)
+    res = newton_patch(patch, o + t_base * d, d, e1, e2, b[0], b[1], diameter, active,
+                       iterations)
+    res.t = res.t + t_base
     return _accept_near(ps, candidate, res, active)
 
 
@@ -531,7 +540,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique, far, to_bary = _initial_guesses(
                 ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
-            res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations)
+            res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations, t_in)
             newton_its += res.iterations
             # (also where the first run ended on the patch's extension: at grazing incidence
             # that can be a fold of the map rather than the neighbour's root; and at any
@@ -540,7 +549,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # to a root on the extension while the patch's own lay 0.03 inside)
             retry = test & ~res.hit & (oblique | res.across)
             if retry:
-                res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations)
+                res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations, t_in)
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
                     res = res2
@@ -555,7 +564,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             nearer = test & res.hit & oblique & (res.t < t_in) & (res.t >= tmin)
             if farther | nearer:
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
-                res3 = _solve(ps, candidate, patch, ray, mid, diameter, farther | nearer, iterations)
+                res3 = _solve(ps, candidate, patch, ray, mid, diameter, farther | nearer, iterations,
+                              t_in)
                 newton_its += res3.iterations
                 if res3.hit & (res3.t >= tmin) & (res3.t < res.t):
                     res = res3
@@ -575,7 +585,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             for frac in (0.0, 0.5):
                 if later:
                     res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
-                                  diameter, later, iterations)
+                                  diameter, later, iterations, t_in)
                     newton_its += res4.iterations
                     nearer4 = later & res4.hit & (res4.t >= tmin) & (res4.t < res.t)
                     if nearer4:
