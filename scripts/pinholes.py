@@ -24,8 +24,29 @@ Then the other way round, N/4 rays aimed 1e-4 of the diagonal off the surface
 float64 trace of the same float32 rays sees no surface or sees it farther by more than 1e-4
 of the diagonal (a leak must not be closed by seeing surface that is not there).
 
+The kernel's pinholes are split by what the exact (float64) trace of the *same float32
+ray* does (:func:`sphere_patch.probes.rounded_ray_pinholes`): "the float32 ray holes in
+float64 too" (the rounding moved the ray ~3e-7 of the diagonal, and a line that close to
+tangent truly passes the surface, or meets it only farther on: no tracer of that ray can
+do better) and "kernel-only" (the kernel's fault); the two add up to the kernel's count.
+
+``--native SEGMENTS``: the reference the rule "behave like Mitsuba" asks for, instead of
+the table above. Mitsuba's own trace (``scene.ray_intersect_preliminary``, float32,
+Embree) of a native mesh, the file's triangles (0) or the smooth surface tessellated
+(``PatchMesh.tessellate(SEGMENTS)``), under the same probe aimed at points of those
+triangles (:func:`sphere_patch.probes.flat_pinhole_rays`; at a vertex or edge point
+|cos| is taken against all the faces meeting there, 0 where the ray enters through one
+and leaves through another), its pinholes split likewise by a float64 Moller-Trumbore
+trace of the same float32 rays (:func:`sphere_patch.probes.flat_rounded_ray_pinholes`).
+By default Mitsuba 3.9.1 builds its Embree scene without ``RTC_SCENE_FLAG_ROBUST`` (the
+scene property ``embree_use_robust_intersections``, false unless set; ``--robust`` sets
+it), a traversal that is not watertight: rays aimed exactly at vertices and edge points
+slip through.
+
     .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [mesh names]
-    (output: docs/bench/pinholes.txt, with the command at its top)
+    .venv/bin/python scripts/pinholes.py --native SEGMENTS [--rays N] [mesh names]
+    (output: docs/bench/pinholes.txt and docs/bench/pinholes_grazing.txt, with the command
+    at the top)
 """
 
 from __future__ import annotations
@@ -112,7 +133,7 @@ def probe(path, rays, seed=22, crease_angle=None):
     return out
 
 
-def native_probe(path, rays, segments, seed=22):
+def native_probe(path, rays, segments, seed=22, robust=False):
     """The reference: Mitsuba's own float32 trace of a native mesh under the same probe,
     the mesh the file's triangles (``segments`` 0) or the smooth surface tessellated
     (``PatchMesh.tessellate(segments)``), the rays aimed at points of those triangles
@@ -130,9 +151,10 @@ def native_probe(path, rays, segments, seed=22):
         else:
             V, F = m.vertices, m.faces[m.valid]
     V = V.astype(np.float32).astype(np.float64)        # the positions Mitsuba holds
-    scene = mitsuba_mesh_scene(V, F)
+    scene = mitsuba_mesh_scene(V, F, robust)
     D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
     out = {"triangles": len(F), "closed": closed, "rays": 0, "boundary": 0,
+           "at": np.zeros(3, np.int64),
            **{k: np.zeros(2, np.int64) for k in ("mitsuba", "rounded", "tracer_only")}}
     for a in range(0, rays, CHUNK):
         n = min(CHUNK, rays - a)
@@ -147,6 +169,8 @@ def native_probe(path, rays, segments, seed=22):
                          ("tracer_only", holes & ~rounded)):
             out[key] += [np.count_nonzero(sel & steep), np.count_nonzero(sel & ~steep)]
         out["boundary"] += np.count_nonzero(holes & on_boundary)
+        at = np.searchsorted([3 * n // 10, 6 * n // 10], np.arange(n), side="right")
+        out["at"] += np.bincount(at[holes & steep], minlength=3)  # vertex, edge, other probes
         out["rays"] += n
     return out
 
@@ -158,6 +182,9 @@ def main(argv=None):
     ap.add_argument("--native", type=int, default=None, metavar="SEGMENTS",
                     help="instead: the reference, native Mitsuba meshes (0: the file's "
                          "triangles; N: PatchMesh.tessellate(N)) under the same probe")
+    ap.add_argument("--robust", action="store_true",
+                    help="with --native: the scene's embree_use_robust_intersections on "
+                         "(Mitsuba's default is off)")
     ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
     args = ap.parse_args(argv)
     import mitsuba as mi
@@ -190,19 +217,22 @@ def main(argv=None):
 def native_table(args):
     what = ("the file's triangles" if args.native == 0
             else f"PatchMesh.tessellate({args.native})")
+    what += (", embree_use_robust_intersections true" if args.robust
+             else ", Mitsuba's default scene (embree_use_robust_intersections false)")
     print(f"{args.rays} rays per mesh; native Mitsuba meshes ({what}), rays aimed at their "
           f"triangles, pinholes transversal / grazing (|cos| against the face normal, "
           f"{TRANSVERSAL_COS}; slack {PINHOLE_SLACK} of the diagonal)")
     print("| mesh | triangles | closed | Mitsuba (float32, Embree) | of them: the float32 ray "
-          "holes in float64 too | Mitsuba-only | of them aimed at the open boundary | s |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|")
+          "holes in float64 too | Mitsuba-only | Mitsuba's transversal: aimed at vertices, "
+          "edge points, elsewhere | of them aimed at the open boundary | s |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         t0 = time.perf_counter()
-        r = native_probe(path, args.rays, args.native)
+        r = native_probe(path, args.rays, args.native, robust=args.robust)
         (m1, m2), (r1, r2), (o1, o2) = r["mitsuba"], r["rounded"], r["tracer_only"]
         print(f"| {os.path.basename(path)} | {r['triangles']} | "
               f"{'yes' if r['closed'] else 'no'} | {m1} / {m2} | {r1} / {r2} | {o1} / {o2} | "
-              f"{r['boundary']} | {time.perf_counter() - t0:.0f} |", flush=True)
+              f"{', '.join(map(str, r['at']))} | {r['boundary']} | {time.perf_counter() - t0:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -421,9 +421,11 @@ def _cone_cos(V, F, valid, unit, fid, nv, corner, e, d):
     return np.maximum(c_lo, 0.0)
 
 
-def mitsuba_mesh_scene(vertices, faces):
+def mitsuba_mesh_scene(vertices, faces, robust=False):
     """A Mitsuba scene of one native ``Mesh`` of these triangles (positions rounded to
-    float32, as any Mitsuba mesh holds them), traced by Embree."""
+    float32, as any Mitsuba mesh holds them), traced by Embree; ``robust``: the scene's
+    ``embree_use_robust_intersections`` (Mitsuba's default, False, builds the Embree scene
+    without RTC_SCENE_FLAG_ROBUST: a traversal that is not watertight)."""
     import mitsuba as mi
 
     mesh = mi.Mesh("native", len(vertices), len(faces), has_vertex_normals=False)
@@ -431,7 +433,8 @@ def mitsuba_mesh_scene(vertices, faces):
     params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
     params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
     params.update()
-    return mi.load_dict({"type": "scene", "mesh": mesh})
+    return mi.load_dict({"type": "scene", "embree_use_robust_intersections": bool(robust),
+                         "mesh": mesh})
 
 
 def mitsuba_pinholes(scene, o, d, L, D):
