@@ -29,6 +29,10 @@ ray* does (:func:`sphere_patch.probes.rounded_ray_pinholes`): "the float32 ray h
 float64 too" (the rounding moved the ray ~3e-7 of the diagonal, and a line that close to
 tangent truly passes the surface, or meets it only farther on: no tracer of that ray can
 do better) and "kernel-only" (the kernel's fault); the two add up to the kernel's count.
+Of the kernel-only ones, those whose hit lies off the exact hit of the same float32 ray by
+more than float32 rounding allows (:func:`sphere_patch.probes.kernel_slips`: 4 float32
+spacings of 3 diagonals across the ray) are counted once more: the rest are depth errors
+at the float32 resolution of a grazing crossing (~1e-7 across the ray over |cos|).
 
 ``--native SEGMENTS``: the reference the rule "behave like Mitsuba" asks for, instead of
 the table above. Mitsuba's own trace (``scene.ray_intersect_preliminary``, float32,
@@ -65,7 +69,8 @@ from sphere_patch.mesh import read_mesh_file
 from sphere_patch.topology import position_topology
 from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, api_pinholes,
                                  flat_pinhole_rays, flat_rounded_ray_pinholes,
-                                 kernel_false_hits, kernel_pinholes, mitsuba_mesh_scene,
+                                 kernel_false_hits, kernel_pinholes, kernel_slips,
+                                 mitsuba_mesh_scene,
                                  mitsuba_pinholes, near_miss_rays, pinhole_rays,
                                  rounded_ray_pinholes)
 
@@ -103,7 +108,8 @@ def probe(path, rays, seed=22, crease_angle=None):
     out = {"faces": len(f), "closed": closed, "repairs": len(m.prepared.repairs),
            "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0,
            "boundary": np.zeros(2, np.int64), "inset": np.zeros((2, 2), np.int64),
-           "rim_rays": 0, "rounded": np.zeros(2, np.int64), "kernel_only": np.zeros(2, np.int64)}
+           "rim_rays": 0, "rounded": np.zeros(2, np.int64), "kernel_only": np.zeros(2, np.int64),
+           "slips": np.zeros(2, np.int64)}
     for a in range(0, rays, CHUNK):
         n = min(CHUNK, rays - a)
         o, d, L, cos, on_boundary = pinhole_rays(m, n, seed + a, closed, return_boundary=True)
@@ -117,6 +123,11 @@ def probe(path, rays, seed=22, crease_angle=None):
         rounded[k] = rounded_ray_pinholes(m, o[k], d[k], L[k])
         for key, sel in (("rounded", holes & rounded), ("kernel_only", holes & ~rounded)):
             out[key] += [np.count_nonzero(sel & steep), np.count_nonzero(sel & ~steep)]
+        k = np.flatnonzero(holes & ~rounded)   # ... and of the kernel's own: beyond rounding?
+        if len(k):
+            slips = np.zeros(n, bool)
+            slips[k] = kernel_slips(scene, o[k], d[k])[0]
+            out["slips"] += [np.count_nonzero(slips & steep), np.count_nonzero(slips & ~steep)]
         out["rays"] += len(o)
         if on_boundary.any():   # the same rays, boundary probes moved inside the rim
             o, d, L, cos = (x[on_boundary] for x in
@@ -197,9 +208,9 @@ def main(argv=None):
           "transversal / grazing")
     print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) "
           "| of the kernel's: the float32 ray holes in float64 too | kernel-only "
-          "| of them aimed at the open boundary (API, kernel) | those moved inside the rim: "
+          "| of those: off the exact hit beyond float32 rounding | of them aimed at the open boundary (API, kernel) | those moved inside the rim: "
           "API, kernel | kernel false hits | s |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         t0 = time.perf_counter()
         r = probe(path, args.rays, crease_angle=args.crease_angle)
@@ -210,6 +221,7 @@ def main(argv=None):
               f"{r['api'][0]} / {r['api'][1]} | {r['kernel'][0]} / {r['kernel'][1]} | "
               f"{r['rounded'][0]} / {r['rounded'][1]} | "
               f"{r['kernel_only'][0]} / {r['kernel_only'][1]} | "
+              f"{r['slips'][0]} / {r['slips'][1]} | "
               f"{r['boundary'][0]}, {r['boundary'][1]} | {inset} | {r['false']} of {r['near']} | "
               f"{time.perf_counter() - t0:.0f} |", flush=True)
 

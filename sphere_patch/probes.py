@@ -454,8 +454,8 @@ def mitsuba_pinholes(scene, o, d, L, D):
 def flat_rounded_ray_pinholes(vertices, faces, o, d, L, D, reach=0.01):
     """(n,) bool: the exact (float64) trace of the float32 rays of :func:`rounded_rays`
     against the triangles (``vertices`` as float32 values) near the target is a pinhole:
-    no crossing at 0 < t <= L + slack with a triangle that comes within ``reach`` of the
-    diagonal of the ray's target (``L`` along the float64 ray). Moller-Trumbore in float64:
+    no crossing at 0 < t <= L + slack within ``reach`` of the diagonal of the ray's target
+    (``L`` along the float64 ray). Moller-Trumbore in float64:
     it rounds at 1e-16 of the coordinates, 10^9 below the ray's float32 displacement, so the
     answer is the rounded ray's own (on an edge to 1e-16, where either face may answer).
     Crossings farther than ``reach`` before the target are not looked for: a ray Mitsuba
@@ -489,6 +489,7 @@ def flat_rounded_ray_pinholes(vertices, faces, o, d, L, D, reach=0.01):
         v = np.einsum("ij,ij->i", rd, qv) * inv
         t = np.einsum("ij,ij->i", e2, qv) * inv
         ok = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    ok[ok] = np.linalg.norm(ro[ok] + t[ok, None] * rd[ok] - target[ri[ok]], axis=1) <= reach * D
     best = np.full(len(o64), np.inf)
     np.minimum.at(best, ri[ok], t[ok])
     return ~(best <= L + PINHOLE_SLACK * D)

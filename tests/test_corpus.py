@@ -370,3 +370,67 @@ def test_tangents_are_the_derivatives_where_a_guide_line_misses_its_sphere():
     n = np.cross(t1, t2)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     assert np.abs(np.einsum("ij,ij->i", n, m.normal(f, b)) - 1).max() < 1e-6
+
+
+def _native(name):
+    """The file's triangles as a native Mitsuba mesh holds them (float32 positions)."""
+    m = quiet_load(corpus(name))
+    return m.vertices.astype(np.float32).astype(np.float64), m.faces[m.valid]
+
+
+def test_native_reference_probe_is_watertight_under_robust_embree(mitsuba_variant):
+    """The native reference of scripts/pinholes.py --native: on cuboid.obj's own triangles
+    (sharp 90-degree creases), traced by Mitsuba with embree_use_robust_intersections
+    (a watertight traversal), no transversal pinhole in 20,000 probes: the normal-cone
+    |cos| at vertices and edge points (probes._cone_cos) classes the rays that only touch
+    a convex crease as grazing (with the aimed face's |cos| alone, 477 of these were
+    transversal pinholes). Mitsuba's default scene (robust off) lets rays aimed at vertices
+    and edge points through where the float64 trace of the same float32 rays hits: the
+    README's claim that its traversal is not watertight."""
+    from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                     mitsuba_mesh_scene, mitsuba_pinholes)
+
+    V, F = _native("cuboid.obj")
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    o, d, L, cos = flat_pinhole_rays(V, F, 20_000, seed=22, closed=True)
+    steep = cos >= TRANSVERSAL_COS
+    assert np.count_nonzero(steep) > 0.85 * len(o)           # the test has power (90 %: 89.9)
+    robust = mitsuba_pinholes(mitsuba_mesh_scene(V, F, robust=True), o, d, L, D)
+    assert np.count_nonzero(robust & steep) == 0
+    default = mitsuba_pinholes(mitsuba_mesh_scene(V, F), o, d, L, D)
+    k = np.flatnonzero(default & steep)
+    assert len(k) > 0 and (k < 6 * len(o) // 10).all()        # vertex and edge probes only
+    assert not flat_rounded_ray_pinholes(V, F, o[k], d[k], L[k], D).any()
+
+
+def test_flat_float64_trace_finds_what_brute_force_finds():
+    """probes.flat_rounded_ray_pinholes (KD-tree candidates near the target) against
+    Moller-Trumbore over every triangle, on 400 probes of torus3.obj's triangles, half of
+    them told their target lies 0.005 of the diagonal short of where they were aimed (so
+    that both verdicts occur): the same verdict as brute force counting the crossings
+    within the search reach (0.01 of the diagonal) of the target, for every ray."""
+    from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                     rounded_rays)
+
+    V, F = _native("torus3.obj")
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    o, d, L, cos = flat_pinhole_rays(V, F, 400, seed=4, closed=True)
+    L = L - np.where(np.arange(len(L)) % 2 == 1, 0.005 * D, 0.0)
+    o32, d32 = (x.astype(np.float64) for x in rounded_rays(o, d))
+    P = V[F]
+    e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+    pv = np.cross(d32[:, None], e2[None])                       # (rays, faces, 3)
+    det = np.einsum("fk,rfk->rf", e1, pv)
+    tv = o32[:, None] - P[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.einsum("rfk,rfk->rf", tv, pv) / det
+        qv = np.cross(tv, e1[None])
+        v = np.einsum("rk,rfk->rf", d32, qv) / det
+        t = np.einsum("fk,rfk->rf", e2, qv) / det
+        ok = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    target = o + L[:, None] * d
+    x = o32[:, None] + np.where(ok, t, 0.0)[..., None] * d32[:, None]
+    near = ok & (np.linalg.norm(x - target[:, None], axis=2) <= 0.01 * D)
+    brute = ~(near & (t <= (L + PINHOLE_SLACK * D)[:, None])).any(axis=1)
+    assert 50 < np.count_nonzero(brute) < 350                  # both verdicts occur
+    assert np.array_equal(flat_rounded_ray_pinholes(V, F, o, d, L, D), brute)
