@@ -149,14 +149,17 @@ CI_RAYS = 20_000
 #: API_FIXED. Expected failures, non-strict, since Embree's float32 traversal differs
 #: between CPUs; the README table is the record.
 API_LEAKS = {"thingi68254.stl"}
-#: Of the kernel's, avocado, bunny_simple, drop, mixed_faring, moebius, prout and torus3 pass
-#: at CI_RAYS on the development CPU since this round, but in the 10^6-ray run
-#: (docs/bench/pinholes.txt) leak transversally 7 (bunny_simple) to 40 (torus3) per million,
-#: and mixed_faring, moebius and prout 97 to 1683, most of those aimed at the rim (the
-#: table does not split the rest): a pass at 20,000 rays is the seed's luck there
-#: (exp(-20000 r): 45 % at 40 per million), so they stay non-strict until the rate is 0.
-KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
-                            "prout.obj", "stanford_bunny.ply", "torus3.obj"}
+#: Of the kernel's, avocado, drop, mixed_faring, moebius and prout pass at CI_RAYS on the
+#: development CPU, but in the 10^6-ray run (docs/bench/pinholes_grazing.txt, since Newton
+#: measures the ray from its prism entry) leak transversally 1 (avocado) to 23 (drop) per
+#: million, and mixed_faring, moebius and prout 43 to 446, many of those aimed at the rim:
+#: a pass at 20,000 rays is the seed's luck there (exp(-20000 r): 63 % at 23 per million),
+#: so they stay non-strict until the rate is 0. blub's 11 per million are rays whose float32
+#: rounding passes them over a kink between two patches (the exact trace of the same float32
+#: ray holes too). bunny_simple and torus3 (7 and 40 per million before that fix) have none
+#: in 10^6 and are strict.
+KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "mixed_faring.obj",
+                            "prout.obj", "stanford_bunny.ply"}
 
 
 #: Rays that leaked through the float64 API before issue 22's second round of fixes, as
