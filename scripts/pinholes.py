@@ -24,8 +24,33 @@ Then the other way round, N/4 rays aimed 1e-4 of the diagonal off the surface
 float64 trace of the same float32 rays sees no surface or sees it farther by more than 1e-4
 of the diagonal (a leak must not be closed by seeing surface that is not there).
 
+The kernel's pinholes are split by what the exact (float64) trace of the *same float32
+ray* does (:func:`sphere_patch.probes.rounded_ray_pinholes`): "the float32 ray holes in
+float64 too" (the rounding moved the ray ~3e-7 of the diagonal, and a line that close to
+tangent truly passes the surface, or meets it only farther on: no tracer of that ray can
+do better) and "kernel-only" (the kernel's fault); the two add up to the kernel's count.
+Of the kernel-only ones, those whose hit lies off the exact hit of the same float32 ray by
+more than float32 rounding allows (:func:`sphere_patch.probes.kernel_slips`: 4 float32
+spacings of 3 diagonals across the ray) are counted once more: the rest are depth errors
+at the float32 resolution of a grazing crossing (~1e-7 across the ray over |cos|).
+
+``--native SEGMENTS``: the reference the rule "behave like Mitsuba" asks for, instead of
+the table above. Mitsuba's own trace (``scene.ray_intersect_preliminary``, float32,
+Embree) of a native mesh, the file's triangles (0) or the smooth surface tessellated
+(``PatchMesh.tessellate(SEGMENTS)``), under the same probe aimed at points of those
+triangles (:func:`sphere_patch.probes.flat_pinhole_rays`; at a vertex or edge point
+|cos| is taken against all the faces meeting there, 0 where the ray enters through one
+and leaves through another), its pinholes split likewise by a float64 Moller-Trumbore
+trace of the same float32 rays (:func:`sphere_patch.probes.flat_rounded_ray_pinholes`).
+By default Mitsuba 3.9.1 builds its Embree scene without ``RTC_SCENE_FLAG_ROBUST`` (the
+scene property ``embree_use_robust_intersections``, false unless set; ``--robust`` sets
+it), a traversal that is not watertight: rays aimed exactly at vertices and edge points
+slip through.
+
     .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [mesh names]
-    (output: docs/bench/pinholes.txt, with the command at its top)
+    .venv/bin/python scripts/pinholes.py --native SEGMENTS [--rays N] [mesh names]
+    (output: docs/bench/pinholes.txt and docs/bench/pinholes_grazing.txt, with the command
+    at the top)
 """
 
 from __future__ import annotations
@@ -42,8 +67,12 @@ import numpy as np
 import sphere_patch as sp
 from sphere_patch.mesh import read_mesh_file
 from sphere_patch.topology import position_topology
-from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hits,
-                                 kernel_pinholes, near_miss_rays, pinhole_rays)
+from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, api_pinholes,
+                                 flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                 kernel_false_hits, kernel_pinholes, kernel_slips,
+                                 mitsuba_mesh_scene,
+                                 mitsuba_pinholes, near_miss_rays, pinhole_rays,
+                                 rounded_ray_pinholes)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CORPUS = os.path.join(ROOT, "data", "corpus")
@@ -79,7 +108,8 @@ def probe(path, rays, seed=22, crease_angle=None):
     out = {"faces": len(f), "closed": closed, "repairs": len(m.prepared.repairs),
            "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0,
            "boundary": np.zeros(2, np.int64), "inset": np.zeros((2, 2), np.int64),
-           "rim_rays": 0}
+           "rim_rays": 0, "rounded": np.zeros(2, np.int64), "kernel_only": np.zeros(2, np.int64),
+           "slips": np.zeros(2, np.int64)}
     for a in range(0, rays, CHUNK):
         n = min(CHUNK, rays - a)
         o, d, L, cos, on_boundary = pinhole_rays(m, n, seed + a, closed, return_boundary=True)
@@ -88,6 +118,16 @@ def probe(path, rays, seed=22, crease_angle=None):
                                           ("kernel", kernel_pinholes(scene, o, d, L)))):
             out[key] += [np.count_nonzero(holes & steep), np.count_nonzero(holes & ~steep)]
             out["boundary"][i] += np.count_nonzero(holes & on_boundary)
+        k = np.flatnonzero(holes)      # the kernel's: does the float32 ray itself still meet?
+        rounded = np.zeros(n, bool)
+        rounded[k] = rounded_ray_pinholes(m, o[k], d[k], L[k])
+        for key, sel in (("rounded", holes & rounded), ("kernel_only", holes & ~rounded)):
+            out[key] += [np.count_nonzero(sel & steep), np.count_nonzero(sel & ~steep)]
+        k = np.flatnonzero(holes & ~rounded)   # ... and of the kernel's own: beyond rounding?
+        if len(k):
+            slips = np.zeros(n, bool)
+            slips[k] = kernel_slips(scene, o[k], d[k])[0]
+            out["slips"] += [np.count_nonzero(slips & steep), np.count_nonzero(slips & ~steep)]
         out["rays"] += len(o)
         if on_boundary.any():   # the same rays, boundary probes moved inside the rim
             o, d, L, cos = (x[on_boundary] for x in
@@ -104,22 +144,73 @@ def probe(path, rays, seed=22, crease_angle=None):
     return out
 
 
+def native_probe(path, rays, segments, seed=22, robust=False):
+    """The reference: Mitsuba's own float32 trace of a native mesh under the same probe,
+    the mesh the file's triangles (``segments`` 0) or the smooth surface tessellated
+    (``PatchMesh.tessellate(segments)``), the rays aimed at points of those triangles
+    (:func:`sphere_patch.probes.flat_pinhole_rays`). Embree's traversal is watertight:
+    a miss there is the ray's float32 rounding or Embree's float32 arithmetic, which the
+    float64 trace of the same float32 rays (probes.flat_rounded_ray_pinholes) tells apart."""
+    v, f, _, _ = read_mesh_file(path)
+    closed = position_topology(v, f)["closed"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        m = sp.PatchMesh.load(path)
+        if segments:
+            t = m.tessellate(segments)
+            V, F = np.asarray(t.vertices), np.asarray(t.faces)
+        else:
+            V, F = m.vertices, m.faces[m.valid]
+    V = V.astype(np.float32).astype(np.float64)        # the positions Mitsuba holds
+    scene = mitsuba_mesh_scene(V, F, robust)
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    out = {"triangles": len(F), "closed": closed, "rays": 0, "boundary": 0,
+           "at": np.zeros(3, np.int64),
+           **{k: np.zeros(2, np.int64) for k in ("mitsuba", "rounded", "tracer_only")}}
+    for a in range(0, rays, CHUNK):
+        n = min(CHUNK, rays - a)
+        o, d, L, cos, on_boundary = flat_pinhole_rays(V, F, n, seed + a, closed,
+                                                      return_boundary=True)
+        steep = cos >= TRANSVERSAL_COS
+        holes = mitsuba_pinholes(scene, o, d, L, D)
+        k = np.flatnonzero(holes)
+        rounded = np.zeros(n, bool)
+        rounded[k] = flat_rounded_ray_pinholes(V, F, o[k], d[k], L[k], D)
+        for key, sel in (("mitsuba", holes), ("rounded", holes & rounded),
+                         ("tracer_only", holes & ~rounded)):
+            out[key] += [np.count_nonzero(sel & steep), np.count_nonzero(sel & ~steep)]
+        out["boundary"] += np.count_nonzero(holes & on_boundary)
+        at = np.searchsorted([3 * n // 10, 6 * n // 10], np.arange(n), side="right")
+        out["at"] += np.bincount(at[holes & steep], minlength=3)  # vertex, edge, other probes
+        out["rays"] += n
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rays", type=int, default=1_000_000)
     ap.add_argument("--crease-angle", type=float, default=None)
+    ap.add_argument("--native", type=int, default=None, metavar="SEGMENTS",
+                    help="instead: the reference, native Mitsuba meshes (0: the file's "
+                         "triangles; N: PatchMesh.tessellate(N)) under the same probe")
+    ap.add_argument("--robust", action="store_true",
+                    help="with --native: the scene's embree_use_robust_intersections on "
+                         "(Mitsuba's default is off)")
     ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
     args = ap.parse_args(argv)
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
     sp.plugins.register()
+    if args.native is not None:
+        return native_table(args)
     print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}; pinholes "
           "transversal / grazing")
     print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) "
-          "| of them aimed at the open boundary (API, kernel) | those moved inside the rim: "
+          "| of the kernel's: the float32 ray holes in float64 too | kernel-only "
+          "| of those: off the exact hit beyond float32 rounding | of them aimed at the open boundary (API, kernel) | those moved inside the rim: "
           "API, kernel | kernel false hits | s |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         t0 = time.perf_counter()
         r = probe(path, args.rays, crease_angle=args.crease_angle)
@@ -128,8 +219,32 @@ def main(argv=None):
         inset = (f"{a1} / {a2}, {k1} / {k2} of {r['rim_rays']}" if r["rim_rays"] else "-")
         print(f"| {name} | {r['faces']} | {'yes' if r['closed'] else 'no'} | {r['repairs']} | "
               f"{r['api'][0]} / {r['api'][1]} | {r['kernel'][0]} / {r['kernel'][1]} | "
+              f"{r['rounded'][0]} / {r['rounded'][1]} | "
+              f"{r['kernel_only'][0]} / {r['kernel_only'][1]} | "
+              f"{r['slips'][0]} / {r['slips'][1]} | "
               f"{r['boundary'][0]}, {r['boundary'][1]} | {inset} | {r['false']} of {r['near']} | "
               f"{time.perf_counter() - t0:.0f} |", flush=True)
+
+
+def native_table(args):
+    what = ("the file's triangles" if args.native == 0
+            else f"PatchMesh.tessellate({args.native})")
+    what += (", embree_use_robust_intersections true" if args.robust
+             else ", Mitsuba's default scene (embree_use_robust_intersections false)")
+    print(f"{args.rays} rays per mesh; native Mitsuba meshes ({what}), rays aimed at their "
+          f"triangles, pinholes transversal / grazing (|cos| against the face normal, "
+          f"{TRANSVERSAL_COS}; slack {PINHOLE_SLACK} of the diagonal)")
+    print("| mesh | triangles | closed | Mitsuba (float32, Embree) | of them: the float32 ray "
+          "holes in float64 too | Mitsuba-only | Mitsuba's transversal: aimed at vertices, "
+          "edge points, elsewhere | of them aimed at the open boundary | s |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|")
+    for path in corpus_files(args.names):
+        t0 = time.perf_counter()
+        r = native_probe(path, args.rays, args.native, robust=args.robust)
+        (m1, m2), (r1, r2), (o1, o2) = r["mitsuba"], r["rounded"], r["tracer_only"]
+        print(f"| {os.path.basename(path)} | {r['triangles']} | "
+              f"{'yes' if r['closed'] else 'no'} | {m1} / {m2} | {r1} / {r2} | {o1} / {o2} | "
+              f"{', '.join(map(str, r['at']))} | {r['boundary']} | {time.perf_counter() - t0:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -149,14 +149,17 @@ CI_RAYS = 20_000
 #: API_FIXED. Expected failures, non-strict, since Embree's float32 traversal differs
 #: between CPUs; the README table is the record.
 API_LEAKS = {"thingi68254.stl"}
-#: Of the kernel's, avocado, bunny_simple, drop, mixed_faring, moebius, prout and torus3 pass
-#: at CI_RAYS on the development CPU since this round, but in the 10^6-ray run
-#: (docs/bench/pinholes.txt) leak transversally 7 (bunny_simple) to 40 (torus3) per million,
-#: and mixed_faring, moebius and prout 97 to 1683, most of those aimed at the rim (the
-#: table does not split the rest): a pass at 20,000 rays is the seed's luck there
-#: (exp(-20000 r): 45 % at 40 per million), so they stay non-strict until the rate is 0.
-KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
-                            "prout.obj", "stanford_bunny.ply", "torus3.obj"}
+#: Of the kernel's, avocado, drop, mixed_faring, moebius and prout pass at CI_RAYS on the
+#: development CPU, but in the 10^6-ray run (docs/bench/pinholes_grazing.txt, since Newton
+#: measures the ray from its prism entry) leak transversally 1 (avocado) to 23 (drop) per
+#: million, and mixed_faring, moebius and prout 43 to 446, many of those aimed at the rim:
+#: a pass at 20,000 rays is the seed's luck there (exp(-20000 r): 63 % at 23 per million),
+#: so they stay non-strict until the rate is 0. blub's 11 per million are rays whose float32
+#: rounding passes them over a kink between two patches (the exact trace of the same float32
+#: ray holes too). bunny_simple and torus3 (7 and 40 per million before that fix) have none
+#: in 10^6 and are strict.
+KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "mixed_faring.obj",
+                            "prout.obj", "stanford_bunny.ply"}
 
 
 #: Rays that leaked through the float64 API before issue 22's second round of fixes, as
@@ -317,6 +320,42 @@ def test_fixed_kernel_false_hits_stay_fixed(name, mitsuba_variant):
     assert not kernel_false_hits(scene, o[idx], d[idx]).any()
 
 
+#: Grazing rays (indices into ``pinhole_rays(m, 250_000, seed=22, closed=True)``, the first
+#: chunk of scripts/pinholes.py at 10^6 rays) that the float32 kernel reported 1e-4 to 9e-4
+#: of the diagonal beyond their target, at |cos| 9e-5 to 4e-3, on the right patch (or the
+#: neighbour at the vertex aimed at), while the exact float64 trace of the same float32 ray
+#: meets the surface within 4e-5 of the diagonal of it. Newton measured the residual
+#: r_s - o from the ray's origin, two diagonals off: it rounds at an ulp of that distance
+#: (here 5e-7 of 4.7 across the ray, 6 ulps of the mesh's coordinates), and at |cos| 3e-4
+#: that is 4e-4 of the diagonal along the ray. Newton now measures the ray from where it
+#: enters the candidate's prism (intersect._solve); these rays then land within 0.3 to
+#: 1.4 ulps of the mesh's coordinates across the ray of the exact root.
+GRAZING_FIXED = {
+    "cuboid.obj": [697, 10119, 14934, 16280, 29084, 30011, 35537, 54511, 54831, 54987, 69614,
+                   72151, 80340, 82283, 82352, 87732, 109554, 146192],
+    "noisy_sphere.obj": [12062, 136248, 154134, 177616, 195670],
+}
+
+
+@pytest.mark.parametrize("name", sorted(GRAZING_FIXED))
+def test_fixed_grazing_depth_errors_stay_fixed(name, mitsuba_variant):
+    """The rays of GRAZING_FIXED: the exact (float64) trace of each float32-rounded ray
+    meets the surface within half the pinhole slack of the target (so the ray itself is no
+    pinhole, whatever traces it: the test's premise), and the float32 kernel is no pinhole
+    on any of them (before the fix every one was, by 1.0 to 9 slacks)."""
+    from sphere_patch.probes import PINHOLE_SLACK, rounded_ray_pinholes
+
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = pinhole_rays(m, 250_000, seed=22, closed=True)
+    idx = np.array(GRAZING_FIXED[name])
+    o, d, L, cos = o[idx], d[idx], L[idx], cos[idx]
+    assert (cos < TRANSVERSAL_COS).all()
+    L_half = L - 0.5 * PINHOLE_SLACK * m.prepared.bbox_diagonal
+    assert not rounded_ray_pinholes(m, o, d, L_half).any()
+    holes = kernel_pinholes(scene, o, d, L)
+    assert not holes.any(), idx[holes]
+
+
 def test_tangents_are_the_derivatives_where_a_guide_line_misses_its_sphere():
     """avocado.obj, patch 590 (a corner normal at 73 degrees to the face): near its edge
     b2 = 0 the guide line misses corner 2's interpolating sphere and the root is clamped
@@ -334,3 +373,67 @@ def test_tangents_are_the_derivatives_where_a_guide_line_misses_its_sphere():
     n = np.cross(t1, t2)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     assert np.abs(np.einsum("ij,ij->i", n, m.normal(f, b)) - 1).max() < 1e-6
+
+
+def _native(name):
+    """The file's triangles as a native Mitsuba mesh holds them (float32 positions)."""
+    m = quiet_load(corpus(name))
+    return m.vertices.astype(np.float32).astype(np.float64), m.faces[m.valid]
+
+
+def test_native_reference_probe_is_watertight_under_robust_embree(mitsuba_variant):
+    """The native reference of scripts/pinholes.py --native: on cuboid.obj's own triangles
+    (sharp 90-degree creases), traced by Mitsuba with embree_use_robust_intersections
+    (a watertight traversal), no transversal pinhole in 20,000 probes: the normal-cone
+    |cos| at vertices and edge points (probes._cone_cos) classes the rays that only touch
+    a convex crease as grazing (with the aimed face's |cos| alone, 477 of these were
+    transversal pinholes). Mitsuba's default scene (robust off) lets rays aimed at vertices
+    and edge points through where the float64 trace of the same float32 rays hits: the
+    README's claim that its traversal is not watertight."""
+    from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                     mitsuba_mesh_scene, mitsuba_pinholes)
+
+    V, F = _native("cuboid.obj")
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    o, d, L, cos = flat_pinhole_rays(V, F, 20_000, seed=22, closed=True)
+    steep = cos >= TRANSVERSAL_COS
+    assert np.count_nonzero(steep) > 0.85 * len(o)           # the test has power (90 %: 89.9)
+    robust = mitsuba_pinholes(mitsuba_mesh_scene(V, F, robust=True), o, d, L, D)
+    assert np.count_nonzero(robust & steep) == 0
+    default = mitsuba_pinholes(mitsuba_mesh_scene(V, F), o, d, L, D)
+    k = np.flatnonzero(default & steep)
+    assert len(k) > 0 and (k < 6 * len(o) // 10).all()        # vertex and edge probes only
+    assert not flat_rounded_ray_pinholes(V, F, o[k], d[k], L[k], D).any()
+
+
+def test_flat_float64_trace_finds_what_brute_force_finds():
+    """probes.flat_rounded_ray_pinholes (KD-tree candidates near the target) against
+    Moller-Trumbore over every triangle, on 400 probes of torus3.obj's triangles, half of
+    them told their target lies 0.005 of the diagonal short of where they were aimed (so
+    that both verdicts occur): the same verdict as brute force counting the crossings
+    within the search reach (0.01 of the diagonal) of the target, for every ray."""
+    from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                     rounded_rays)
+
+    V, F = _native("torus3.obj")
+    D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    o, d, L, cos = flat_pinhole_rays(V, F, 400, seed=4, closed=True)
+    L = L - np.where(np.arange(len(L)) % 2 == 1, 0.005 * D, 0.0)
+    o32, d32 = (x.astype(np.float64) for x in rounded_rays(o, d))
+    P = V[F]
+    e1, e2 = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
+    pv = np.cross(d32[:, None], e2[None])                       # (rays, faces, 3)
+    det = np.einsum("fk,rfk->rf", e1, pv)
+    tv = o32[:, None] - P[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.einsum("rfk,rfk->rf", tv, pv) / det
+        qv = np.cross(tv, e1[None])
+        v = np.einsum("rk,rfk->rf", d32, qv) / det
+        t = np.einsum("fk,rfk->rf", e2, qv) / det
+        ok = (det != 0) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    target = o + L[:, None] * d
+    x = o32[:, None] + np.where(ok, t, 0.0)[..., None] * d32[:, None]
+    near = ok & (np.linalg.norm(x - target[:, None], axis=2) <= 0.01 * D)
+    brute = ~(near & (t <= (L + PINHOLE_SLACK * D)[:, None])).any(axis=1)
+    assert 50 < np.count_nonzero(brute) < 350                  # both verdicts occur
+    assert np.array_equal(flat_rounded_ray_pinholes(V, F, o, d, L, D), brute)
