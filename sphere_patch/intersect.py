@@ -226,20 +226,55 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     det = j11 * j22 - j12 * j21
     delta = tol + 16.0 * eps * scale
     spread = (dr.abs(j11) + dr.abs(j12) + dr.abs(j21) + dr.abs(j22)) * delta
-    uncertain = dr.select(dr.abs(det) * EDGE_TOLERANCE_MAX > spread,
-                          spread / dr.maximum(dr.abs(det), 1e-30), EDGE_TOLERANCE_MAX)
+    bound = spread / dr.maximum(dr.abs(det), 1e-30)     # (inf where J is singular)
+    bound = dr.select(dr.abs(det) * ACROSS_MARGIN > spread, bound, ACROSS_MARGIN)
+    uncertain = dr.minimum(bound, EDGE_TOLERANCE_MAX)
     inside = b_min >= -EDGE_TOLERANCE
     near = ~inside & (b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain))
     # A root on the patch's extension lies across the edge opposite the most negative
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
                           dr.select(b2 <= b3, mi.UInt32(2), mi.UInt32(0)))
+    # Past EDGE_TOLERANCE_MAX, up to the root's whole uncertainty (`bound`, at most
+    # ACROSS_MARGIN), the root is as good as one on the patch where a point of the edge lies
+    # on the ray within the same distance delta: then the ray meets the surface there as
+    # closely as any accepted root does. On torus3.obj rays aimed at an edge at |cos| 0.05
+    # to 0.14 converged in float32 to roots 2e-4 to 6e-4 past the edge on both patches
+    # (det J 0.01 to 0.04: the root is loose along one direction of b, across the edge),
+    # each sent the walk to the other and neither took it: a pinhole. The edge point tried
+    # is the one the linearised residual moves least to: the step db onto the edge
+    # (c . db = -b_min, c the gradient of the negative barycentric) minimising |J db|,
+    # db = -b_min M^-1 c / (c' M^-1 c), M = J'J, i.e. along the loose direction (clamping
+    # by scaling moved the point along a stiff one, 1.5e-4 off a ray that the float64
+    # root meets inside the patch). The surface there, evaluated afresh, is the hit
+    # reported (t its projection on the ray): on the surface, off the ray by at most delta.
+    Float = type(b1)
+    cx = dr.select(exit_edge == 1, Float(1.0), dr.select(exit_edge == 2, Float(0.0), Float(-1.0)))
+    cy = dr.select(exit_edge == 1, Float(0.0), dr.select(exit_edge == 2, Float(1.0), Float(-1.0)))
+    inv = dr.select(det != 0, dr.rcp(det), 0.0)
+    w1, w2 = (j22 * cx - j21 * cy) * inv, (j11 * cy - j12 * cx) * inv    # J^-T c
+    u1, u2 = (j22 * w1 - j12 * w2) * inv, (j11 * w2 - j21 * w1) * inv    # J^-1 J^-T c
+    k = -b_min / dr.maximum(w1 * w1 + w2 * w2, 1e-30)
+    e1b, e2b = _clamp(b1 + k * u1, b2 + k * u2, 0.0)
+    beyond = converged & ~near & ~inside & (b_min >= -bound)
+    onto = mi.Bool(False)
+    if beyond:
+        rc, tc1, tc2 = patch.jet(e1b, e2b)
+        vc = rc - o
+        tc = dr.dot(vc, d)
+        onto = beyond & (dr.norm(vc - tc * d) <= delta)
+        r = dr.select(onto, rc, r)
+        t1 = dr.select(onto, tc1, t1)
+        t2 = dr.select(onto, tc2, t2)
+        t = dr.select(onto, tc, t)
+    near = near | onto
+    c1, c2 = _clamp(b1, b2, 0.0)
+    c1, c2 = dr.select(onto, e1b, c1), dr.select(onto, e2b, c2)
     # Report the root itself, which lies on the ray, with its barycentrics clamped into the
     # patch (a hit lies at most EDGE_TOLERANCE outside, on the patch's smooth extension, which
     # parts from the neighbour only to second order). Moving the point to the clamped
     # barycentrics instead would move it along the surface, off the ray, by up to
     # EDGE_TOLERANCE times the patch's size: to first order.
-    c1, c2 = _clamp(b1, b2, 0.0)
     hit = converged & inside
     return NewtonResult(hit=hit, t=t, b1=c1, b2=c2,
                         iterations=it, across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
