@@ -334,3 +334,105 @@ def test_tangents_are_the_derivatives_where_a_guide_line_misses_its_sphere():
     n = np.cross(t1, t2)
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     assert np.abs(np.einsum("ij,ij->i", n, m.normal(f, b)) - 1).max() < 1e-6
+
+
+#: Rays on which the float32 kernel leaked at interior edges (issue 22, third round), as
+#: indices into ``pinhole_rays(m, 250_000, seed=22, closed)`` (the first chunk of
+#: scripts/pinholes.py), all aimed at edge points or vertices, all hit by the exact float64
+#: trace of the same float32 rays. Newton converged on both patches of the edge to roots
+#: 2e-4 to 6e-4 (barycentric) past it, each patch sending the walk to the other, neither
+#: accepting: a root is loose by up to 1e-2 there across the edge (det J 0.01 to 0.04 at
+#: |cos| 0.05 to 0.14), past the acceptance window EDGE_TOLERANCE_MAX = 1e-4. Now the point
+#: of the edge along the root's loose direction is tried, and taken where it lies on the ray
+#: within Newton's acceptance distance (intersect.newton_patch). torus3: the 8 transversal
+#: rays of that chunk (37 in 10^6) and its grazing ones at |cos| >= 1e-3 (tangent rays
+#: below that are left out: where a root lies within the acceptance distance of a near miss
+#: is decided by rounding, helpers.TANGENT_COS); blub.obj and avocado.obj likewise (4 and 2
+#: transversal, 6 and 7 grazing; 8 and 4 transversal edge leaks in 5 x 10^5).
+KERNEL_EDGE_FIXED = {
+    "torus3.obj": [75533, 84642, 97633, 103358, 115007, 136395, 136881, 147173,
+                   14702, 15963, 22683, 76073, 79683, 83153, 86050, 89683, 93569, 94184,
+                   97249, 98347, 100381, 101453, 104393, 110902, 115894, 116728, 117142,
+                   118660, 121116, 121829, 124896, 130635, 137408, 137562, 144970, 148475],
+    "blub.obj": [84138, 84606, 112609, 134197, 17924, 90153, 98502, 113505, 128957, 132254],
+    "avocado.obj": [81323, 128858, 19928, 41026, 83084, 86643, 89488, 121435, 135729],
+}
+
+
+@pytest.mark.parametrize("name", sorted(KERNEL_EDGE_FIXED))
+def test_fixed_kernel_edge_leaks_stay_fixed(name, mitsuba_variant):
+    """The rays of KERNEL_EDGE_FIXED hit within the pinhole slack of their target through the
+    float32 kernel, at a point of the surface: r_s at the reported patch and barycentrics
+    (float64) within float32 rounding of the reported point (16 float32 spacings of the
+    largest coordinate on the way, origins within 2 diagonals: 3 D), and that point off the
+    float32 ray by no more than Newton's acceptance distance (the same bound)."""
+    from sphere_patch.probes import _traced
+    from sphere_patch.query import scene_geometry
+
+    scene, m = _scene(mitsuba_variant, name)
+    v, f, _, _ = read_mesh_file(corpus(name))
+    o, d, L, cos = pinhole_rays(m, 250_000, seed=22, closed=position_topology(v, f)["closed"])
+    idx = np.array(KERNEL_EDGE_FIXED[name])
+    holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
+    assert not holes.any(), idx[holes]
+    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
+    o32 = o[idx].astype(np.float32)
+    d32 = d[idx].astype(np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    res = _traced(scene, ps, o32, d32)
+    b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
+    named = m.evaluate(res.patch.numpy().astype(np.int64), np.stack([b1, b2, 1 - b1 - b2], 1))
+    point = np.asarray(res.point.numpy(), np.float64).T
+    bound = 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+    assert np.linalg.norm(point - named, axis=1).max() <= bound
+    dd = d32.astype(np.float64) / np.linalg.norm(d32.astype(np.float64), axis=1, keepdims=True)
+    w = point - o32.astype(np.float64)
+    off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
+    assert off.max() <= bound
+
+
+def _edge_near_miss_rays(m, rays, seed, offset):
+    """Rays from a sphere of twice the diagonal aimed at edge points of the smooth surface
+    moved ``offset`` of the diagonal off it (along or against the normal, at random)."""
+    rng = np.random.default_rng(seed)
+    faces = rng.choice(np.flatnonzero(m.valid), rays)
+    e, t = rng.integers(0, 3, rays), rng.random(rays)
+    bary = np.zeros((rays, 3))
+    bary[np.arange(rays), e], bary[np.arange(rays), (e + 1) % 3] = 1.0 - t, t
+    side = rng.choice([-1.0, 1.0], rays) * offset * m.prepared.bbox_diagonal
+    target = m.evaluate(faces, bary) + side[:, None] * m.normal(faces, bary)
+    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
+    o = rng.normal(size=(rays, 3))
+    o = centre + 2 * m.prepared.bbox_diagonal * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = target - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("name", ["torus3.obj", "rounded_cube.obj", "blub.obj"])
+def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
+    """Rays aimed 1e-5 of the diagonal off edge points (CI_RAYS / 4), where the kernel now
+    takes a point of the edge for a root just past it (intersect.newton_patch): every kernel
+    hit lies on its float32 ray within 16 float32 spacings of the largest coordinate on the
+    way (3 D; Newton accepts 16 eps of it plus 1e-2 sqrt(eps) of the patch), so no ray
+    passing an edge 1e-5 D (30 to 100 such spacings) away is stopped there; and no false hit
+    (probes.kernel_false_hits). Accepting every root within its uncertainty of the edge,
+    without the distance test, fails the first check."""
+    from sphere_patch.probes import _traced
+    from sphere_patch.query import scene_geometry
+    from sphere_patch.records import INVALID
+
+    scene, m = _scene(mitsuba_variant, name)
+    o, d = _edge_near_miss_rays(m, CI_RAYS // 4, seed=31, offset=1e-5)
+    assert np.count_nonzero(kernel_false_hits(scene, o, d)) == 0
+    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
+    o32, d32 = o.astype(np.float32), d.astype(np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    res = _traced(scene, ps, o32, d32)
+    hit = (res.patch != INVALID).numpy()
+    assert np.count_nonzero(hit) > 0.5 * len(o)                    # the test has power
+    point = np.asarray(res.point.numpy(), np.float64).T[hit]
+    dd = d32.astype(np.float64)[hit]
+    dd /= np.linalg.norm(dd, axis=1, keepdims=True)
+    w = point - o32.astype(np.float64)[hit]
+    off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
+    assert off.max() <= 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
