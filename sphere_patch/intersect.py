@@ -226,8 +226,8 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     det = j11 * j22 - j12 * j21
     delta = tol + 16.0 * eps * scale
     spread = (dr.abs(j11) + dr.abs(j12) + dr.abs(j21) + dr.abs(j22)) * delta
-    bound = spread / dr.maximum(dr.abs(det), 1e-30)     # (inf where J is singular)
-    bound = dr.select(dr.abs(det) * ACROSS_MARGIN > spread, bound, ACROSS_MARGIN)
+    bound = dr.select(dr.abs(det) * ACROSS_MARGIN > spread,
+                      spread / dr.maximum(dr.abs(det), 1e-30), ACROSS_MARGIN)
     uncertain = dr.minimum(bound, EDGE_TOLERANCE_MAX)
     inside = b_min >= -EDGE_TOLERANCE
     near = ~inside & (b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain))
@@ -251,10 +251,11 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     Float = type(b1)
     cx = dr.select(exit_edge == 1, Float(1.0), dr.select(exit_edge == 2, Float(0.0), Float(-1.0)))
     cy = dr.select(exit_edge == 1, Float(0.0), dr.select(exit_edge == 2, Float(1.0), Float(-1.0)))
-    inv = dr.select(det != 0, dr.rcp(det), 0.0)
-    w1, w2 = (j22 * cx - j21 * cy) * inv, (j11 * cy - j12 * cx) * inv    # J^-T c
-    u1, u2 = (j22 * w1 - j12 * w2) * inv, (j11 * w2 - j21 * w1) * inv    # J^-1 J^-T c
-    k = -b_min / dr.maximum(w1 * w1 + w2 * w2, 1e-30)
+    # With A = adj J (J^-1 = A / det) that is db = -b_min A A' c / |A' c|^2: no division by
+    # det, finite where J is near singular (a grazing ray; the distance test decides).
+    a1, a2 = j22 * cx - j21 * cy, j11 * cy - j12 * cx                  # A' c
+    u1, u2 = j22 * a1 - j12 * a2, j11 * a2 - j21 * a1                  # A A' c
+    k = -b_min / dr.maximum(a1 * a1 + a2 * a2, dr.smallest(type(b1)))
     e1b, e2b = _clamp(b1 + k * u1, b2 + k * u2, 0.0)
     beyond = converged & ~near & ~inside & (b_min >= -bound)
     onto = mi.Bool(False)
