@@ -62,7 +62,8 @@ EDGE_TOLERANCE = 1e-5
 #: away (first order), inside the pinhole slack of 1e-4 of the diagonal for any patch. With
 #: 1e-3 the near-miss check (probes.kernel_false_hits) found surface where there is none
 #: (2 to 4 of 25,000 rays on avocado.obj); with 1e-5 the edge leaks stay (62 of 20,000 rays
-#: on cubes29.obj), with 1e-4 neither.
+#: on cubes29.obj), with 1e-4 neither. Past it, up to the root's whole uncertainty, only a
+#: point of the edge that lies on the ray is taken (:func:`newton_patch`).
 EDGE_TOLERANCE_MAX = 1e-4
 #: A root converged on the patch's extension at most this far past an edge (barycentric
 #: units) sends the walk to the neighbour across that edge; farther roots are misses.
@@ -283,9 +284,11 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
 
 
 def _accept_near(ps, candidate, res, active):
-    """A root past an edge by no more than its own uncertainty (``res.near``) is a hit
-    where a patch lies across that edge: the ray meets the surface at the edge, and the
-    patch's extension there parts from the neighbour only to second order. Past a boundary
+    """A root past an edge by no more than its own uncertainty (``res.near``: within
+    EDGE_TOLERANCE_MAX, or farther with the edge point that lies on the ray, which is then
+    the hit, :func:`newton_patch`) is a hit where a patch lies across that edge: the ray
+    meets the surface at the edge, and the patch's extension there parts from the
+    neighbour only to second order. Past a boundary
     edge it stays a miss (the extension is no surface there: a ray passing the boundary
     would otherwise be stopped by nothing). Updates ``res`` in place."""
     near = active & res.near
