@@ -155,8 +155,11 @@ API_LEAKS = {"thingi68254.stl"}
 #: and mixed_faring, moebius and prout 97 to 1683, most of those aimed at the rim (the
 #: table does not split the rest): a pass at 20,000 rays is the seed's luck there
 #: (exp(-20000 r): 45 % at 40 per million), so they stay non-strict until the rate is 0.
-KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "bunny_simple.obj", "mixed_faring.obj",
-                            "prout.obj", "stanford_bunny.ply", "torus3.obj"}
+#: torus3, blub and bunny_simple are strict since the edge fix of KERNEL_EDGE_FIXED: 0
+#: transversal kernel pinholes in 10^6 each (docs/bench/pinholes_22c.txt; 40, 41 and 7
+#: before); avocado keeps 1 in 10^6 (an interior ray, Newton's linear convergence there).
+KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "mixed_faring.obj",
+                            "prout.obj", "stanford_bunny.ply"}
 
 
 #: Rays that leaked through the float64 API before issue 22's second round of fixes, as
