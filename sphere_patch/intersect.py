@@ -62,7 +62,8 @@ EDGE_TOLERANCE = 1e-5
 #: away (first order), inside the pinhole slack of 1e-4 of the diagonal for any patch. With
 #: 1e-3 the near-miss check (probes.kernel_false_hits) found surface where there is none
 #: (2 to 4 of 25,000 rays on avocado.obj); with 1e-5 the edge leaks stay (62 of 20,000 rays
-#: on cubes29.obj), with 1e-4 neither.
+#: on cubes29.obj), with 1e-4 neither. Past it, up to the root's whole uncertainty, only a
+#: point of the edge that lies on the ray is taken (:func:`newton_patch`).
 EDGE_TOLERANCE_MAX = 1e-4
 #: A root converged on the patch's extension at most this far past an edge (barycentric
 #: units) sends the walk to the neighbour across that edge; farther roots are misses.
@@ -228,20 +229,56 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     det = j11 * j22 - j12 * j21
     delta = tol + 16.0 * eps * scale
     spread = (dr.abs(j11) + dr.abs(j12) + dr.abs(j21) + dr.abs(j22)) * delta
-    uncertain = dr.select(dr.abs(det) * EDGE_TOLERANCE_MAX > spread,
-                          spread / dr.maximum(dr.abs(det), 1e-30), EDGE_TOLERANCE_MAX)
+    bound = dr.select(dr.abs(det) * ACROSS_MARGIN > spread,
+                      spread / dr.maximum(dr.abs(det), 1e-30), ACROSS_MARGIN)
+    uncertain = dr.minimum(bound, EDGE_TOLERANCE_MAX)
     inside = b_min >= -EDGE_TOLERANCE
     near = ~inside & (b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain))
     # A root on the patch's extension lies across the edge opposite the most negative
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
                           dr.select(b2 <= b3, mi.UInt32(2), mi.UInt32(0)))
+    # Past EDGE_TOLERANCE_MAX, up to the root's whole uncertainty (`bound`, at most
+    # ACROSS_MARGIN), the root is as good as one on the patch where a point of the edge lies
+    # on the ray within the same distance delta: then the ray meets the surface there as
+    # closely as any accepted root does. On torus3.obj rays aimed at an edge at |cos| 0.05
+    # to 0.14 converged in float32 to roots 2e-4 to 6e-4 past the edge on both patches
+    # (det J 0.01 to 0.04: the root is loose along one direction of b, across the edge),
+    # each sent the walk to the other and neither took it: a pinhole. The edge point tried
+    # is the one the linearised residual moves least to: the step db onto the edge
+    # (c . db = -b_min, c the gradient of the negative barycentric) minimising |J db|,
+    # db = -b_min M^-1 c / (c' M^-1 c), M = J'J, i.e. along the loose direction (clamping
+    # by scaling moved the point along a stiff one, 1.5e-4 off a ray that the float64
+    # root meets inside the patch). The surface there, evaluated afresh, is the hit
+    # reported (t its projection on the ray): on the surface, off the ray by at most delta.
+    Float = type(b1)
+    cx = dr.select(exit_edge == 1, Float(1.0), dr.select(exit_edge == 2, Float(0.0), Float(-1.0)))
+    cy = dr.select(exit_edge == 1, Float(0.0), dr.select(exit_edge == 2, Float(1.0), Float(-1.0)))
+    # With A = adj J (J^-1 = A / det) that is db = -b_min A A' c / |A' c|^2: no division by
+    # det, finite where J is near singular (a grazing ray; the distance test decides).
+    a1, a2 = j22 * cx - j21 * cy, j11 * cy - j12 * cx                  # A' c
+    u1, u2 = j22 * a1 - j12 * a2, j11 * a2 - j21 * a1                  # A A' c
+    k = -b_min / dr.maximum(a1 * a1 + a2 * a2, dr.smallest(type(b1)))
+    e1b, e2b = _clamp(b1 + k * u1, b2 + k * u2, 0.0)
+    beyond = converged & ~near & ~inside & (b_min >= -bound)
+    onto = mi.Bool(False)
+    if beyond:
+        rc, tc1, tc2 = patch.jet(e1b, e2b)
+        vc = rc - o
+        tc = dr.dot(vc, d)
+        onto = beyond & (dr.norm(vc - tc * d) <= delta)
+        r = dr.select(onto, rc, r)
+        t1 = dr.select(onto, tc1, t1)
+        t2 = dr.select(onto, tc2, t2)
+        t = dr.select(onto, tc, t)
+    near = near | onto
+    c1, c2 = _clamp(b1, b2, 0.0)
+    c1, c2 = dr.select(onto, e1b, c1), dr.select(onto, e2b, c2)
     # Report the root itself, which lies on the ray, with its barycentrics clamped into the
     # patch (a hit lies at most EDGE_TOLERANCE outside, on the patch's smooth extension, which
     # parts from the neighbour only to second order). Moving the point to the clamped
     # barycentrics instead would move it along the surface, off the ray, by up to
     # EDGE_TOLERANCE times the patch's size: to first order.
-    c1, c2 = _clamp(b1, b2, 0.0)
     hit = converged & inside
     return NewtonResult(hit=hit, t=t, b1=c1, b2=c2,
                         iterations=it, across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
@@ -249,9 +286,11 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
 
 
 def _accept_near(ps, candidate, res, active):
-    """A root past an edge by no more than its own uncertainty (``res.near``) is a hit
-    where a patch lies across that edge: the ray meets the surface at the edge, and the
-    patch's extension there parts from the neighbour only to second order. Past a boundary
+    """A root past an edge by no more than its own uncertainty (``res.near``: within
+    EDGE_TOLERANCE_MAX, or farther with the edge point that lies on the ray, which is then
+    the hit, :func:`newton_patch`) is a hit where a patch lies across that edge: the ray
+    meets the surface at the edge, and the patch's extension there parts from the
+    neighbour only to second order. Past a boundary
     edge it stays a miss (the extension is no surface there: a ray passing the boundary
     would otherwise be stopped by nothing). Updates ``res`` in place."""
     near = active & res.near
