@@ -133,6 +133,53 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
             bary(dr.select(steep, t_entry, t_entry + 0.5 * far)), cos < 0.5, far, bary)
 
 
+def _seed_points():
+    """Barycentrics (b1, b2) of the seeds of :func:`_nearest_seed`: the grid of the patch cut
+    3 x 3 (10 points), and 0.9, 0.97 and 0.995 of the way to each corner along its median
+    (9 points), where a corner normal leaning far from the face normal packs much of the
+    parameter triangle into little surface."""
+    from .geometry import grid_bary
+
+    pts = [tuple(b[:2]) for b in grid_bary(3)]
+    for c in range(3):
+        for w in (0.9, 0.97, 0.995):
+            b = [0.5 * (1.0 - w)] * 3
+            b[c] = w
+            pts.append((b[0], b[1]))
+    return tuple((float(x), float(y)) for x, y in pts)
+
+
+#: The seeds of :func:`_nearest_seed` (19 points).
+SEEDS = _seed_points()
+
+
+def _nearest_seed(patch, o, d):
+    """Of the patch's surface points at SEEDS, the barycentrics of the one nearest the ray
+    (o, d): Newton's last start where both of the prism's guesses lost the patch.
+
+    The guesses map the ray through one prism's affine map, which inverts r_s only near
+    that prism's sub-triangle. Near a corner whose normal leans far from the face normal
+    r_s compresses the parameter triangle (its Jacobian falls by 6x over the patch), and
+    the map sends the ray's points to the far side of the patch, where Newton leaves it:
+    thingi68254.stl, patch 32 (n . N = 0.49, 0.58, 0.49), a ray at |cos| 0.64 that enters
+    its shell through the wall at one corner's sub-triangle, the guess clamped to another
+    corner, the root at (0.63, 0.33); drop.obj, the needle fan at its tip (the tip's
+    n . N = 0.45), roots at b3 = 0.89 to 0.999 with the guesses at b3 = 0.7. 19 surface
+    points (no derivatives), only for candidates that found nothing."""
+    Float = type(o.x)
+    best = dr.full(Float, dr.inf, dr.width(o.x))
+    b1, b2 = Float(SEEDS[0][0]), Float(SEEDS[0][1])
+    for s1, s2 in SEEDS:
+        r, _, _ = patch.jet(Float(s1), Float(s2), False)
+        v = r - o
+        t = dr.dot(v, d)
+        dist = dr.squared_norm(v) - t * t
+        closer = dist < best
+        best = dr.select(closer, dist, best)
+        b1, b2 = dr.select(closer, s1, b1), dr.select(closer, s2, b2)
+    return b1, b2
+
+
 def _clamp(b1, b2, margin):
     b1 = dr.maximum(b1, -margin)
     b2 = dr.maximum(b2, -margin)
@@ -544,6 +591,15 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
                     res = res2
+            # Both starts lost the patch: start once more from the surface point nearest
+            # the ray among fixed seeds (_nearest_seed; only candidates that found nothing).
+            lost = test & ~res.hit & ~res.across
+            if lost:
+                res5 = _solve(ps, candidate, patch, ray, _nearest_seed(patch, o, d),
+                              diameter, lost, iterations)
+                newton_its += res5.iterations
+                if res5.hit | res5.across:
+                    res = res5
             # A grazing ray can meet a patch twice inside its shell, and Newton from near the
             # entry can land on the farther root: look again from halfway to it. And where
             # the root found lies before the crossing, the ray may have entered the shell
