@@ -622,12 +622,17 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # before (thingi68254.stl, a transversal ray at |cos| 0.71 on a patch that
             # folds back near its edge, the first guess next to the second root). Look
             # again from the entry and from halfway to the root; keep the nearest root.
+            # On a patch that folds (sheets.folding_patches) the third crossing of a pleat
+            # has the first one's parity: there every root past the entry is looked
+            # behind (thingi68254.stl, patch 56: roots 0.10 apart at |cos| 0.75, b 0.013
+            # apart, Newton on the farther one, the parity that of the first).
             later = test & res.hit & (res.t > t_in)
             if later:
                 b_in = to_bary(t_in)
                 r_in, u1, u2 = patch.jet(b_in[0], b_in[1])
                 side = dr.dot(o + t_in * d - r_in, dr.cross(u1, u2))
-                later &= side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0
+                folds = dr.gather(mi.UInt32, ps.patch_folds, candidate, later) != 0
+                later &= folds | (side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0)
             for frac in (0.0, 0.5):
                 if later:
                     res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),

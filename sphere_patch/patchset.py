@@ -57,6 +57,7 @@ class PatchSet:
     face_code: mi.UInt32          # per hull triangle
     patch_first: mi.UInt32        # per patch
     patch_level: mi.UInt32        # per patch
+    patch_folds: mi.UInt32        # per patch: 1 where it folds (sheets.folding_patches)
     hulls: list
     reach: float
     prism_count: int
@@ -173,6 +174,7 @@ def _patch_arrays(patch_mesh, hulls):
             "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
             "patch_first": first, "patch_level": level, "prism_local": prism_local,
+            "patch_folds": sheets.folding_patches(patch_mesh).astype(np.uint32),
             "prism_level": hulls.subdivisions}
 
 
@@ -209,6 +211,7 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     prism_count=Q,
                     patch_first=pooled(flat("patch_first", mi.UInt32)),
                     patch_level=pooled(flat("patch_level", mi.UInt32)),
+                    patch_folds=pooled(flat("patch_folds", mi.UInt32)),
                     hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
                     scene=hull_scene, shape_count=shape_count,
                     extent=_extent(hull_scene),

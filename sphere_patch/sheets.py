@@ -111,6 +111,38 @@ def normal_cones(patch_mesh, hulls, steps=NORMAL_STEPS, grow=CONE_GROW):
     return axis, CONE_WIDEN * half + CONE_PAD
 
 
+#: Sampling steps per patch edge of :func:`folding_patches` (91 samples a patch: 8 steps
+#: missed 3 of the 28 folding patches of thingi68254.stl that 12 and 40 steps find).
+FOLD_STEPS = 12
+#: Patches per batch of :func:`folding_patches`.
+FOLD_BATCH = 20_000
+
+
+def folding_patches(patch_mesh, steps=FOLD_STEPS):
+    """(F,) bool: patches on which the tangent pair's orientation, cross(dr1, dr2), turns
+    against the face normal somewhere (sampled on a grid of ``steps`` per edge; dropped
+    faces False).
+
+    On such a patch the parameterization folds, or its surface turns past the face's plane:
+    a line can meet it three times (a pleat: down through the sheet, up through the sheet
+    folded back, down again), and the first and third crossings point the same way through
+    the normal cross(dr1, dr2). The walk's parity check (which root is the first,
+    :func:`sphere_patch.intersect.trace`) cannot tell them apart there, so it looks for a
+    nearer root on these patches whatever the parity says."""
+    lam = grid_bary(steps)
+    G = len(lam)
+    out = np.zeros(patch_mesh.face_count, dtype=bool)
+    ok = np.flatnonzero(patch_mesh.valid)
+    P = patch_mesh.vertices[patch_mesh.faces]
+    face_normal = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    for a in range(0, len(ok), FOLD_BATCH):   # batches of patches, not a loop over patches
+        f = ok[a:a + FOLD_BATCH]
+        t1, t2 = patch_mesh.tangents(np.repeat(f, G), np.tile(lam, (len(f), 1)))
+        turn = np.einsum("ij,ij->i", np.cross(t1, t2), np.repeat(face_normal[f], G, axis=0))
+        out[f] = turn.reshape(len(f), G).min(axis=1) < 0.0
+    return out
+
+
 def patch_cones(axis, half, prism_patch, face_count):
     """Axis (F, 3) and half-angle (F,) of a cone holding the normal cones (``axis``, ``half``
     per prism, :func:`normal_cones`) of every prism of each patch: the mean of its prisms'
