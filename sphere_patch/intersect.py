@@ -580,12 +580,16 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
             res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations)
             newton_its += res.iterations
-            # (also where the first run ended on the patch's extension: at grazing incidence
-            # that can be a fold of the map rather than the neighbour's root; and at any
-            # incidence where the patch folds back near that edge: thingi68254.stl, a ray at
+            # A miss from the first guess is tried again from the second: at grazing
+            # incidence the 2-D map folds; where the first run ended on the patch's
+            # extension, the patch may fold back near that edge (thingi68254.stl, a ray at
             # |cos| 0.98 through a patch's shell near its edge, whose first guess led Newton
-            # to a root on the extension while the patch's own lay 0.03 inside)
-            retry = test & ~res.hit & (oblique | res.across)
+            # to a root on the extension while the patch's own lay 0.03 inside); and a steep
+            # ray's plane guess can lie outside the root's basin where the entry's does not
+            # (thingi68254.stl, patch 74, |cos| 0.88: Newton from the plane guess pushed out
+            # past the edge b1 = 0 in 2 iterations, from the entry converged in 3). Only
+            # candidates that found nothing pay for it.
+            retry = test & ~res.hit
             if retry:
                 res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations)
                 newton_its += res2.iterations
