@@ -224,6 +224,59 @@ def test_acute_patch_corner_keeps_the_shell_on_the_patch():
         assert np.all(winding_numbers(pts, sh) > 1.0 - 1e-6), face
 
 
+#: Rays that leaked through the float64 API before issue 22's third round (22d), as indices
+#: into ``pinhole_rays(m, 250_000, seed=22, closed)`` (the first chunk of
+#: scripts/pinholes.py at 10^6 rays), by the fix that closed them (each list fails at the
+#: commit before its fix: the kernel of main at 302307a misses or passes every one):
+#:
+#: - "seeds": both of the prism's guesses lost the patch where a corner normal leaning far
+#:   from the face normal compresses r_s, and the prism's affine map sends the ray's points
+#:   to the far side of the patch (thingi68254.stl patch 32, n . N = 0.49, 0.58, 0.49, at
+#:   |cos| 0.5 to 0.84; drop.obj's needle fan, the tip's n . N = 0.45); closed by Newton's
+#:   last start from the nearest of 19 fixed surface points (intersect._nearest_seed);
+#: - "second": a steep ray whose plane guess lay outside the basin, the entry's inside (it
+#:   was retried only at grazing incidence or from the extension; thingi68254.stl patch 74,
+#:   |cos| 0.88, and patches 57 and 65);
+#: - "folds": a pleat's third crossing found, with the first one's parity (thingi68254.stl
+#:   patch 56, |cos| 0.75 and 0.96, roots 0.10 and 0.16 apart); closed by looking behind
+#:   every root on a folding patch (sheets.folding_patches).
+API_FIXED_22D = {
+    ("drop.obj", "seeds"): [100618, 128494, 170604],
+    ("thingi68254.stl", "seeds"): [166242, 176426, 196343, 196438, 197683, 207242, 213425,
+                                   217004, 233056, 233942],
+    ("thingi68254.stl", "second"): [157871, 181524, 186552],
+    ("thingi68254.stl", "folds"): [206250, 217808],
+}
+
+
+@pytest.mark.parametrize("name, fix", sorted(API_FIXED_22D))
+def test_fixed_api_leaks_22d_stay_fixed(name, fix, mitsuba_variant):
+    """The rays of API_FIXED_22D hit within the pinhole slack of their target (the 250,000
+    rays are generated, ~2 s, and these traced)."""
+    scene, m = _scene(mitsuba_variant, name)
+    v, f, _, _ = read_mesh_file(corpus(name))
+    o, d, L, cos = pinhole_rays(m, 250_000, seed=22, closed=position_topology(v, f)["closed"])
+    idx = np.array(API_FIXED_22D[name, fix])
+    holes = api_pinholes(m, o[idx], d[idx], L[idx])
+    assert not holes.any(), idx[holes]
+
+
+def test_folding_patches_are_those_whose_tangents_turn_over():
+    """sheets.folding_patches flags thingi68254.stl's patch 56 (two roots 0.10 apart on one
+    steep ray, API_FIXED_22D), exactly the patches a grid of 40 steps a patch edge sees turn
+    (28 of 114; a mutant sampling 8 steps misses 3), and no patch of drop.obj (6000, the
+    needle fan included: cross(dr1, dr2) stays on the face normal's side), so the extra
+    Newton runs of the fold rule cost nothing there."""
+    from sphere_patch.sheets import folding_patches
+
+    m = quiet_load(corpus("thingi68254.stl"))
+    flagged = folding_patches(m)
+    assert flagged[56]
+    fine = folding_patches(m, steps=40)
+    assert np.array_equal(flagged, fine)
+    assert not folding_patches(quiet_load(corpus("drop.obj"))).any()
+
+
 @pytest.fixture(scope="module")
 def mitsuba_variant():
     import mitsuba as mi
