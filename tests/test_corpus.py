@@ -226,8 +226,11 @@ def test_acute_patch_corner_keeps_the_shell_on_the_patch():
 
 #: Rays that leaked through the float64 API before issue 22's third round (22d), as indices
 #: into ``pinhole_rays(m, 250_000, seed=22, closed)`` (the first chunk of
-#: scripts/pinholes.py at 10^6 rays), by the fix that closed them (each list fails at the
-#: commit before its fix: the kernel of main at 302307a misses or passes every one):
+#: scripts/pinholes.py at 10^6 rays), by the fix that closed them. Main's kernel (302307a)
+#: leaks every one; each fix removed alone from the final kernel (mutants) reopens its list:
+#: without the seeds 9 of the 10 thingi rays and drop's 100618 (the "second" retry alone
+#: closes thingi's 233056 and drop's 128494 and 170604), without the wider "second" retry
+#: all three, without the fold rule both.
 #:
 #: - "seeds": both of the prism's guesses lost the patch where a corner normal leaning far
 #:   from the face normal compresses r_s, and the prism's affine map sends the ray's points
