@@ -134,6 +134,53 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
             bary(dr.select(steep, t_entry, t_entry + 0.5 * far)), cos < 0.5, far, bary)
 
 
+def _seed_points():
+    """Barycentrics (b1, b2) of the seeds of :func:`_nearest_seed`: the grid of the patch cut
+    3 x 3 (10 points), and 0.9, 0.97 and 0.995 of the way to each corner along its median
+    (9 points), where a corner normal leaning far from the face normal packs much of the
+    parameter triangle into little surface."""
+    from .geometry import grid_bary
+
+    pts = [tuple(b[:2]) for b in grid_bary(3)]
+    for c in range(3):
+        for w in (0.9, 0.97, 0.995):
+            b = [0.5 * (1.0 - w)] * 3
+            b[c] = w
+            pts.append((b[0], b[1]))
+    return tuple((float(x), float(y)) for x, y in pts)
+
+
+#: The seeds of :func:`_nearest_seed` (19 points).
+SEEDS = _seed_points()
+
+
+def _nearest_seed(patch, o, d):
+    """Of the patch's surface points at SEEDS, the barycentrics of the one nearest the ray
+    (o, d): Newton's last start where both of the prism's guesses lost the patch.
+
+    The guesses map the ray through one prism's affine map, which inverts r_s only near
+    that prism's sub-triangle. Near a corner whose normal leans far from the face normal
+    r_s compresses the parameter triangle (its Jacobian falls by 6x over the patch), and
+    the map sends the ray's points to the far side of the patch, where Newton leaves it:
+    thingi68254.stl, patch 32 (n . N = 0.49, 0.58, 0.49), a ray at |cos| 0.64 that enters
+    its shell through the wall at one corner's sub-triangle, the guess clamped to another
+    corner, the root at (0.63, 0.33); drop.obj, the needle fan at its tip (the tip's
+    n . N = 0.45), roots at b3 = 0.89 to 0.999 with the guesses at b3 = 0.7. 19 surface
+    points (no derivatives), only for candidates that found nothing."""
+    Float = type(o.x)
+    best = dr.full(Float, dr.inf, dr.width(o.x))
+    b1, b2 = Float(SEEDS[0][0]), Float(SEEDS[0][1])
+    for s1, s2 in SEEDS:
+        r, _, _ = patch.jet(Float(s1), Float(s2), False)
+        v = r - o
+        t = dr.dot(v, d)
+        dist = dr.squared_norm(v) - t * t
+        closer = dist < best
+        best = dr.select(closer, dist, best)
+        b1, b2 = dr.select(closer, s1, b1), dr.select(closer, s2, b2)
+    return b1, b2
+
+
 def _clamp(b1, b2, margin):
     b1 = dr.maximum(b1, -margin)
     b2 = dr.maximum(b2, -margin)
@@ -586,17 +633,30 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
             res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations, t_in)
             newton_its += res.iterations
-            # (also where the first run ended on the patch's extension: at grazing incidence
-            # that can be a fold of the map rather than the neighbour's root; and at any
-            # incidence where the patch folds back near that edge: thingi68254.stl, a ray at
+            # A miss from the first guess is tried again from the second: at grazing
+            # incidence the 2-D map folds; where the first run ended on the patch's
+            # extension, the patch may fold back near that edge (thingi68254.stl, a ray at
             # |cos| 0.98 through a patch's shell near its edge, whose first guess led Newton
-            # to a root on the extension while the patch's own lay 0.03 inside)
-            retry = test & ~res.hit & (oblique | res.across)
+            # to a root on the extension while the patch's own lay 0.03 inside); and a steep
+            # ray's plane guess can lie outside the root's basin where the entry's does not
+            # (thingi68254.stl, patch 74, |cos| 0.88: Newton from the plane guess pushed out
+            # past the edge b1 = 0 in 2 iterations, from the entry converged in 3). Only
+            # candidates that found nothing pay for it.
+            retry = test & ~res.hit
             if dr.hint(retry, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations, t_in)
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
                     res = res2
+            # Both starts lost the patch: start once more from the surface point nearest
+            # the ray among fixed seeds (_nearest_seed; only candidates that found nothing).
+            lost = test & ~res.hit & ~res.across
+            if dr.hint(lost, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
+                res5 = _solve(ps, candidate, patch, ray, _nearest_seed(patch, o, d),
+                              diameter, lost, iterations, t_in)
+                newton_its += res5.iterations
+                if res5.hit | res5.across:
+                    res = res5
             # A grazing ray can meet a patch twice inside its shell, and Newton from near the
             # entry can land on the farther root: look again from halfway to it. And where
             # the root found lies before the crossing, the ray may have entered the shell
@@ -621,12 +681,17 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # before (thingi68254.stl, a transversal ray at |cos| 0.71 on a patch that
             # folds back near its edge, the first guess next to the second root). Look
             # again from the entry and from halfway to the root; keep the nearest root.
+            # On a patch that folds (sheets.folding_patches) the third crossing of a pleat
+            # has the first one's parity: there every root past the entry is looked
+            # behind (thingi68254.stl, patch 56: roots 0.10 apart at |cos| 0.75, b 0.013
+            # apart, Newton on the farther one, the parity that of the first).
             later = test & res.hit & (res.t > t_in)
             if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 b_in = to_bary(t_in)
                 r_in, u1, u2 = patch.jet(b_in[0], b_in[1])
                 side = dr.dot(o + t_in * d - r_in, dr.cross(u1, u2))
-                later &= side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0
+                folds = dr.gather(mi.UInt32, ps.patch_folds, candidate, later) != 0
+                later &= folds | (side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0)
             for frac in (0.0, 0.5):
                 if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                     res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
