@@ -56,8 +56,8 @@ import numpy as np
 
 from . import surface as _surface
 
-__all__ = ["smooth_table", "SmoothTable", "SmoothPatch", "smooth_jet", "vertex_quadrics",
-           "NEWTON_STEPS", "METHOD_NAME"]
+__all__ = ["smooth_table", "smooth_constants", "polynomial_table", "SmoothTable",
+           "SmoothPatch", "smooth_jet", "vertex_quadrics", "NEWTON_STEPS", "METHOD_NAME"]
 
 #: The name under which this construction is registered (``PatchMesh(..., method=...)``).
 METHOD_NAME = "smooth"
@@ -140,17 +140,27 @@ def vertex_quadrics(vertices, faces, normals, valid=None):
     return II, H, abd, u1, u2
 
 
-#: Field names of the per-face table, in storage order (:class:`SmoothTable`). p, n:
-#: (F, 3, 3); A: (F, 3, 6), the vertex forms II (symmetric, order xx yy zz xy xz yz); H:
-#: (F, 3) their mean curvatures; inv_ee: (F, 3), 1 / |p_{k+2} - p_{k+1}|^2 of the edge
-#: opposite corner k; rho: (F, 3, 2) and v: (F, 3, 2, 3), the rank-1 term of each end of
-#: edge k (its size and unit direction).
-TABLE_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
+#: Field names of :func:`smooth_constants`, the construction's per-face data: p, n: (F, 3, 3);
+#: A: (F, 3, 6), the vertex forms II (symmetric, order xx yy zz xy xz yz); H: (F, 3) their
+#: mean curvatures; inv_ee: (F, 3), 1 / |p_{k+2} - p_{k+1}|^2 of the edge opposite corner k;
+#: rho: (F, 3, 2) and v: (F, 3, 2, 3), the rank-1 term of each end of edge k (its size and
+#: unit direction).
+CONSTANT_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
+
+#: Field names of the per-face table that the evaluation reads (:class:`SmoothTable`), in
+#: storage order: p, n, H, rho as above; and the polynomials in (b1, b2) (b3 = 1 - b1 - b2)
+#: that :func:`smooth_constants` implies along the guide line (:func:`polynomial_table`):
+#: quad (F, 3, 5, 6), per corner the quadratics x.II x = ic0 + ic1 t + ic2 t^2 and
+#: |x|^2 = s0 + s1 t + g.g t^2 (order ic0 ic1 ic2 s0 s1), coefficients of
+#: 1 b1 b2 b1^2 b1b2 b2^2; gg (F, 6), g.g; lin (F, 3, 2, 3), per corner n.x = nx0 + nx1 t,
+#: coefficients of 1 b1 b2; edge (F, 3, 6, 3), per edge l = l0 + l1 t and per end
+#: v.x = v0 + v1 t (order l0 l1 v0 v1 of the first end, v0 v1 of the second).
+TABLE_FIELDS = ("p", "n", "H", "rho", "quad", "gg", "lin", "edge")
 
 
-def smooth_table(vertices, faces, normals, valid=None):
+def smooth_constants(vertices, faces, normals, valid=None):
     """Per-face constants of the ``smooth`` construction (dict of float64 arrays, see
-    :data:`TABLE_FIELDS`). Faces with ``valid`` False get zero normals and forms: their
+    :data:`CONSTANT_FIELDS`). Faces with ``valid`` False get zero normals and forms: their
     patch is the flat triangle."""
     II, H, _, _, _ = vertex_quadrics(vertices, faces, normals, valid)
     p = np.asarray(vertices, np.float64)[faces]
@@ -187,6 +197,70 @@ def smooth_table(vertices, faces, normals, valid=None):
         Hf[bad] = 0.0
         rho[bad] = 0.0
     return {"p": p, "n": n, "A": Af, "H": Hf, "inv_ee": inv_ee, "rho": rho, "v": vdir}
+
+
+def _affine(X):
+    """Corner values X (F, 3, ...) of a quantity linear in b as coefficients of 1, b1, b2
+    (b3 = 1 - b1 - b2): (F, 3, ...)."""
+    return np.stack([X[:, 2], X[:, 0] - X[:, 2], X[:, 1] - X[:, 2]], axis=1)
+
+
+def _quadratic(X, Y, A=None):
+    """``X.A Y`` (A symmetric (F, 3, 3), identity when None) of two 3-vectors affine in b,
+    given as coefficients X, Y (F, 3, 3) of 1, b1, b2: its coefficients (F, 6) of
+    1 b1 b2 b1^2 b1b2 b2^2."""
+    AY = Y if A is None else np.einsum("fkl,fbl->fbk", A, Y)
+    G = np.einsum("fak,fbk->fab", X, AY)                 # G_ab = X_a . A Y_b
+    return np.stack([G[:, 0, 0], G[:, 0, 1] + G[:, 1, 0], G[:, 0, 2] + G[:, 2, 0],
+                     G[:, 1, 1], G[:, 1, 2] + G[:, 2, 1], G[:, 2, 2]], axis=1)
+
+
+def polynomial_table(c):
+    """The table the evaluation reads (:data:`TABLE_FIELDS`) from the constants ``c`` of
+    :func:`smooth_constants`: every ingredient of the corner and edge functions along the
+    guide line ``x = p - p_i + t g`` is a polynomial in t whose coefficients are polynomials
+    of degree at most 2 in (b1, b2) that do not depend on the point; they are expanded here,
+    once, in float64, so the kernel evaluates a few products of b per coefficient instead of
+    the 3x3 forms (the same surface: only the order of the float operations changes)."""
+    p, n = c["p"], c["n"]
+    F = len(p)
+    II = np.zeros((F, 3, 3, 3))
+    for s_, (r, cc) in enumerate(_SYM):
+        II[:, :, r, cc] = c["A"][:, :, s_]
+        II[:, :, cc, r] = c["A"][:, :, s_]
+    g = _affine(n)                                        # g = b.n (F, 3 coeff, 3 xyz)
+    quad = np.zeros((F, 3, 5, 6))
+    lin = np.zeros((F, 3, 2, 3))
+    d = []
+    for i in range(3):
+        di = _affine(p - p[:, i:i + 1])                   # d_i = p - p_i
+        d.append(di)
+        A = II[:, i]
+        quad[:, i, 0] = _quadratic(di, di, A)
+        quad[:, i, 1] = 2.0 * _quadratic(di, g, A)
+        quad[:, i, 2] = _quadratic(g, g, A)
+        quad[:, i, 3] = _quadratic(di, di)
+        quad[:, i, 4] = 2.0 * _quadratic(di, g)
+        lin[:, i, 0] = np.einsum("fak,fk->fa", di, n[:, i])
+        lin[:, i, 1] = np.einsum("fak,fk->fa", g, n[:, i])
+    edge = np.zeros((F, 3, 6, 3))
+    for kk in range(3):
+        i, j = (kk + 1) % 3, (kk + 2) % 3
+        e = (p[:, j] - p[:, i]) * c["inv_ee"][:, kk, None]
+        edge[:, kk, 0] = np.einsum("fak,fk->fa", d[i], e)
+        edge[:, kk, 1] = np.einsum("fak,fk->fa", g, e)
+        for end, m in ((0, i), (1, j)):
+            v = c["v"][:, kk, end]
+            edge[:, kk, 2 + 2 * end] = np.einsum("fak,fk->fa", d[m], v)
+            edge[:, kk, 3 + 2 * end] = np.einsum("fak,fk->fa", g, v)
+    return {"p": p, "n": n, "H": c["H"], "rho": c["rho"], "quad": quad,
+            "gg": _quadratic(g, g), "lin": lin, "edge": edge}
+
+
+def smooth_table(vertices, faces, normals, valid=None):
+    """The per-face table of the ``smooth`` construction (:data:`TABLE_FIELDS`): the
+    polynomials of :func:`polynomial_table` of the constants of :func:`smooth_constants`."""
+    return polynomial_table(smooth_constants(vertices, faces, normals, valid))
 
 
 # --------------------------------------------------------------------------------------
@@ -228,26 +302,6 @@ class _J:
     __rmul__ = __mul__
 
 
-def _dot(x, y):
-    if isinstance(x, _J) and isinstance(y, _J):
-        return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
-    if isinstance(x, _J):
-        return _J(dr.dot(x.v, y), [dr.dot(a, y) for a in x.d])
-    return _J(dr.dot(x, y.v), [dr.dot(x, b) for b in y.d])
-
-
-def _symv(A, x):
-    """Symmetric 3x3 (6 Floats, order xx yy zz xy xz yz) times an Array3."""
-    Array3 = type(x)
-    return Array3(A[0] * x.x + A[3] * x.y + A[4] * x.z,
-                  A[3] * x.x + A[1] * x.y + A[5] * x.z,
-                  A[4] * x.x + A[5] * x.y + A[2] * x.z)
-
-
-def _symv_j(A, x):
-    return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
-
-
 # --------------------------------------------------------------------------------------
 # Dr.Jit evaluation
 
@@ -266,6 +320,23 @@ def _poly(c, t):
     return out
 
 
+def _quad_jet(c, mono, derivatives):
+    """A quadratic in (b1, b2) with coefficients c (order 1 b1 b2 b1^2 b1b2 b2^2) as a jet;
+    ``mono`` = (b1, b2, b1^2, b1 b2, b2^2, 2 b1, 2 b2)."""
+    b1, b2, b11, b12, b22, b1x2, b2x2 = mono
+    v = dr.fma(c[5], b22, dr.fma(c[4], b12, dr.fma(c[3], b11,
+                                                   dr.fma(c[2], b2, dr.fma(c[1], b1, c[0])))))
+    if not derivatives:
+        return _J(v, [])
+    return _J(v, [dr.fma(c[4], b2, dr.fma(c[3], b1x2, c[1])),
+                  dr.fma(c[5], b2x2, dr.fma(c[4], b1, c[2]))])
+
+
+def _lin_jet(c, b1, b2, derivatives):
+    """A linear function of (b1, b2), coefficients c (order 1 b1 b2), as a jet."""
+    return _J(dr.fma(c[2], b2, dr.fma(c[1], b1, c[0])), [c[1], c[2]] if derivatives else [])
+
+
 def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
     weight from corner 3 to corner 1): same conventions as
@@ -273,42 +344,45 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     ``derivatives``).
 
     Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a
-    polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x), so their coefficients are
-    computed once, as jets in b; the root search then works on scalars only."""
+    polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x) whose coefficients are
+    polynomials in b, expanded per face in the table (:func:`polynomial_table`); they are
+    evaluated once, as jets in b; the root search then works on scalars only."""
     steps = NEWTON_STEPS if newton_steps is None else newton_steps
-    dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
     P, N = patch.p, patch.n
     bv = [b1, b2, 1.0 - b1 - b2]
+    if derivatives:
+        dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)]
+        g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [N[0] - N[2], N[1] - N[2]])
+    else:
+        dirs = []
+        g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [])
     b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
-    g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2],
-           [db[0] * N[0] + db[1] * N[1] + db[2] * N[2] for db in dirs])
+    # The monomials of the table's quadratics in (b1, b2), shared by all of them.
+    mono = (b1, b2, b1 * b1, b1 * b2, b2 * b2, 2.0 * b1, 2.0 * b2)
+    quad = lambda c: _quad_jet(c, mono, derivatives)
+    lin = lambda c: _lin_jet(c, b1, b2, derivatives)
 
     # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x, s = |x|^2 and
-    # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
+    # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i (polynomial_table).
+    gg = quad(patch.gg)
     corner = []
     for i in range(3):
-        j, k = (i + 1) % 3, (i + 2) % 3
-        c, a = P[j] - P[i], P[k] - P[i]
-        d = _J(bv[j] * c + bv[k] * a, [db[j] * c + db[k] * a for db in dirs])
-        Ig = _symv_j(patch.A[i], g)
-        ic = [_dot(d, _symv_j(patch.A[i], d)), 2.0 * _dot(d, Ig), _dot(g, Ig)]
-        nx = [_dot(d, N[i]), _dot(g, N[i])]
-        sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
+        qc, lc = patch.quad[i], patch.lin[i]
+        ic = [quad(qc[0]), quad(qc[1]), quad(qc[2])]
+        nx = [lin(lc[0]), lin(lc[1])]
+        sq = [quad(qc[3]), quad(qc[4]), gg]
         T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
-        corner.append((d, ic, nx, sq, T, patch.H[i]))
+        corner.append((ic, nx, sq, T, patch.H[i]))
 
     # Edges: e opposite corner kk runs from corner i = kk+1 to j = kk+2; l(t) = l0 + l1 t;
     # per end the rank-1 term rho (v.x)^2, v.x = v0 + v1 t.
     edges = []
     for kk in range(3):
         i, j = (kk + 1) % 3, (kk + 2) % 3
-        e = P[j] - P[i]
-        inv = patch.inv_ee[kk]
-        ends = []
-        for end, m in ((0, i), (1, j)):
-            v = patch.v[kk][end]
-            ends.append((m, patch.rho[kk][end], [_dot(corner[m][0], v), _dot(g, v)]))
-        edges.append((_dot(corner[i][0], e) * inv, _dot(g, e) * inv, ends))
+        ec = patch.edge[kk]
+        ends = [(i, patch.rho[kk][0], [lin(ec[2]), lin(ec[3])]),
+                (j, patch.rho[kk][1], [lin(ec[4]), lin(ec[5])])]
+        edges.append((lin(ec[0]), lin(ec[1]), ends))
 
     # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
     u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
@@ -331,7 +405,7 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
 
     def q_end(m, rho, vx, t, order):
         """Q of corner m with an edge's rank-1 term at value t: [Q, Q', (Q'')]."""
-        _, ic, nx, sq, T, H = corner[m]
+        ic, nx, sq, T, H = corner[m]
         v0, v1 = vx[0].v, vx[1].v
         vt = v0 + v1 * t
         num = [_poly([x.v for x in ic], t) + rho * vt * vt,
@@ -390,7 +464,7 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     # derivatives in b only (once). One function for both would need jets of second order
     # in (t, b) in every Newton step, for nothing the loop uses.
     def q_jet(m, rho, vx, t):
-        _, ic, nx, sq, T, H = corner[m]
+        ic, nx, sq, T, H = corner[m]
         vt = vx[0] + vx[1] * t
         num = _poly(ic, t) + vt * vt * rho
         n0 = nx[0] + nx[1] * t
@@ -422,17 +496,19 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
 
 @dataclasses.dataclass
 class SmoothPatch:
-    """Constants of one ``smooth`` patch per lane: ``p``, ``n`` (3 Array3 each: corner
-    positions and normals, which bound the guide field), ``A`` (3 lists of 6 Floats: the
-    vertex quadrics), ``inv_ee`` (3 Floats)."""
+    """Constants of one ``smooth`` patch per lane (:data:`TABLE_FIELDS`): ``p``, ``n`` (3
+    Array3 each: corner positions and normals, which bound the guide field), ``H`` and
+    ``rho`` as in :data:`CONSTANT_FIELDS`, and the coefficient lists of
+    :func:`polynomial_table`."""
 
-    p: list[dr.ArrayBase]         # 3 Array3
-    n: list[dr.ArrayBase]         # 3 Array3
-    A: list[list[dr.ArrayBase]]   # [corner][6] Float
-    H: list[dr.ArrayBase]         # 3 Float
-    inv_ee: list[dr.ArrayBase]    # 3 Float
-    rho: list[list[dr.ArrayBase]]  # [edge][end] Float
-    v: list[list[dr.ArrayBase]]    # [edge][end] Array3
+    p: list[dr.ArrayBase]             # 3 Array3
+    n: list[dr.ArrayBase]             # 3 Array3
+    H: list[dr.ArrayBase]             # 3 Float
+    rho: list[list[dr.ArrayBase]]     # [edge][end] Float
+    quad: list[list[list[dr.ArrayBase]]]  # [corner][ic0 ic1 ic2 s0 s1][6] Float
+    gg: list[dr.ArrayBase]            # [6] Float
+    lin: list[list[list[dr.ArrayBase]]]   # [corner][nx0 nx1][3] Float
+    edge: list[list[list[dr.ArrayBase]]]  # [edge][l0 l1 v0 v1 v0 v1][3] Float
 
     def jet(self, b1, b2, derivatives=True):
         """``(r, dr/db1, dr/db2)``; see :func:`smooth_jet`."""
@@ -449,22 +525,23 @@ class SmoothTable:
 
     @classmethod
     def from_numpy(cls, table, Float):
-        rows = _surface.PackedRows.from_blocks(
-            [table["p"], table["n"], table["A"], table["H"], table["inv_ee"], table["rho"],
-             table["v"]], Float)
+        rows = _surface.PackedRows.from_blocks([table[k] for k in TABLE_FIELDS], Float)
         return cls(rows=rows, count=rows.count)
 
     def fetch(self, face, active=True):
         """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`SmoothPatch`."""
         Float = type(self.rows.data)
         _, Array3, _, _ = _surface.array_types(Float)
-        p, n, A, H, inv_ee, rho, v = _surface.split_values(self.rows.fetch(face, active),
-                                                     9, 9, 18, 3, 3, 6, 18)
+        p, n, H, rho, quad, gg, lin, edge = _surface.split_values(
+            self.rows.fetch(face, active), 9, 9, 3, 6, 90, 6, 18, 54)
         vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
-        return SmoothPatch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
-                           A=[A[6 * i:6 * i + 6] for i in range(3)], H=H, inv_ee=inv_ee,
-                           rho=[rho[2 * i:2 * i + 2] for i in range(3)],
-                           v=[[vec(v, 2 * i + e) for e in range(2)] for i in range(3)])
+        return SmoothPatch(
+            p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)], H=H,
+            rho=[rho[2 * i:2 * i + 2] for i in range(3)],
+            quad=[[quad[30 * i + 6 * k:30 * i + 6 * k + 6] for k in range(5)] for i in range(3)],
+            gg=gg,
+            lin=[[lin[6 * i + 3 * k:6 * i + 3 * k + 3] for k in range(2)] for i in range(3)],
+            edge=[[edge[18 * i + 3 * k:18 * i + 3 * k + 3] for k in range(6)] for i in range(3)])
 
 
 _surface.CONSTRUCTIONS[METHOD_NAME] = (smooth_table, SmoothTable)

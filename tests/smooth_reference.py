@@ -1,0 +1,208 @@
+"""The ``smooth`` evaluation as first written (issue 8): the per-corner polynomial
+coefficients formed at every evaluation from the 3D constants (vertex forms II, edge vectors,
+rank-1 directions) of :func:`sphere_patch.smooth.smooth_constants`. The package evaluates the
+same surface from coefficients expanded per face once (:func:`sphere_patch.smooth.
+polynomial_table`); this copy exists only so ``tests/test_smooth_table.py`` can check that
+both give the same points, tangents and normals. Not used by the package."""
+
+import drjit as dr
+
+import sphere_patch.smooth as _smooth
+from sphere_patch.smooth import _J, _jdiv, _poly
+from sphere_patch.surface import array_types
+
+
+class ReferencePatch:
+    """The 3D constants of one patch per lane, as Dr.Jit arrays (fields of
+    :data:`sphere_patch.smooth.CONSTANT_FIELDS`)."""
+
+    def __init__(self, c, face, Float):
+        import numpy as np
+
+        _, Array3, _, _ = array_types(Float)
+        c = {k: np.asarray(v, np.float64)[face] for k, v in c.items()}
+        vec = lambda x: Array3(Float(x[:, 0]), Float(x[:, 1]), Float(x[:, 2]))
+        self.p = [vec(c["p"][:, i]) for i in range(3)]
+        self.n = [vec(c["n"][:, i]) for i in range(3)]
+        self.A = [[Float(c["A"][:, i, s]) for s in range(6)] for i in range(3)]
+        self.H = [Float(c["H"][:, i]) for i in range(3)]
+        self.inv_ee = [Float(c["inv_ee"][:, i]) for i in range(3)]
+        self.rho = [[Float(c["rho"][:, k, e]) for e in range(2)] for k in range(3)]
+        self.v = [[vec(c["v"][:, k, e]) for e in range(2)] for k in range(3)]
+
+
+def _dot(x, y):
+    if isinstance(x, _J) and isinstance(y, _J):
+        return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
+    if isinstance(x, _J):
+        return _J(dr.dot(x.v, y), [dr.dot(a, y) for a in x.d])
+    return _J(dr.dot(x, y.v), [dr.dot(x, b) for b in y.d])
+
+
+def _symv(A, x):
+    """Symmetric 3x3 (6 Floats, order xx yy zz xy xz yz) times an Array3."""
+    Array3 = type(x)
+    return Array3(A[0] * x.x + A[3] * x.y + A[4] * x.z,
+                  A[3] * x.x + A[1] * x.y + A[5] * x.z,
+                  A[4] * x.x + A[5] * x.y + A[2] * x.z)
+
+
+def _symv_j(A, x):
+    return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
+
+
+
+
+def reference_jet(patch, b1, b2, derivatives=True, newton_steps=None):
+    """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
+    weight from corner 3 to corner 1): same conventions as
+    :func:`sphere_patch.surface.surface_jet`. Returns ``(r, dr1, dr2)`` (None, None without
+    ``derivatives``).
+
+    Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a
+    polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x), so their coefficients are
+    computed once, as jets in b; the root search then works on scalars only."""
+    steps = _smooth.NEWTON_STEPS if newton_steps is None else newton_steps
+    dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
+    P, N = patch.p, patch.n
+    bv = [b1, b2, 1.0 - b1 - b2]
+    b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
+    g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2],
+           [db[0] * N[0] + db[1] * N[1] + db[2] * N[2] for db in dirs])
+
+    # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x, s = |x|^2 and
+    # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
+    corner = []
+    for i in range(3):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        c, a = P[j] - P[i], P[k] - P[i]
+        d = _J(bv[j] * c + bv[k] * a, [db[j] * c + db[k] * a for db in dirs])
+        Ig = _symv_j(patch.A[i], g)
+        ic = [_dot(d, _symv_j(patch.A[i], d)), 2.0 * _dot(d, Ig), _dot(g, Ig)]
+        nx = [_dot(d, N[i]), _dot(g, N[i])]
+        sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
+        T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
+        corner.append((d, ic, nx, sq, T, patch.H[i]))
+
+    # Edges: e opposite corner kk runs from corner i = kk+1 to j = kk+2; l(t) = l0 + l1 t;
+    # per end the rank-1 term rho (v.x)^2, v.x = v0 + v1 t.
+    edges = []
+    for kk in range(3):
+        i, j = (kk + 1) % 3, (kk + 2) % 3
+        e = P[j] - P[i]
+        inv = patch.inv_ee[kk]
+        ends = []
+        for end, m in ((0, i), (1, j)):
+            v = patch.v[kk][end]
+            ends.append((m, patch.rho[kk][end], [_dot(corner[m][0], v), _dot(g, v)]))
+        edges.append((_dot(corner[i][0], e) * inv, _dot(g, e) * inv, ends))
+
+    # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
+    u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
+    m = dr.maximum(dr.maximum(dr.abs(u[0].v), dr.abs(u[1].v)), dr.abs(u[2].v))
+    ok_m = m > 0
+    inv_m = dr.select(ok_m, 1.0 / dr.select(ok_m, m, 1.0), 0.0)
+    us = [x * inv_m for x in u]
+    sq_u = [x * x for x in us]
+    den = sq_u[0] + sq_u[1] + sq_u[2]
+    inv_den_v = dr.select(ok_m, 1.0 / dr.select(ok_m, den.v, 1.0), 0.0)
+    W = []
+    for kk in range(3):
+        # At a corner exactly all products vanish: the two edges at the corner share it
+        # (both edge functions vanish there with gradient -2 n), the opposite edge gets 0.
+        at_corner = (bv[kk] >= bv[(kk + 1) % 3]) & (bv[kk] >= bv[(kk + 2) % 3])
+        w_v = dr.select(ok_m, sq_u[kk].v * inv_den_v, dr.select(at_corner, 0.0, 0.5))
+        w_d = [dr.select(ok_m, (a - w_v * bb) * inv_den_v, 0.0)
+               for a, bb in zip(sq_u[kk].d, den.d)]
+        W.append(_J(w_v, w_d))
+
+    def q_end(m, rho, vx, t, order):
+        """Q of corner m with an edge's rank-1 term at value t: [Q, Q', (Q'')]."""
+        _, ic, nx, sq, T, H = corner[m]
+        v0, v1 = vx[0].v, vx[1].v
+        vt = v0 + v1 * t
+        num = [_poly([x.v for x in ic], t) + rho * vt * vt,
+               ic[1].v + 2.0 * ic[2].v * t + 2.0 * rho * v1 * vt,
+               2.0 * ic[2].v + 2.0 * rho * v1 * v1]
+        n0 = nx[0].v + nx[1].v * t
+        s = [_poly([x.v for x in sq], t), sq[1].v + 2.0 * sq[2].v * t, 2.0 * sq[2].v]
+        dn = [_poly([x.v for x in T], t), T[1].v + 2.0 * T[2].v * t, 2.0 * T[2].v]
+        ok = dn[0] > 1e-30 * s[0]
+        inv = dr.select(ok, 1.0 / dr.select(ok, dn[0], 1.0), 0.0)
+        k0 = dr.select(ok, num[0] * inv, H)
+        k1 = dr.select(ok, (num[1] - k0 * dn[1]) * inv, 0.0)
+        out = [k0 * s[0] - 2.0 * n0, k1 * s[0] + k0 * s[1] - 2.0 * nx[1].v]
+        if order > 1:
+            k2 = dr.select(ok, (num[2] - 2.0 * k1 * dn[1] - k0 * dn[2]) * inv, 0.0)
+            out.append(k2 * s[0] + 2.0 * k1 * s[1] + k0 * s[2])
+        return out
+
+    def F_val(t, order):
+        """[F, F', (F'')] at value t."""
+        F = [0.0] * (order + 1)
+        for kk, (l0, l1, ends) in enumerate(edges):
+            qi = q_end(*ends[0], t, order)
+            qj = q_end(*ends[1], t, order)
+            # the linear blend S(l) = l, S' = 1, S'' = 0
+            S, S1 = l0.v + l1.v * t, 1.0
+            L1 = l1.v
+            D = [y - x for x, y in zip(qi, qj)]
+            fe = [qi[0] + S * D[0], qi[1] + S1 * L1 * D[0] + S * D[1]]
+            if order > 1:
+                fe.append(qi[2] + 2.0 * S1 * L1 * D[1] + S * D[2])
+            F = [f + W[kk].v * x for f, x in zip(F, fe)]
+        return F
+
+    # First guess: the root nearest 0 of F's quadratic Taylor polynomial at t = 0 (exact when
+    # F is quadratic in t, as on a sphere), then Newton.
+    qc, qb, F2 = F_val(0.0, 2)
+    qa = 0.5 * F2
+    disc = dr.maximum(qb * qb - 4.0 * qa * qc, 0.0)
+    q = -0.5 * (qb + dr.select(qb >= 0, 1.0, -1.0) * dr.sqrt(disc))
+    ok_q = q != 0
+    t = dr.select(ok_q, qc / dr.select(ok_q, q, 1.0), 0.0)
+    Ftv = qb
+    for _ in range(steps):
+        Fv, Ftv = F_val(t, 1)
+        ok = Ftv != 0
+        t = t - dr.select(ok, Fv / dr.select(ok, Ftv, 1.0), 0.0)
+
+    p = P[0] + bv[1] * (P[1] - P[0]) + bv[2] * (P[2] - P[0])
+    r = p + t * g.v
+    if not derivatives:
+        return r, None, None
+
+    # dt/db = -(dF/db at fixed t) / (dF/dt). Q once more, as a jet in b at the root: the
+    # Newton loop above carries derivatives in t only (scalars, per step), this one
+    # derivatives in b only (once). One function for both would need jets of second order
+    # in (t, b) in every Newton step, for nothing the loop uses.
+    def q_jet(m, rho, vx, t):
+        _, ic, nx, sq, T, H = corner[m]
+        vt = vx[0] + vx[1] * t
+        num = _poly(ic, t) + vt * vt * rho
+        n0 = nx[0] + nx[1] * t
+        dn = _poly(T, t)
+        s = _poly(sq, t)
+        ok = dn.v > 1e-30 * s.v
+        kap = _jdiv(num, _J(dr.select(ok, dn.v, 1.0), dn.d))
+        kap = _J(dr.select(ok, kap.v, H), [dr.select(ok, x, 0.0) for x in kap.d])
+        return kap * s - 2.0 * n0
+
+    Fb = None
+    for kk, (l0, l1, ends) in enumerate(edges):
+        qi = q_jet(*ends[0], t)
+        qj = q_jet(*ends[1], t)
+        l = l0 + l1 * t
+        S, S1 = l.v, 1.0
+        term = W[kk] * (qi + _J(S, [S1 * x for x in l.d]) * (qj - qi))
+        Fb = term if Fb is None else Fb + term
+    # dF/dt from the last Newton step (t moved by less than the step's own size since).
+    ok = Ftv != 0
+    inv_ft = dr.select(ok, 1.0 / dr.select(ok, Ftv, 1.0), 0.0)
+    tangents = []
+    for mm, db in enumerate(dirs):
+        dt = -Fb.d[mm] * inv_ft
+        dp = db[0] * P[0] + db[1] * P[1] + db[2] * P[2]
+        tangents.append(dp + dt * g.v + t * g.d[mm])
+    return r, tangents[0], tangents[1]
+
