@@ -403,46 +403,71 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
                for a, bb in zip(sq_u[kk].d, den.d)]
         W.append(_J(w_v, w_d))
 
-    def q_end(m, rho, vx, t, order):
-        """Q of corner m with an edge's rank-1 term at value t: [Q, Q', (Q'')]."""
+    # Q of corner m with the rank-1 term of an edge end is Q_m + rho (v.x)^2 s / |x_t|^2
+    # (kappa = (x.II x + rho (v.x)^2) / |x_t|^2): the corner's own part Q_m and the ratio
+    # sigma = s / |x_t|^2 are shared by the two edges at the corner, only rho (v.x)^2 sigma is
+    # the end's. Where |x_t| vanishes (x along the normal) kappa is the mean curvature H.
+    def taylor(c, t, order):
+        """[c, c', (c'')] of the quadratic with value coefficients c at t (None: t = 0)."""
+        if t is None:
+            return [c[0], c[1], 2.0 * c[2]][:order + 1]
+        return [dr.fma(dr.fma(c[2], t, c[1]), t, c[0]), dr.fma(2.0 * c[2], t, c[1]),
+                2.0 * c[2]][:order + 1]
+
+    def corner_t(m, t, order):
+        """[Q_m, Q_m', (Q_m'')] and [sigma, sigma', (sigma'')] of corner m at value t."""
         ic, nx, sq, T, H = corner[m]
-        v0, v1 = vx[0].v, vx[1].v
-        vt = v0 + v1 * t
-        num = [_poly([x.v for x in ic], t) + rho * vt * vt,
-               ic[1].v + 2.0 * ic[2].v * t + 2.0 * rho * v1 * vt,
-               2.0 * ic[2].v + 2.0 * rho * v1 * v1]
-        n0 = nx[0].v + nx[1].v * t
-        s = [_poly([x.v for x in sq], t), sq[1].v + 2.0 * sq[2].v * t, 2.0 * sq[2].v]
-        dn = [_poly([x.v for x in T], t), T[1].v + 2.0 * T[2].v * t, 2.0 * T[2].v]
+        num = taylor([x.v for x in ic], t, order)
+        s = taylor([x.v for x in sq], t, order)
+        dn = taylor([x.v for x in T], t, order)
+        n0 = nx[0].v if t is None else dr.fma(nx[1].v, t, nx[0].v)
         ok = dn[0] > 1e-30 * s[0]
         inv = dr.select(ok, 1.0 / dr.select(ok, dn[0], 1.0), 0.0)
         k0 = dr.select(ok, num[0] * inv, H)
-        k1 = dr.select(ok, (num[1] - k0 * dn[1]) * inv, 0.0)
-        out = [k0 * s[0] - 2.0 * n0, k1 * s[0] + k0 * s[1] - 2.0 * nx[1].v]
+        g0 = s[0] * inv
+        k1 = (num[1] - k0 * dn[1]) * inv
+        g1 = (s[1] - g0 * dn[1]) * inv
+        Q = [k0 * s[0] - 2.0 * n0, k1 * s[0] + k0 * s[1] - 2.0 * nx[1].v]
+        sig = [g0, g1]
         if order > 1:
-            k2 = dr.select(ok, (num[2] - 2.0 * k1 * dn[1] - k0 * dn[2]) * inv, 0.0)
-            out.append(k2 * s[0] + 2.0 * k1 * s[1] + k0 * s[2])
+            k2 = (num[2] - 2.0 * k1 * dn[1] - k0 * dn[2]) * inv
+            Q.append(k2 * s[0] + 2.0 * k1 * s[1] + k0 * s[2])
+            sig.append((s[2] - 2.0 * g1 * dn[1] - g0 * dn[2]) * inv)
+        return Q, sig
+
+    def q_end(Qs, rho, vx, t, order):
+        """[Q, Q', (Q'')] of a corner (its ``corner_t``) with an edge end's rank-1 term."""
+        Q, g = Qs
+        v0, v1 = vx[0].v, vx[1].v
+        vt = v0 if t is None else dr.fma(v1, t, v0)
+        a = rho * vt
+        out = [dr.fma(a * vt, g[0], Q[0]), dr.fma(a, dr.fma(2.0 * v1, g[0], vt * g[1]), Q[1])]
+        if order > 1:
+            out.append(Q[2] + rho * (2.0 * v1 * dr.fma(v1, g[0], 2.0 * vt * g[1])
+                                     + vt * vt * g[2]))
         return out
 
     def F_val(t, order):
-        """[F, F', (F'')] at value t."""
+        """[F, F', (F'')] at value t (None: t = 0)."""
+        Qs = [corner_t(m, t, order) for m in range(3)]
         F = [0.0] * (order + 1)
         for kk, (l0, l1, ends) in enumerate(edges):
-            qi = q_end(*ends[0], t, order)
-            qj = q_end(*ends[1], t, order)
+            (mi, rho_i, vx_i), (mj, rho_j, vx_j) = ends
+            qi = q_end(Qs[mi], rho_i, vx_i, t, order)
+            qj = q_end(Qs[mj], rho_j, vx_j, t, order)
             # the linear blend S(l) = l, S' = 1, S'' = 0
-            S, S1 = l0.v + l1.v * t, 1.0
+            S = l0.v if t is None else dr.fma(l1.v, t, l0.v)
             L1 = l1.v
             D = [y - x for x, y in zip(qi, qj)]
-            fe = [qi[0] + S * D[0], qi[1] + S1 * L1 * D[0] + S * D[1]]
+            fe = [qi[0] + S * D[0], qi[1] + L1 * D[0] + S * D[1]]
             if order > 1:
-                fe.append(qi[2] + 2.0 * S1 * L1 * D[1] + S * D[2])
+                fe.append(qi[2] + 2.0 * L1 * D[1] + S * D[2])
             F = [f + W[kk].v * x for f, x in zip(F, fe)]
         return F
 
     # First guess: the root nearest 0 of F's quadratic Taylor polynomial at t = 0 (exact when
     # F is quadratic in t, as on a sphere), then Newton.
-    qc, qb, F2 = F_val(0.0, 2)
+    qc, qb, F2 = F_val(None, 2)
     qa = 0.5 * F2
     disc = dr.maximum(qb * qb - 4.0 * qa * qc, 0.0)
     q = -0.5 * (qb + dr.select(qb >= 0, 1.0, -1.0) * dr.sqrt(disc))
@@ -463,25 +488,25 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     # Newton loop above carries derivatives in t only (scalars, per step), this one
     # derivatives in b only (once). One function for both would need jets of second order
     # in (t, b) in every Newton step, for nothing the loop uses.
-    def q_jet(m, rho, vx, t):
+    def corner_jet(m, t):
+        """Q_m and sigma of corner m (see ``corner_t``) as jets in b at value t."""
         ic, nx, sq, T, H = corner[m]
-        vt = vx[0] + vx[1] * t
-        num = _poly(ic, t) + vt * vt * rho
-        n0 = nx[0] + nx[1] * t
-        dn = _poly(T, t)
-        s = _poly(sq, t)
+        num, s, dn = _poly(ic, t), _poly(sq, t), _poly(T, t)
         ok = dn.v > 1e-30 * s.v
-        kap = _jdiv(num, _J(dr.select(ok, dn.v, 1.0), dn.d))
-        kap = _J(dr.select(ok, kap.v, H), [dr.select(ok, x, 0.0) for x in kap.d])
-        return kap * s - 2.0 * n0
+        inv = dr.select(ok, 1.0 / dr.select(ok, dn.v, 1.0), 0.0)
+        q = num.v * inv
+        kap = _J(dr.select(ok, q, H), [(x - q * y) * inv for x, y in zip(num.d, dn.d)])
+        g0 = s.v * inv
+        sig = _J(g0, [(x - g0 * y) * inv for x, y in zip(s.d, dn.d)])
+        return kap * s - 2.0 * (nx[0] + nx[1] * t), sig
 
+    Qj = [corner_jet(m, t) for m in range(3)]
     Fb = None
     for kk, (l0, l1, ends) in enumerate(edges):
-        qi = q_jet(*ends[0], t)
-        qj = q_jet(*ends[1], t)
+        vt = [vx[0] + vx[1] * t for _, _, vx in ends]
+        qi, qj = [Qj[m][0] + x * x * Qj[m][1] * rho for (m, rho, _), x in zip(ends, vt)]
         l = l0 + l1 * t
-        S, S1 = l.v, 1.0
-        term = W[kk] * (qi + _J(S, [S1 * x for x in l.d]) * (qj - qi))
+        term = W[kk] * (qi + l * (qj - qi))
         Fb = term if Fb is None else Fb + term
     # dF/dt from the last Newton step (t moved by less than the step's own size since).
     ok = Ftv != 0
