@@ -148,14 +148,31 @@ def vertex_quadrics(vertices, faces, normals, valid=None):
 CONSTANT_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
 
 #: Field names of the per-face table that the evaluation reads (:class:`SmoothTable`), in
-#: storage order: p, n, H, rho as above; and the polynomials in (b1, b2) (b3 = 1 - b1 - b2)
-#: that :func:`smooth_constants` implies along the guide line (:func:`polynomial_table`):
-#: quad (F, 3, 5, 6), per corner the quadratics x.II x = ic0 + ic1 t + ic2 t^2 and
-#: |x|^2 = s0 + s1 t + g.g t^2 (order ic0 ic1 ic2 s0 s1), coefficients of
-#: 1 b1 b2 b1^2 b1b2 b2^2; gg (F, 6), g.g; lin (F, 3, 2, 3), per corner n.x = nx0 + nx1 t,
-#: coefficients of 1 b1 b2; edge (F, 3, 6, 3), per edge l = l0 + l1 t and per end
-#: v.x = v0 + v1 t (order l0 l1 v0 v1 of the first end, v0 v1 of the second).
+#: storage order: p, n, H, rho as in :data:`CONSTANT_FIELDS`; and the polynomials in the
+#: barycentrics (b1, b2, b3) that these constants imply along the guide line
+#: ``x = d_i + t g``, ``d_i = p - p_i`` (:func:`polynomial_table`), as coefficients of the
+#: monomials :data:`QUAD_MONOMIALS` and b1 b2 b3 that can be nonzero (d_i involves only the
+#: two other corners' b: :func:`_monomials`): quad (F, 3, 22), per corner
+#: x.II x = ic0 + ic1 t + ic2 t^2 and |x|^2 = s0 + s1 t + g.g t^2 (ic0 3, ic1 5, ic2 6, s0 3,
+#: s1 5 coefficients); gg (F, 6), g.g; lin (F, 3, 5), per corner n.x = nx0 + nx1 t (2, 3);
+#: edge (F, 3, 15), per edge l = l0 + l1 t (2, 3) and per end v.x = v0 + v1 t (2, 3 each).
 TABLE_FIELDS = ("p", "n", "H", "rho", "quad", "gg", "lin", "edge")
+
+#: The quadratic monomials b_m b_n of the table's polynomials, in storage order.
+QUAD_MONOMIALS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def _monomials(i):
+    """Which monomials the polynomials of corner i can hold (indices into QUAD_MONOMIALS, or
+    into b1 b2 b3): d_i = b_j (p_j - p_i) + b_k (p_k - p_i) is exactly zero at corner i, so
+    terms in d_i only hold products with b_j or b_k. Kept homogeneous (no b3 = 1 - b1 - b2
+    expansion), so that nothing cancels near the corner: the expanded form's constant and
+    linear terms would cancel to rounding of |p_j - p_i|^2 there, where d_i.II d_i is
+    second order in the distance to the corner (and |x_t|^2 divides by it)."""
+    jk = {(i + 1) % 3, (i + 2) % 3}
+    dd = [q for q, (m, n) in enumerate(QUAD_MONOMIALS) if m in jk and n in jk]
+    dg = [q for q, (m, n) in enumerate(QUAD_MONOMIALS) if m in jk or n in jk]
+    return {"dd": dd, "dg": dg, "gg": list(range(6)), "d": sorted(jk), "g": [0, 1, 2]}
 
 
 def smooth_constants(vertices, faces, normals, valid=None):
@@ -199,62 +216,53 @@ def smooth_constants(vertices, faces, normals, valid=None):
     return {"p": p, "n": n, "A": Af, "H": Hf, "inv_ee": inv_ee, "rho": rho, "v": vdir}
 
 
-def _affine(X):
-    """Corner values X (F, 3, ...) of a quantity linear in b as coefficients of 1, b1, b2
-    (b3 = 1 - b1 - b2): (F, 3, ...)."""
-    return np.stack([X[:, 2], X[:, 0] - X[:, 2], X[:, 1] - X[:, 2]], axis=1)
-
-
 def _quadratic(X, Y, A=None):
-    """``X.A Y`` (A symmetric (F, 3, 3), identity when None) of two 3-vectors affine in b,
-    given as coefficients X, Y (F, 3, 3) of 1, b1, b2: its coefficients (F, 6) of
-    1 b1 b2 b1^2 b1b2 b2^2."""
+    """``X.A Y`` (A symmetric (F, 3, 3), identity when None) of two 3-vectors linear in b,
+    X = sum_m b_m X_m (X, Y: (F, 3, 3), row m the coefficient of b_m): its coefficients
+    (F, 6) of the monomials QUAD_MONOMIALS."""
     AY = Y if A is None else np.einsum("fkl,fbl->fbk", A, Y)
-    G = np.einsum("fak,fbk->fab", X, AY)                 # G_ab = X_a . A Y_b
-    return np.stack([G[:, 0, 0], G[:, 0, 1] + G[:, 1, 0], G[:, 0, 2] + G[:, 2, 0],
-                     G[:, 1, 1], G[:, 1, 2] + G[:, 2, 1], G[:, 2, 2]], axis=1)
+    G = np.einsum("fak,fbk->fab", X, AY)                 # G_mn = X_m . A Y_n
+    return np.stack([G[:, m, n] if m == n else G[:, m, n] + G[:, n, m]
+                     for m, n in QUAD_MONOMIALS], axis=1)
 
 
 def polynomial_table(c):
     """The table the evaluation reads (:data:`TABLE_FIELDS`) from the constants ``c`` of
     :func:`smooth_constants`: every ingredient of the corner and edge functions along the
     guide line ``x = p - p_i + t g`` is a polynomial in t whose coefficients are polynomials
-    of degree at most 2 in (b1, b2) that do not depend on the point; they are expanded here,
-    once, in float64, so the kernel evaluates a few products of b per coefficient instead of
-    the 3x3 forms (the same surface: only the order of the float operations changes)."""
+    of degree at most 2 in b that do not depend on the point; they are expanded here, once,
+    in float64, so the kernel evaluates a few products of b per coefficient instead of the
+    3x3 forms (the same surface: only the order of the float operations changes)."""
     p, n = c["p"], c["n"]
     F = len(p)
     II = np.zeros((F, 3, 3, 3))
     for s_, (r, cc) in enumerate(_SYM):
         II[:, :, r, cc] = c["A"][:, :, s_]
         II[:, :, cc, r] = c["A"][:, :, s_]
-    g = _affine(n)                                        # g = b.n (F, 3 coeff, 3 xyz)
-    quad = np.zeros((F, 3, 5, 6))
-    lin = np.zeros((F, 3, 2, 3))
-    d = []
+    quad = np.zeros((F, 3, 22))
+    lin = np.zeros((F, 3, 5))
+    d = [p - p[:, i:i + 1] for i in range(3)]            # d_i = sum_m b_m (p_m - p_i)
     for i in range(3):
-        di = _affine(p - p[:, i:i + 1])                   # d_i = p - p_i
-        d.append(di)
-        A = II[:, i]
-        quad[:, i, 0] = _quadratic(di, di, A)
-        quad[:, i, 1] = 2.0 * _quadratic(di, g, A)
-        quad[:, i, 2] = _quadratic(g, g, A)
-        quad[:, i, 3] = _quadratic(di, di)
-        quad[:, i, 4] = 2.0 * _quadratic(di, g)
-        lin[:, i, 0] = np.einsum("fak,fk->fa", di, n[:, i])
-        lin[:, i, 1] = np.einsum("fak,fk->fa", g, n[:, i])
-    edge = np.zeros((F, 3, 6, 3))
+        mono, A = _monomials(i), II[:, i]
+        quad[:, i] = np.concatenate([
+            _quadratic(d[i], d[i], A)[:, mono["dd"]], 2.0 * _quadratic(d[i], n, A)[:, mono["dg"]],
+            _quadratic(n, n, A), _quadratic(d[i], d[i])[:, mono["dd"]],
+            2.0 * _quadratic(d[i], n)[:, mono["dg"]]], axis=1)
+        lin[:, i] = np.concatenate([np.einsum("fmk,fk->fm", d[i], n[:, i])[:, mono["d"]],
+                                    np.einsum("fmk,fk->fm", n, n[:, i])], axis=1)
+    edge = np.zeros((F, 3, 15))
     for kk in range(3):
         i, j = (kk + 1) % 3, (kk + 2) % 3
         e = (p[:, j] - p[:, i]) * c["inv_ee"][:, kk, None]
-        edge[:, kk, 0] = np.einsum("fak,fk->fa", d[i], e)
-        edge[:, kk, 1] = np.einsum("fak,fk->fa", g, e)
+        parts = [np.einsum("fmk,fk->fm", d[i], e)[:, _monomials(i)["d"]],
+                 np.einsum("fmk,fk->fm", n, e)]
         for end, m in ((0, i), (1, j)):
             v = c["v"][:, kk, end]
-            edge[:, kk, 2 + 2 * end] = np.einsum("fak,fk->fa", d[m], v)
-            edge[:, kk, 3 + 2 * end] = np.einsum("fak,fk->fa", g, v)
+            parts += [np.einsum("fmk,fk->fm", d[m], v)[:, _monomials(m)["d"]],
+                      np.einsum("fmk,fk->fm", n, v)]
+        edge[:, kk] = np.concatenate(parts, axis=1)
     return {"p": p, "n": n, "H": c["H"], "rho": c["rho"], "quad": quad,
-            "gg": _quadratic(g, g), "lin": lin, "edge": edge}
+            "gg": _quadratic(n, n), "lin": lin, "edge": edge}
 
 
 def smooth_table(vertices, faces, normals, valid=None):
@@ -320,21 +328,38 @@ def _poly(c, t):
     return out
 
 
-def _quad_jet(c, mono, derivatives):
-    """A quadratic in (b1, b2) with coefficients c (order 1 b1 b2 b1^2 b1b2 b2^2) as a jet;
-    ``mono`` = (b1, b2, b1^2, b1 b2, b2^2, 2 b1, 2 b2)."""
-    b1, b2, b11, b12, b22, b1x2, b2x2 = mono
-    v = dr.fma(c[5], b22, dr.fma(c[4], b12, dr.fma(c[3], b11,
-                                                   dr.fma(c[2], b2, dr.fma(c[1], b1, c[0])))))
+def _monomial_jets(b1, b2, b3, derivatives):
+    """The monomials b1 b2 b3 and QUAD_MONOMIALS as jets; a None derivative is zero (the
+    d/db1 direction is (1, 0, -1), d/db2 is (0, 1, -1))."""
     if not derivatives:
-        return _J(v, [])
-    return _J(v, [dr.fma(c[4], b2, dr.fma(c[3], b1x2, c[1])),
-                  dr.fma(c[5], b2x2, dr.fma(c[4], b1, c[2]))])
+        return ([_J(x, []) for x in (b1, b2, b3)],
+                [_J(x, []) for x in (b1 * b1, b2 * b2, b3 * b3, b1 * b2, b1 * b3, b2 * b3)])
+    one = [_J(b1, [1.0, None]), _J(b2, [None, 1.0]), _J(b3, [-1.0, -1.0])]
+    two = [_J(b1 * b1, [2.0 * b1, None]), _J(b2 * b2, [None, 2.0 * b2]),
+           _J(b3 * b3, [-2.0 * b3, -2.0 * b3]), _J(b1 * b2, [b2, b1]),
+           _J(b1 * b3, [b3 - b1, -b1]), _J(b2 * b3, [-b2, b3 - b2])]
+    return one, two
 
 
-def _lin_jet(c, b1, b2, derivatives):
-    """A linear function of (b1, b2), coefficients c (order 1 b1 b2), as a jet."""
-    return _J(dr.fma(c[2], b2, dr.fma(c[1], b1, c[0])), [c[1], c[2]] if derivatives else [])
+def _poly_b(c, mono):
+    """sum_k c_k mono_k as a jet (c: Floats, mono: monomial jets with None for zero)."""
+    v = c[0] * mono[0].v
+    for x, m in zip(c[1:], mono[1:]):
+        v = dr.fma(x, m.v, v)
+    d = []
+    for a in range(len(mono[0].d)):
+        acc = None
+        for x, m in zip(c, mono):
+            g = m.d[a]
+            if g is None:
+                continue
+            if isinstance(g, float):
+                term = x if g == 1.0 else -x if g == -1.0 else g * x
+                acc = term if acc is None else acc + term
+            else:
+                acc = x * g if acc is None else dr.fma(x, g, acc)
+        d.append(0.0 if acc is None else acc)
+    return _J(v, d)
 
 
 def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
@@ -357,20 +382,19 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
         dirs = []
         g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [])
     b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
-    # The monomials of the table's quadratics in (b1, b2), shared by all of them.
-    mono = (b1, b2, b1 * b1, b1 * b2, b2 * b2, 2.0 * b1, 2.0 * b2)
-    quad = lambda c: _quad_jet(c, mono, derivatives)
-    lin = lambda c: _lin_jet(c, b1, b2, derivatives)
+    # The monomials of the table's polynomials, shared by all of them.
+    one, two = _monomial_jets(b1, b2, bv[2], derivatives)
 
     # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x, s = |x|^2 and
     # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i (polynomial_table).
-    gg = quad(patch.gg)
+    gg = _poly_b(patch.gg, two)
     corner = []
     for i in range(3):
-        qc, lc = patch.quad[i], patch.lin[i]
-        ic = [quad(qc[0]), quad(qc[1]), quad(qc[2])]
-        nx = [lin(lc[0]), lin(lc[1])]
-        sq = [quad(qc[3]), quad(qc[4]), gg]
+        qc, lc, mono = patch.quad[i], patch.lin[i], _monomials(i)
+        dd, dg = [two[q] for q in mono["dd"]], [two[q] for q in mono["dg"]]
+        ic = [_poly_b(qc[0:3], dd), _poly_b(qc[3:8], dg), _poly_b(qc[8:14], two)]
+        sq = [_poly_b(qc[14:17], dd), _poly_b(qc[17:22], dg), gg]
+        nx = [_poly_b(lc[0:2], [one[m] for m in mono["d"]]), _poly_b(lc[2:5], one)]
         T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
         corner.append((ic, nx, sq, T, patch.H[i]))
 
@@ -380,9 +404,10 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     for kk in range(3):
         i, j = (kk + 1) % 3, (kk + 2) % 3
         ec = patch.edge[kk]
-        ends = [(i, patch.rho[kk][0], [lin(ec[2]), lin(ec[3])]),
-                (j, patch.rho[kk][1], [lin(ec[4]), lin(ec[5])])]
-        edges.append((lin(ec[0]), lin(ec[1]), ends))
+        di, dj = [one[m] for m in _monomials(i)["d"]], [one[m] for m in _monomials(j)["d"]]
+        ends = [(i, patch.rho[kk][0], [_poly_b(ec[5:7], di), _poly_b(ec[7:10], one)]),
+                (j, patch.rho[kk][1], [_poly_b(ec[10:12], dj), _poly_b(ec[12:15], one)])]
+        edges.append((_poly_b(ec[0:2], di), _poly_b(ec[2:5], one), ends))
 
     # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
     u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
@@ -530,10 +555,10 @@ class SmoothPatch:
     n: list[dr.ArrayBase]             # 3 Array3
     H: list[dr.ArrayBase]             # 3 Float
     rho: list[list[dr.ArrayBase]]     # [edge][end] Float
-    quad: list[list[list[dr.ArrayBase]]]  # [corner][ic0 ic1 ic2 s0 s1][6] Float
+    quad: list[list[dr.ArrayBase]]    # [corner][22] Float: ic0 ic1 ic2 s0 s1
     gg: list[dr.ArrayBase]            # [6] Float
-    lin: list[list[list[dr.ArrayBase]]]   # [corner][nx0 nx1][3] Float
-    edge: list[list[list[dr.ArrayBase]]]  # [edge][l0 l1 v0 v1 v0 v1][3] Float
+    lin: list[list[dr.ArrayBase]]     # [corner][5] Float: nx0 nx1
+    edge: list[list[dr.ArrayBase]]    # [edge][15] Float: l0 l1, v0 v1 per end
 
     def jet(self, b1, b2, derivatives=True):
         """``(r, dr/db1, dr/db2)``; see :func:`smooth_jet`."""
@@ -558,15 +583,14 @@ class SmoothTable:
         Float = type(self.rows.data)
         _, Array3, _, _ = _surface.array_types(Float)
         p, n, H, rho, quad, gg, lin, edge = _surface.split_values(
-            self.rows.fetch(face, active), 9, 9, 3, 6, 90, 6, 18, 54)
+            self.rows.fetch(face, active), 9, 9, 3, 6, 66, 6, 15, 45)
         vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
         return SmoothPatch(
             p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)], H=H,
             rho=[rho[2 * i:2 * i + 2] for i in range(3)],
-            quad=[[quad[30 * i + 6 * k:30 * i + 6 * k + 6] for k in range(5)] for i in range(3)],
-            gg=gg,
-            lin=[[lin[6 * i + 3 * k:6 * i + 3 * k + 3] for k in range(2)] for i in range(3)],
-            edge=[[edge[18 * i + 3 * k:18 * i + 3 * k + 3] for k in range(6)] for i in range(3)])
+            quad=[quad[22 * i:22 * i + 22] for i in range(3)], gg=gg,
+            lin=[lin[5 * i:5 * i + 5] for i in range(3)],
+            edge=[edge[15 * i:15 * i + 15] for i in range(3)])
 
 
 _surface.CONSTRUCTIONS[METHOD_NAME] = (smooth_table, SmoothTable)

@@ -30,6 +30,9 @@ class ReferencePatch:
         self.rho = [[Float(c["rho"][:, k, e]) for e in range(2)] for k in range(3)]
         self.v = [[vec(c["v"][:, k, e]) for e in range(2)] for k in range(3)]
 
+    def jet(self, b1, b2, derivatives=True):
+        return reference_jet(self, b1, b2, derivatives)
+
 
 def _dot(x, y):
     if isinstance(x, _J) and isinstance(y, _J):
@@ -49,8 +52,6 @@ def _symv(A, x):
 
 def _symv_j(A, x):
     return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
-
-
 
 
 def reference_jet(patch, b1, b2, derivatives=True, newton_steps=None):
