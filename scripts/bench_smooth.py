@@ -1,6 +1,8 @@
 """Evaluation cost of the surface constructions: points per second of ``PatchMesh.evaluate``
 (the point only) and ``PatchMesh.normal`` (point and analytic tangents) on spot.obj, for
-``paper`` and ``smooth``, same random sample points, float64 on the LLVM backend.
+``paper`` and ``smooth``, same random sample points, float64 (or --float32) on the LLVM
+backend; and ``smooth`` as it was evaluated before the per-face polynomial table
+(``tests/smooth_reference.py``: the same surface from the 3D vertex forms), in the same process.
 
 The Dr.Jit kernel is timed directly (gather + jet + dr.eval), best of --repeat runs after a
 warm-up, so JIT compilation and the NumPy conversions are excluded. Not a test.
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -21,13 +24,12 @@ import sphere_patch as sp
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def bench(mesh, face, bary, derivatives, repeat, Float):
+def bench(table, face, bary, derivatives, repeat, Float):
     import drjit as dr
 
     from sphere_patch.surface import array_types
 
     _, _, UInt32, _ = array_types(Float)
-    table = mesh.dr_table(Float)
     f = UInt32(face.astype(np.uint32))
     b1, b2 = Float(bary[:, 0]), Float(bary[:, 1])
     dr.eval(f, b1, b2)
@@ -57,16 +59,24 @@ def main():
     bary = rng.dirichlet([1.0, 1.0, 1.0], args.points)
     print(f"{args.mesh}: {base.face_count} faces, {args.points} points, "
           f"{'float32' if args.float32 else 'float64'}, LLVM, {dr.thread_count()} threads")
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    from smooth_reference import ReferenceTable
+
+    prep = base.prepared
+    tables = {m: sp.PatchMesh(None, None, method=m, _prepared=prep).dr_table(Float)
+              for m in ("paper", "smooth")}
+    tables["smooth-before"] = ReferenceTable(
+        sp.smooth.smooth_constants(prep.vertices, prep.faces, prep.normals, prep.valid), Float)
     rates = {}
-    for method in ("paper", "smooth"):
-        mesh = sp.PatchMesh(None, None, method=method, _prepared=base.prepared)
+    for method, table in tables.items():
         for deriv in (False, True):
-            rates[method, deriv] = bench(mesh, face, bary, deriv, args.repeat, Float)
-            print(f"  {method:7s} {'point + tangents' if deriv else 'point only':17s} "
+            rates[method, deriv] = bench(table, face, bary, deriv, args.repeat, Float)
+            print(f"  {method:13s} {'point + tangents' if deriv else 'point only':17s} "
                   f"{rates[method, deriv] / 1e6:8.2f} M points/s")
-    for deriv in (False, True):
-        print(f"  smooth / paper cost ({'point + tangents' if deriv else 'point only'}): "
-              f"{rates['paper', deriv] / rates['smooth', deriv]:.2f}x")
+    for method in ("smooth", "smooth-before"):
+        for deriv in (False, True):
+            print(f"  {method} / paper cost ({'point + tangents' if deriv else 'point only'}): "
+                  f"{rates['paper', deriv] / rates[method, deriv]:.2f}x")
 
 
 if __name__ == "__main__":

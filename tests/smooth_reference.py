@@ -9,26 +9,33 @@ import drjit as dr
 
 import sphere_patch.smooth as _smooth
 from sphere_patch.smooth import _J, _jdiv, _poly
-from sphere_patch.surface import array_types
+from sphere_patch.smooth import CONSTANT_FIELDS
+from sphere_patch.surface import PackedRows, array_types, split_values
+
+
+class ReferenceTable:
+    """The 3D constants (:data:`sphere_patch.smooth.CONSTANT_FIELDS`) packed one row per face,
+    as the package's table was before the polynomial table; :meth:`fetch` gathers them."""
+
+    def __init__(self, constants, Float):
+        self.rows = PackedRows.from_blocks([constants[k] for k in CONSTANT_FIELDS], Float)
+
+    def fetch(self, face, active=True):
+        _, Array3, _, _ = array_types(type(self.rows.data))
+        p, n, A, H, inv_ee, rho, v = split_values(self.rows.fetch(face, active),
+                                                  9, 9, 18, 3, 3, 6, 18)
+        vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
+        return ReferencePatch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
+                              A=[A[6 * i:6 * i + 6] for i in range(3)], H=H, inv_ee=inv_ee,
+                              rho=[rho[2 * i:2 * i + 2] for i in range(3)],
+                              v=[[vec(v, 2 * i + e) for e in range(2)] for i in range(3)])
 
 
 class ReferencePatch:
-    """The 3D constants of one patch per lane, as Dr.Jit arrays (fields of
-    :data:`sphere_patch.smooth.CONSTANT_FIELDS`)."""
+    """The 3D constants of one patch per lane, as Dr.Jit arrays."""
 
-    def __init__(self, c, face, Float):
-        import numpy as np
-
-        _, Array3, _, _ = array_types(Float)
-        c = {k: np.asarray(v, np.float64)[face] for k, v in c.items()}
-        vec = lambda x: Array3(Float(x[:, 0]), Float(x[:, 1]), Float(x[:, 2]))
-        self.p = [vec(c["p"][:, i]) for i in range(3)]
-        self.n = [vec(c["n"][:, i]) for i in range(3)]
-        self.A = [[Float(c["A"][:, i, s]) for s in range(6)] for i in range(3)]
-        self.H = [Float(c["H"][:, i]) for i in range(3)]
-        self.inv_ee = [Float(c["inv_ee"][:, i]) for i in range(3)]
-        self.rho = [[Float(c["rho"][:, k, e]) for e in range(2)] for k in range(3)]
-        self.v = [[vec(c["v"][:, k, e]) for e in range(2)] for k in range(3)]
+    def __init__(self, **fields):
+        self.__dict__.update(fields)
 
     def jet(self, b1, b2, derivatives=True):
         return reference_jet(self, b1, b2, derivatives)

@@ -12,7 +12,7 @@ from sphere_patch import creases, smooth
 from sphere_patch.surface import array_types
 
 from conftest import mesh_path
-from smooth_reference import ReferencePatch
+from smooth_reference import ReferenceTable
 
 Float = dr.llvm.Float64
 _, _, UInt32, _ = array_types(Float)
@@ -44,7 +44,7 @@ def samples(face_count, rng, count=4000):
 def jets(table, reference, face, bary, derivatives):
     f = UInt32(face.astype(np.uint32))
     b1, b2 = Float(bary[:, 0]), Float(bary[:, 1])
-    patch = table.fetch(f)
+    patch, reference = table.fetch(f), reference.fetch(f)
     if isinstance(patch, creases.SharpPatch):
         ref = creases.SharpPatch(reference, table.sharp.fetch(f))
     else:
@@ -71,7 +71,7 @@ def test_table_evaluation_is_the_reference_formula(name, crease):
     face, bary = samples(m.face_count, np.random.default_rng(7))
     table = m.dr_table(Float)
     diag = np.linalg.norm(np.ptp(prep.vertices, axis=0))
-    (r, t1, t2), (R, T1, T2) = jets(table, ReferencePatch(constants, face, Float), face, bary,
+    (r, t1, t2), (R, T1, T2) = jets(table, ReferenceTable(constants, Float), face, bary,
                                     True)
     assert np.abs(r - R).max() <= REL * diag
     for a, b in ((t1, T1), (t2, T2)):
@@ -79,6 +79,6 @@ def test_table_evaluation_is_the_reference_formula(name, crease):
     nn, NN = unit(np.cross(t1, t2)), unit(np.cross(T1, T2))
     assert np.linalg.norm(nn - NN, axis=1).max() <= REL
     # the point-only path takes the same root
-    (r0,), (R0,) = jets(table, ReferencePatch(constants, face, Float), face, bary, False)
+    (r0,), (R0,) = jets(table, ReferenceTable(constants, Float), face, bary, False)
     assert np.abs(r0 - R0).max() <= REL * diag
     assert np.abs(r0 - r).max() <= REL * diag
