@@ -7,7 +7,7 @@ backend; and ``smooth`` as it was evaluated before the per-face polynomial table
 The Dr.Jit kernel is timed directly (gather + jet + dr.eval), best of --repeat runs after a
 warm-up, so JIT compilation and the NumPy conversions are excluded. Not a test.
 
-    .venv/bin/python scripts/bench_smooth.py [--points 1000000] [--repeat 5]
+    .venv/bin/python scripts/bench_smooth.py [--points 1000000] [--repeat 5] [--float32] [--cpu-time]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import sphere_patch as sp
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def bench(table, face, bary, derivatives, repeat, Float):
+def bench(table, face, bary, derivatives, repeat, Float, clock=time.perf_counter):
     import drjit as dr
 
     from sphere_patch.surface import array_types
@@ -35,11 +35,11 @@ def bench(table, face, bary, derivatives, repeat, Float):
     dr.eval(f, b1, b2)
     best = np.inf
     for _ in range(repeat + 1):
-        t0 = time.perf_counter()
+        t0 = clock()
         r, t1, t2 = table.fetch(f).jet(b1, b2, derivatives=derivatives)
         dr.eval(r, t1, t2) if derivatives else dr.eval(r)
         dr.sync_thread()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return len(face) / best
 
 
@@ -51,6 +51,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mesh", default=os.path.join(ROOT, "scenes", "meshes", "spot.obj"))
     ap.add_argument("--float32", action="store_true", help="float32 instead of float64")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="points per second of the process's CPU time (all threads), which a "
+                         "machine shared with other jobs disturbs less than wall time")
     args = ap.parse_args()
     Float = dr.llvm.Float if args.float32 else dr.llvm.Float64
     rng = np.random.default_rng(0)
@@ -58,7 +61,8 @@ def main():
     face = rng.integers(0, base.face_count, args.points)
     bary = rng.dirichlet([1.0, 1.0, 1.0], args.points)
     print(f"{args.mesh}: {base.face_count} faces, {args.points} points, "
-          f"{'float32' if args.float32 else 'float64'}, LLVM, {dr.thread_count()} threads")
+          f"{'float32' if args.float32 else 'float64'}, LLVM, {dr.thread_count()} threads, "
+          f"{'CPU' if args.cpu_time else 'wall'} time")
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from smooth_reference import ReferenceTable
 
@@ -70,7 +74,8 @@ def main():
     rates = {}
     for method, table in tables.items():
         for deriv in (False, True):
-            rates[method, deriv] = bench(table, face, bary, deriv, args.repeat, Float)
+            rates[method, deriv] = bench(table, face, bary, deriv, args.repeat, Float,
+                                         time.process_time if args.cpu_time else time.perf_counter)
             print(f"  {method:13s} {'point + tangents' if deriv else 'point only':17s} "
                   f"{rates[method, deriv] / 1e6:8.2f} M points/s")
     for method in ("smooth", "smooth-before"):

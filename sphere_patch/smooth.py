@@ -148,23 +148,21 @@ def vertex_quadrics(vertices, faces, normals, valid=None):
 CONSTANT_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
 
 #: Field names of the per-face table that the evaluation reads (:class:`SmoothTable`), in
-#: storage order: p, n, H, rho as in :data:`CONSTANT_FIELDS`; and the polynomials in the
-#: barycentrics (b1, b2, b3) that these constants imply along the guide line
-#: ``x = d_i + t g``, ``d_i = p - p_i`` (:func:`polynomial_table`), as coefficients of the
-#: monomials :data:`QUAD_MONOMIALS` and b1 b2 b3 that can be nonzero (d_i involves only the
-#: two other corners' b: :func:`_monomials`): quad (F, 3, 22), per corner
-#: x.II x = ic0 + ic1 t + ic2 t^2 and |x|^2 = s0 + s1 t + g.g t^2 (ic0 3, ic1 5, ic2 6, s0 3,
-#: s1 5 coefficients); gg (F, 6), g.g; lin (F, 3, 5), per corner n.x = nx0 + nx1 t (2, 3);
-#: edge (F, 3, 15), per edge l = l0 + l1 t (2, 3) and per end v.x = v0 + v1 t (2, 3 each).
-TABLE_FIELDS = ("p", "n", "H", "rho", "quad", "gg", "lin", "edge")
+#: storage order: those of :data:`CONSTANT_FIELDS` with the vertex forms A replaced by ic
+#: (F, 3, 14), per corner the quadratic form along the guide line ``x = d_i + t g``,
+#: ``d_i = p - p_i``: ``x.II_i x = ic0 + ic1 t + ic2 t^2``, each a quadratic in the
+#: barycentrics (b1, b2, b3), as coefficients of the monomials of :data:`QUAD_MONOMIALS` that
+#: can be nonzero (:func:`_monomials`: 3 for ic0, 5 for ic1, 6 for ic2; see
+#: :func:`polynomial_table`).
+TABLE_FIELDS = ("p", "n", "ic", "H", "inv_ee", "rho", "v")
 
-#: The quadratic monomials b_m b_n of the table's polynomials, in storage order.
+#: The quadratic monomials b_m b_n of the table's quadratic forms, in storage order.
 QUAD_MONOMIALS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
 def _monomials(i):
-    """Which monomials the polynomials of corner i can hold (indices into QUAD_MONOMIALS, or
-    into b1 b2 b3): d_i = b_j (p_j - p_i) + b_k (p_k - p_i) is exactly zero at corner i, so
+    """Which monomials the quadratic forms of corner i can hold (indices into
+    QUAD_MONOMIALS): d_i = b_j (p_j - p_i) + b_k (p_k - p_i) is exactly zero at corner i, so
     terms in d_i only hold products with b_j or b_k. Kept homogeneous (no b3 = 1 - b1 - b2
     expansion), so that nothing cancels near the corner: the expanded form's constant and
     linear terms would cancel to rounding of |p_j - p_i|^2 there, where d_i.II d_i is
@@ -172,7 +170,7 @@ def _monomials(i):
     jk = {(i + 1) % 3, (i + 2) % 3}
     dd = [q for q, (m, n) in enumerate(QUAD_MONOMIALS) if m in jk and n in jk]
     dg = [q for q, (m, n) in enumerate(QUAD_MONOMIALS) if m in jk or n in jk]
-    return {"dd": dd, "dg": dg, "gg": list(range(6)), "d": sorted(jk), "g": [0, 1, 2]}
+    return {"dd": dd, "dg": dg}
 
 
 def smooth_constants(vertices, faces, normals, valid=None):
@@ -228,41 +226,30 @@ def _quadratic(X, Y, A=None):
 
 def polynomial_table(c):
     """The table the evaluation reads (:data:`TABLE_FIELDS`) from the constants ``c`` of
-    :func:`smooth_constants`: every ingredient of the corner and edge functions along the
-    guide line ``x = p - p_i + t g`` is a polynomial in t whose coefficients are polynomials
-    of degree at most 2 in b that do not depend on the point; they are expanded here, once,
-    in float64, so the kernel evaluates a few products of b per coefficient instead of the
-    3x3 forms (the same surface: only the order of the float operations changes)."""
+    :func:`smooth_constants`. Along the guide line every ingredient of the corner functions is
+    a polynomial in t whose coefficients are polynomials of degree at most 2 in b; the
+    quadratic forms x.II_i x are the costly ones to form per evaluation (II_i times d_i and g,
+    as jets, then three dot products), so their coefficients in b are expanded here, once, in
+    float64 (14 values per corner in place of II_i's 6). The cheap ones (|x|^2, n.x, the
+    edge and rank-1 projections: dot products of vectors the kernel has anyway) are formed per
+    evaluation: storing them too would more than double the row that every candidate patch
+    gathers. The same surface: only the order of the float operations changes."""
     p, n = c["p"], c["n"]
     F = len(p)
     II = np.zeros((F, 3, 3, 3))
     for s_, (r, cc) in enumerate(_SYM):
         II[:, :, r, cc] = c["A"][:, :, s_]
         II[:, :, cc, r] = c["A"][:, :, s_]
-    quad = np.zeros((F, 3, 22))
-    lin = np.zeros((F, 3, 5))
-    d = [p - p[:, i:i + 1] for i in range(3)]            # d_i = sum_m b_m (p_m - p_i)
+    ic = np.zeros((F, 3, 14))
     for i in range(3):
         mono, A = _monomials(i), II[:, i]
-        quad[:, i] = np.concatenate([
-            _quadratic(d[i], d[i], A)[:, mono["dd"]], 2.0 * _quadratic(d[i], n, A)[:, mono["dg"]],
-            _quadratic(n, n, A), _quadratic(d[i], d[i])[:, mono["dd"]],
-            2.0 * _quadratic(d[i], n)[:, mono["dg"]]], axis=1)
-        lin[:, i] = np.concatenate([np.einsum("fmk,fk->fm", d[i], n[:, i])[:, mono["d"]],
-                                    np.einsum("fmk,fk->fm", n, n[:, i])], axis=1)
-    edge = np.zeros((F, 3, 15))
-    for kk in range(3):
-        i, j = (kk + 1) % 3, (kk + 2) % 3
-        e = (p[:, j] - p[:, i]) * c["inv_ee"][:, kk, None]
-        parts = [np.einsum("fmk,fk->fm", d[i], e)[:, _monomials(i)["d"]],
-                 np.einsum("fmk,fk->fm", n, e)]
-        for end, m in ((0, i), (1, j)):
-            v = c["v"][:, kk, end]
-            parts += [np.einsum("fmk,fk->fm", d[m], v)[:, _monomials(m)["d"]],
-                      np.einsum("fmk,fk->fm", n, v)]
-        edge[:, kk] = np.concatenate(parts, axis=1)
-    return {"p": p, "n": n, "H": c["H"], "rho": c["rho"], "quad": quad,
-            "gg": _quadratic(n, n), "lin": lin, "edge": edge}
+        d = p - p[:, i:i + 1]                              # d_i = sum_m b_m (p_m - p_i)
+        ic[:, i] = np.concatenate([_quadratic(d, d, A)[:, mono["dd"]],
+                                   2.0 * _quadratic(d, n, A)[:, mono["dg"]],
+                                   _quadratic(n, n, A)], axis=1)
+    out = {k: c[k] for k in CONSTANT_FIELDS if k != "A"}
+    out["ic"] = ic
+    return out
 
 
 def smooth_table(vertices, faces, normals, valid=None):
@@ -328,21 +315,38 @@ def _poly(c, t):
     return out
 
 
+def _dot(x, y):
+    if isinstance(x, _J) and isinstance(y, _J):
+        return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
+    if isinstance(x, _J):
+        return _J(dr.dot(x.v, y), [dr.dot(a, y) for a in x.d])
+    return _J(dr.dot(x, y.v), [dr.dot(x, b) for b in y.d])
+
+
+def _signed(terms):
+    """sum of s * x over (s, x) with s in {-1, 0, 1}, without multiplying by the signs."""
+    out = None
+    for sign, x in terms:
+        if sign == 0:
+            continue
+        x = x if sign > 0 else -x
+        out = x if out is None else out + x
+    return out
+
+
 def _monomial_jets(b1, b2, b3, derivatives):
-    """The monomials b1 b2 b3 and QUAD_MONOMIALS as jets; a None derivative is zero (the
+    """The monomials QUAD_MONOMIALS of (b1, b2, b3) as jets; a None derivative is zero (the
     d/db1 direction is (1, 0, -1), d/db2 is (0, 1, -1))."""
+    values = (b1 * b1, b2 * b2, b3 * b3, b1 * b2, b1 * b3, b2 * b3)
     if not derivatives:
-        return ([_J(x, []) for x in (b1, b2, b3)],
-                [_J(x, []) for x in (b1 * b1, b2 * b2, b3 * b3, b1 * b2, b1 * b3, b2 * b3)])
-    one = [_J(b1, [1.0, None]), _J(b2, [None, 1.0]), _J(b3, [-1.0, -1.0])]
-    two = [_J(b1 * b1, [2.0 * b1, None]), _J(b2 * b2, [None, 2.0 * b2]),
-           _J(b3 * b3, [-2.0 * b3, -2.0 * b3]), _J(b1 * b2, [b2, b1]),
-           _J(b1 * b3, [b3 - b1, -b1]), _J(b2 * b3, [-b2, b3 - b2])]
-    return one, two
+        return [_J(x, []) for x in values]
+    ds = ([2.0 * b1, None], [None, 2.0 * b2], [-2.0 * b3, -2.0 * b3], [b2, b1],
+          [b3 - b1, -b1], [-b2, b3 - b2])
+    return [_J(x, d) for x, d in zip(values, ds)]
 
 
 def _poly_b(c, mono):
-    """sum_k c_k mono_k as a jet (c: Floats, mono: monomial jets with None for zero)."""
+    """sum_k c_k mono_k as a jet (c: Floats, mono: monomial jets, None for a zero derivative)."""
     v = c[0] * mono[0].v
     for x, m in zip(c[1:], mono[1:]):
         v = dr.fma(x, m.v, v)
@@ -350,15 +354,9 @@ def _poly_b(c, mono):
     for a in range(len(mono[0].d)):
         acc = None
         for x, m in zip(c, mono):
-            g = m.d[a]
-            if g is None:
-                continue
-            if isinstance(g, float):
-                term = x if g == 1.0 else -x if g == -1.0 else g * x
-                acc = term if acc is None else acc + term
-            else:
-                acc = x * g if acc is None else dr.fma(x, g, acc)
-        d.append(0.0 if acc is None else acc)
+            if m.d[a] is not None:
+                acc = x * m.d[a] if acc is None else dr.fma(x, m.d[a], acc)
+        d.append(acc)
     return _J(v, d)
 
 
@@ -382,19 +380,22 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
         dirs = []
         g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [])
     b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
-    # The monomials of the table's polynomials, shared by all of them.
-    one, two = _monomial_jets(b1, b2, bv[2], derivatives)
+    # The monomials of the table's quadratic forms, shared by all of them.
+    two = _monomial_jets(b1, b2, bv[2], derivatives)
 
-    # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x, s = |x|^2 and
-    # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i (polynomial_table).
-    gg = _poly_b(patch.gg, two)
-    corner = []
+    # Per corner: polynomial coefficients (jets) of ic = x.II x (the table's), nx = n.x,
+    # s = |x|^2 and T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
+    corner, dvec = [], []
     for i in range(3):
-        qc, lc, mono = patch.quad[i], patch.lin[i], _monomials(i)
-        dd, dg = [two[q] for q in mono["dd"]], [two[q] for q in mono["dg"]]
-        ic = [_poly_b(qc[0:3], dd), _poly_b(qc[3:8], dg), _poly_b(qc[8:14], two)]
-        sq = [_poly_b(qc[14:17], dd), _poly_b(qc[17:22], dg), gg]
-        nx = [_poly_b(lc[0:2], [one[m] for m in mono["d"]]), _poly_b(lc[2:5], one)]
+        j, k = (i + 1) % 3, (i + 2) % 3
+        c, a = P[j] - P[i], P[k] - P[i]
+        d = _J(bv[j] * c + bv[k] * a, [_signed([(db[j], c), (db[k], a)]) for db in dirs])
+        dvec.append(d)
+        icc, mono = patch.ic[i], _monomials(i)
+        ic = [_poly_b(icc[0:3], [two[q] for q in mono["dd"]]),
+              _poly_b(icc[3:8], [two[q] for q in mono["dg"]]), _poly_b(icc[8:14], two)]
+        nx = [_dot(d, N[i]), _dot(g, N[i])]
+        sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
         T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
         corner.append((ic, nx, sq, T, patch.H[i]))
 
@@ -403,11 +404,13 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     edges = []
     for kk in range(3):
         i, j = (kk + 1) % 3, (kk + 2) % 3
-        ec = patch.edge[kk]
-        di, dj = [one[m] for m in _monomials(i)["d"]], [one[m] for m in _monomials(j)["d"]]
-        ends = [(i, patch.rho[kk][0], [_poly_b(ec[5:7], di), _poly_b(ec[7:10], one)]),
-                (j, patch.rho[kk][1], [_poly_b(ec[10:12], dj), _poly_b(ec[12:15], one)])]
-        edges.append((_poly_b(ec[0:2], di), _poly_b(ec[2:5], one), ends))
+        e = P[j] - P[i]
+        inv = patch.inv_ee[kk]
+        ends = []
+        for end, m in ((0, i), (1, j)):
+            v = patch.v[kk][end]
+            ends.append((m, patch.rho[kk][end], [_dot(dvec[m], v), _dot(g, v)]))
+        edges.append((_dot(dvec[i], e) * inv, _dot(g, e) * inv, ends))
 
     # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
     u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
@@ -547,18 +550,17 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
 @dataclasses.dataclass
 class SmoothPatch:
     """Constants of one ``smooth`` patch per lane (:data:`TABLE_FIELDS`): ``p``, ``n`` (3
-    Array3 each: corner positions and normals, which bound the guide field), ``H`` and
-    ``rho`` as in :data:`CONSTANT_FIELDS`, and the coefficient lists of
-    :func:`polynomial_table`."""
+    Array3 each: corner positions and normals, which bound the guide field), ``ic`` (3 lists
+    of 14 Floats: the vertex forms along the guide line, :func:`polynomial_table`), and the
+    rest as in :data:`CONSTANT_FIELDS`."""
 
-    p: list[dr.ArrayBase]             # 3 Array3
-    n: list[dr.ArrayBase]             # 3 Array3
-    H: list[dr.ArrayBase]             # 3 Float
-    rho: list[list[dr.ArrayBase]]     # [edge][end] Float
-    quad: list[list[dr.ArrayBase]]    # [corner][22] Float: ic0 ic1 ic2 s0 s1
-    gg: list[dr.ArrayBase]            # [6] Float
-    lin: list[list[dr.ArrayBase]]     # [corner][5] Float: nx0 nx1
-    edge: list[list[dr.ArrayBase]]    # [edge][15] Float: l0 l1, v0 v1 per end
+    p: list[dr.ArrayBase]          # 3 Array3
+    n: list[dr.ArrayBase]          # 3 Array3
+    ic: list[list[dr.ArrayBase]]   # [corner][14] Float: ic0 ic1 ic2
+    H: list[dr.ArrayBase]          # 3 Float
+    inv_ee: list[dr.ArrayBase]     # 3 Float
+    rho: list[list[dr.ArrayBase]]  # [edge][end] Float
+    v: list[list[dr.ArrayBase]]    # [edge][end] Array3
 
     def jet(self, b1, b2, derivatives=True):
         """``(r, dr/db1, dr/db2)``; see :func:`smooth_jet`."""
@@ -582,15 +584,13 @@ class SmoothTable:
         """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`SmoothPatch`."""
         Float = type(self.rows.data)
         _, Array3, _, _ = _surface.array_types(Float)
-        p, n, H, rho, quad, gg, lin, edge = _surface.split_values(
-            self.rows.fetch(face, active), 9, 9, 3, 6, 66, 6, 15, 45)
+        p, n, ic, H, inv_ee, rho, v = _surface.split_values(self.rows.fetch(face, active),
+                                                             9, 9, 42, 3, 3, 6, 18)
         vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
-        return SmoothPatch(
-            p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)], H=H,
-            rho=[rho[2 * i:2 * i + 2] for i in range(3)],
-            quad=[quad[22 * i:22 * i + 22] for i in range(3)], gg=gg,
-            lin=[lin[5 * i:5 * i + 5] for i in range(3)],
-            edge=[edge[15 * i:15 * i + 15] for i in range(3)])
+        return SmoothPatch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
+                           ic=[ic[14 * i:14 * i + 14] for i in range(3)], H=H, inv_ee=inv_ee,
+                           rho=[rho[2 * i:2 * i + 2] for i in range(3)],
+                           v=[[vec(v, 2 * i + e) for e in range(2)] for i in range(3)])
 
 
 _surface.CONSTRUCTIONS[METHOD_NAME] = (smooth_table, SmoothTable)

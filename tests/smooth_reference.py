@@ -8,7 +8,7 @@ both give the same points, tangents and normals. Not used by the package."""
 import drjit as dr
 
 import sphere_patch.smooth as _smooth
-from sphere_patch.smooth import _J, _jdiv, _poly
+from sphere_patch.smooth import _J, _dot, _jdiv, _poly
 from sphere_patch.smooth import CONSTANT_FIELDS
 from sphere_patch.surface import PackedRows, array_types, split_values
 
@@ -39,14 +39,6 @@ class ReferencePatch:
 
     def jet(self, b1, b2, derivatives=True):
         return reference_jet(self, b1, b2, derivatives)
-
-
-def _dot(x, y):
-    if isinstance(x, _J) and isinstance(y, _J):
-        return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
-    if isinstance(x, _J):
-        return _J(dr.dot(x.v, y), [dr.dot(a, y) for a in x.d])
-    return _J(dr.dot(x, y.v), [dr.dot(x, b) for b in y.d])
 
 
 def _symv(A, x):
