@@ -34,13 +34,38 @@ def bench(table, face, bary, derivatives, repeat, Float, clock=time.perf_counter
     b1, b2 = Float(bary[:, 0]), Float(bary[:, 1])
     dr.eval(f, b1, b2)
     best = np.inf
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
     for _ in range(repeat + 1):
+        dr.kernel_history()                 # (clears it)
         t0 = clock()
         r, t1, t2 = table.fetch(f).jet(b1, b2, derivatives=derivatives)
         dr.eval(r, t1, t2) if derivatives else dr.eval(r)
         dr.sync_thread()
         best = min(best, clock() - t0)
-    return len(face) / best
+        ops = sum(k.get("operation_count", 0) for k in dr.kernel_history()
+                  if k.get("type") == dr.KernelType.JIT)
+    return len(face) / best, ops
+
+
+class _Padded:
+    """A table whose patches also gather ``packets`` more packets of four per row (their
+    values enter the result times an opaque 0, which Dr.Jit cannot fold away): what a wider
+    row costs, apart from the arithmetic."""
+
+    def __init__(self, table, count, packets, Float):
+        from sphere_patch.surface import PackedRows
+
+        import drjit as dr
+
+        self.table = table
+        self.zero = dr.opaque(Float, 0.0)
+        self.extra = PackedRows.from_blocks([np.ones((count, 4 * packets))], Float)
+
+    def fetch(self, face, active=True):
+        patch = self.table.fetch(face, active)
+        total = sum(self.extra.fetch(face, active)[1:], self.extra.fetch(face, active)[0])
+        patch.H = [patch.H[0] + self.zero * total] + list(patch.H[1:])
+        return patch
 
 
 def main():
@@ -51,6 +76,9 @@ def main():
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mesh", default=os.path.join(ROOT, "scenes", "meshes", "spot.obj"))
     ap.add_argument("--float32", action="store_true", help="float32 instead of float64")
+    ap.add_argument("--pad-before", type=int, default=0, metavar="PACKETS",
+                    help="also time smooth-before with PACKETS more packets of four gathered "
+                         "per patch (the polynomial table's row is 6 packets wider)")
     ap.add_argument("--cpu-time", action="store_true",
                     help="points per second of the process's CPU time (all threads), which a "
                          "machine shared with other jobs disturbs less than wall time")
@@ -71,14 +99,20 @@ def main():
               for m in ("paper", "smooth")}
     tables["smooth-before"] = ReferenceTable(
         sp.smooth.smooth_constants(prep.vertices, prep.faces, prep.normals, prep.valid), Float)
+    if args.pad_before:
+        tables[f"smooth-before+{args.pad_before}"] = _Padded(
+            tables["smooth-before"], len(prep.faces), args.pad_before, Float)
+    print(f"  table row (values): paper {tables['paper'].rows.width}, smooth "
+          f"{tables['smooth'].rows.width}, smooth-before {tables['smooth-before'].rows.width}")
     rates = {}
     for method, table in tables.items():
         for deriv in (False, True):
-            rates[method, deriv] = bench(table, face, bary, deriv, args.repeat, Float,
-                                         time.process_time if args.cpu_time else time.perf_counter)
-            print(f"  {method:13s} {'point + tangents' if deriv else 'point only':17s} "
-                  f"{rates[method, deriv] / 1e6:8.2f} M points/s")
-    for method in ("smooth", "smooth-before"):
+            rates[method, deriv], ops = bench(
+                table, face, bary, deriv, args.repeat, Float,
+                time.process_time if args.cpu_time else time.perf_counter)
+            print(f"  {method:16s} {'point + tangents' if deriv else 'point only':17s} "
+                  f"{rates[method, deriv] / 1e6:8.2f} M points/s, {ops:5d} kernel operations")
+    for method in [m for m in tables if m != "paper"]:
         for deriv in (False, True):
             print(f"  {method} / paper cost ({'point + tangents' if deriv else 'point only'}): "
                   f"{rates['paper', deriv] / rates[method, deriv]:.2f}x")
