@@ -7,7 +7,8 @@ backend; and ``smooth`` as it was evaluated before the per-face polynomial table
 The Dr.Jit kernel is timed directly (gather + jet + dr.eval), best of --repeat runs after a
 warm-up, so JIT compilation and the NumPy conversions are excluded. Not a test.
 
-    .venv/bin/python scripts/bench_smooth.py [--points 1000000] [--repeat 5] [--float32] [--cpu-time]
+    .venv/bin/python scripts/bench_smooth.py [--points 1000000] [--repeat 5] [--float32]
+        [--cpu-time] [--pad-before PACKETS]
 """
 
 from __future__ import annotations

@@ -37,6 +37,9 @@ shared guide line where ``F_e = 0`` (no cracks), and differentiating ``F(b, r(b)
 At a vertex every ``F_e`` has gradient ``-2 n_i``, so the surface interpolates p_i with
 normal n_i. On a sphere all Q_i are the sphere's own equation, so F is too: exact.
 
+Evaluation: the per-face table (:func:`smooth_table`) holds, besides the corners and
+normals, each corner's quadratic form along the guide line expanded in the barycentrics
+(:func:`polynomial_table`); the rest is formed per evaluation from 3D vectors.
 Derivatives are analytic: the root t is found by a quadratic first guess and Newton steps on
 values; then ``dt/db = -(dF/db) / (dF/dt)`` at fixed t (implicit function theorem), with
 ``dF/db`` carried through by a small forward-mode jet (:class:`_J`), so the code stays generic
@@ -301,12 +304,6 @@ class _J:
 # Dr.Jit evaluation
 
 
-def _jdiv(a, b):
-    """Jet quotient a / b."""
-    q = a.v / b.v
-    return _J(q, [(x - q * y) / b.v for x, y in zip(a.d, b.d)])
-
-
 def _poly(c, t):
     """A polynomial with jet or value coefficients c (low order first) at a value t."""
     out = c[-1]
@@ -368,8 +365,9 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
 
     Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a
     polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x) whose coefficients are
-    polynomials in b, expanded per face in the table (:func:`polynomial_table`); they are
-    evaluated once, as jets in b; the root search then works on scalars only."""
+    polynomials in b (those of the quadratic forms expanded per face in the table,
+    :func:`polynomial_table`); they are evaluated once, as jets in b; the root search then
+    works on scalars only."""
     steps = NEWTON_STEPS if newton_steps is None else newton_steps
     P, N = patch.p, patch.n
     bv = [b1, b2, 1.0 - b1 - b2]

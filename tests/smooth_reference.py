@@ -8,7 +8,7 @@ both give the same points, tangents and normals. Not used by the package."""
 import drjit as dr
 
 import sphere_patch.smooth as _smooth
-from sphere_patch.smooth import _J, _dot, _jdiv, _poly
+from sphere_patch.smooth import _J, _dot, _poly
 from sphere_patch.smooth import CONSTANT_FIELDS
 from sphere_patch.surface import PackedRows, array_types, split_values
 
@@ -39,6 +39,12 @@ class ReferencePatch:
 
     def jet(self, b1, b2, derivatives=True):
         return reference_jet(self, b1, b2, derivatives)
+
+
+def _jdiv(a, b):
+    """Jet quotient a / b."""
+    q = a.v / b.v
+    return _J(q, [(x - q * y) / b.v for x, y in zip(a.d, b.d)])
 
 
 def _symv(A, x):
