@@ -1,15 +1,16 @@
 """The ``smooth`` evaluation as first written (issue 8): the per-corner polynomial
 coefficients formed at every evaluation from the 3D constants (vertex forms II, edge vectors,
 rank-1 directions) of :func:`sphere_patch.smooth.smooth_constants`. The package evaluates the
-same surface from coefficients expanded per face once (:func:`sphere_patch.smooth.
-polynomial_table`); this copy exists only so ``tests/test_smooth_table.py`` can check that
-both give the same points, tangents and normals. Not used by the package."""
+same surface with the vertex forms along the guide line expanded per face once
+(:func:`sphere_patch.smooth.polynomial_table`) and the corner terms of the rank-1 ends
+shared; this copy exists only so that ``tests/test_smooth_table.py`` can check that both give
+the same points, tangents and normals, and ``scripts/bench_smooth.py`` can time it
+("smooth-before"). Not used by the package."""
 
 import drjit as dr
 
 import sphere_patch.smooth as _smooth
-from sphere_patch.smooth import _J, _dot, _poly
-from sphere_patch.smooth import CONSTANT_FIELDS
+from sphere_patch.smooth import CONSTANT_FIELDS, _J, _dot, _poly
 from sphere_patch.surface import PackedRows, array_types, split_values
 
 
