@@ -37,9 +37,6 @@ shared guide line where ``F_e = 0`` (no cracks), and differentiating ``F(b, r(b)
 At a vertex every ``F_e`` has gradient ``-2 n_i``, so the surface interpolates p_i with
 normal n_i. On a sphere all Q_i are the sphere's own equation, so F is too: exact.
 
-Evaluation: the per-face table (:func:`smooth_table`) holds, besides the corners and
-normals, each corner's quadratic form along the guide line expanded in the barycentrics
-(:func:`polynomial_table`); the rest is formed per evaluation from 3D vectors.
 Derivatives are analytic: the root t is found by a quadratic first guess and Newton steps on
 values; then ``dt/db = -(dF/db) / (dF/dt)`` at fixed t (implicit function theorem), with
 ``dF/db`` carried through by a small forward-mode jet (:class:`_J`), so the code stays generic
@@ -59,7 +56,7 @@ import numpy as np
 
 from . import surface as _surface
 
-__all__ = ["smooth_table", "smooth_constants", "polynomial_table", "SmoothTable",
+__all__ = ["smooth_table", "smooth_constants", "SmoothTable",
            "SmoothPatch", "smooth_jet", "vertex_quadrics", "NEWTON_STEPS", "METHOD_NAME"]
 
 #: The name under which this construction is registered (``PatchMesh(..., method=...)``).
@@ -143,38 +140,15 @@ def vertex_quadrics(vertices, faces, normals, valid=None):
     return II, H, abd, u1, u2
 
 
-#: Field names of :func:`smooth_constants`, the construction's per-face data: p, n: (F, 3, 3);
+#: Field names of :func:`smooth_constants`, the construction's per-face constants: p, n: (F, 3, 3);
 #: A: (F, 3, 6), the vertex forms II (symmetric, order xx yy zz xy xz yz); H: (F, 3) their
 #: mean curvatures; inv_ee: (F, 3), 1 / |p_{k+2} - p_{k+1}|^2 of the edge opposite corner k;
 #: rho: (F, 3, 2) and v: (F, 3, 2, 3), the rank-1 term of each end of edge k (its size and
 #: unit direction).
 CONSTANT_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
 
-#: Field names of the per-face table that the evaluation reads (:class:`SmoothTable`), in
-#: storage order: those of :data:`CONSTANT_FIELDS` with the vertex forms A replaced by ic
-#: (F, 3, 14), per corner the quadratic form along the guide line ``x = d_i + t g``,
-#: ``d_i = p - p_i``: ``x.II_i x = ic0 + ic1 t + ic2 t^2``, each a quadratic in the
-#: barycentrics (b1, b2, b3), as coefficients of the monomials of :data:`QUAD_MONOMIALS` that
-#: can be nonzero (:func:`_monomials`: 3 for ic0, 5 for ic1, 6 for ic2; see
-#: :func:`polynomial_table`).
-TABLE_FIELDS = ("p", "n", "ic", "H", "inv_ee", "rho", "v")
-
-#: The quadratic monomials b_m b_n of the table's quadratic forms, in storage order.
-QUAD_MONOMIALS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-
-
-def _monomials(i):
-    """Which monomials the quadratic forms of corner i can hold (indices into
-    QUAD_MONOMIALS): d_i = b_j (p_j - p_i) + b_k (p_k - p_i) is exactly zero at corner i, so
-    terms in d_i only hold products with b_j or b_k. Kept homogeneous (no b3 = 1 - b1 - b2
-    expansion), so that nothing cancels near the corner: the expanded form's constant and
-    linear terms would cancel to rounding of |p_j - p_i|^2 there, where d_i.II d_i is
-    second order in the distance to the corner (and |x_t|^2 divides by it)."""
-    jk = {(i + 1) % 3, (i + 2) % 3}
-    dd = [q for q, (m, n) in enumerate(QUAD_MONOMIALS) if m in jk and n in jk]
-    dg = [q for q, (m, n) in enumerate(QUAD_MONOMIALS) if m in jk or n in jk]
-    return {"dd": dd, "dg": dg}
-
+#: Field names of the per-face table (:class:`SmoothTable`), in storage order.
+TABLE_FIELDS = CONSTANT_FIELDS
 
 def smooth_constants(vertices, faces, normals, valid=None):
     """Per-face constants of the ``smooth`` construction (dict of float64 arrays, see
@@ -217,48 +191,11 @@ def smooth_constants(vertices, faces, normals, valid=None):
     return {"p": p, "n": n, "A": Af, "H": Hf, "inv_ee": inv_ee, "rho": rho, "v": vdir}
 
 
-def _quadratic(X, Y, A=None):
-    """``X.A Y`` (A symmetric (F, 3, 3), identity when None) of two 3-vectors linear in b,
-    X = sum_m b_m X_m (X, Y: (F, 3, 3), row m the coefficient of b_m): its coefficients
-    (F, 6) of the monomials QUAD_MONOMIALS."""
-    AY = Y if A is None else np.einsum("fkl,fbl->fbk", A, Y)
-    G = np.einsum("fak,fbk->fab", X, AY)                 # G_mn = X_m . A Y_n
-    return np.stack([G[:, m, n] if m == n else G[:, m, n] + G[:, n, m]
-                     for m, n in QUAD_MONOMIALS], axis=1)
-
-
-def polynomial_table(c):
-    """The table the evaluation reads (:data:`TABLE_FIELDS`) from the constants ``c`` of
-    :func:`smooth_constants`. Along the guide line every ingredient of the corner functions is
-    a polynomial in t whose coefficients are polynomials of degree at most 2 in b; the
-    quadratic forms x.II_i x are the costly ones to form per evaluation (II_i times d_i and g,
-    as jets, then three dot products), so their coefficients in b are expanded here, once, in
-    float64 (14 values per corner in place of II_i's 6). The cheap ones (|x|^2, n.x, the
-    edge and rank-1 projections: dot products of vectors the kernel has anyway) are formed per
-    evaluation: storing them too would more than double the row that every candidate patch
-    gathers. The same surface: only the order of the float operations changes."""
-    p, n = c["p"], c["n"]
-    F = len(p)
-    II = np.zeros((F, 3, 3, 3))
-    for s_, (r, cc) in enumerate(_SYM):
-        II[:, :, r, cc] = c["A"][:, :, s_]
-        II[:, :, cc, r] = c["A"][:, :, s_]
-    ic = np.zeros((F, 3, 14))
-    for i in range(3):
-        mono, A = _monomials(i), II[:, i]
-        d = p - p[:, i:i + 1]                              # d_i = sum_m b_m (p_m - p_i)
-        ic[:, i] = np.concatenate([_quadratic(d, d, A)[:, mono["dd"]],
-                                   2.0 * _quadratic(d, n, A)[:, mono["dg"]],
-                                   _quadratic(n, n, A)], axis=1)
-    out = {k: c[k] for k in CONSTANT_FIELDS if k != "A"}
-    out["ic"] = ic
-    return out
-
-
 def smooth_table(vertices, faces, normals, valid=None):
-    """The per-face table of the ``smooth`` construction (:data:`TABLE_FIELDS`): the
-    polynomials of :func:`polynomial_table` of the constants of :func:`smooth_constants`."""
-    return polynomial_table(smooth_constants(vertices, faces, normals, valid))
+    """The per-face table of the ``smooth`` construction (:data:`TABLE_FIELDS`): its
+    constants. (Expanding more of the evaluation per face made the row that every candidate
+    patch gathers wider and the render slower: ``docs/bench/bench_smooth_19d.txt``.)"""
+    return smooth_constants(vertices, faces, normals, valid)
 
 
 # --------------------------------------------------------------------------------------
@@ -320,6 +257,18 @@ def _dot(x, y):
     return _J(dr.dot(x, y.v), [dr.dot(x, b) for b in y.d])
 
 
+def _symv(A, x):
+    """Symmetric 3x3 (6 Floats, order xx yy zz xy xz yz) times an Array3."""
+    Array3 = type(x)
+    return Array3(A[0] * x.x + A[3] * x.y + A[4] * x.z,
+                  A[3] * x.x + A[1] * x.y + A[5] * x.z,
+                  A[4] * x.x + A[5] * x.y + A[2] * x.z)
+
+
+def _symv_j(A, x):
+    return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
+
+
 def _signed(terms):
     """sum of s * x over (s, x) with s in {-1, 0, 1}, without multiplying by the signs."""
     out = None
@@ -331,32 +280,6 @@ def _signed(terms):
     return out
 
 
-def _monomial_jets(b1, b2, b3, derivatives):
-    """The monomials QUAD_MONOMIALS of (b1, b2, b3) as jets; a None derivative is zero (the
-    d/db1 direction is (1, 0, -1), d/db2 is (0, 1, -1))."""
-    values = (b1 * b1, b2 * b2, b3 * b3, b1 * b2, b1 * b3, b2 * b3)
-    if not derivatives:
-        return [_J(x, []) for x in values]
-    ds = ([2.0 * b1, None], [None, 2.0 * b2], [-2.0 * b3, -2.0 * b3], [b2, b1],
-          [b3 - b1, -b1], [-b2, b3 - b2])
-    return [_J(x, d) for x, d in zip(values, ds)]
-
-
-def _poly_b(c, mono):
-    """sum_k c_k mono_k as a jet (c: Floats, mono: monomial jets, None for a zero derivative)."""
-    v = c[0] * mono[0].v
-    for x, m in zip(c[1:], mono[1:]):
-        v = dr.fma(x, m.v, v)
-    d = []
-    for a in range(len(mono[0].d)):
-        acc = None
-        for x, m in zip(c, mono):
-            if m.d[a] is not None:
-                acc = x * m.d[a] if acc is None else dr.fma(x, m.d[a], acc)
-        d.append(acc)
-    return _J(v, d)
-
-
 def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
     weight from corner 3 to corner 1): same conventions as
@@ -364,10 +287,8 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     ``derivatives``).
 
     Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a
-    polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x) whose coefficients are
-    polynomials in b (those of the quadratic forms expanded per face in the table,
-    :func:`polynomial_table`); they are evaluated once, as jets in b; the root search then
-    works on scalars only."""
+    polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x), so their coefficients are
+    computed once, as jets in b; the root search then works on scalars only."""
     steps = NEWTON_STEPS if newton_steps is None else newton_steps
     P, N = patch.p, patch.n
     bv = [b1, b2, 1.0 - b1 - b2]
@@ -379,9 +300,9 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
         g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [])
     b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
     # The monomials of the table's quadratic forms, shared by all of them.
-    two = _monomial_jets(b1, b2, bv[2], derivatives)
 
-    # Per corner: polynomial coefficients (jets) of ic = x.II x (the table's), nx = n.x,
+
+    # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x,
     # s = |x|^2 and T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
     corner, dvec = [], []
     for i in range(3):
@@ -389,9 +310,8 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
         c, a = P[j] - P[i], P[k] - P[i]
         d = _J(bv[j] * c + bv[k] * a, [_signed([(db[j], c), (db[k], a)]) for db in dirs])
         dvec.append(d)
-        icc, mono = patch.ic[i], _monomials(i)
-        ic = [_poly_b(icc[0:3], [two[q] for q in mono["dd"]]),
-              _poly_b(icc[3:8], [two[q] for q in mono["dg"]]), _poly_b(icc[8:14], two)]
+        Ig = _symv_j(patch.A[i], g)
+        ic = [_dot(d, _symv_j(patch.A[i], d)), 2.0 * _dot(d, Ig), _dot(g, Ig)]
         nx = [_dot(d, N[i]), _dot(g, N[i])]
         sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
         T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
@@ -548,13 +468,12 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
 @dataclasses.dataclass
 class SmoothPatch:
     """Constants of one ``smooth`` patch per lane (:data:`TABLE_FIELDS`): ``p``, ``n`` (3
-    Array3 each: corner positions and normals, which bound the guide field), ``ic`` (3 lists
-    of 14 Floats: the vertex forms along the guide line, :func:`polynomial_table`), and the
-    rest as in :data:`CONSTANT_FIELDS`."""
+    Array3 each: corner positions and normals, which bound the guide field), ``A`` (3 lists
+    of 6 Floats: the vertex forms), and the rest as in :data:`CONSTANT_FIELDS`."""
 
     p: list[dr.ArrayBase]          # 3 Array3
     n: list[dr.ArrayBase]          # 3 Array3
-    ic: list[list[dr.ArrayBase]]   # [corner][14] Float: ic0 ic1 ic2
+    A: list[list[dr.ArrayBase]]    # [corner][6] Float: the vertex forms
     H: list[dr.ArrayBase]          # 3 Float
     inv_ee: list[dr.ArrayBase]     # 3 Float
     rho: list[list[dr.ArrayBase]]  # [edge][end] Float
@@ -582,11 +501,11 @@ class SmoothTable:
         """Gather the constants of patch ``face`` (a UInt32 array) into a :class:`SmoothPatch`."""
         Float = type(self.rows.data)
         _, Array3, _, _ = _surface.array_types(Float)
-        p, n, ic, H, inv_ee, rho, v = _surface.split_values(self.rows.fetch(face, active),
-                                                             9, 9, 42, 3, 3, 6, 18)
+        p, n, A, H, inv_ee, rho, v = _surface.split_values(self.rows.fetch(face, active),
+                                                             9, 9, 18, 3, 3, 6, 18)
         vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
         return SmoothPatch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
-                           ic=[ic[14 * i:14 * i + 14] for i in range(3)], H=H, inv_ee=inv_ee,
+                           A=[A[6 * i:6 * i + 6] for i in range(3)], H=H, inv_ee=inv_ee,
                            rho=[rho[2 * i:2 * i + 2] for i in range(3)],
                            v=[[vec(v, 2 * i + e) for e in range(2)] for i in range(3)])
 

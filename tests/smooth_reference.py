@@ -1,22 +1,20 @@
-"""The ``smooth`` evaluation as first written (issue 8): the per-corner polynomial
-coefficients formed at every evaluation from the 3D constants (vertex forms II, edge vectors,
-rank-1 directions) of :func:`sphere_patch.smooth.smooth_constants`. The package evaluates the
-same surface with the vertex forms along the guide line expanded per face once
-(:func:`sphere_patch.smooth.polynomial_table`) and the corner terms of the rank-1 ends
-shared; this copy exists only so that ``tests/test_smooth_table.py`` can check that both give
+"""The ``smooth`` evaluation as first written (issue 8), from the 3D constants (vertex forms
+II, edge vectors, rank-1 directions) of :func:`sphere_patch.smooth.smooth_constants`. The package evaluates the
+same surface with the corner's part of Q and |x|^2 / |x_t|^2 shared by the two edge ends
+at a corner (one reciprocal per corner instead of three divisions per end); this copy exists only so that ``tests/test_smooth_table.py`` can check that both give
 the same points, tangents and normals, and ``scripts/bench_smooth.py`` can time it
 ("smooth-before"). Not used by the package."""
 
 import drjit as dr
 
 import sphere_patch.smooth as _smooth
-from sphere_patch.smooth import CONSTANT_FIELDS, _J, _dot, _poly
+from sphere_patch.smooth import CONSTANT_FIELDS, _J, _dot, _poly, _symv_j
 from sphere_patch.surface import PackedRows, array_types, split_values
 
 
 class ReferenceTable:
     """The 3D constants (:data:`sphere_patch.smooth.CONSTANT_FIELDS`) packed one row per face,
-    as the package's table was before the polynomial table; :meth:`fetch` gathers them."""
+    as the package's table does; :meth:`fetch` gathers them."""
 
     def __init__(self, constants, Float):
         self.rows = PackedRows.from_blocks([constants[k] for k in CONSTANT_FIELDS], Float)
@@ -46,18 +44,6 @@ def _jdiv(a, b):
     """Jet quotient a / b."""
     q = a.v / b.v
     return _J(q, [(x - q * y) / b.v for x, y in zip(a.d, b.d)])
-
-
-def _symv(A, x):
-    """Symmetric 3x3 (6 Floats, order xx yy zz xy xz yz) times an Array3."""
-    Array3 = type(x)
-    return Array3(A[0] * x.x + A[3] * x.y + A[4] * x.z,
-                  A[3] * x.x + A[1] * x.y + A[5] * x.z,
-                  A[4] * x.x + A[5] * x.y + A[2] * x.z)
-
-
-def _symv_j(A, x):
-    return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
 
 
 def reference_jet(patch, b1, b2, derivatives=True, newton_steps=None):

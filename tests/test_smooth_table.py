@@ -1,7 +1,7 @@
-"""The ``smooth`` evaluation from the per-face polynomial table (sphere_patch.smooth) gives the
-surface of the formula as first written (tests/smooth_reference.py: the coefficients formed
-from the 3D vertex forms at every evaluation): same points, tangents and normals to float64
-rounding, on random points, edges and corners, with and without creases."""
+"""The ``smooth`` evaluation (sphere_patch.smooth.smooth_jet) gives the surface of the formula
+as first written (tests/smooth_reference.py; the evaluation was reorganised for speed): same
+points, tangents and normals to float64 rounding, on random points, edges and corners, with
+and without creases."""
 
 import numpy as np
 import pytest
@@ -19,14 +19,13 @@ _, _, UInt32, _ = array_types(Float)
 
 #: Largest difference allowed, relative to the mesh's bounding-box diagonal (points) or to the
 #: tangent's own length (tangents; normals are unit). Both evaluations compute the same
-#: algebra in float64 in another order (coefficients expanded on the host, one reciprocal per
-#: corner instead of divisions), so they differ by rounding of terms of the size of the
-#: patch's edge products, carried through two Newton steps on t: measured at most 2.4e-16 on
-#: the points and 2.3e-15 on tangents and normals (spot, torus, fandisk; the largest on the
-#: edges, where the Gregory weights switch). Allowed 1e-12 (4500 eps; 400x the largest) for
-#: other CPUs' FMA contraction. A table whose coefficients cancel near a corner (the
-#: expansion in 1, b1, b2) missed by 0.06 relative on spot's corner tangents; a rank-1 term
-#: dropped moves points by 9e-5 (fandisk) to 9e-3 (torus) of the diagonal.
+#: algebra in float64 in another order (the corner's part of Q shared by two edge ends, one
+#: reciprocal per corner instead of divisions), so they differ by rounding carried through
+#: two Newton steps on t: measured at most 5e-17 of the diagonal on the points and 6e-16 on
+#: tangents and normals (spot, torus, fandisk). Allowed 1e-12 (4500 eps, 1000x the largest)
+#: for other CPUs' FMA contraction. A rank-1 term dropped moves points by 9e-5 (fandisk) to
+#: 9e-3 (torus) of the diagonal; an expansion of the vertex forms in (1, b1, b2) that cancels
+#: near the corners missed by 0.06 relative on spot's corner tangents.
 REL = 1e-12
 
 
@@ -62,7 +61,7 @@ def unit(x):
 
 @pytest.mark.parametrize("name, crease", [("spot.obj", None), ("torus.ply", None),
                                           ("fandisk.obj", 30)])
-def test_table_evaluation_is_the_reference_formula(name, crease):
+def test_evaluation_is_the_reference_formula(name, crease):
     m = sp.PatchMesh.load(mesh_path(name), method="smooth",
                           **({} if crease is None else {"crease_angle": crease}))
     assert (m.sharp is not None) == (crease is not None)
