@@ -21,7 +21,7 @@ _, _, UInt32, _ = array_types(Float)
 #: tangent's own length (tangents; normals are unit). Both evaluations compute the same
 #: algebra in float64 in another order (the corner's part of Q shared by two edge ends, one
 #: reciprocal per corner instead of divisions), so they differ by rounding carried through
-#: two Newton steps on t: measured at most 5e-17 of the diagonal on the points and 6e-16 on
+#: two Newton steps on t: measured at most 5e-17 of the diagonal on the points and 8e-16 on
 #: tangents and normals (spot, torus, fandisk). Allowed 1e-12 (4500 eps, 1000x the largest)
 #: for other CPUs' FMA contraction. A rank-1 term dropped moves points by 9e-5 (fandisk) to
 #: 9e-3 (torus) of the diagonal; an expansion of the vertex forms in (1, b1, b2) that cancels
