@@ -299,8 +299,6 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
         dirs = []
         g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [])
     b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
-    # The monomials of the table's quadratic forms, shared by all of them.
-
 
     # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x,
     # s = |x|^2 and T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.

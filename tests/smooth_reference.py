@@ -1,7 +1,7 @@
 """The ``smooth`` evaluation as first written (issue 8), from the 3D constants (vertex forms
 II, edge vectors, rank-1 directions) of :func:`sphere_patch.smooth.smooth_constants`. The package evaluates the
 same surface with the corner's part of Q and |x|^2 / |x_t|^2 shared by the two edge ends
-at a corner (one reciprocal per corner instead of three divisions per end); this copy exists only so that ``tests/test_smooth_table.py`` can check that both give
+at a corner (one reciprocal per corner instead of three divisions per end); this copy exists only so that ``tests/test_smooth_evaluation.py`` can check that both give
 the same points, tangents and normals, and ``scripts/bench_smooth.py`` can time it
 ("smooth-before"). Not used by the package."""
 
