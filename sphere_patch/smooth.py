@@ -56,8 +56,8 @@ import numpy as np
 
 from . import surface as _surface
 
-__all__ = ["smooth_table", "SmoothTable", "SmoothPatch", "smooth_jet", "vertex_quadrics",
-           "NEWTON_STEPS", "METHOD_NAME"]
+__all__ = ["smooth_table", "smooth_constants", "SmoothTable",
+           "SmoothPatch", "smooth_jet", "vertex_quadrics", "NEWTON_STEPS", "METHOD_NAME"]
 
 #: The name under which this construction is registered (``PatchMesh(..., method=...)``).
 METHOD_NAME = "smooth"
@@ -140,17 +140,19 @@ def vertex_quadrics(vertices, faces, normals, valid=None):
     return II, H, abd, u1, u2
 
 
-#: Field names of the per-face table, in storage order (:class:`SmoothTable`). p, n:
-#: (F, 3, 3); A: (F, 3, 6), the vertex forms II (symmetric, order xx yy zz xy xz yz); H:
-#: (F, 3) their mean curvatures; inv_ee: (F, 3), 1 / |p_{k+2} - p_{k+1}|^2 of the edge
-#: opposite corner k; rho: (F, 3, 2) and v: (F, 3, 2, 3), the rank-1 term of each end of
-#: edge k (its size and unit direction).
-TABLE_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
+#: Field names of :func:`smooth_constants`, the construction's per-face constants: p, n: (F, 3, 3);
+#: A: (F, 3, 6), the vertex forms II (symmetric, order xx yy zz xy xz yz); H: (F, 3) their
+#: mean curvatures; inv_ee: (F, 3), 1 / |p_{k+2} - p_{k+1}|^2 of the edge opposite corner k;
+#: rho: (F, 3, 2) and v: (F, 3, 2, 3), the rank-1 term of each end of edge k (its size and
+#: unit direction).
+CONSTANT_FIELDS = ("p", "n", "A", "H", "inv_ee", "rho", "v")
 
+#: Field names of the per-face table (:class:`SmoothTable`), in storage order.
+TABLE_FIELDS = CONSTANT_FIELDS
 
-def smooth_table(vertices, faces, normals, valid=None):
+def smooth_constants(vertices, faces, normals, valid=None):
     """Per-face constants of the ``smooth`` construction (dict of float64 arrays, see
-    :data:`TABLE_FIELDS`). Faces with ``valid`` False get zero normals and forms: their
+    :data:`CONSTANT_FIELDS`). Faces with ``valid`` False get zero normals and forms: their
     patch is the flat triangle."""
     II, H, _, _, _ = vertex_quadrics(vertices, faces, normals, valid)
     p = np.asarray(vertices, np.float64)[faces]
@@ -187,6 +189,13 @@ def smooth_table(vertices, faces, normals, valid=None):
         Hf[bad] = 0.0
         rho[bad] = 0.0
     return {"p": p, "n": n, "A": Af, "H": Hf, "inv_ee": inv_ee, "rho": rho, "v": vdir}
+
+
+def smooth_table(vertices, faces, normals, valid=None):
+    """The per-face table of the ``smooth`` construction (:data:`TABLE_FIELDS`): its
+    constants. (Expanding more of the evaluation per face made the row that every candidate
+    patch gathers wider and the render slower: ``docs/bench/bench_smooth_19d.txt``.)"""
+    return smooth_constants(vertices, faces, normals, valid)
 
 
 # --------------------------------------------------------------------------------------
@@ -228,6 +237,18 @@ class _J:
     __rmul__ = __mul__
 
 
+# --------------------------------------------------------------------------------------
+# Dr.Jit evaluation
+
+
+def _poly(c, t):
+    """A polynomial with jet or value coefficients c (low order first) at a value t."""
+    out = c[-1]
+    for x in reversed(c[:-1]):
+        out = out * t + x
+    return out
+
+
 def _dot(x, y):
     if isinstance(x, _J) and isinstance(y, _J):
         return _J(dr.dot(x.v, y.v), [dr.dot(a, y.v) + dr.dot(x.v, b) for a, b in zip(x.d, y.d)])
@@ -248,21 +269,14 @@ def _symv_j(A, x):
     return _J(_symv(A, x.v), [_symv(A, a) for a in x.d])
 
 
-# --------------------------------------------------------------------------------------
-# Dr.Jit evaluation
-
-
-def _jdiv(a, b):
-    """Jet quotient a / b."""
-    q = a.v / b.v
-    return _J(q, [(x - q * y) / b.v for x, y in zip(a.d, b.d)])
-
-
-def _poly(c, t):
-    """A polynomial with jet or value coefficients c (low order first) at a value t."""
-    out = c[-1]
-    for x in reversed(c[:-1]):
-        out = out * t + x
+def _signed(terms):
+    """sum of s * x over (s, x) with s in {-1, 0, 1}, without multiplying by the signs."""
+    out = None
+    for sign, x in terms:
+        if sign == 0:
+            continue
+        x = x if sign > 0 else -x
+        out = x if out is None else out + x
     return out
 
 
@@ -276,26 +290,30 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     polynomial in t (the quadratic forms, |x|^2, |x_t|^2, n.x, v.x), so their coefficients are
     computed once, as jets in b; the root search then works on scalars only."""
     steps = NEWTON_STEPS if newton_steps is None else newton_steps
-    dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)] if derivatives else []
     P, N = patch.p, patch.n
     bv = [b1, b2, 1.0 - b1 - b2]
+    if derivatives:
+        dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)]
+        g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [N[0] - N[2], N[1] - N[2]])
+    else:
+        dirs = []
+        g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2], [])
     b = [_J(bv[m], [db[m] for db in dirs]) for m in range(3)]
-    g = _J(bv[0] * N[0] + bv[1] * N[1] + bv[2] * N[2],
-           [db[0] * N[0] + db[1] * N[1] + db[2] * N[2] for db in dirs])
 
-    # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x, s = |x|^2 and
-    # T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
-    corner = []
+    # Per corner: polynomial coefficients (jets) of ic = x.II x, nx = n.x,
+    # s = |x|^2 and T = |x_t|^2 = s - nx^2, with x = d + t g, d = p - p_i.
+    corner, dvec = [], []
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
         c, a = P[j] - P[i], P[k] - P[i]
-        d = _J(bv[j] * c + bv[k] * a, [db[j] * c + db[k] * a for db in dirs])
+        d = _J(bv[j] * c + bv[k] * a, [_signed([(db[j], c), (db[k], a)]) for db in dirs])
+        dvec.append(d)
         Ig = _symv_j(patch.A[i], g)
         ic = [_dot(d, _symv_j(patch.A[i], d)), 2.0 * _dot(d, Ig), _dot(g, Ig)]
         nx = [_dot(d, N[i]), _dot(g, N[i])]
         sq = [_dot(d, d), 2.0 * _dot(d, g), _dot(g, g)]
         T = [sq[0] - nx[0] * nx[0], sq[1] - 2.0 * nx[0] * nx[1], sq[2] - nx[1] * nx[1]]
-        corner.append((d, ic, nx, sq, T, patch.H[i]))
+        corner.append((ic, nx, sq, T, patch.H[i]))
 
     # Edges: e opposite corner kk runs from corner i = kk+1 to j = kk+2; l(t) = l0 + l1 t;
     # per end the rank-1 term rho (v.x)^2, v.x = v0 + v1 t.
@@ -307,8 +325,8 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
         ends = []
         for end, m in ((0, i), (1, j)):
             v = patch.v[kk][end]
-            ends.append((m, patch.rho[kk][end], [_dot(corner[m][0], v), _dot(g, v)]))
-        edges.append((_dot(corner[i][0], e) * inv, _dot(g, e) * inv, ends))
+            ends.append((m, patch.rho[kk][end], [_dot(dvec[m], v), _dot(g, v)]))
+        edges.append((_dot(dvec[i], e) * inv, _dot(g, e) * inv, ends))
 
     # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
     u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
@@ -329,46 +347,71 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
                for a, bb in zip(sq_u[kk].d, den.d)]
         W.append(_J(w_v, w_d))
 
-    def q_end(m, rho, vx, t, order):
-        """Q of corner m with an edge's rank-1 term at value t: [Q, Q', (Q'')]."""
-        _, ic, nx, sq, T, H = corner[m]
-        v0, v1 = vx[0].v, vx[1].v
-        vt = v0 + v1 * t
-        num = [_poly([x.v for x in ic], t) + rho * vt * vt,
-               ic[1].v + 2.0 * ic[2].v * t + 2.0 * rho * v1 * vt,
-               2.0 * ic[2].v + 2.0 * rho * v1 * v1]
-        n0 = nx[0].v + nx[1].v * t
-        s = [_poly([x.v for x in sq], t), sq[1].v + 2.0 * sq[2].v * t, 2.0 * sq[2].v]
-        dn = [_poly([x.v for x in T], t), T[1].v + 2.0 * T[2].v * t, 2.0 * T[2].v]
+    # Q of corner m with the rank-1 term of an edge end is Q_m + rho (v.x)^2 s / |x_t|^2
+    # (kappa = (x.II x + rho (v.x)^2) / |x_t|^2): the corner's own part Q_m and the ratio
+    # sigma = s / |x_t|^2 are shared by the two edges at the corner, only rho (v.x)^2 sigma is
+    # the end's. Where |x_t| vanishes (x along the normal) kappa is the mean curvature H.
+    def taylor(c, t, order):
+        """[c, c', (c'')] of the quadratic with value coefficients c at t (None: t = 0)."""
+        if t is None:
+            return [c[0], c[1], 2.0 * c[2]][:order + 1]
+        return [dr.fma(dr.fma(c[2], t, c[1]), t, c[0]), dr.fma(2.0 * c[2], t, c[1]),
+                2.0 * c[2]][:order + 1]
+
+    def corner_t(m, t, order):
+        """[Q_m, Q_m', (Q_m'')] and [sigma, sigma', (sigma'')] of corner m at value t."""
+        ic, nx, sq, T, H = corner[m]
+        num = taylor([x.v for x in ic], t, order)
+        s = taylor([x.v for x in sq], t, order)
+        dn = taylor([x.v for x in T], t, order)
+        n0 = nx[0].v if t is None else dr.fma(nx[1].v, t, nx[0].v)
         ok = dn[0] > 1e-30 * s[0]
         inv = dr.select(ok, 1.0 / dr.select(ok, dn[0], 1.0), 0.0)
         k0 = dr.select(ok, num[0] * inv, H)
-        k1 = dr.select(ok, (num[1] - k0 * dn[1]) * inv, 0.0)
-        out = [k0 * s[0] - 2.0 * n0, k1 * s[0] + k0 * s[1] - 2.0 * nx[1].v]
+        g0 = s[0] * inv
+        k1 = (num[1] - k0 * dn[1]) * inv
+        g1 = (s[1] - g0 * dn[1]) * inv
+        Q = [k0 * s[0] - 2.0 * n0, k1 * s[0] + k0 * s[1] - 2.0 * nx[1].v]
+        sig = [g0, g1]
         if order > 1:
-            k2 = dr.select(ok, (num[2] - 2.0 * k1 * dn[1] - k0 * dn[2]) * inv, 0.0)
-            out.append(k2 * s[0] + 2.0 * k1 * s[1] + k0 * s[2])
+            k2 = (num[2] - 2.0 * k1 * dn[1] - k0 * dn[2]) * inv
+            Q.append(k2 * s[0] + 2.0 * k1 * s[1] + k0 * s[2])
+            sig.append((s[2] - 2.0 * g1 * dn[1] - g0 * dn[2]) * inv)
+        return Q, sig
+
+    def q_end(Qs, rho, vx, t, order):
+        """[Q, Q', (Q'')] of a corner (its ``corner_t``) with an edge end's rank-1 term."""
+        Q, g = Qs
+        v0, v1 = vx[0].v, vx[1].v
+        vt = v0 if t is None else dr.fma(v1, t, v0)
+        a = rho * vt
+        out = [dr.fma(a * vt, g[0], Q[0]), dr.fma(a, dr.fma(2.0 * v1, g[0], vt * g[1]), Q[1])]
+        if order > 1:
+            out.append(Q[2] + rho * (2.0 * v1 * dr.fma(v1, g[0], 2.0 * vt * g[1])
+                                     + vt * vt * g[2]))
         return out
 
     def F_val(t, order):
-        """[F, F', (F'')] at value t."""
+        """[F, F', (F'')] at value t (None: t = 0)."""
+        Qs = [corner_t(m, t, order) for m in range(3)]
         F = [0.0] * (order + 1)
         for kk, (l0, l1, ends) in enumerate(edges):
-            qi = q_end(*ends[0], t, order)
-            qj = q_end(*ends[1], t, order)
+            (mi, rho_i, vx_i), (mj, rho_j, vx_j) = ends
+            qi = q_end(Qs[mi], rho_i, vx_i, t, order)
+            qj = q_end(Qs[mj], rho_j, vx_j, t, order)
             # the linear blend S(l) = l, S' = 1, S'' = 0
-            S, S1 = l0.v + l1.v * t, 1.0
+            S = l0.v if t is None else dr.fma(l1.v, t, l0.v)
             L1 = l1.v
             D = [y - x for x, y in zip(qi, qj)]
-            fe = [qi[0] + S * D[0], qi[1] + S1 * L1 * D[0] + S * D[1]]
+            fe = [qi[0] + S * D[0], qi[1] + L1 * D[0] + S * D[1]]
             if order > 1:
-                fe.append(qi[2] + 2.0 * S1 * L1 * D[1] + S * D[2])
+                fe.append(qi[2] + 2.0 * L1 * D[1] + S * D[2])
             F = [f + W[kk].v * x for f, x in zip(F, fe)]
         return F
 
     # First guess: the root nearest 0 of F's quadratic Taylor polynomial at t = 0 (exact when
     # F is quadratic in t, as on a sphere), then Newton.
-    qc, qb, F2 = F_val(0.0, 2)
+    qc, qb, F2 = F_val(None, 2)
     qa = 0.5 * F2
     disc = dr.maximum(qb * qb - 4.0 * qa * qc, 0.0)
     q = -0.5 * (qb + dr.select(qb >= 0, 1.0, -1.0) * dr.sqrt(disc))
@@ -389,25 +432,25 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     # Newton loop above carries derivatives in t only (scalars, per step), this one
     # derivatives in b only (once). One function for both would need jets of second order
     # in (t, b) in every Newton step, for nothing the loop uses.
-    def q_jet(m, rho, vx, t):
-        _, ic, nx, sq, T, H = corner[m]
-        vt = vx[0] + vx[1] * t
-        num = _poly(ic, t) + vt * vt * rho
-        n0 = nx[0] + nx[1] * t
-        dn = _poly(T, t)
-        s = _poly(sq, t)
+    def corner_jet(m, t):
+        """Q_m and sigma of corner m (see ``corner_t``) as jets in b at value t."""
+        ic, nx, sq, T, H = corner[m]
+        num, s, dn = _poly(ic, t), _poly(sq, t), _poly(T, t)
         ok = dn.v > 1e-30 * s.v
-        kap = _jdiv(num, _J(dr.select(ok, dn.v, 1.0), dn.d))
-        kap = _J(dr.select(ok, kap.v, H), [dr.select(ok, x, 0.0) for x in kap.d])
-        return kap * s - 2.0 * n0
+        inv = dr.select(ok, 1.0 / dr.select(ok, dn.v, 1.0), 0.0)
+        q = num.v * inv
+        kap = _J(dr.select(ok, q, H), [(x - q * y) * inv for x, y in zip(num.d, dn.d)])
+        g0 = s.v * inv
+        sig = _J(g0, [(x - g0 * y) * inv for x, y in zip(s.d, dn.d)])
+        return kap * s - 2.0 * (nx[0] + nx[1] * t), sig
 
+    Qj = [corner_jet(m, t) for m in range(3)]
     Fb = None
     for kk, (l0, l1, ends) in enumerate(edges):
-        qi = q_jet(*ends[0], t)
-        qj = q_jet(*ends[1], t)
+        vt = [vx[0] + vx[1] * t for _, _, vx in ends]
+        qi, qj = [Qj[m][0] + x * x * Qj[m][1] * rho for (m, rho, _), x in zip(ends, vt)]
         l = l0 + l1 * t
-        S, S1 = l.v, 1.0
-        term = W[kk] * (qi + _J(S, [S1 * x for x in l.d]) * (qj - qi))
+        term = W[kk] * (qi + l * (qj - qi))
         Fb = term if Fb is None else Fb + term
     # dF/dt from the last Newton step (t moved by less than the step's own size since).
     ok = Ftv != 0
@@ -422,15 +465,15 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
 
 @dataclasses.dataclass
 class SmoothPatch:
-    """Constants of one ``smooth`` patch per lane: ``p``, ``n`` (3 Array3 each: corner
-    positions and normals, which bound the guide field), ``A`` (3 lists of 6 Floats: the
-    vertex quadrics), ``inv_ee`` (3 Floats)."""
+    """Constants of one ``smooth`` patch per lane (:data:`TABLE_FIELDS`): ``p``, ``n`` (3
+    Array3 each: corner positions and normals, which bound the guide field), ``A`` (3 lists
+    of 6 Floats: the vertex forms), and the rest as in :data:`CONSTANT_FIELDS`."""
 
-    p: list[dr.ArrayBase]         # 3 Array3
-    n: list[dr.ArrayBase]         # 3 Array3
-    A: list[list[dr.ArrayBase]]   # [corner][6] Float
-    H: list[dr.ArrayBase]         # 3 Float
-    inv_ee: list[dr.ArrayBase]    # 3 Float
+    p: list[dr.ArrayBase]          # 3 Array3
+    n: list[dr.ArrayBase]          # 3 Array3
+    A: list[list[dr.ArrayBase]]    # [corner][6] Float: the vertex forms
+    H: list[dr.ArrayBase]          # 3 Float
+    inv_ee: list[dr.ArrayBase]     # 3 Float
     rho: list[list[dr.ArrayBase]]  # [edge][end] Float
     v: list[list[dr.ArrayBase]]    # [edge][end] Array3
 
@@ -449,9 +492,7 @@ class SmoothTable:
 
     @classmethod
     def from_numpy(cls, table, Float):
-        rows = _surface.PackedRows.from_blocks(
-            [table["p"], table["n"], table["A"], table["H"], table["inv_ee"], table["rho"],
-             table["v"]], Float)
+        rows = _surface.PackedRows.from_blocks([table[k] for k in TABLE_FIELDS], Float)
         return cls(rows=rows, count=rows.count)
 
     def fetch(self, face, active=True):
@@ -459,7 +500,7 @@ class SmoothTable:
         Float = type(self.rows.data)
         _, Array3, _, _ = _surface.array_types(Float)
         p, n, A, H, inv_ee, rho, v = _surface.split_values(self.rows.fetch(face, active),
-                                                     9, 9, 18, 3, 3, 6, 18)
+                                                             9, 9, 18, 3, 3, 6, 18)
         vec = lambda x, k: Array3(x[3 * k], x[3 * k + 1], x[3 * k + 2])
         return SmoothPatch(p=[vec(p, i) for i in range(3)], n=[vec(n, i) for i in range(3)],
                            A=[A[6 * i:6 * i + 6] for i in range(3)], H=H, inv_ee=inv_ee,
