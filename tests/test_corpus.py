@@ -150,17 +150,16 @@ CI_RAYS = 20_000
 #: between CPUs; the README table is the record.
 API_LEAKS = {"thingi68254.stl"}
 #: Of the kernel's, avocado, drop, mixed_faring, moebius and prout pass at CI_RAYS on the
-#: development CPU, but in the 10^6-ray runs leak transversally 1 (avocado: an interior ray,
-#: Newton's linear convergence there) to 23 (drop) per million, and mixed_faring, moebius and
-#: prout 43 to 446, many of those aimed at the rim: a pass at 20,000 rays is the seed's luck
-#: there (exp(-20000 r): 63 % at 23 per million), so they stay non-strict until the rate is 0.
-#: blub's, after Newton measures the ray from its prism entry, were 11 per million, rays whose
-#: float32 rounding passes them over a kink between two patches (the exact trace of the same
-#: float32 ray holes too), and 0 after the edge fix of KERNEL_EDGE_FIXED alone
-#: (docs/bench/pinholes_grazing.txt, pinholes_22c.txt): non-strict until the merged run says 0.
-#: bunny_simple and torus3 (7 and 40 per million before) have none in 10^6 after either fix
-#: and are strict.
-KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "blub.obj", "mixed_faring.obj",
+#: development CPU, but in the 10^6-ray run (docs/bench/pinholes.txt, first table) leak
+#: transversally 1 (avocado: an interior ray, Newton's linear convergence there) and 7 (drop:
+#: the float64 API's own leaks) per million, and mixed_faring, moebius, prout and
+#: stanford_bunny 14 to 442, most of those aimed at the rim: a pass at 20,000 rays is the
+#: seed's luck there (exp(-20000 r): 87 % at 7 per million), so they stay non-strict until
+#: the rate is 0.
+#: blub, bunny_simple and torus3 (41, 7 and 40 per million before the edge fix of
+#: KERNEL_EDGE_FIXED and Newton measuring the ray from its prism entry) have none in 10^6
+#: with both (docs/bench/pinholes.txt, first table) and are strict.
+KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "mixed_faring.obj",
                             "prout.obj", "stanford_bunny.ply"}
 
 
