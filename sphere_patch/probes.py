@@ -285,14 +285,20 @@ def kernel_pinholes(scene, o, d, L):
         return ~hit | (t > L + PINHOLE_SLACK * D)
 
 
-def near_miss_rays(m, rays, seed, offset=1e-4):
+def near_miss_rays(m, rays, seed, offset=1e-4, on_edges=False):
     """Rays from a sphere of twice the diagonal aimed at points ``offset`` of the diagonal off
     the smooth surface (along or against its normal, at random): rays that just pass it or
     cross it nearly tangentially there, where an overly tolerant solver would see surface
-    that is not there. Returns (origins (n, 3), unit directions (n, 3))."""
+    that is not there. The points are random points of random patches, or with ``on_edges``
+    random points of their edges. Returns (origins (n, 3), unit directions (n, 3))."""
     rng = np.random.default_rng(seed)
     faces = rng.choice(np.flatnonzero(m.valid), rays)
-    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
+    if on_edges:
+        e, t = rng.integers(0, 3, rays), rng.random(rays)
+        bary = np.zeros((rays, 3))
+        bary[np.arange(rays), e], bary[np.arange(rays), (e + 1) % 3] = 1.0 - t, t
+    else:
+        bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
     side = rng.choice([-1.0, 1.0], rays) * offset * m.prepared.bbox_diagonal
     target = m.evaluate(faces, bary) + side[:, None] * m.normal(faces, bary)
     centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))

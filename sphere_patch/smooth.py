@@ -280,6 +280,30 @@ def _signed(terms):
     return out
 
 
+def _gregory_weights(b, bv):
+    """Gregory's convex-combination weights W_k = (b_i b_j)^2 / ((b1 b2)^2 + (b2 b3)^2 +
+    (b3 b1)^2) of the three edges, as jets (``b``: the barycentric jets, ``bv`` their values),
+    scaled by the largest product (no underflow)."""
+    u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
+    m = dr.maximum(dr.maximum(dr.abs(u[0].v), dr.abs(u[1].v)), dr.abs(u[2].v))
+    ok_m = m > 0
+    inv_m = dr.select(ok_m, 1.0 / dr.select(ok_m, m, 1.0), 0.0)
+    us = [x * inv_m for x in u]
+    sq_u = [x * x for x in us]
+    den = sq_u[0] + sq_u[1] + sq_u[2]
+    inv_den_v = dr.select(ok_m, 1.0 / dr.select(ok_m, den.v, 1.0), 0.0)
+    W = []
+    for kk in range(3):
+        # At a corner exactly all products vanish: the two edges at the corner share it
+        # (both edge functions vanish there with gradient -2 n), the opposite edge gets 0.
+        at_corner = (bv[kk] >= bv[(kk + 1) % 3]) & (bv[kk] >= bv[(kk + 2) % 3])
+        w_v = dr.select(ok_m, sq_u[kk].v * inv_den_v, dr.select(at_corner, 0.0, 0.5))
+        w_d = [dr.select(ok_m, (a - w_v * bb) * inv_den_v, 0.0)
+               for a, bb in zip(sq_u[kk].d, den.d)]
+        W.append(_J(w_v, w_d))
+    return W
+
+
 def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
     weight from corner 3 to corner 1): same conventions as
@@ -328,24 +352,7 @@ def smooth_jet(patch, b1, b2, derivatives=True, newton_steps=None):
             ends.append((m, patch.rho[kk][end], [_dot(dvec[m], v), _dot(g, v)]))
         edges.append((_dot(dvec[i], e) * inv, _dot(g, e) * inv, ends))
 
-    # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
-    u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
-    m = dr.maximum(dr.maximum(dr.abs(u[0].v), dr.abs(u[1].v)), dr.abs(u[2].v))
-    ok_m = m > 0
-    inv_m = dr.select(ok_m, 1.0 / dr.select(ok_m, m, 1.0), 0.0)
-    us = [x * inv_m for x in u]
-    sq_u = [x * x for x in us]
-    den = sq_u[0] + sq_u[1] + sq_u[2]
-    inv_den_v = dr.select(ok_m, 1.0 / dr.select(ok_m, den.v, 1.0), 0.0)
-    W = []
-    for kk in range(3):
-        # At a corner exactly all products vanish: the two edges at the corner share it
-        # (both edge functions vanish there with gradient -2 n), the opposite edge gets 0.
-        at_corner = (bv[kk] >= bv[(kk + 1) % 3]) & (bv[kk] >= bv[(kk + 2) % 3])
-        w_v = dr.select(ok_m, sq_u[kk].v * inv_den_v, dr.select(at_corner, 0.0, 0.5))
-        w_d = [dr.select(ok_m, (a - w_v * bb) * inv_den_v, 0.0)
-               for a, bb in zip(sq_u[kk].d, den.d)]
-        W.append(_J(w_v, w_d))
+    W = _gregory_weights(b, bv)       # Gregory weights of the three edges
 
     # Q of corner m with the rank-1 term of an edge end is Q_m + rho (v.x)^2 s / |x_t|^2
     # (kappa = (x.II x + rho (v.x)^2) / |x_t|^2): the corner's own part Q_m and the ratio

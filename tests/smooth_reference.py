@@ -90,24 +90,7 @@ def reference_jet(patch, b1, b2, derivatives=True, newton_steps=None):
             ends.append((m, patch.rho[kk][end], [_dot(corner[m][0], v), _dot(g, v)]))
         edges.append((_dot(corner[i][0], e) * inv, _dot(g, e) * inv, ends))
 
-    # Gregory weights W_k = (b_i b_j)^2 / sum, scaled by the largest product (no underflow).
-    u = [b[(kk + 1) % 3] * b[(kk + 2) % 3] for kk in range(3)]
-    m = dr.maximum(dr.maximum(dr.abs(u[0].v), dr.abs(u[1].v)), dr.abs(u[2].v))
-    ok_m = m > 0
-    inv_m = dr.select(ok_m, 1.0 / dr.select(ok_m, m, 1.0), 0.0)
-    us = [x * inv_m for x in u]
-    sq_u = [x * x for x in us]
-    den = sq_u[0] + sq_u[1] + sq_u[2]
-    inv_den_v = dr.select(ok_m, 1.0 / dr.select(ok_m, den.v, 1.0), 0.0)
-    W = []
-    for kk in range(3):
-        # At a corner exactly all products vanish: the two edges at the corner share it
-        # (both edge functions vanish there with gradient -2 n), the opposite edge gets 0.
-        at_corner = (bv[kk] >= bv[(kk + 1) % 3]) & (bv[kk] >= bv[(kk + 2) % 3])
-        w_v = dr.select(ok_m, sq_u[kk].v * inv_den_v, dr.select(at_corner, 0.0, 0.5))
-        w_d = [dr.select(ok_m, (a - w_v * bb) * inv_den_v, 0.0)
-               for a, bb in zip(sq_u[kk].d, den.d)]
-        W.append(_J(w_v, w_d))
+    W = _smooth._gregory_weights(b, bv)
 
     def q_end(m, rho, vx, t, order):
         """Q of corner m with an edge's rank-1 term at value t: [Q, Q', (Q'')]."""

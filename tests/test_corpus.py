@@ -551,23 +551,6 @@ def test_fixed_kernel_edge_leaks_stay_fixed(name, mitsuba_variant):
     assert off.max() <= bound
 
 
-def _edge_near_miss_rays(m, rays, seed, offset):
-    """Rays from a sphere of twice the diagonal aimed at edge points of the smooth surface
-    moved ``offset`` of the diagonal off it (along or against the normal, at random)."""
-    rng = np.random.default_rng(seed)
-    faces = rng.choice(np.flatnonzero(m.valid), rays)
-    e, t = rng.integers(0, 3, rays), rng.random(rays)
-    bary = np.zeros((rays, 3))
-    bary[np.arange(rays), e], bary[np.arange(rays), (e + 1) % 3] = 1.0 - t, t
-    side = rng.choice([-1.0, 1.0], rays) * offset * m.prepared.bbox_diagonal
-    target = m.evaluate(faces, bary) + side[:, None] * m.normal(faces, bary)
-    centre = 0.5 * (m.vertices.min(axis=0) + m.vertices.max(axis=0))
-    o = rng.normal(size=(rays, 3))
-    o = centre + 2 * m.prepared.bbox_diagonal * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = target - o
-    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
 @pytest.mark.parametrize("name", ["torus3.obj", "rounded_cube.obj", "blub.obj"])
 def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     """Rays aimed 1e-5 of the diagonal off edge points (CI_RAYS / 4), where the kernel now
@@ -582,7 +565,7 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     from sphere_patch.records import INVALID
 
     scene, m = _scene(mitsuba_variant, name)
-    o, d = _edge_near_miss_rays(m, CI_RAYS // 4, seed=31, offset=1e-5)
+    o, d = near_miss_rays(m, CI_RAYS // 4, seed=31, offset=1e-5, on_edges=True)
     assert np.count_nonzero(kernel_false_hits(scene, o, d)) == 0
     ps = scene_geometry(scene, sp.plugins.shape_class()).ps
     o32, d32 = o.astype(np.float32), d.astype(np.float32)
