@@ -194,6 +194,8 @@ def test_cli_json_has_every_pair_and_the_readme_rows(tmp_path, capsys):
     for published in acc.PAPER_TABLE1.values():       # the paper's figures in their columns
         assert f"| {published['delta_max']:g} | {published['delta_mean']:g} |" in out
     readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    # Table 1 as the README prints it: its section only (other tables may have 13 columns)
+    readme = readme.split("## Accuracy (paper's Table 1)", 1)[1].split("\n## ", 1)[0]
     def rows(text):
         return {tuple(c.strip() for c in line.strip("|").split("|"))[:3]:
                 [c.strip() for c in line.strip("|").split("|")][3:]
