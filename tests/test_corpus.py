@@ -195,8 +195,7 @@ def test_fixed_api_leaks_stay_fixed(name, mitsuba_variant):
     """The rays of API_FIXED hit within the pinhole slack of their target (a handful of
     rays per mesh: the whole 10^5-ray set is generated, ~1 s, and these are traced)."""
     scene, m = _scene(mitsuba_variant, name)
-    v, f, _, _ = read_mesh_file(corpus(name))
-    o, d, L, cos = pinhole_rays(m, 100_000, seed=22, closed=position_topology(v, f)["closed"])
+    o, d, L, cos = _probe_set(m, name, 100_000)
     idx = np.array(API_FIXED[name])
     holes = api_pinholes(m, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
@@ -261,8 +260,7 @@ def test_fixed_api_leaks_22d_stay_fixed(name, fix, mitsuba_variant):
     """The rays of API_FIXED_22D hit within the pinhole slack of their target (the 250,000
     rays are generated, ~2 s, and these traced)."""
     scene, m = _scene(mitsuba_variant, name)
-    v, f, _, _ = read_mesh_file(corpus(name))
-    o, d, L, cos = pinhole_rays(m, 250_000, seed=22, closed=position_topology(v, f)["closed"])
+    o, d, L, cos = _probe_set(m, name, 250_000)
     idx = np.array(API_FIXED_22D[name, fix])
     holes = api_pinholes(m, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
@@ -294,6 +292,13 @@ def mitsuba_variant():
 
 
 _SCENES = {}
+
+
+def _probe_set(m, name, rays):
+    """``pinhole_rays(m, rays, seed=22, closed)`` of the corpus mesh ``name`` (closed by
+    position, as scripts/pinholes.py takes it): the rays the fixed-leak lists index."""
+    v, f, _, _ = read_mesh_file(corpus(name))
+    return pinhole_rays(m, rays, seed=22, closed=position_topology(v, f)["closed"])
 
 
 def _scene(mi, name):
@@ -530,8 +535,7 @@ def test_fixed_kernel_edge_leaks_stay_fixed(name, mitsuba_variant):
     from sphere_patch.query import scene_geometry
 
     scene, m = _scene(mitsuba_variant, name)
-    v, f, _, _ = read_mesh_file(corpus(name))
-    o, d, L, cos = pinhole_rays(m, 250_000, seed=22, closed=position_topology(v, f)["closed"])
+    o, d, L, cos = _probe_set(m, name, 250_000)
     idx = np.array(KERNEL_EDGE_FIXED[name])
     holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
