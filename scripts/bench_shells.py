@@ -3,7 +3,8 @@ different subdivision, against Mitsuba's Embree on the 8-segment tessellation.
 
 For each mesh and each shell (``auto``: the per-patch choice of
 :func:`sphere_patch.hulls.choose_subdivisions`; an integer k: ``build_hulls(m,
-subdivisions=k)``, k x k prisms on every patch), the same rays, in one process:
+subdivisions=k)``, k x k prisms on every patch; ``tT`` or ``tT:K``: the per-patch choice
+with THICKNESS = T, and the levels up to K only), the same rays, in one process:
 
 - ``camera``: rays from a sphere of 1.5 diagonals around the mesh aimed at points of its
   bounding box (as ``scripts/bench_intersect.py``);
@@ -23,7 +24,7 @@ Per shell also what one Embree query over the shell alone costs (camera rays), a
 tessellation. Times: best of
 --repeat after a warm-up. Not a test: run it by hand; output in ``docs/bench/bench_shells.txt``.
 
-    .venv/bin/python scripts/bench_shells.py [--meshes spot,avocado] [--shells auto,1,2]
+    .venv/bin/python scripts/bench_shells.py [--meshes spot,avocado] [--shells auto,1,2,t0.01,t0.002:2]
                                               [--rays 524288]
 """
 
@@ -64,6 +65,27 @@ def spawn(p, n, d):
     """Mitsuba's spawn_ray origin: p moved off along n to d's side."""
     side = np.sign(np.einsum("ij,ij->i", n, d))[:, None]
     return p + side * n * ((1.0 + np.abs(p).max(axis=1)) * RAY_EPSILON)[:, None]
+
+
+def shell_of(m, shell):
+    """The prisms of a --shells token: ``auto`` (the per-patch choice with the module's
+    settings), ``tT`` or ``tT:K`` (the per-patch choice with THICKNESS = T, and LEVELS up to
+    K only), or an integer k (k x k prisms on every patch)."""
+    from sphere_patch import hulls
+
+    if shell == "auto":
+        return hulls.build_hulls(m)
+    if not shell.startswith("t"):
+        return hulls.build_hulls(m, subdivisions=int(shell))
+    t, _, cap = shell[1:].partition(":")
+    saved = hulls.LEVELS, hulls.THICKNESS
+    try:   # (build_hulls keys its cache entry by these settings)
+        hulls.THICKNESS = float(t)
+        if cap:
+            hulls.LEVELS = tuple(x for x in saved[0] if x <= int(cap))
+        return hulls.build_hulls(m)
+    finally:
+        hulls.LEVELS, hulls.THICKNESS = saved
 
 
 def packet_max(x, width=PACKET):
@@ -117,7 +139,6 @@ def main():
 
     if args.levels:
         hulls.LEVELS = tuple(int(x) for x in args.levels.split(","))
-    from sphere_patch.hulls import build_hulls
     from sphere_patch.intersect import Origin, trace
     from sphere_patch.records import INVALID
     from sphere_patch.tracer import Tracer
@@ -145,8 +166,7 @@ def main():
             "steps | crossings | Newton its | steps, packet max | Newton its, packet max |")
         say("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
         for shell in args.shells.split(","):
-            k = None if shell == "auto" else int(shell)
-            h = build_hulls(m, subdivisions=k)
+            h = shell_of(m, shell)
             tracer = Tracer(m, hulls=h, double=False)
             ps = tracer.patchset
             tri = len(h.faces) / m.face_count
