@@ -317,6 +317,9 @@ def bench_mesh(args, path, work, log):
                 scene = mi.load_dict(scene_dict(mi, obj(), integrator, pm.vertices, setup, w, h,
                                                 args.max_depth))
                 first, best, img = timed_renders(mi, scene, args.spp, args.repeat)
+                if method == "smooth":   # the prisms this process traced (--shells, defaults)
+                    shape = [s for s in scene.shapes() if hasattr(s, "hulls")][0]
+                    row["shell_triangles_per_patch"] = len(shape.hulls.faces) / F
                 if not np.isfinite(img).all():
                     raise RuntimeError("non-finite pixels")
                 row[f"{setup} {method}"] = {"first_s": first, "hot_s": best}
@@ -353,7 +356,8 @@ def report_mesh(row, setups, log):
     for key in sorted(k for k, v in row.items() if isinstance(v, dict) and "error" in v):
         log(f"ERROR {key}: {row[key]['error']}")
     log(f"shell: {fmt(get(row, 'smooth cold', 'shell_triangles_per_patch'), '.1f')} triangles per "
-        f"patch, {fmt(get(row, 'smooth cold', 'shell_bytes_per_patch'), '.0f')} bytes per patch "
+        f"patch in the fresh process ({fmt(row.get('shell_triangles_per_patch'), '.1f')} in this "
+        f"one's hot renders), {fmt(get(row, 'smooth cold', 'shell_bytes_per_patch'), '.0f')} bytes per patch "
         f"(kernel arrays {fmt(get(row, 'smooth cold', 'kernel_bytes_per_patch'), '.0f')}); "
         f"8-segment tessellation: 64 triangles, {row['tess_bytes_per_patch']:.0f} bytes per patch")
     log("| process (floor setup) | total (s) | import | load | geometry | first render | "
@@ -419,6 +423,8 @@ def summary(rows, setups, log):
     log(f"| hot render smooth / tessellation, every mesh and setup | {stats(all_tess)} |")
     log(f"| shell triangles per patch | "
         f"{stats([get(r, 'smooth cold', 'shell_triangles_per_patch') for r in rows])} |")
+    log(f"| shell triangles per patch, this process's hot renders | "
+        f"{stats([r.get('shell_triangles_per_patch') for r in rows])} |")
     log(f"| shell bytes per patch | "
         f"{stats([get(r, 'smooth cold', 'shell_bytes_per_patch') for r in rows])} |")
     log(f"| kernel array bytes per patch | "
@@ -437,8 +443,8 @@ def summary(rows, setups, log):
         log(f"| peak RSS (MB), {label} | {stats([get(r, label, 'max_rss_mb') for r in rows])} |")
 
     v = [x for x in all_tess if x is not None]
-    tri = [x for x in (get(r, "smooth cold", "shell_triangles_per_patch") for r in rows)
-           if x is not None]
+    tri = [x for x in (get(r, "smooth cold", "shell_triangles_per_patch") or
+                       r.get("shell_triangles_per_patch") for r in rows) if x is not None]
     gap = [x for x in (second_gap(r, "native tess") for r in small) if x is not None]
     log("\nissue 19 targets:")
     if v:
@@ -470,6 +476,10 @@ def main():
     ap.add_argument("--no-children", action="store_true",
                     help="hot renders only (no fresh processes: no preprocessing, first-render "
                          "or memory figures)")
+    ap.add_argument("--shells", default=None, metavar="T[:K]",
+                    help="the per-patch choice of the prisms with THICKNESS = T (and LEVELS up "
+                         "to K only) instead of the module's settings (hot renders only: the "
+                         "fresh processes keep the defaults)")
     ap.add_argument("--output", default=os.path.join(ROOT, "docs", "bench", "bench_corpus.txt"))
     ap.add_argument("--child", choices=("smooth", "native"), help=argparse.SUPPRESS)
     ap.add_argument("--child-mesh", help=argparse.SUPPRESS)
@@ -497,6 +507,12 @@ def main():
     import mitsuba as mi
 
     mi.set_variant(args.variant)
+    if args.shells:
+        if not args.no_children:
+            ap.error("--shells sets this process's choice only: give --no-children too")
+        from bench_shells import shell_setting
+
+        shell_setting(args.shells).__enter__()   # for the rest of the process
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     out = open(args.output, "w")
 

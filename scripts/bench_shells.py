@@ -31,6 +31,7 @@ tessellation. Times: best of
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -67,25 +68,38 @@ def spawn(p, n, d):
     return p + side * n * ((1.0 + np.abs(p).max(axis=1)) * RAY_EPSILON)[:, None]
 
 
+@contextlib.contextmanager
+def shell_setting(spec):
+    """The per-patch choice of the prisms (:func:`sphere_patch.hulls.choose_subdivisions`)
+    under another setting for the ``with`` block: ``spec`` is ``"T"`` (THICKNESS = T) or
+    ``"T:K"`` (and LEVELS up to K only); ``None`` keeps the module's. ``build_hulls`` keys its
+    cache entry by these settings, so an entry of another setting is never reused."""
+    from sphere_patch import hulls
+
+    saved = hulls.LEVELS, hulls.THICKNESS
+    try:
+        if spec:
+            t, _, cap = str(spec).partition(":")
+            hulls.THICKNESS = float(t)
+            if cap:
+                hulls.LEVELS = tuple(x for x in saved[0] if x <= int(cap))
+        yield
+    finally:
+        hulls.LEVELS, hulls.THICKNESS = saved
+
+
 def shell_of(m, shell):
     """The prisms of a --shells token: ``auto`` (the per-patch choice with the module's
-    settings), ``tT`` or ``tT:K`` (the per-patch choice with THICKNESS = T, and LEVELS up to
-    K only), or an integer k (k x k prisms on every patch)."""
+    settings), ``tT`` or ``tT:K`` (the per-patch choice under :func:`shell_setting` ``T[:K]``),
+    or an integer k (k x k prisms on every patch)."""
     from sphere_patch import hulls
 
     if shell == "auto":
         return hulls.build_hulls(m)
     if not shell.startswith("t"):
         return hulls.build_hulls(m, subdivisions=int(shell))
-    t, _, cap = shell[1:].partition(":")
-    saved = hulls.LEVELS, hulls.THICKNESS
-    try:   # (build_hulls keys its cache entry by these settings)
-        hulls.THICKNESS = float(t)
-        if cap:
-            hulls.LEVELS = tuple(x for x in saved[0] if x <= int(cap))
+    with shell_setting(shell[1:]):
         return hulls.build_hulls(m)
-    finally:
-        hulls.LEVELS, hulls.THICKNESS = saved
 
 
 def packet_max(x, width=PACKET):
@@ -119,6 +133,33 @@ def rays_of(m, n, rng):
             "shadow": (spawn(p, nrm, to_light), to_light, dist * (1 - 1e-4), (face, bary, nrm))}
 
 
+def alternate(calls, shells, kinds, rounds, say):
+    """Time every shell's walk and the tessellation's query, per ray kind, in ``rounds``
+    rounds one after another (so a change of the machine's load falls on all of them
+    alike); per shell the median over rounds of its time / the tessellation's in the same
+    round, wall and process CPU time (user + system of all threads: Dr.Jit's pool runs on
+    every core, and a loaded machine stretches CPU time less than wall time)."""
+    wall = {key: [] for key in calls}
+    cpu = {key: [] for key in calls}
+    for _ in range(rounds):
+        for kind in kinds:
+            for who in ["tess", *shells]:
+                c0, t0 = time.process_time(), time.perf_counter()
+                calls[who, kind]()
+                wall[who, kind].append(time.perf_counter() - t0)
+                cpu[who, kind].append(time.process_time() - c0)
+    say(f"\nalternated: {rounds} rounds, per round every shell and the tessellation; "
+        "median over rounds of walk / tessellation (same round)")
+    say("| shell | " + " | ".join(f"{k}: wall | {k}: CPU" for k in kinds) + " |")
+    say("|---|" + "---:|---:|" * len(kinds))
+    for shell in shells:
+        cells = []
+        for kind in kinds:
+            for t in (wall, cpu):
+                cells.append(f"{np.median(np.divide(t[shell, kind], t['tess', kind])):.2f}")
+        say(f"| {shell} | " + " | ".join(cells) + " |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--meshes", default="spot,avocado,blub")
@@ -127,6 +168,8 @@ def main():
     ap.add_argument("--levels", default=None,
                     help="the levels the auto shell chooses among (hulls.LEVELS), e.g. 1,2,3,4")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=0,
+                    help="then time the shells and the tessellation alternately, this many rounds")
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--output", default=os.path.join(ROOT, "docs", "bench", "bench_shells.txt"))
     args = ap.parse_args()
@@ -165,6 +208,7 @@ def main():
         say("| shell | triangles / patch | rays | walk Mrays/s | tess Mrays/s | walk / tess time | "
             "steps | crossings | Newton its | steps, packet max | Newton its, packet max |")
         say("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        alternated = {}   # (shell or "tess", kind) -> the timed call, for --rounds
         for shell in args.shells.split(","):
             h = shell_of(m, shell)
             tracer = Tracer(m, hulls=h, double=False)
@@ -184,14 +228,15 @@ def main():
                 shadow = kind == "shadow"
                 out = {}
 
-                def walk():
+                # (the loop's values bound now: --rounds calls these after the loop)
+                def walk(tracer=tracer, ps=ps, O=O, D=D, T=T, shadow=shadow, dep=dep, out=out):
                     r = trace(tracer.scene, ps, O, D, mi.Float(0.0), T, True, any_hit=shadow,
                               origin=dep)
                     dr.eval(r.t, r.patch, r.b1, r.b2, r.steps, r.crossings, r.newton_iterations)
                     dr.sync_thread()
                     out["r"] = r
 
-                def native():
+                def native(O=O, D=D, T=T, shadow=shadow):
                     ray = mi.Ray3f(O, D)
                     ray.maxt = T
                     if shadow:
@@ -203,6 +248,7 @@ def main():
 
                 t_walk = bi.best_time(walk, args.repeat)
                 t_nat = bi.best_time(native, args.repeat)
+                alternated[shell, kind], alternated["tess", kind] = walk, native
                 r = out["r"]
                 steps, its = r.steps.numpy(), r.newton_iterations.numpy()
                 say(f"| {shell} | {tri:.1f} | {kind} | {len(o) / t_walk / 1e6:.2f} | "
@@ -224,6 +270,8 @@ def main():
             say(f"| {shell} | | Embree over the shell alone (camera rays) | "
                 f"{len(o) / t_shell / 1e6:.2f} | {len(o) / t_tess / 1e6:.2f} | "
                 f"{t_shell / t_tess:.2f} | | | | | |")
+        if args.rounds:
+            alternate(alternated, args.shells.split(","), list(rays), args.rounds, say)
     say(f"\nload average {os.getloadavg()[0]:.1f} at the end")
     if args.output:
         with open(args.output, "w") as f:

@@ -196,16 +196,25 @@ def main(argv=None):
     ap.add_argument("--robust", action="store_true",
                     help="with --native: the scene's embree_use_robust_intersections on "
                          "(Mitsuba's default is off)")
+    ap.add_argument("--shells", default=None, metavar="T[:K]",
+                    help="the prisms' per-patch choice with THICKNESS = T (and LEVELS up to K "
+                         "only) instead of the module's (scripts/bench_shells.shell_setting)")
     ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
     args = ap.parse_args(argv)
+    if args.shells:
+        sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+        from bench_shells import shell_setting
+
+        shell_setting(args.shells).__enter__()   # for the rest of the process
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
     sp.plugins.register()
     if args.native is not None:
         return native_table(args)
-    print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}; pinholes "
-          "transversal / grazing")
+    print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}"
+          f"{'' if not args.shells else f', prisms chosen with --shells {args.shells}'}; "
+          "pinholes transversal / grazing")
     print("| mesh | faces | closed | repairs | NumPy API (float64) | render kernel (float32) "
           "| of the kernel's: the float32 ray holes in float64 too | kernel-only "
           "| of those: off the exact hit beyond float32 rounding | of them aimed at the open boundary (API, kernel) | those moved inside the rim: "

@@ -30,9 +30,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 
-def parse_setting(s):
-    t, _, cap = s.partition(":")
-    return float(t), (int(cap) if cap else None)
+def label(spec):
+    t, _, cap = spec.partition(":")
+    return f"{float(t):g}" + (f", k <= {cap}" if cap else "")
 
 
 def shell_counts(pm, h, fids, ks):
@@ -49,22 +49,17 @@ def shell_counts(pm, h, fids, ks):
     return int(tri.sum()), int((ks ** 2).sum())
 
 
-def choose(h, edge, thickness, cap):
-    """k per patch under THICKNESS = ``thickness`` and LEVELS capped at ``cap``, by the
-    library's own rule (module settings swapped for the call)."""
+def choose(h, edge, spec):
+    """k per patch under the setting ``spec`` (``T[:K]``, :func:`bench_shells.shell_setting`),
+    by the library's own rule and build_hulls' fallback for dense meshes."""
+    from bench_shells import shell_setting
     from sphere_patch import hulls
 
-    saved = hulls.LEVELS, hulls.THICKNESS
-    try:
-        hulls.THICKNESS = thickness
-        if cap is not None:
-            hulls.LEVELS = tuple(x for x in saved[0] if x <= cap)
+    with shell_setting(spec):
         ks = hulls.choose_subdivisions(h, edge)
-        if np.sum(ks ** 2) > hulls.MAX_PRISMS:   # build_hulls' fallback for dense meshes
+        if np.sum(ks ** 2) > hulls.MAX_PRISMS:
             ks = np.ones_like(ks)
-        return ks
-    finally:
-        hulls.LEVELS, hulls.THICKNESS = saved
+    return ks
 
 
 def main():
@@ -81,7 +76,7 @@ def main():
     from bench_corpus import corpus_meshes
     from sphere_patch import hulls
 
-    settings = [parse_setting(s) for s in args.settings.split(",")]
+    settings = args.settings.split(",")
     paths = corpus_meshes()
     if args.meshes:
         want = args.meshes.split(",")
@@ -92,11 +87,10 @@ def main():
         print(s, flush=True)
         lines.append(s)
 
-    label = lambda t, c: f"{t:g}" + ("" if c is None else f", k <= {c}")
     say("triangles per patch of the shell Embree traces (8-segment tessellation: 64); "
         "in brackets prisms per patch")
     say("| mesh | patches | rel. thickness of one prism, median (p90) | " +
-        " | ".join(label(t, c) for t, c in settings) + " |")
+        " | ".join(label(x) for x in settings) + " |")
     say("|---|---:|---|" + "---:|" * len(settings))
     per_mesh = []
     for path in paths:
@@ -109,23 +103,18 @@ def main():
         rel = np.ptp(h, axis=1) / np.maximum(edge, 1e-300)
         F = pm.face_count
         cells, row = [], []
-        for t, c in settings:
-            tri, prisms = shell_counts(pm, h, fids, choose(h, edge, t, c))
+        for spec in settings:
+            tri, prisms = shell_counts(pm, h, fids, choose(h, edge, spec))
             cells.append(f"{tri / F:.1f} ({prisms / F:.1f})")
             row.append(tri / F)
         per_mesh.append(row)
         say(f"| {os.path.basename(path)} | {F} | {np.median(rel):.4f} ({np.quantile(rel, 0.9):.4f}) | "
             + " | ".join(cells) + " |")
         if args.check and len(per_mesh) == 1:
-            t, c = settings[0]
-            saved = hulls.LEVELS, hulls.THICKNESS
-            hulls.THICKNESS = t
-            if c is not None:
-                hulls.LEVELS = tuple(x for x in saved[0] if x <= c)
-            try:
+            from bench_shells import shell_setting
+
+            with shell_setting(settings[0]):
                 built = hulls.build_hulls(pm)
-            finally:
-                hulls.LEVELS, hulls.THICKNESS = saved
             assert len(built.faces) / F == row[0], (len(built.faces) / F, row[0])
             say(f"(check: build_hulls gives {len(built.faces) / F:.1f} triangles per patch, as counted)")
     a = np.array(per_mesh)
