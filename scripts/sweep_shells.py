@@ -90,8 +90,9 @@ def main():
     say("triangles per patch of the shell Embree traces (8-segment tessellation: 64); "
         "in brackets prisms per patch")
     say("| mesh | patches | rel. thickness of one prism, median (p90) | " +
-        " | ".join(label(x) for x in settings) + " |")
-    say("|---|---:|---|" + "---:|" * len(settings))
+        " | ".join(label(x) for x in settings) + " | the most curved tenth under "
+        f"{label(settings[0])}: share of its triangles; all others at k = 1 |")
+    say("|---|---:|---|" + "---:|" * len(settings) + "---|")
     per_mesh = []
     for path in paths:
         with warnings.catch_warnings():
@@ -107,6 +108,16 @@ def main():
             tri, prisms = shell_counts(pm, h, fids, choose(h, edge, spec))
             cells.append(f"{tri / F:.1f} ({prisms / F:.1f})")
             row.append(tri / F)
+        # Where the first setting's triangles sit: the tenth of the patches with the largest
+        # single-prism thickness (the most curved, which the walk needs finest), their share,
+        # and the shell if only those kept their k: a floor for any rule that keeps them
+        ks = choose(h, edge, settings[0])
+        top = rel >= np.quantile(rel, 0.9)
+        t_all = shell_counts(pm, h, fids, ks)[0]
+        t_top = shell_counts(pm, h[top], fids[top], ks[top])[0]
+        t_floor = t_top + shell_counts(pm, h[~top], fids[~top], np.ones(np.sum(~top), int))[0]
+        cells.append(f"{t_top / max(t_all, 1):.0%}; {t_floor / F:.1f}")
+        row.append(t_floor / F)
         per_mesh.append(row)
         say(f"| {os.path.basename(path)} | {F} | {np.median(rel):.4f} ({np.quantile(rel, 0.9):.4f}) | "
             + " | ".join(cells) + " |")
@@ -118,9 +129,9 @@ def main():
             assert len(built.faces) / F == row[0], (len(built.faces) / F, row[0])
             say(f"(check: build_hulls gives {len(built.faces) / F:.1f} triangles per patch, as counted)")
     a = np.array(per_mesh)
-    say("| mean over the meshes | | | " + " | ".join(f"{x:.1f}" for x in a.mean(axis=0)) + " |")
-    say("| median | | | " + " | ".join(f"{x:.1f}" for x in np.median(a, axis=0)) + " |")
-    say("| max | | | " + " | ".join(f"{x:.1f}" for x in a.max(axis=0)) + " |")
+    for what, v in (("mean over the meshes", a.mean(axis=0)), ("median", np.median(a, axis=0)),
+                    ("max", a.max(axis=0))):
+        say(f"| {what} | | | " + " | ".join(f"{x:.1f}" for x in v[:-1]) + f" | {v[-1]:.1f} |")
     if args.output:
         with open(args.output, "w") as f:
             f.write("\n".join(lines) + "\n")
