@@ -510,9 +510,9 @@ def main():
     if args.shells:
         if not args.no_children:
             ap.error("--shells sets this process's choice only: give --no-children too")
-        from bench_shells import shell_setting
+        from bench_shells import set_shell_setting
 
-        shell_setting(args.shells).__enter__()   # for the rest of the process
+        set_shell_setting(args.shells)   # for the rest of the process
     os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
     out = open(args.output, "w")
 

@@ -68,21 +68,29 @@ def spawn(p, n, d):
     return p + side * n * ((1.0 + np.abs(p).max(axis=1)) * RAY_EPSILON)[:, None]
 
 
-@contextlib.contextmanager
-def shell_setting(spec):
-    """The per-patch choice of the prisms (:func:`sphere_patch.hulls.choose_subdivisions`)
-    under another setting for the ``with`` block: ``spec`` is ``"T"`` (THICKNESS = T) or
-    ``"T:K"`` (and LEVELS up to K only); ``None`` keeps the module's. ``build_hulls`` keys its
+def set_shell_setting(spec):
+    """Set the per-patch choice of the prisms (:func:`sphere_patch.hulls.choose_subdivisions`)
+    to ``spec``: ``"T"`` (THICKNESS = T) or ``"T:K"`` (and LEVELS up to K only); ``None``
+    changes nothing. Returns the previous ``(LEVELS, THICKNESS)``. ``build_hulls`` keys its
     cache entry by these settings, so an entry of another setting is never reused."""
     from sphere_patch import hulls
 
     saved = hulls.LEVELS, hulls.THICKNESS
+    if spec:
+        t, _, cap = str(spec).partition(":")
+        hulls.THICKNESS = float(t)
+        if cap:
+            hulls.LEVELS = tuple(x for x in saved[0] if x <= int(cap))
+    return saved
+
+
+@contextlib.contextmanager
+def shell_setting(spec):
+    """:func:`set_shell_setting` for the ``with`` block only."""
+    from sphere_patch import hulls
+
+    saved = set_shell_setting(spec)
     try:
-        if spec:
-            t, _, cap = str(spec).partition(":")
-            hulls.THICKNESS = float(t)
-            if cap:
-                hulls.LEVELS = tuple(x for x in saved[0] if x <= int(cap))
         yield
     finally:
         hulls.LEVELS, hulls.THICKNESS = saved

@@ -203,9 +203,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.shells:
         sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-        from bench_shells import shell_setting
+        from bench_shells import set_shell_setting
 
-        shell_setting(args.shells).__enter__()   # for the rest of the process
+        set_shell_setting(args.shells)   # for the rest of the process
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
