@@ -141,6 +141,38 @@ def rays_of(m, n, rng):
             "shadow": (spawn(p, nrm, to_light), to_light, dist * (1 - 1e-4), (face, bary, nrm))}
 
 
+#: --groups: quantiles (over the patches) of the single prism's relative thickness that bound
+#: the groups
+GROUPS = (0.0, 0.5, 0.9, 0.99, 1.0)
+
+
+def by_curvature(m, h, shell, kind, patch, steps, its):
+    """Rows of the --groups table: the rays grouped by the single prism's relative
+    thickness ``ptp(h) / longest edge`` of ``patch`` (what ``choose_subdivisions`` reads),
+    in the quantile bands of :data:`GROUPS` over the patches; rays without a patch left out."""
+    from sphere_patch import hulls
+
+    hs, fids = hulls.offset_samples(m, hulls.MIN_STEPS)
+    P = m.vertices[m.faces[fids]]
+    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+    rel = np.full(m.face_count, np.nan)
+    rel[fids] = np.ptp(hs, axis=1) / np.maximum(edge, 1e-300)
+    k = np.zeros(m.face_count)
+    k[h.patch] = h.subdivisions
+    ok = (patch >= 0) & (patch < m.face_count)
+    r = np.where(ok, rel[np.where(ok, patch, 0)], np.nan)
+    q = np.nanquantile(rel, GROUPS)
+    rows = []
+    for a, (lo, hi) in enumerate(zip(q[:-1], q[1:])):
+        sel = ok & (r >= lo) & (r <= hi)
+        if sel.any():
+            rows.append(f"| {shell} | {kind} | {GROUPS[a]:.0%}-{GROUPS[a + 1]:.0%} "
+                        f"({lo:.4f}-{hi:.4f}) | {sel.sum()} | {k[patch[sel]].mean():.2f} | "
+                        f"{steps[sel].mean():.2f} | {its[sel].mean():.2f} | "
+                        f"{np.mean(steps[sel] >= 4):.4f} |")
+    return rows
+
+
 def alternate(calls, shells, kinds, rounds, say):
     """Time every shell's walk and the tessellation's query, per ray kind, in ``rounds``
     rounds one after another (so a change of the machine's load falls on all of them
@@ -176,6 +208,8 @@ def main():
     ap.add_argument("--levels", default=None,
                     help="the levels the auto shell chooses among (hulls.LEVELS), e.g. 1,2,3,4")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--groups", action="store_true",
+                    help="then steps and Newton iterations by how curved the ray's patch is")
     ap.add_argument("--rounds", type=int, default=0,
                     help="then time the shells and the tessellation alternately, this many rounds")
     ap.add_argument("--variant", default="llvm_ad_rgb")
@@ -217,6 +251,7 @@ def main():
             "steps | crossings | Newton its | steps, packet max | Newton its, packet max |")
         say("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
         alternated = {}   # (shell or "tess", kind) -> the timed call, for --rounds
+        groups = []       # the rows of --groups
         for shell in args.shells.split(","):
             h = shell_of(m, shell)
             tracer = Tracer(m, hulls=h, double=False)
@@ -263,6 +298,10 @@ def main():
                     f"{len(o) / t_nat / 1e6:.2f} | {t_walk / t_nat:.2f} | "
                     f"{steps.mean():.2f} | {r.crossings.numpy().mean():.2f} | "
                     f"{its.mean():.2f} | {packet_max(steps):.2f} | {packet_max(its):.2f} |")
+                if args.groups:   # camera rays by the patch they end on, the others by their own
+                    patch = (r.patch.numpy().astype(np.int64) if origin is None
+                             else origin[0].astype(np.int64))
+                    groups.append(by_curvature(m, h, shell, kind, patch, steps, its))
             o, d = rays["camera"][:2]
             ray = mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
 
@@ -278,6 +317,15 @@ def main():
             say(f"| {shell} | | Embree over the shell alone (camera rays) | "
                 f"{len(o) / t_shell / 1e6:.2f} | {len(o) / t_tess / 1e6:.2f} | "
                 f"{t_shell / t_tess:.2f} | | | | | |")
+        if args.groups:
+            say("\nby how curved the patch is (its single prism's thickness over its longest edge, "
+                "quantiles over the patches): rays, the group's mean k, steps, Newton iterations, "
+                "share of rays with 4 or more steps")
+            say("| shell | rays | patches | rays | k | steps | Newton its | >= 4 steps |")
+            say("|---|---|---|---:|---:|---:|---:|---:|")
+            for rows in groups:
+                for row in rows:
+                    say(row)
         if args.rounds:
             alternate(alternated, args.shells.split(","), list(rays), args.rounds, say)
     say(f"\nload average {os.getloadavg()[0]:.1f} at the end")
