@@ -22,10 +22,15 @@ rays (in launch order) of the packet's largest: the LLVM backend runs a loop for
 packet while any of its lanes runs, so a walk costs about its packet maximum, not its mean.
 Per shell also what one Embree query over the shell alone costs (camera rays), against the
 tessellation. Times: best of
---repeat after a warm-up. Not a test: run it by hand; output in ``docs/bench/bench_shells.txt``.
+--repeat after a warm-up (with ``--repeat 1`` one call, which may still compile: use --rounds).
+``--rounds N``: then every shell's walk and the tessellation's query timed one after another, N
+rounds, the median over rounds of walk / tessellation (wall and CPU time; a change of the
+machine's load falls on all alike). ``--groups``: then steps and Newton iterations with the rays
+grouped by how curved their patch is (:func:`by_curvature`). Not a test: run it by hand; output in
+``docs/bench/bench_shells.txt``.
 
     .venv/bin/python scripts/bench_shells.py [--meshes spot,avocado] [--shells auto,1,2,t0.01,t0.002:2]
-                                              [--rays 524288]
+                                              [--rays 524288] [--rounds 5] [--groups]
 """
 
 from __future__ import annotations
