@@ -326,7 +326,8 @@ def main():
             say("\nby how curved the patch is (its single prism's thickness over its longest edge, "
                 "quantiles over the patches): rays, the group's mean k, steps, Newton iterations, "
                 "share of rays with 4 or more steps")
-            say("| shell | rays | patches | rays | k | steps | Newton its | >= 4 steps |")
+            say("| shell | ray kind | patches (quantile band of the thickness) | rays | k | steps | "
+                "Newton its | >= 4 steps |")
             say("|---|---|---|---:|---:|---:|---:|---:|")
             for rows in groups:
                 for row in rows:
