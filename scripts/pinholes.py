@@ -198,7 +198,7 @@ def main(argv=None):
                          "(Mitsuba's default is off)")
     ap.add_argument("--shells", default=None, metavar="T[:K]",
                     help="the prisms' per-patch choice with THICKNESS = T (and LEVELS up to K "
-                         "only) instead of the module's (scripts/bench_shells.shell_setting)")
+                         "only) instead of the module's (scripts/bench_shells.set_shell_setting)")
     ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
     args = ap.parse_args(argv)
     if args.shells:
