@@ -191,9 +191,11 @@ def _clamp(b1, b2, margin):
 
 @dr.syntax
 def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
-                 iterations: int = NEWTON_ITERATIONS):
+                 iterations: int = NEWTON_ITERATIONS, open_edge=None):
     """Intersect ray (o, d) (d unit, e1/e2 completing an orthonormal frame) with one patch
-    per lane, starting from barycentric (b1, b2).
+    per lane, starting from barycentric (b1, b2). ``open_edge(edge, active)``, when given,
+    says where edge ``edge`` of the lane's patch has no neighbour (the rim of an open
+    surface), where a root past it is a hit only at a point of the rim on the ray.
 
     Returns a :class:`NewtonResult`; (b1, b2) are clamped into the patch."""
     it = mi.UInt32(0)
@@ -279,12 +281,20 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     bound = dr.select(dr.abs(det) * ACROSS_MARGIN > spread,
                       spread / dr.maximum(dr.abs(det), 1e-30), ACROSS_MARGIN)
     uncertain = dr.minimum(bound, EDGE_TOLERANCE_MAX)
-    inside = b_min >= -EDGE_TOLERANCE
-    near = ~inside & (b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain))
     # A root on the patch's extension lies across the edge opposite the most negative
     # barycentric: edge e joins corners e and e+1, so corner k faces edge k+1.
     exit_edge = dr.select((b1 <= b2) & (b1 <= b3), mi.UInt32(1),
                           dr.select(b2 <= b3, mi.UInt32(2), mi.UInt32(0)))
+    # Past the rim (an edge without a neighbour) the extension is no surface, and no fixed
+    # tolerance fits both precisions: EDGE_TOLERANCE (1e-5) there let the float64 trace hit
+    # rays that pass outside the rim by up to 1e-5 (barycentric; exact roots at -4e-6 to
+    # -1e-5 on mixed_faring.obj and prout.obj), while the float32 root, uncertain by 1e-5
+    # to 1e-4, missed rays crossing just inside it. A root past the rim, up to its whole
+    # uncertainty, is a hit only where the point of the rim along the loose direction (below)
+    # lies on the ray within delta, in either precision (_rim_lanes).
+    rim = _rim_lanes(open_edge, exit_edge, converged & (b_min < 0.0))
+    inside = (b_min >= -EDGE_TOLERANCE) & ~rim
+    near = ~inside & ~rim & (b_min >= -dr.maximum(EDGE_TOLERANCE, uncertain))
     # Past EDGE_TOLERANCE_MAX, up to the root's whole uncertainty (`bound`, at most
     # ACROSS_MARGIN), the root is as good as one on the patch where a point of the edge lies
     # on the ray within the same distance delta: then the ray meets the surface there as
@@ -318,7 +328,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         t1 = dr.select(onto, tc1, t1)
         t2 = dr.select(onto, tc2, t2)
         t = dr.select(onto, tc, t)
-    near = near | onto
+    near = near | (onto & ~rim)
     c1, c2 = _clamp(b1, b2, 0.0)
     c1, c2 = dr.select(onto, e1b, c1), dr.select(onto, e2b, c2)
     # Report the root itself, which lies on the ray, with its barycentrics clamped into the
@@ -326,10 +336,18 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # parts from the neighbour only to second order). Moving the point to the clamped
     # barycentrics instead would move it along the surface, off the ray, by up to
     # EDGE_TOLERANCE times the patch's size: to first order.
-    hit = converged & inside
+    hit = converged & (inside | (rim & onto))
     return NewtonResult(hit=hit, t=t, b1=c1, b2=c2,
-                        iterations=it, across=converged & ~inside & (b_min >= -ACROSS_MARGIN),
+                        iterations=it, across=converged & ~hit & (b_min >= -ACROSS_MARGIN),
                         exit_edge=exit_edge, point=r, dr1=t1, dr2=t2, near=converged & near)
+
+
+def _rim_lanes(open_edge, exit_edge, active):
+    """Lanes of ``active`` (roots past edge ``exit_edge``) where that edge is the rim:
+    ``open_edge(exit_edge, active)``, or none where the caller gave no ``open_edge``."""
+    if open_edge is None:
+        return mi.Bool(False)
+    return active & open_edge(exit_edge, active)
 
 
 def _accept_near(ps, candidate, res, active):
@@ -339,7 +357,8 @@ def _accept_near(ps, candidate, res, active):
     meets the surface at the edge, and the patch's extension there parts from the
     neighbour only to second order. Past a boundary
     edge it stays a miss (the extension is no surface there: a ray passing the boundary
-    would otherwise be stopped by nothing). Updates ``res`` in place."""
+    would otherwise be stopped by nothing; :func:`_solve` has newton_patch settle roots
+    past the rim itself, by the rim point on the ray). Updates ``res`` in place."""
     near = active & res.near
     across = dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + res.exit_edge, near)
     take = near & (across != INVALID)
@@ -508,8 +527,12 @@ def _solve(ps, candidate, patch, ray, b, diameter, active, iterations, t_base=0.
     target at |cos| 1e-4 to 4e-3, cuboid.obj and noisy_sphere.obj). The point itself
     rounds at an ulp of coordinates near the mesh, moving the ray by that much."""
     o, d, e1, e2 = ray
+
+    def open_edge(edge, lanes):    # the candidate's edge has no patch across (the rim)
+        return dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + edge, lanes) == INVALID
+
     res = newton_patch(patch, o + t_base * d, d, e1, e2, b[0], b[1], diameter, active,
-                       iterations)
+                       iterations, open_edge)
     res.t = res.t + t_base
     return _accept_near(ps, candidate, res, active)
 
