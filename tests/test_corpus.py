@@ -583,3 +583,172 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     w = point - o32.astype(np.float64)[hit]
     off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
     assert off.max() <= 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+
+
+# -- issue 22i: the rim of open meshes ---------------------------------------------------------
+
+#: Kernel pinholes of the first chunk of scripts/pinholes.py at 10^6 rays (indices into
+#: ``pinhole_rays(m, 250_000, seed=22, closed=False)``) on the two open meshes, every one a
+#: probe aimed exactly at the rim (an edge with no neighbour by position), as were all but 3
+#: grazing ones (|cos| < 5e-3) of mixed_faring's 28 and all of prout's 12 (10^6 rays: 82 of 89
+#: and 46 of 47; stanford_bunny.ply 14 of 17, its 3 others grazing rays the float32 ray
+#: itself holes). 20 of them were "kernel-only": the float64 trace of the same float32 ray
+#: hit, at a root past the rim by 4e-6 to 1e-5 (barycentric; 18 of 20, the ray passing
+#: outside the rim, accepted by EDGE_TOLERANCE = 1e-5 on any edge) or inside it by 1e-5
+#: and 5e-5 (mixed_faring 88794, 146708, grazing: the float32 root, uncertain by up to 1e-4,
+#: landed past the rim and the walk went on to a second root 0.013 farther). A root past
+#: the rim is now a hit, in either precision, only at the point of the rim along its loose
+#: direction that lies on the ray within Newton's acceptance distance
+#: (intersect.newton_patch): the float32 kernel meets every one of these rays on its ray,
+#: at a point of the surface.
+KERNEL_FIXED_22I = {
+    "prout.obj": [16747, 70875, 75489, 85904, 86898, 94498, 98100, 101634, 124378, 125019,
+                  143758, 146380],
+    "mixed_faring.obj": [21229, 30517, 45849, 88372, 88794, 93547, 94931, 94951, 97963, 99152,
+                         103566, 104194, 106339, 107891, 110925, 118520, 129821, 130091, 134805,
+                         138428, 141923, 145996, 146708, 148360, 149293],
+}
+
+
+def _kernel_hits_on_surface_and_ray(scene, m, o, d):
+    """The float32 kernel's hits of rays (o, d) (float64, rounded here): (hit mask, distance of
+    each hit point from r_s at its reported patch and barycentrics (float64), distance of it
+    from its float32 ray, and the bound both must keep: 16 float32 spacings of the largest
+    coordinate on the way, origins within 2 diagonals, 3 D; Newton accepts 16 eps of it
+    plus 1e-2 sqrt(eps) of the patch)."""
+    from sphere_patch.probes import _traced, rounded_rays
+    from sphere_patch.query import scene_geometry
+    from sphere_patch.records import INVALID
+
+    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
+    o32, d32 = rounded_rays(o, d)
+    res = _traced(scene, ps, o32, d32)
+    hit = (res.patch != INVALID).numpy()
+    b1 = res.b1.numpy().astype(np.float64)[hit]
+    b2 = res.b2.numpy().astype(np.float64)[hit]
+    named = m.evaluate(res.patch.numpy()[hit].astype(np.int64), np.stack([b1, b2, 1 - b1 - b2], 1))
+    point = np.asarray(res.point.numpy(), np.float64).T[hit]
+    dd = d32.astype(np.float64)[hit]
+    dd /= np.linalg.norm(dd, axis=1, keepdims=True)
+    w = point - o32.astype(np.float64)[hit]
+    off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
+    bound = 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+    return hit, np.linalg.norm(point - named, axis=1), off, bound
+
+
+@pytest.mark.parametrize("name", sorted(KERNEL_FIXED_22I))
+def test_fixed_kernel_rim_leaks_22i_stay_fixed(name, mitsuba_variant):
+    """The rays of KERNEL_FIXED_22I: no kernel pinhole (each was one), every hit a point of
+    the surface on its float32 ray (_kernel_hits_on_surface_and_ray's bound)."""
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _probe_set(m, name, 250_000)
+    idx = np.array(KERNEL_FIXED_22I[name])
+    holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
+    assert not holes.any(), idx[holes]
+    hit, off_surface, off_ray, bound = _kernel_hits_on_surface_and_ray(scene, m, o[idx], d[idx])
+    assert off_surface.max() <= bound and off_ray.max() <= bound
+
+
+def _rim_points(m, rays, seed):
+    """``rays`` random points of the rim (face-edge slots whose edge, by position, no other
+    face uses; not non-manifold ones, which have surface across): (faces, edges e (corners
+    e, e+1), positions along the edge in [0.1, 0.9], away from the corners, where the next
+    rim patch begins)."""
+    from sphere_patch.topology import _position_edges, face_edges
+
+    face, local, _, _ = face_edges(m.faces, m.valid)
+    _, edge, count = _position_edges(m.vertices, m.faces, m.valid)
+    rim = np.flatnonzero(count[edge] == 1)
+    rng = np.random.default_rng(seed)
+    k = rim[rng.integers(0, len(rim), rays)]
+    return face[k], local[k], rng.uniform(0.1, 0.9, rays)
+
+
+def _off_rim(f, e, t, s):
+    """Barycentrics of the point at position t along edge e of face f moved s (barycentric:
+    the opposite corner's coordinate) inside the patch, or with s < 0 past the rim onto the
+    patch's extension."""
+    rows = np.arange(len(f))
+    bary = np.zeros((len(f), 3))
+    bary[rows, e] = (1.0 - t) * (1.0 - s)
+    bary[rows, (e + 1) % 3] = t * (1.0 - s)
+    bary[rows, (e + 2) % 3] = s
+    return bary
+
+
+#: Open corpus meshes whose rim the tests below probe.
+RIM_MESHES = ["mixed_faring.obj", "prout.obj"]
+
+
+@pytest.mark.parametrize("name", RIM_MESHES)
+def test_numpy_api_surface_ends_at_the_rim(name, mitsuba_variant):
+    """Float64 rays at |cos| >= 0.05 aimed 1e-6 (barycentric) inside the rim hit within the
+    pinhole slack of their target, and the same rays aimed 1e-6 past it, at the patch's
+    extension, do not meet that patch there (another face may: prout.obj's rim runs across
+    flat faces of its own at T-junctions, faces 1853 and 870). 1e-6 is a tenth of
+    EDGE_TOLERANCE, the band past every
+    edge the float64 trace used to accept (it hit all the rays past the rim); past it by
+    1e-6 of the face's height the ray passes the rim at >= 5e-8 of that height (|cos| >=
+    0.05), 10^4 times Newton's float64 acceptance distance (1e-2 sqrt(eps) of the patch plus
+    16 eps of the coordinates, ~1e-12 of the diagonal here)."""
+    from sphere_patch.probes import PINHOLE_SLACK, _rays_from_sphere
+
+    scene, m = _scene(mitsuba_variant, name)
+    D = m.prepared.bbox_diagonal
+    f, e, t = _rim_points(m, 2000, seed=41)
+    normal = m.normal(f, _off_rim(f, e, t, 0.0))
+    for s in (1e-6, -1e-6):
+        target = m.evaluate(f, _off_rim(f, e, t, s))
+        o, d, L, cos = _rays_from_sphere(np.random.default_rng(43), m.vertices, D, target, normal)
+        steep = cos >= TRANSVERSAL_COS
+        assert np.count_nonzero(steep) > 0.8 * len(o)           # the test has power
+        o, d, L = o[steep], d[steep], L[steep]
+        if s > 0:
+            assert not api_pinholes(m, o, d, L).any()
+        else:
+            hit = m.intersect(o, d)
+            with np.errstate(invalid="ignore"):
+                there = (hit.face == f[steep]) & (np.abs(hit.t - L) <= PINHOLE_SLACK * D)
+            assert not there.any()
+
+
+@pytest.mark.parametrize("name", RIM_MESHES)
+def test_render_kernel_rim_is_no_thicker_than_its_acceptance(name, mitsuba_variant):
+    """Rays at |cos| >= 0.2 aimed past the rim by 1e-4 of the diagonal (at the patch's
+    extension: the rim point is about that far from the target) pass the rim at >= 2e-5 D,
+    beyond Newton's float32 acceptance distance (at most 16 eps of 3 D plus 1e-2 sqrt(eps)
+    of a patch: 6e-6 D): the kernel sees no surface the exact trace of the same float32 ray
+    does not (no kernel hit nearer than that trace's by more than the pinhole slack), and
+    every kernel hit is a point of the surface on its ray. Rays aimed exactly at the rim
+    (there both are within the bound) are hit at a point of the rim on their ray."""
+    from sphere_patch.probes import PINHOLE_SLACK, _rays_from_sphere, _traced, rounded_rays
+    from sphere_patch.query import scene_geometry
+    from sphere_patch.records import INVALID
+
+    scene, m = _scene(mitsuba_variant, name)
+    D = m.prepared.bbox_diagonal
+    f, e, t = _rim_points(m, 4000, seed=47)
+    P = m.vertices[m.faces[f]]
+    rows = np.arange(len(f))
+    base = np.linalg.norm(P[rows, (e + 1) % 3] - P[rows, e], axis=1)
+    height = np.linalg.norm(np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), axis=1) / base
+    normal = m.normal(f, _off_rim(f, e, t, 0.0))
+    for past in (True, False):
+        s = -np.minimum(1e-4 * D / height, 0.1) if past else 0.0
+        target = m.evaluate(f, _off_rim(f, e, t, s))
+        o, d, L, cos = _rays_from_sphere(np.random.default_rng(53), m.vertices, D, target, normal)
+        keep = cos >= 0.2
+        o, d, L = o[keep], d[keep], L[keep]
+        hit, off_surface, off_ray, bound = _kernel_hits_on_surface_and_ray(scene, m, o, d)
+        assert off_surface.max() <= bound and off_ray.max() <= bound
+        if not past:
+            assert not kernel_pinholes(scene, o, d, L).any()
+            continue
+        o32, d32 = rounded_rays(o, d)
+        exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
+        res = _traced(scene, scene_geometry(scene, sp.plugins.shape_class()).ps, o32, d32)
+        t_k = res.t.numpy().astype(np.float64)
+        with np.errstate(invalid="ignore"):
+            unconfirmed = (res.patch != INVALID).numpy() & (
+                ~exact.mask | (t_k < exact.t - PINHOLE_SLACK * D))
+        assert not unconfirmed.any()
