@@ -159,8 +159,10 @@ API_LEAKS = {"thingi68254.stl"}
 #: blub, bunny_simple and torus3 (41, 7 and 40 per million before the edge fix of
 #: KERNEL_EDGE_FIXED and Newton measuring the ray from its prism entry) have none in 10^6
 #: with both (docs/bench/pinholes.txt, first table) and are strict.
-KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "mixed_faring.obj",
-                            "prout.obj", "stanford_bunny.ply"}
+#: mixed_faring, prout and stanford_bunny had no transversal kernel pinhole off the rim in
+#: 10^6 even then (their 14 to 54 were all aimed at the rim), and none at the rim either
+#: since the rim fix of KERNEL_FIXED_22I (docs/bench/pinholes_22i.txt): strict.
+KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj"}
 
 
 #: Rays that leaked through the float64 API before issue 22's second round of fixes, as
