@@ -181,6 +181,112 @@ def _nearest_seed(patch, o, d):
     return b1, b2
 
 
+#: Newton steps on the guide cubic per point (guide_coordinates), from a start near the
+#: root (the previous point's s along the ray, or the prism map's): quadratic convergence.
+GUIDE_STEPS = 4
+#: Points of the ray segment at which bracket_root samples the sign of the guide residual:
+#: two roots closer together than a segment's eighth along the ray can pass unseen.
+BRACKET_SAMPLES = 8
+#: Regula falsi (Illinois) steps on the bracket found: enough to bring Newton's start into
+#: the basin of the bracketed root (superlinear; the basins next to thingi68254.stl's fold
+#: lines are 0.025 wide in barycentrics, the bracket a few hundredths of a prism).
+BRACKET_STEPS = 6
+
+
+def guide_coordinates(patch, x, s, active=True):
+    """Guide coordinates of points x in a patch's guide field: (b1, b2, s) with
+    x = p(b) + s vg(b), vg(b) = b1 n1 + b2 n2 + b3 n3 (:mod:`sphere_patch.surface`), the
+    exact inverse of the field that the prisms' affine maps approximate.
+
+    x lies in the offset triangle T(s) (corners p_i + s n_i) where det[p_i + s n_i - x],
+    a cubic in s, vanishes; Newton on it from the given s (GUIDE_STEPS steps, each at most
+    a tenth of the patch's corner spread, so it does not jump to another root), then b are
+    x's barycentrics in T(s). Generic over precision; no derivatives of the surface."""
+    P, N = patch.p, patch.n
+    reach = 0.1 * (dr.norm(P[1] - P[0]) + dr.norm(P[2] - P[0]))
+    for _ in range(GUIDE_STEPS):
+        q = [P[i] + s * N[i] - x for i in range(3)]
+        c12 = dr.cross(q[1], q[2])
+        value = dr.dot(q[0], c12)
+        slope = dr.dot(N[0], c12) + dr.dot(q[0], dr.cross(N[1], q[2]) + dr.cross(q[1], N[2]))
+        step = dr.select(slope != 0, value / dr.select(slope != 0, slope, 1.0), 0.0)
+        s = s - dr.clip(step, -reach, reach)
+    q = [P[i] + s * N[i] - x for i in range(3)]
+    nt = dr.cross(q[1] - q[0], q[2] - q[0])
+    nn = dr.squared_norm(nt)
+    inv = dr.select(nn > 0, dr.rcp(dr.select(nn > 0, nn, 1.0)), 0.0)
+    return dr.dot(dr.cross(q[1], q[2]), nt) * inv, dr.dot(dr.cross(q[2], q[0]), nt) * inv, s
+
+
+def guide_residual(patch, x, s):
+    """Which side of the patch's surface point x lies on, along its guide line: with x's
+    guide coordinates (b, s) (:func:`guide_coordinates`, Newton from the given s), the
+    surface point on that line is r_s(b) = p(b) + h(b) vg(b), and x - r_s(b) = (s - h) vg(b)
+    exactly, so f = (x - r_s(b)) . vg(b) = (s - h) |vg|^2 is zero exactly on the surface
+    (its extension past the edges included) and changes sign wherever a line crosses it.
+    Returns (f, b1, b2, s)."""
+    b1, b2, s = guide_coordinates(patch, x, s)
+    r, _, _ = patch.jet(b1, b2, False)
+    N = patch.n
+    g = b1 * N[0] + b2 * N[1] + (1.0 - b1 - b2) * N[2]
+    return dr.dot(x - r, g), b1, b2, s
+
+
+def guide_start(patch, x, b):
+    """A start for :func:`guide_coordinates` at point x from approximate barycentrics b (a
+    prism's affine map): the offset of x along vg(b) from p(b)."""
+    P, N = patch.p, patch.n
+    b3 = 1.0 - b[0] - b[1]
+    g = b[0] * N[0] + b[1] * N[1] + b3 * N[2]
+    p = b[0] * P[0] + b[1] * P[1] + b3 * P[2]
+    gg = dr.squared_norm(g)
+    return dr.dot(x - p, g) * dr.select(gg > 0, dr.rcp(dr.select(gg > 0, gg, 1.0)), 0.0)
+
+
+def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
+    """The first crossing of the patch (its extension past the edges included) by the ray
+    o + t d on [t_lo, t_hi], bracketed: a start for Newton in the root's basin, whatever the
+    size of the basin, and the nearest root along that segment by construction (roots
+    closer together than the samples' spacing excepted).
+
+    The guide residual f (:func:`guide_residual`) is sampled at BRACKET_SAMPLES + 1 evenly
+    spaced points; the first pair of neighbouring samples of opposite sign brackets a
+    crossing, narrowed by BRACKET_STEPS regula falsi (Illinois) steps. ``include_end``
+    False leaves out the pair ending at t_hi (t_hi a root already found: f there is zero
+    up to rounding, its sign meaningless). ``s_lo`` is a start for the guide coordinate s at
+    t_lo (:func:`guide_start`); each point starts from its predecessor's s.
+
+    Returns (found, (b1, b2), t): a bracket was found, and the guide coordinates of its
+    last regula falsi point (Newton's start) and that point's t."""
+    Float = type(t_lo)
+    span = t_hi - t_lo
+    f_prev, _, _, s = guide_residual(patch, o + t_lo * d, s_lo)
+    t_prev, s_prev = Float(t_lo), s
+    found = mi.Bool(False)
+    ta, fa, tb, fb, sa = Float(t_lo), Float(f_prev), Float(t_lo), Float(f_prev), Float(s)
+    for k in range(1, BRACKET_SAMPLES + 1):
+        t_k = t_lo + span * (k / BRACKET_SAMPLES)
+        f_k, _, _, s = guide_residual(patch, o + t_k * d, s)
+        usable = include_end if k == BRACKET_SAMPLES else mi.Bool(True)
+        change = active & ~found & usable & (f_prev * f_k < 0)
+        ta, fa, sa = dr.select(change, t_prev, ta), dr.select(change, f_prev, fa), \
+            dr.select(change, s_prev, sa)
+        tb, fb = dr.select(change, t_k, tb), dr.select(change, f_k, fb)
+        found |= change
+        t_prev, f_prev, s_prev = t_k, f_k, s
+    # Illinois: the end kept twice in a row has its residual halved, so both ends move.
+    tc, s = Float(tb), Float(sa)
+    b1, b2 = Float(0.0), Float(0.0)
+    for _ in range(BRACKET_STEPS):
+        den = fb - fa
+        tc = dr.select(found & (den != 0), (ta * fb - tb * fa) / dr.select(den != 0, den, 1.0), tb)
+        fc, b1, b2, s = guide_residual(patch, o + tc * d, s)
+        flip = fc * fb < 0
+        ta, fa = dr.select(flip, tb, ta), dr.select(flip, fb, 0.5 * fa)
+        tb, fb = tc, fc
+    return found, (b1, b2), tc
+
+
 def _clamp(b1, b2, margin):
     b1 = dr.maximum(b1, -margin)
     b2 = dr.maximum(b2, -margin)
@@ -514,6 +620,29 @@ def _solve(ps, candidate, patch, ray, b, diameter, active, iterations, t_base=0.
     return _accept_near(ps, candidate, res, active)
 
 
+def _entry_side(patch, o, d, t_in, to_bary):
+    """The side of the patch's surface the ray's point at ``t_in`` (its prism entry) lies on:
+    the sign of the guide residual there (:func:`guide_residual`, exact; the surface normal
+    at the prism map's barycentrics instead misjudged it where that map is coarse)."""
+    x = o + t_in * d
+    side, _, _, _ = guide_residual(patch, x, guide_start(patch, x, to_bary(t_in)))
+    return side
+
+
+def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, active,
+               iterations):
+    """Newton (:func:`_solve`) from the first crossing bracketed (:func:`bracket_root`) on
+    the ray's segment from the prism entry ``t_in`` to the root found (``res``), or, where
+    none was, to a prism diameter ``far`` past the entry (the prism lies within it). Lanes
+    without a bracket get no hit (Newton is not run for them)."""
+    o, d, _, _ = ray
+    t_hi = dr.select(res.hit, res.t, t_in + far)
+    x = o + t_in * d
+    found, b, _ = bracket_root(patch, o, d, t_in, t_hi, guide_start(patch, x, to_bary(t_in)),
+                               ~res.hit, active)
+    return _solve(ps, candidate, patch, ray, b, diameter, active & found, iterations, t_in)
+
+
 @dr.syntax
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
           iterations: int = NEWTON_ITERATIONS, any_hit: bool = False,
@@ -687,11 +816,10 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # apart, Newton on the farther one, the parity that of the first).
             later = test & res.hit & (res.t > t_in)
             if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
-                b_in = to_bary(t_in)
-                r_in, u1, u2 = patch.jet(b_in[0], b_in[1])
-                side = dr.dot(o + t_in * d - r_in, dr.cross(u1, u2))
+                side = _entry_side(patch, o, d, t_in, to_bary)
                 folds = dr.gather(mi.UInt32, ps.patch_folds, candidate, later) != 0
                 later &= folds | (side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0)
+            suspect = later | mi.Bool(False)      # (a copy: `later` shrinks below)
             for frac in (0.0, 0.5):
                 if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                     res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
@@ -701,6 +829,18 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                     if nearer4:
                         res = res4
                     later &= ~nearer4
+            # Still a root past the entry with a nearer one suspected (parity, or a folding
+            # patch), or the patch lost: bracket the first crossing along the ray
+            # (bracket_root, the exact guide residual's sign), so that Newton starts in the
+            # nearest root's basin, however small (thingi68254.stl's folding patches).
+            sought = test & (suspect | (~res.hit & ~res.across))
+            if dr.hint(sought, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
+                res6 = _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter,
+                                  sought, iterations)
+                newton_its += res6.iterations
+                nearer6 = sought & res6.hit & (res6.t >= tmin) & (~res.hit | (res6.t < res.t))
+                if dr.hint(nearer6, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
+                    res = res6
             behind = res.hit & (res.t < tmin)
             # That root behind tmin is where the line crosses the patch's sheet; a line
             # steeper than the patch's normal cone (records' patch rows) crosses it at most
