@@ -251,40 +251,77 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
 
     The guide residual f (:func:`guide_residual`) is sampled at BRACKET_SAMPLES + 1 evenly
     spaced points; the first pair of neighbouring samples of opposite sign brackets a
-    crossing, narrowed by BRACKET_STEPS regula falsi (Illinois) steps. ``include_end``
-    False leaves out the pair ending at t_hi (t_hi a root already found: f there is zero
-    up to rounding, its sign meaningless). ``s_lo`` is a start for the guide coordinate s at
-    t_lo (:func:`guide_start`); each point starts from its predecessor's s.
+    crossing, narrowed by BRACKET_STEPS regula falsi (Illinois) steps. Where no pair
+    changes sign, the first interior sample where |f| has a strict local minimum is
+    narrowed instead by as many golden-section steps on |f|: where a corner normal leans
+    far from its face, the guide line through the root can be tangent to its interpolating
+    sphere (the fold line of surface.surface_jet's clamp), and f there touches zero
+    without changing sign (thingi68254.stl, patch 64, a ray at |cos| 0.96: f falls to 0 at
+    the root and jumps back up past it). ``include_end`` False leaves out the pair ending
+    at t_hi (t_hi a root already found: f there is zero up to rounding, its sign
+    meaningless). ``s_lo`` is a start for the guide coordinate s at t_lo
+    (:func:`guide_start`); each point starts from its predecessor's s.
 
-    Returns (found, (b1, b2), t): a bracket was found, and the guide coordinates of its
-    last regula falsi point (Newton's start) and that point's t."""
+    Returns (found, (b1, b2)): a bracket or a minimum was found, and the guide coordinates
+    of its last point (Newton's start)."""
     Float = type(t_lo)
     span = t_hi - t_lo
+    h = span * (1.0 / BRACKET_SAMPLES)
     f_prev, _, _, s = guide_residual(patch, o + t_lo * d, s_lo)
     t_prev, s_prev = Float(t_lo), s
     found = mi.Bool(False)
     ta, fa, tb, fb, sa = Float(t_lo), Float(f_prev), Float(t_lo), Float(f_prev), Float(s)
+    dip = mi.Bool(False)                 # a strict local minimum of |f| seen (no bracket)
+    t_dip, s_dip, a_dip = Float(t_lo), Float(s), Float(dr.inf)
+    b_prev = (Float(0.0), Float(0.0))
+    b_dip = b_prev
+    a_prev2 = Float(dr.inf)              # |f| two samples back
     for k in range(1, BRACKET_SAMPLES + 1):
-        t_k = t_lo + span * (k / BRACKET_SAMPLES)
-        f_k, _, _, s = guide_residual(patch, o + t_k * d, s)
+        t_k = t_lo + h * k
+        f_k, k1, k2, s = guide_residual(patch, o + t_k * d, s)
         usable = include_end if k == BRACKET_SAMPLES else mi.Bool(True)
         change = active & ~found & usable & (f_prev * f_k < 0)
         ta, fa, sa = dr.select(change, t_prev, ta), dr.select(change, f_prev, fa), \
             dr.select(change, s_prev, sa)
         tb, fb = dr.select(change, t_k, tb), dr.select(change, f_k, fb)
         found |= change
-        t_prev, f_prev, s_prev = t_k, f_k, s
+        a_prev = dr.abs(f_prev)
+        low = active & ~dip & (k >= 2) & (a_prev < a_prev2) & (a_prev < dr.abs(f_k))
+        t_dip, s_dip = dr.select(low, t_prev, t_dip), dr.select(low, s_prev, s_dip)
+        a_dip = dr.select(low, a_prev, a_dip)
+        b_dip = (dr.select(low, b_prev[0], b_dip[0]), dr.select(low, b_prev[1], b_dip[1]))
+        dip |= low
+        a_prev2 = a_prev
+        t_prev, f_prev, s_prev, b_prev = t_k, f_k, s, (k1, k2)
+    dip &= ~found
     # Illinois: the end kept twice in a row has its residual halved, so both ends move.
-    tc, s = Float(tb), Float(sa)
-    b1, b2 = Float(0.0), Float(0.0)
+    # Golden section on |f| over the two intervals beside the minimum, in the same steps.
+    golden = 0.3819660112501051
+    lo, hi = t_dip - h, t_dip + h
+    tc, s = dr.select(dip, t_dip, tb), dr.select(dip, s_dip, sa)
+    fm = Float(a_dip)
+    b1, b2 = b_dip
     for _ in range(BRACKET_STEPS):
         den = fb - fa
-        tc = dr.select(found & (den != 0), (ta * fb - tb * fa) / dr.select(den != 0, den, 1.0), tb)
-        fc, b1, b2, s = guide_residual(patch, o + tc * d, s)
+        falsi = dr.select(den != 0, (ta * fb - tb * fa) / dr.select(den != 0, den, 1.0), tb)
+        # the golden point in the larger of the two parts on either side of the best so far
+        right = (hi - tc) > (tc - lo)
+        probe = dr.select(right, tc + golden * (hi - tc), tc - golden * (tc - lo))
+        tn = dr.select(dip, probe, falsi)
+        fc, c1, c2, sn = guide_residual(patch, o + tn * d, s)
         flip = fc * fb < 0
         ta, fa = dr.select(flip, tb, ta), dr.select(flip, fb, 0.5 * fa)
-        tb, fb = tc, fc
-    return found, (b1, b2), tc
+        tb, fb = tn, fc
+        better = dip & (dr.abs(fc) < fm)
+        # the minimum stays in [lo, hi]: the new point replaces the side it falls on, or,
+        # where better, the best point moves and its old place bounds that side
+        lo = dr.select(dip & right & better, tc, dr.select(dip & ~right & ~better, tn, lo))
+        hi = dr.select(dip & ~right & better, tc, dr.select(dip & right & ~better, tn, hi))
+        keep = ~dip | better
+        tc = dr.select(keep, tn, tc)
+        fm = dr.select(better, dr.abs(fc), fm)
+        b1, b2, s = dr.select(keep, c1, b1), dr.select(keep, c2, b2), dr.select(keep, sn, s)
+    return found | dip, (b1, b2)
 
 
 def _clamp(b1, b2, margin):
@@ -638,8 +675,8 @@ def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, act
     o, d, _, _ = ray
     t_hi = dr.select(res.hit, res.t, t_in + far)
     x = o + t_in * d
-    found, b, _ = bracket_root(patch, o, d, t_in, t_hi, guide_start(patch, x, to_bary(t_in)),
-                               ~res.hit, active)
+    found, b = bracket_root(patch, o, d, t_in, t_hi, guide_start(patch, x, to_bary(t_in)),
+                            ~res.hit, active)
     return _solve(ps, candidate, patch, ray, b, diameter, active & found, iterations, t_in)
 
 
