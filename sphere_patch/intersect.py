@@ -867,10 +867,10 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                         res = res4
                     later &= ~nearer4
             # Still a root past the entry with a nearer one suspected (parity, or a folding
-            # patch), or the patch lost: bracket the first crossing along the ray
+            # patch), or none found (lost, or past an edge): bracket the first crossing along the ray
             # (bracket_root, the exact guide residual's sign), so that Newton starts in the
             # nearest root's basin, however small (thingi68254.stl's folding patches).
-            sought = test & (suspect | (~res.hit & ~res.across))
+            sought = test & (suspect | ~res.hit)
             if dr.hint(sought, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res6 = _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter,
                                   sought, iterations)
