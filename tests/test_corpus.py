@@ -583,3 +583,36 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     w = point - o32.astype(np.float64)[hit]
     off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
     assert off.max() <= 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+
+
+#: Transversal rays that leaked through the float64 API before issue 22g (main at 817f7a2),
+#: as indices into ``pinhole_rays(m, 250_000, seed=22 + a, closed)`` for the chunk starting
+#: at ray a of scripts/pinholes.py at 10^6 rays (its seeds), all on thingi68254.stl. Closed
+#: by intersect.bracket_root (the first crossing along the ray bracketed by the sign of the
+#: exact guide residual, or, where that only touches zero, its local minimum narrowed):
+#: roots on folding patches (65, 67, 56, 25, 76, 8, 20, 21) where Newton from the entry and
+#: from halfway landed on a farther root or on none, and steep roots next to a fold line
+#: (patch 64 at |cos| 0.96 and 0.39, patch 76 at 0.49), where the guide line through the
+#: root is tangent to its interpolating sphere and Newton's basin is ~0.025 wide.
+API_FIXED_22G = {
+    0: [112219, 165234, 189505, 215262],
+    250_000: [153113, 183890, 187678, 206362, 209413, 210436, 217643, 245981, 246694],
+    500_000: [111971, 160005, 166569, 197179, 207282, 216361, 230008],
+    750_000: [83714, 177545, 184862, 221715],
+}
+
+
+@pytest.mark.parametrize("chunk", sorted(API_FIXED_22G))
+def test_fixed_api_leaks_22g_stay_fixed(chunk, mitsuba_variant):
+    """The rays of API_FIXED_22G hit within the pinhole slack of their target through the
+    NumPy API (each chunk's 250,000 rays are generated, ~2 s, and these traced); every one
+    is transversal (|cos| >= TRANSVERSAL_COS), so a miss is a leak, not a grazing call."""
+    name = "thingi68254.stl"
+    scene, m = _scene(mitsuba_variant, name)
+    v, f, _, _ = read_mesh_file(corpus(name))
+    o, d, L, cos = pinhole_rays(m, 250_000, seed=22 + chunk,
+                                closed=position_topology(v, f)["closed"])
+    idx = np.array(API_FIXED_22G[chunk])
+    assert (cos[idx] >= TRANSVERSAL_COS).all()
+    holes = api_pinholes(m, o[idx], d[idx], L[idx])
+    assert not holes.any(), idx[holes]
