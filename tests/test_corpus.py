@@ -616,3 +616,22 @@ def test_fixed_api_leaks_22g_stay_fixed(chunk, mitsuba_variant):
     assert (cos[idx] >= TRANSVERSAL_COS).all()
     holes = api_pinholes(m, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
+
+
+#: Of API_FIXED_22G, the two rays that the float32 kernel still lets through (chunk 500,000:
+#: 207282 and 216361, on folding patches 74 and 56); the other 22 it hits since issue 22g.
+KERNEL_OPEN_22G = {500_000: [207282, 216361]}
+
+
+@pytest.mark.parametrize("chunk", sorted(API_FIXED_22G))
+def test_fixed_kernel_leaks_22g_stay_fixed(chunk, mitsuba_variant):
+    """The rays of API_FIXED_22G but KERNEL_OPEN_22G hit within the pinhole slack through
+    the float32 render kernel too (main at 817f7a2 let every one through)."""
+    name = "thingi68254.stl"
+    scene, m = _scene(mitsuba_variant, name)
+    v, f, _, _ = read_mesh_file(corpus(name))
+    o, d, L, cos = pinhole_rays(m, 250_000, seed=22 + chunk,
+                                closed=position_topology(v, f)["closed"])
+    idx = np.array([i for i in API_FIXED_22G[chunk] if i not in KERNEL_OPEN_22G.get(chunk, ())])
+    holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
+    assert not holes.any(), idx[holes]
