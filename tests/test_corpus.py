@@ -757,6 +757,7 @@ def test_render_kernel_rim_is_no_thicker_than_its_acceptance(name, mitsuba_varia
                 ~exact.mask | (t_k < exact.t - PINHOLE_SLACK * D))
         assert not unconfirmed.any()
 
+
 #: Transversal rays that leaked through the float64 API before issue 22g (main at 817f7a2),
 #: as indices into ``pinhole_rays(m, 250_000, seed=22 + a, closed)`` for the chunk starting
 #: at ray a of scripts/pinholes.py at 10^6 rays (its seeds), all on thingi68254.stl. Closed
