@@ -252,6 +252,17 @@ def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
                             lambda: _build_hulls(patch_mesh, subdivisions, samples))
 
 
+def twisted_patches(patch_mesh):
+    """(F,) bool: the patches with a corner normal within :data:`MIN_GUIDE_COS` of their
+    plane, which get independent prisms (:func:`_loose_prisms`); the walk starts Newton in
+    each of their prisms from that prism's own piece too (:func:`sphere_patch.intersect.trace`)."""
+    P = patch_mesh.vertices[patch_mesh.faces]
+    N = patch_mesh.normals[patch_mesh.faces]
+    fn = unit(triangle_normals(P))
+    return (np.abs(np.einsum("fik,fk->fi", unit(N), fn)).min(axis=1) < MIN_GUIDE_COS) & \
+        patch_mesh.valid
+
+
 def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:
     h, fids = offset_samples(patch_mesh, MIN_STEPS)
     P = patch_mesh.vertices[patch_mesh.faces[fids]]
@@ -260,9 +271,7 @@ def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:
           else choose_subdivisions(h, edge))
     if subdivisions is None and np.sum(ks ** 2) > MAX_PRISMS:
         ks[:] = 1   # a dense mesh: its patches are small, one prism each is a thin shell
-    N = patch_mesh.normals[patch_mesh.faces[fids]]
-    fn = unit(triangle_normals(P))
-    twisted = np.abs(np.einsum("fik,fk->fi", unit(N), fn)).min(axis=1) < MIN_GUIDE_COS
+    twisted = twisted_patches(patch_mesh)[fids]
     parts = []
     for k in np.unique(ks):   # a few levels, each vectorized over its patches
         for build, sel in ((_shell, (ks == k) & ~twisted), (_loose_prisms, (ks == k) & twisted)):

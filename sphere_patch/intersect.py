@@ -453,6 +453,38 @@ def _final(ps, prism, b1, b2, point, x_c, d, active):
                      ((steep > info.sin_spread) & ball.holds(mi.Point3f(point))))
 
 
+def _loose_start(local, k, Float):
+    """Newton's start in a prism of a patch with independent prisms: the barycentrics
+    (b1, b2) of the centroid of its sub-triangle (index ``local`` of the patch cut k x k,
+    the inverse of :func:`sub_triangle`).
+
+    The prism's plane guess maps the ray through the affine map of its sub-triangle's
+    surface corners, which a corner normal near the face's plane distorts (the surface
+    packs much of the parameter triangle into little space there): on moebius.ply's
+    patches 1385, 1401 and 1417 (n . N 0.05 to 0.2) the guesses of the prism holding the
+    root lay 0.05 to 0.15 off it, in the basin of a second root 1e-3 to 6e-3 of the
+    diagonal farther along the ray, and its own centroid in the root's basin."""
+    up_count = (k * (k + 1)) // 2
+    up = local < up_count
+    m = dr.select(up, k, k - 1)                    # rows of up (down) triangles: m - i each
+    rank = dr.select(up, local, local - up_count)
+    before = lambda i: i * m - (i * (i - dr.minimum(i, 1))) // 2     # entries before row i
+    a = 2.0 * Float(m) + 1.0
+    i = mi.UInt32(dr.maximum(dr.floor(0.5 * (a - dr.safe_sqrt(a * a - 8.0 * Float(rank)))), 0.0))
+    i = dr.select(before(i + 1) <= rank, i + 1, i)         # against rounding in the root
+    i = dr.select((i > 0) & (before(i) > rank), i - 1, i)
+    j = rank - before(i)
+    third = dr.select(up, 1.0 / 3.0, 2.0 / 3.0)
+    kf = Float(k)
+    return (Float(i) + third) / kf, (Float(j) + third) / kf
+
+
+def _nearer(a, b, tmin):
+    """Lanes where Newton result ``a`` is a hit at or past ``tmin`` nearer than ``b``'s (or
+    ``b`` found none there)."""
+    return a.hit & (a.t >= tmin) & (~b.hit | (b.t < tmin) | (a.t < b.t))
+
+
 def sub_triangle(b1, b2, k):
     """Index, in :func:`~sphere_patch.geometry.barycentric_grid` order, of the sub-triangle
     of a patch cut k x k (k a UInt32 per lane) that holds barycentrics (b1, b2)."""
@@ -611,15 +643,19 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         crossed = info.patch
         candidate = dr.select(use_pending, pending, dr.select(is_useful, crossed, INVALID))
         # The patch just tested is not tested again where the walk only leaves the prism it
-        # was tested from, or passes into the next prism of the same patch; a ray that comes
-        # back into the patch's shell elsewhere tests it again (a second root). Into the
-        # next prism of a patch whose last test found nothing the test is repeated, from
-        # that prism's guess: the internal walls crossed are those of independent prisms
-        # (hulls._loose_prisms), whose patches have a corner normal near their plane, where
-        # Newton's basin is small (moebius.ply, patch 1433, n . N = 0.10: the first of 12
-        # prisms crossed gave up after 5 iterations, the others were skipped: a pinhole).
-        again = (candidate == last) & (use_pending | (prism == last_prism) |
-                                       (wall & (wall_neighbor == INTERNAL) & ~last_missed))
+        # was tested from, or passes into the next prism of the same patch in a shared
+        # shell; a ray that comes back into the patch's shell elsewhere tests it again (a
+        # second root). Into the next prism of a patch with independent prisms
+        # (hulls._loose_prisms: the internal walls crossed are theirs) the test is repeated,
+        # from that prism's guess and piece (_loose_start), the nearest root kept: such a
+        # patch has a corner normal near its plane, and Newton's basins there are small
+        # (moebius.ply, patch 1433, n . N = 0.10: the first of 12 prisms crossed gave up
+        # after 5 iterations, the others were skipped: a pinhole) or lead to a second root
+        # (patches 1385, 1401, 1417, n . N 0.05 to 0.2: rays at |cos| 0.08 to 0.80 meet
+        # them twice within 1e-3 to 6e-3 of the diagonal, the first prisms' guesses lie in
+        # the farther root's basin, and the prisms where Newton finds the first were
+        # skipped once the patch had a hit).
+        again = (candidate == last) & (use_pending | (prism == last_prism))
         test = (candidate != INVALID) & ~again & (candidate != finished)
         across = mi.UInt32(INVALID)
         stop = mi.Bool(False)
@@ -633,6 +669,14 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
             res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations, t_in)
             newton_its += res.iterations
+            loose = test & ~use_pending & (dr.gather(mi.UInt32, ps.patch_loose, candidate, test) != 0)
+            if dr.hint(loose, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
+                res6 = _solve(ps, candidate, patch, ray, _loose_start(info.local, info.level, Float),
+                              diameter, loose, iterations, t_in)
+                newton_its += res6.iterations
+                if dr.hint(_nearer(res6, res, tmin), exclude=[Float, d, iterations, o, ps, ray,
+                                                                t_reach, tmin]):
+                    res = res6
             # A miss from the first guess is tried again from the second: at grazing
             # incidence the 2-D map folds; where the first run ended on the patch's
             # extension, the patch may fold back near that edge (thingi68254.stl, a ray at

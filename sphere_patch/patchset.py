@@ -17,6 +17,7 @@ import numpy as np
 
 from . import sheets
 from .geometry import mitsuba_mesh
+from .hulls import twisted_patches
 from .records import INTERNAL, INVALID, PrismRecords, guess_maps, pack_prisms
 from .surface import PackedRows, PatchTable, pooled
 from .topology import position_interior_edges
@@ -58,6 +59,8 @@ class PatchSet:
     patch_first: mi.UInt32        # per patch
     patch_level: mi.UInt32        # per patch
     patch_folds: mi.UInt32        # per patch: 1 where it folds (sheets.folding_patches)
+    patch_loose: mi.UInt32        # per patch: 1 where its prisms are independent
+                                  # (hulls.twisted_patches)
     hulls: list
     reach: float
     prism_count: int
@@ -175,6 +178,7 @@ def _patch_arrays(patch_mesh, hulls):
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
             "patch_first": first, "patch_level": level, "prism_local": prism_local,
             "patch_folds": sheets.folding_patches(patch_mesh).astype(np.uint32),
+            "patch_loose": twisted_patches(patch_mesh).astype(np.uint32),
             "prism_level": hulls.subdivisions}
 
 
@@ -212,6 +216,7 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     patch_first=pooled(flat("patch_first", mi.UInt32)),
                     patch_level=pooled(flat("patch_level", mi.UInt32)),
                     patch_folds=pooled(flat("patch_folds", mi.UInt32)),
+                    patch_loose=pooled(flat("patch_loose", mi.UInt32)),
                     hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
                     scene=hull_scene, shape_count=shape_count,
                     extent=_extent(hull_scene),
