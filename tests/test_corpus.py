@@ -294,11 +294,12 @@ def mitsuba_variant():
 _SCENES = {}
 
 
-def _probe_set(m, name, rays):
-    """``pinhole_rays(m, rays, seed=22, closed)`` of the corpus mesh ``name`` (closed by
-    position, as scripts/pinholes.py takes it): the rays the fixed-leak lists index."""
+def _probe_set(m, name, rays, seed=22):
+    """``pinhole_rays(m, rays, seed, closed)`` of the corpus mesh ``name`` (closed by
+    position, as scripts/pinholes.py takes it): the rays the fixed-leak lists index
+    (scripts/pinholes.py draws chunk a of its rays with seed 22 + a)."""
     v, f, _, _ = read_mesh_file(corpus(name))
-    return pinhole_rays(m, rays, seed=22, closed=position_topology(v, f)["closed"])
+    return pinhole_rays(m, rays, seed=seed, closed=position_topology(v, f)["closed"])
 
 
 def _scene(mi, name):
@@ -583,3 +584,31 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     w = point - o32.astype(np.float64)[hit]
     off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
     assert off.max() <= 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+
+
+#: Rays that leaked through the float64 API (and the float32 kernel) on moebius.ply before
+#: issue 22h, as indices into chunk a of scripts/pinholes.py's 10^6 rays
+#: (``pinhole_rays(m, 250_000, seed=22 + a, closed)``), keyed by a. Patches 1385, 1401 and
+#: 1417 have a corner normal at n . N = 0.05 to 0.2 (independent prisms, hulls.twisted_patches);
+#: the rays (|cos| 0.08 to 0.80) meet them twice within 1e-3 to 6e-3 of the diagonal, and the
+#: plane guesses of the prisms crossed first led Newton to the farther root, while the walk
+#: skipped the patch's other prisms once it had a hit. 191082 (chunk 250000) and 187431
+#: (chunk 750000) are fixed by testing the patch again in every prism crossed (a later
+#: prism's guess finds the first root); 169560, 195906 and 196466 (chunk 500000) need the
+#: start at the prism's own sub-triangle centroid too (intersect._loose_start: no guess of
+#: any prism crossed lies in the first root's basin). Not fixed: 162321 of chunk 750000, patch
+#: 1449 (n . N = 0.049), a root on a line where the surface, its guide line clamped to its
+#: sphere, turns sharply (Newton's basin 0.01 across in b).
+API_FIXED_22H = {250_000: [191082], 500_000: [169560, 195906, 196466], 750_000: [187431]}
+
+
+@pytest.mark.parametrize("chunk", sorted(API_FIXED_22H))
+def test_fixed_api_leaks_22h_stay_fixed(chunk, mitsuba_variant):
+    """The rays of API_FIXED_22H hit moebius.ply within the pinhole slack of their target,
+    through the float64 API and the float32 kernel (both leaked them before: the same walk)."""
+    scene, m = _scene(mitsuba_variant, "moebius.ply")
+    o, d, L, cos = _probe_set(m, "moebius.ply", 250_000, seed=22 + chunk)
+    idx = np.array(API_FIXED_22H[chunk])
+    assert (cos[idx] >= TRANSVERSAL_COS).all()                     # transversal leaks
+    assert not api_pinholes(m, o[idx], d[idx], L[idx]).any(), idx
+    assert not kernel_pinholes(scene, o[idx], d[idx], L[idx]).any(), idx

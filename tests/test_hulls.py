@@ -127,3 +127,28 @@ def test_the_cache_sees_the_choice_s_settings(tmp_path, monkeypatch):
     assert hulls.build_hulls(m).subdivisions.max() > 1
     monkeypatch.setattr(hulls, "LEVELS", (1,))
     assert np.all(hulls.build_hulls(m).subdivisions == 1)
+
+
+def test_loose_start_is_the_centroid_of_its_sub_triangle():
+    """intersect._loose_start inverts intersect.sub_triangle: for every sub-triangle of a
+    patch cut k x k (k 1 to 16, the levels hulls chooses), in float32 and float64, the
+    centroid of its corners in geometry.barycentric_grid (the order the prisms are built
+    in), to float32 rounding (1e-6: coordinates below 1, a few roundings); and
+    sub_triangle maps that point back to the same index."""
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    from sphere_patch.geometry import barycentric_grid
+    from sphere_patch.intersect import _loose_start, sub_triangle
+
+    for k in range(1, 17):
+        ij, tris = barycentric_grid(k)
+        centre = ij[tris].mean(axis=1) / k
+        local, level = mi.UInt32(np.arange(k * k)), mi.UInt32(np.full(k * k, k))
+        for Float in (mi.Float, dr.float64_array_t(mi.Float)):
+            b1, b2 = _loose_start(local, level, Float)
+            got = np.stack([b1.numpy(), b2.numpy()], axis=1)
+            assert np.abs(got - centre).max() < 1e-6, k
+            back = sub_triangle(mi.Float(b1), mi.Float(b2), level).numpy()
+            assert np.array_equal(back, np.arange(k * k)), k
