@@ -108,7 +108,8 @@ def patch_arrays(patch_mesh, hulls):
     ``cone_half`` (Q,), the patches' normal cones ``patch_cone`` (F, 4: axis, half-angle;
     :func:`~sphere_patch.sheets.patch_cones`), the ``corners`` (Q, 6, 3) and triangles
     ``prism_faces`` (Q, 8, 3) of the prisms, and the vertex ``stars``
-    (:mod:`sphere_patch.sheets`). Kept in
+    (:mod:`sphere_patch.sheets`); per patch ``patch_folds`` (sheets.folding_patches) and
+    ``patch_loose`` (hulls.twisted_patches: its prisms are independent). Kept in
     :mod:`sphere_patch.cache`."""
     import dataclasses
 
