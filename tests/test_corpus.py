@@ -592,11 +592,12 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
 #: 1417 have a corner normal at n . N = 0.05 to 0.2 (independent prisms, hulls.twisted_patches);
 #: the rays (|cos| 0.08 to 0.80) meet them twice within 1e-3 to 6e-3 of the diagonal, and the
 #: plane guesses of the prisms crossed first led Newton to the farther root, while the walk
-#: skipped the patch's other prisms once it had a hit. 191082 (chunk 250000) and 187431
-#: (chunk 750000) are fixed by testing the patch again in every prism crossed (a later
-#: prism's guess finds the first root); 169560, 195906 and 196466 (chunk 500000) need the
-#: start at the prism's own sub-triangle centroid too (intersect._loose_start: no guess of
-#: any prism crossed lies in the first root's basin). Not fixed: 162321 of chunk 750000, patch
+#: skipped the patch's other prisms once it had a hit. Fixed by testing the patch again in
+#: every prism crossed and starting Newton there from the prism's sub-triangle centroid too
+#: (intersect._loose_start), the nearest root kept: either part alone fixes 191082 (chunk
+#: 250000) and 187431 (chunk 750000); chunk 500000's rays need both (no plane guess of any
+#: prism crossed lies in the first root's basin; the case fails with either part removed).
+#: Not fixed: 162321 of chunk 750000, patch
 #: 1449 (n . N = 0.049), a root on a line where the surface, its guide line clamped to its
 #: sphere, turns sharply (Newton's basin 0.01 across in b).
 API_FIXED_22H = {250_000: [191082], 500_000: [169560, 195906, 196466], 750_000: [187431]}
