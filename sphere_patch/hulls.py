@@ -378,6 +378,73 @@ def _acute_corners(u, weights, k):
     return u * factor[..., None]
 
 
+def guide_coordinates(P, N, X, s, iterations=8):
+    """Guide-field coordinates ``(b, s)`` of points X (F, G, 3) of the patches with corners
+    P and normals N (F, 3, 3): ``X = p(b) + s vg(b)``, p and vg the barycentric interpolants
+    of P and N, starting from ``s`` (F, G). X lies on the guide line of b exactly where it
+    lies in the plane of the triangle ``P_i + s N_i``: Newton on that cubic,
+    ``det(P_i + s N_i - X) = 0``, then b is X's barycentrics in that triangle. Returns b
+    (F, G, 3), s (F, G) and the residual ``|p(b) + s vg(b) - X|`` (F, G)."""
+    P, N = P[:, None], N[:, None]                              # (F, 1, 3, 3)
+    triple = lambda a, b, c: np.einsum("...k,...k->...", a, np.cross(b, c))
+    for _ in range(iterations):
+        A = P + s[..., None, None] * N - X[:, :, None]         # (F, G, 3 corners, 3)
+        f = triple(A[..., 0, :], A[..., 1, :], A[..., 2, :])
+        df = (triple(N[..., 0, :], A[..., 1, :], A[..., 2, :]) +
+              triple(A[..., 0, :], N[..., 1, :], A[..., 2, :]) +
+              triple(A[..., 0, :], A[..., 1, :], N[..., 2, :]))
+        s = s - np.where(df != 0.0, f / np.where(df != 0.0, df, 1.0), 0.0)
+    Q = P + s[..., None, None] * N                             # the triangle at height s
+    e1, e2, w = Q[..., 0, :] - Q[..., 2, :], Q[..., 1, :] - Q[..., 2, :], X - Q[..., 2, :]
+    dot = lambda a, b: np.einsum("...k,...k->...", a, b)
+    a11, a12, a22, r1, r2 = dot(e1, e1), dot(e1, e2), dot(e2, e2), dot(e1, w), dot(e2, w)
+    det = a11 * a22 - a12 * a12
+    det = np.where(det != 0.0, det, 1.0)
+    b0, b1 = (a22 * r1 - a12 * r2) / det, (a11 * r2 - a12 * r1) / det
+    b = np.stack([b0, b1, 1.0 - b0 - b1], axis=-1)
+    residual = np.linalg.norm(np.einsum("fgi,fgik->fgk", b, Q) - X, axis=-1)
+    return b, s, residual
+
+
+def _keep_caps_outside(P, N, cap, s_cap, grid_b, corners_b, tris, side):
+    """The grid points ``cap`` (F, G, 3) of one cap sheet (``side`` +1 top, -1 bottom),
+    each moved along its guide line until it lies on the outer side of the intended cap
+    ``s = s_cap`` (F, G) of every sub-triangle at it, extended linearly over the patch.
+
+    Why: the pushes out of the patch (the walls' mitre) and the growth about the patch's
+    centre move the grid points sideways, onto the guide lines of other barycentrics b',
+    keeping their height s, while the cap is meant to be at ``s_cap`` over the grid point's
+    own b. Where h is steep (a guide far from the face normal: drop.obj's needle tip, its
+    normal at n . N = 0.45, h rising 10 per barycentric unit) the flat cap through the moved
+    points then lies inside the surface by slope x push (0.01 at the tip, where 93 % of
+    the surface within 0.01 of the tip lay outside its own shell). A grid point at (b', s')
+    on the right side of each adjacent sub-triangle's intended plane (in (b, s), linear
+    over the sub-triangle) keeps the cap through it on the right side of that plane
+    wherever b lies within the moved sub-triangle (the cap's s is the moved corners'
+    affine combination, the plane's too)."""
+    b, s, residual = guide_coordinates(P, N, cap, s_cap)
+    F, G = s.shape
+    inv = np.linalg.inv(corners_b)                             # (T, 3, 3): b = lam @ C_t
+    lam = np.einsum("ftai,tij->ftaj", b[:, tris], inv)         # (F, T, 3 corners, 3)
+    plane = np.einsum("ftaj,ftj->fta", lam, s_cap[:, tris])    # the plane at each corner's b'
+    short = side * (plane - s[:, tris])                        # > 0: inside the plane
+    need = np.zeros((G, F))
+    np.maximum.at(need, tris.ravel(), short.reshape(F, -1).T)
+    need = need.T
+    # Only where the guide coordinates are those of the grid point moved (Newton converged,
+    # and b' off the grid point's b by no more in the plane than the point moved, twice over):
+    # where the guide lines nearly cross (folding guide fields, thingi68254.stl) a small
+    # move maps to a far b', another root of the cubic, and the planes say nothing there.
+    intended = np.einsum("gi,fik->fgk", grid_b, P) + s_cap[..., None] * \
+        np.einsum("gi,fik->fgk", grid_b, N)
+    moved = np.linalg.norm(cap - intended, axis=-1)
+    slide = np.linalg.norm(np.einsum("fgi,fik->fgk", b - grid_b, P), axis=-1)
+    scale = np.abs(cap).max(axis=(1, 2))[:, None]
+    ok = (residual <= 1e-9 * scale) & (slide <= 2.0 * moved + 1e-12 * scale)
+    vg = np.einsum("fgi,fik->fgk", b, N)
+    return cap + np.where(ok, side * need, 0.0)[..., None] * vg
+
+
 def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
     ``k * samples`` steps."""
@@ -416,8 +483,10 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
         cos = np.abs(np.einsum("ftk,ftak->fta", n, vg_t)) / length
         return at_vertices(gap[..., None] / (length * np.maximum(cos, MIN_COS)))
 
-    top = surf_v + (up + cap_offset(surf_v + up[..., None] * vg_v))[..., None] * vg_v
-    bottom = surf_v - (down + cap_offset(surf_v - down[..., None] * vg_v))[..., None] * vg_v
+    s_top = h_v + up + cap_offset(surf_v + up[..., None] * vg_v)     # (F, G) the caps' s
+    s_bottom = h_v - down - cap_offset(surf_v - down[..., None] * vg_v)
+    top = p_v + s_top[..., None] * vg_v
+    bottom = p_v + s_bottom[..., None] * vg_v
     fn = unit(triangle_normals(P))
     out = []
     for e in range(3):   # in-plane unit normal of edge e, pointing out of the patch
@@ -445,6 +514,9 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
     growth = np.maximum(HULL_GROWTH, ulps / np.maximum(radius, 1e-300))
     both = centre + (1.0 + growth) * (both - centre)
     bottom, top = both[:, :G], both[:, G:]
+    bottom = _keep_caps_outside(P, N, bottom, s_bottom, grid_b, corners_b, tris, -1.0)
+    top = _keep_caps_outside(P, N, top, s_top, grid_b, corners_b, tris, 1.0)
+    both = np.concatenate([bottom, top], axis=1)
     corners = np.concatenate([bottom[:, tris], top[:, tris]], axis=2)   # (F, T, 6, 3)
 
     # each prism as a closed polyhedron (convex where its wall quads are nearly planar)
