@@ -75,15 +75,31 @@ MAX_HOPS = 2
 #: near the tip of drop.obj (a fan of ~100 needle patches around one vertex) crosses 40 to
 #: 70 prism walls, each one or two steps, before its target: 64 steps ended those walks
 #: early (misses); the bound costs only the rays that need it.
-MAX_STEPS = 256
-#: The walk continues past a prism crossing at x from t + STEP_EPS * (extent + max|x|): a
-#: few float32 ulps, so Embree does not report the same triangle again but nearby crossings
-#: are still seen (Mitsuba's RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken
-#: in the frame of the prisms (PatchSet.frame_origin): in world coordinates far from the
-#: origin the step would skip whole prisms (a unit sphere at 1e5: steps of 0.1). extent, the
-#: largest coordinate of the prisms in that frame, makes the step scale with the scene (an
-#: absolute 1 instead skipped the prisms of a mesh 1e-4 across).
+MAX_STEPS = 1024
+#: The walk continues past a prism crossing at x from t + STEP_EPS * (diameter + max|x|)
+#: (:func:`_step`): a few float32 ulps of the coordinates Embree intersects there
+#: (the crossing and its triangle's corners, within the prism's diameter of it), so Embree
+#: does not report the same triangle again but nearby crossings are still seen (Mitsuba's
+#: RayEpsilon, 9e-5, skips whole prisms on fine meshes). x is taken in the frame of the
+#: prisms (PatchSet.frame_origin): in world coordinates far from the origin the step would
+#: skip whole prisms (a unit sphere at 1e5: steps of 0.1). The prism's diameter makes the
+#: step scale with the geometry (an absolute 1 instead skipped the prisms of a mesh 1e-4
+#: across); the scene's extent there instead (20 on drop.obj, a step of 2e-5) skipped both
+#: walls of prisms 5e-5 deep where 100 patches meet at a vertex next to the frame's origin.
 STEP_EPS = 2.0 ** -20
+
+
+def _step(ps, is_hull, info, o, x_c, t_c):
+    """How far past a crossing x_c = o + t_c d (prism frame) the walk's next Embree query
+    starts: STEP_EPS of the largest coordinate there plus the crossed prism's diameter (the
+    scene's extent where the hit is no prism), which bounds the coordinates of the triangle
+    Embree reported; and at least two roundings of the query's own arithmetic, o + t d in
+    the walk's precision (float32 in the render kernel: at t = 50 an ulp of t is 4e-6, more
+    than STEP_EPS of a small prism, and t + step would not move)."""
+    Float = type(t_c)
+    size = dr.select(is_hull, Float(info.diameter), ps.extent)
+    rounding = 2.0 * dr.epsilon(Float) * (dr.max(dr.abs(o)) + dr.abs(t_c))
+    return (size + dr.max(dr.abs(x_c))) * STEP_EPS + rounding
 
 
 def _frame(d):
@@ -130,8 +146,36 @@ def _initial_guesses(ps, candidate, prism, from_prism, prism_diameter, o, d, t_e
 
     far = dr.select(from_prism, Float(prism_diameter),
                     dr.gather(Float, ps.diameter, candidate, active & ~from_prism))
+    t_centre = _nearest_centre(ps, row, map1, map2, o, d, t_entry, far, active)
     return (bary(dr.select(steep, t_plane, t_entry)),
-            bary(dr.select(steep, t_entry, t_entry + 0.5 * far)), cos < 0.5, far, bary)
+            bary(dr.select(steep, t_entry, t_centre)), cos < 0.5, far, bary)
+
+
+def _nearest_centre(ps, row, map1, map2, o, d, t_entry, far, active):
+    """The ray parameter in [t_entry, t_entry + far] whose point the prism's map sends
+    nearest (in barycentrics) to where it sends the centre of the prism's ball: the ray's
+    passage through the middle of the prism's piece of the patch, the second start of a
+    ray that is not steep.
+
+    Half a diameter past the entry instead (the start before) lies outside the prism
+    where a ray crosses a needle prism sideways: drop.obj's tip sub-triangles, 0.53 long
+    and 0.03 wide, whose walls the mitre pushes out by about their width; a ray at
+    |cos| 0.19 crossed one over 0.17, its root 0.08 past the entry, and both starts (the
+    entry maps 0.2 outside the sub-triangle, 0.3 past the entry maps 0.25 outside) led
+    Newton off the patch. The map is affine, b(t) = b(t_entry) + (t - t_entry) b', so the
+    nearest point is a projection."""
+    Float = type(t_entry)
+    Array3 = type(o)
+    centre = Array3(ps.records.ball(row, active).centre)
+    c1, c2 = map1(centre), map2(centre)
+    x = Array3(o + t_entry * d)
+    r1, r2 = c1 - map1(x), c2 - map2(x)
+    p1, p2 = map1.packet, map2.packet
+    g1 = dr.dot(Array3(p1.x, p1.y, p1.z), d)            # b' along the ray
+    g2 = dr.dot(Array3(p2.x, p2.y, p2.z), d)
+    norm2 = g1 * g1 + g2 * g2
+    dt = dr.select(norm2 > 0.0, (r1 * g1 + r2 * g2) / dr.select(norm2 > 0.0, norm2, 1.0), 0.0)
+    return t_entry + dr.clip(dt, 0.0, Float(far))
 
 
 def _seed_points():
@@ -739,7 +783,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
         pending = dr.select(across != INVALID, across, dr.select(queued, wall_neighbor, INVALID))
         t_pending = t_c
         x_c = o + t_c * d
-        t_cur = dr.select(hit, t_c + (ps.extent + dr.max(dr.abs(x_c))) * STEP_EPS, t_cur)
+        t_cur = dr.select(hit, t_c + _step(ps, is_hull, info, o, x_c, t_c), t_cur)
         crossings += dr.select(hit, 1, 0)
         steps += 1
         walking = (hit | use_pending | (pending != INVALID)) & (steps < MAX_STEPS) & ~stop
