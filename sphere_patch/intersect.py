@@ -233,6 +233,15 @@ def _clamp(b1, b2, margin):
     return b1 * scale, b2 * scale
 
 
+def _close_to_ray(r, o, g1, g2, diameter):
+    """Whether r, off the ray (o, d) by (g1, g2) across it, lies on it within Newton's
+    acceptance distance (the test after :func:`newton_patch`'s loop)."""
+    eps = dr.epsilon(type(g1))
+    scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
+    tol = ACCEPT_SQRT_EPS * dr.sqrt(eps) * diameter + 16.0 * eps * scale
+    return g1 * g1 + g2 * g2 <= tol * tol
+
+
 @dr.syntax
 def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
                  iterations: int = NEWTON_ITERATIONS):
@@ -243,6 +252,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     it = mi.UInt32(0)
     strikes = mi.UInt32(0)
     prev_residual = dr.full(type(b1), dr.inf, dr.width(b1))
+    prev_size = dr.full(type(b1), dr.inf, dr.width(b1))
     done = mi.Bool(~active)
     gave_up = mi.Bool(False)      # ended pushed out of the patch
     Array3 = type(patch.p[0])
@@ -280,7 +290,16 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         db1, db2 = n1 - b1, n2 - b2
         b1, b2 = n1, n2
         # Quadratic convergence: once the step is below sqrt(eps) the next would be below eps.
-        small = size < converged
+        # Where Newton converges only linearly that fails (avocado.obj, patch 609, corner
+        # normals at n . N = 0.17 and 0.18, float32: steps 1.7e-2, 6.3e-4, then 1.5e-4 to
+        # go, the final point off the ray by more than the acceptance distance: a miss). So
+        # a step below sqrt(eps) stops only where its iterate already lies on the ray within
+        # that distance, or where the rate seen, the next step C size^2 with C = size /
+        # prev^2, is at rounding level (below converged^2 = 9 eps), as in the quadratic
+        # case; the first step has no rate and stops as before.
+        small = (size < converged) & (_close_to_ray(r, o, g1, g2, diameter) |
+                                      (size * size * size <= converged * converged * prev_size * prev_size))
+        prev_size = size
         # (a stalled residual may have stalled at rounding level: that one is checked below)
         gave_up |= (strikes >= 2) & ~small
         done |= small | (det == 0) | (strikes >= 2) | stalled
