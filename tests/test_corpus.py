@@ -583,3 +583,129 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     w = point - o32.astype(np.float64)[hit]
     off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
     assert off.max() <= 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+
+
+def _chunk_rays(m, name, seed):
+    """``pinhole_rays(m, 250_000, seed, closed)``: one chunk of scripts/pinholes.py (seeds
+    22, 250022, 500022, 750022 for its 10^6 rays), the rays the 22f lists index."""
+    v, f, _, _ = read_mesh_file(corpus(name))
+    return pinhole_rays(m, 250_000, seed=seed, closed=position_topology(v, f)["closed"])
+
+
+#: Rays that leaked through the float64 API in the 10^6-ray run of issue 22's fourth round
+#: (main at 817f7a2, docs/bench/pinholes.txt: drop.obj 8 transversal / 2 grazing,
+#: rounded_cube.obj 1 / 0), as (chunk seed, index into that chunk's 250,000 rays), by the fix
+#: that closed them (each fix removed alone reopens its list; the cap fix's rays also leak
+#: through the float32 kernel):
+#:
+#: - "caps": drop.obj's needle tip (2 degrees, the tip's normal at n . N = 0.45): the walls'
+#:   push and the growth moved the cap sheets' grid points sideways at fixed height s, and
+#:   where h rises 10 per barycentric unit the flat caps then cut into the surface: the
+#:   targets lay outside every prism (hulls._keep_caps_outside);
+#: - "steps": a ray through the whole fan of needle prisms, 170 crossings before its target,
+#:   past intersect.MAX_STEPS = 256 steps (now 1024);
+#: - "step": drop.obj's pole, 100 patches meeting at a vertex, their prisms 5e-5 deep along
+#:   the ray, both walls skipped by the walk's step of 2e-5 (STEP_EPS of the scene's extent;
+#:   now of the crossed prism's diameter, intersect._step);
+#: - "centre": rays at |cos| 0.03 to 0.19 crossing a needle prism sideways, the root 0.08
+#:   past the entry: the entry and half a diameter past it both map outside the prism's
+#:   sub-triangle and lead Newton off the patch (intersect._nearest_centre); and
+#:   rounded_cube.obj's one leak (a ray at |cos| 0.09; the cap fix alone closes it too).
+API_FIXED_22F = {
+    ("drop.obj", "caps"): [(22, 135634), (250022, 135652), (500022, 75107), (500022, 82883),
+                           (500022, 233222), (750022, 93465)],
+    ("drop.obj", "steps"): [(750022, 124736)],
+    ("drop.obj", "step"): [(500022, 111199)],
+    ("drop.obj", "centre"): [(22, 79832), (500022, 246252)],
+    ("rounded_cube.obj", "centre"): [(22, 201354)],
+}
+
+
+def _fixed_rays(m, name, rays):
+    """The rays (chunk seed, index) of a 22f list, concatenated: (o, d, L, cos)."""
+    parts = []
+    for seed in sorted({s for s, _ in rays}):
+        idx = np.array([i for s, i in rays if s == seed])
+        parts.append([x[idx] for x in _chunk_rays(m, name, seed)])
+    return [np.concatenate(x) for x in zip(*parts)]
+
+
+@pytest.mark.parametrize("name, fix", sorted(API_FIXED_22F))
+def test_fixed_api_leaks_22f_stay_fixed(name, fix, mitsuba_variant):
+    """The rays of API_FIXED_22F hit within the pinhole slack of their target (float64)."""
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _fixed_rays(m, name, API_FIXED_22F[name, fix])
+    holes = api_pinholes(m, o, d, L)
+    assert not holes.any(), np.array(API_FIXED_22F[name, fix])[holes]
+
+
+#: The float32 kernel's transversal pinholes of the same run (drop.obj 7, rounded_cube.obj
+#: 1, avocado.obj 1), by fix: drop's and rounded_cube's are the API's own (the float64
+#: trace of the float32 ray leaked them too), closed by the same fixes; avocado.obj's
+#: (157559, |cos| 0.98) was the kernel's alone: on patch 609 (corner normals at n . N =
+#: 0.17, 0.18) float32 Newton converges linearly, and its stop on a step below sqrt(eps)
+#: (steps 1.7e-2, 6.3e-4, 1.5e-4 still to go) ended it off the ray by more than the
+#: acceptance distance ("rate": newton_patch now stops there only on an iterate on the ray
+#: or a rate that puts the next step at rounding level). And drop.obj's grazing one at
+#: |cos| 0.025 that the float32 ray's exact trace also leaked (79832, "centre").
+KERNEL_FIXED_22F = {
+    ("drop.obj", "caps"): [(22, 135634), (250022, 135652), (500022, 82883), (500022, 233222),
+                           (750022, 93465)],
+    ("drop.obj", "steps"): [(750022, 124736)],
+    ("drop.obj", "centre"): [(22, 79832), (500022, 246252)],
+    ("rounded_cube.obj", "centre"): [(22, 201354)],
+    ("avocado.obj", "rate"): [(22, 157559)],
+}
+
+
+@pytest.mark.parametrize("name, fix", sorted(KERNEL_FIXED_22F))
+def test_fixed_kernel_leaks_22f_stay_fixed(name, fix, mitsuba_variant):
+    """The rays of KERNEL_FIXED_22F hit within the pinhole slack of their target through
+    the float32 render kernel."""
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _fixed_rays(m, name, KERNEL_FIXED_22F[name, fix])
+    holes = kernel_pinholes(scene, o, d, L)
+    assert not holes.any(), np.array(KERNEL_FIXED_22F[name, fix])[holes]
+
+
+def test_drop_tip_surface_lies_inside_its_own_shell():
+    """Dense samples of every patch of drop.obj's needle fan (100 patches, 2 degree tip)
+    lie inside that patch's own shell (winding number 1; 1e-6 is far above the rounding of
+    a sum of 360 solid angles, ~1e-13, and far below the 0.5 of a point on the shell):
+    random points within 1e-4, 1e-2, 0.1 and 1 (barycentric) of the tip, the tip's two
+    edges and the far edge, and the other two corners. Before hulls._keep_caps_outside
+    18,509 of 20,000 samples of the last 0.01 lay outside (the flat caps through grid
+    points moved sideways at fixed s cut into a surface rising 10 per barycentric unit);
+    the mutant skipping that correction fails here."""
+    from sphere_patch.hulls import build_hulls
+    from test_hulls import shells, winding_numbers
+
+    m = quiet_load(corpus("drop.obj"))
+    tip = int(np.argmax(m.vertices[:, 1]))                        # the drop points along +y
+    fan = np.flatnonzero((m.faces == tip).any(axis=1) & m.valid)
+    assert len(fan) == 100
+    h = build_hulls(m)
+    rng = np.random.default_rng(7)
+    outside = 0
+    for face in fan:          # 100 patches, one shell each (360 triangles): bounded memory
+        corner = int(np.flatnonzero(m.faces[face] == tip)[0])
+        other = [(corner + 1) % 3, (corner + 2) % 3]
+        parts = []
+        for reach in (1e-4, 1e-2, 0.1, 1.0):                       # near the tip
+            b = rng.dirichlet([1.0, 1.0, 1.0], 60) * reach
+            b[:, corner] += 1.0 - reach
+            parts.append(b)
+        for a, c in ((corner, other[0]), (corner, other[1]), (other[0], other[1])):
+            b = np.zeros((40, 3))                                   # on the edges
+            w = np.concatenate([rng.random(30), 1.0 - 1e-3 * rng.random(10)])
+            b[:, a], b[:, c] = w, 1.0 - w
+            parts.append(b)
+        for c in other:                                             # the other corners
+            b = rng.dirichlet([1.0, 1.0, 1.0], 30) * 1e-2
+            b[:, c] += 1.0 - 1e-2
+            parts.append(b)
+        b = np.concatenate(parts)
+        pts = m.evaluate(np.full(len(b), face), b)
+        w = winding_numbers(pts, shells(h, np.full(len(b), face)))
+        outside += np.count_nonzero(w < 1.0 - 1e-6)
+    assert outside == 0
