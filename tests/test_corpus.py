@@ -205,9 +205,9 @@ def test_acute_patch_corner_keeps_the_shell_on_the_patch():
     """drop.obj's tip: surface samples 0.01 to 0.1 (barycentric) from the tip of every
     tenth patch of its fan lie inside that patch's shell (winding number 1). With the full
     mitre at the tip corner (64 x the gap: 1.6, a sub-triangle's length) 61 % of them lay
-    outside (10 of the 12 needle pinholes; mutant: MAX_CORNER_MITRE = 64). Not yet held:
-    the last 0.01 (46 of 47 samples there lie outside their own shell, as before the cut;
-    issue 22 report)."""
+    outside (10 of the 12 needle pinholes; mutant: MAX_CORNER_MITRE = 64). The last 0.01
+    (46 of 47 samples there lay outside their own shell) is held since
+    hulls._keep_caps_outside: test_drop_tip_surface_lies_inside_its_own_shell."""
     from sphere_patch.hulls import build_hulls
     from test_hulls import shells, winding_numbers
 
