@@ -159,8 +159,10 @@ API_LEAKS = {"thingi68254.stl"}
 #: blub, bunny_simple and torus3 (41, 7 and 40 per million before the edge fix of
 #: KERNEL_EDGE_FIXED and Newton measuring the ray from its prism entry) have none in 10^6
 #: with both (docs/bench/pinholes.txt, first table) and are strict.
-KERNEL_LEAKS = API_LEAKS | {"drop.obj", "moebius.ply", "avocado.obj", "mixed_faring.obj",
-                            "prout.obj", "stanford_bunny.ply"}
+#: drop.obj and avocado.obj have none in 10^6 with both since issue 22f (docs/bench/
+#: pinholes_22f.txt; KERNEL_FIXED_22F) and are strict.
+KERNEL_LEAKS = API_LEAKS | {"moebius.ply", "mixed_faring.obj", "prout.obj",
+                            "stanford_bunny.ply"}
 
 
 #: Rays that leaked through the float64 API before issue 22's second round of fixes, as
