@@ -74,7 +74,9 @@ MAX_HOPS = 2
 #: Upper bound on the steps of the candidate walk per ray (termination guarantee). A ray
 #: near the tip of drop.obj (a fan of ~100 needle patches around one vertex) crosses 40 to
 #: 70 prism walls, each one or two steps, before its target: 64 steps ended those walks
-#: early (misses); the bound costs only the rays that need it.
+#: early (misses); one grazing the whole fan crosses 170 (256 steps ended it), and with the
+#: walk's finer step (:func:`_step`) a ray through drop.obj's pole of 100 patches needs
+#: more than 256 too. The bound costs only the rays that need it.
 MAX_STEPS = 1024
 #: The walk continues past a prism crossing at x from t + STEP_EPS * (diameter + max|x|)
 #: (:func:`_step`): a few float32 ulps of the coordinates Embree intersects there
