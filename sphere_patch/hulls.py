@@ -393,7 +393,10 @@ def guide_coordinates(P, N, X, s, iterations=8):
     of P and N, starting from ``s`` (F, G). X lies on the guide line of b exactly where it
     lies in the plane of the triangle ``P_i + s N_i``: Newton on that cubic,
     ``det(P_i + s N_i - X) = 0``, then b is X's barycentrics in that triangle. Returns b
-    (F, G, 3), s (F, G) and the residual ``|p(b) + s vg(b) - X|`` (F, G)."""
+    (F, G, 3), s (F, G) and the residual ``|p(b) + s vg(b) - X|`` (F, G). The same inversion
+    in Dr.Jit, for the walk, is :func:`sphere_patch.intersect.guide_coordinates` (host
+    arrays of whole shells here, one patch per lane there; ``tests/test_hulls.py`` checks
+    both against the same points)."""
     P, N = P[:, None], N[:, None]                              # (F, 1, 3, 3)
     triple = lambda a, b, c: np.einsum("...k,...k->...", a, np.cross(b, c))
     for _ in range(iterations):

@@ -247,7 +247,8 @@ def guide_coordinates(patch, x, s, active=True):
     x lies in the offset triangle T(s) (corners p_i + s n_i) where det[p_i + s n_i - x],
     a cubic in s, vanishes; Newton on it from the given s (GUIDE_STEPS steps, each at most
     a tenth of the patch's corner spread, so it does not jump to another root), then b are
-    x's barycentrics in T(s). Generic over precision; no derivatives of the surface."""
+    x's barycentrics in T(s). Generic over precision; no derivatives of the surface. The
+    shells' NumPy counterpart is :func:`sphere_patch.hulls.guide_coordinates`."""
     P, N = patch.p, patch.n
     reach = 0.1 * (dr.norm(P[1] - P[0]) + dr.norm(P[2] - P[0]))
     for _ in range(GUIDE_STEPS):

@@ -152,3 +152,59 @@ def test_loose_start_is_the_centroid_of_its_sub_triangle():
             assert np.abs(got - centre).max() < 1e-6, k
             back = sub_triangle(mi.Float(b1), mi.Float(b2), level).numpy()
             assert np.array_equal(back, np.arange(k * k)), k
+
+
+def test_guide_coordinates_invert_the_guide_field_on_host_and_in_the_kernel():
+    """The guide field's two inversions, hulls.guide_coordinates (NumPy, which moves the
+    shells' cap points) and intersect.guide_coordinates (Dr.Jit, the walk's root bracket),
+    recover (b, s) of points X = p(b) + s vg(b) built from known (b, s), on random
+    well-shaped patches whose corner normals lean up to 60 degrees off the face normal, b anywhere in the
+    triangle and s within a fifth of the longest edge, Newton started a hundredth of the
+    edge away (both are used from starts near the root: the previous point's s, the prism
+    map's; from far away a folding field has other roots, X on another guide line).
+    Float64: the cubic's root and the 2x2 solve lose a few digits to the normals' lean, so
+    1e-9 of the patch size (rounding is 1e-16)."""
+    import types
+    import drjit as dr
+    import mitsuba as mi
+
+    from sphere_patch.hulls import guide_coordinates as host
+    from sphere_patch.intersect import guide_coordinates as kernel
+
+    mi.set_variant("llvm_ad_rgb")
+    rng = np.random.default_rng(5)
+    F = 400
+    # well-shaped triangles (jittered equilateral ones, rotated, scaled, moved): a needle's
+    # guide field with 60-degree normals folds within a hundredth of its edge
+    Q, _ = np.linalg.qr(rng.normal(size=(F, 3, 3)))
+    tri = np.array([[1.0, 0.0, 0.0], [-0.5, 0.75 ** 0.5, 0.0], [-0.5, -0.75 ** 0.5, 0.0]])
+    tri = tri + rng.normal(scale=0.1, size=(F, 3, 3))
+    P = (np.einsum("fij,fkj->fki", Q, tri) * rng.uniform(0.01, 10.0, size=(F, 1, 1))
+         + rng.normal(size=(F, 1, 3)))
+    fn = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    tilt = rng.normal(size=(F, 3, 3))
+    tilt -= np.einsum("fik,fk->fi", tilt, fn)[..., None] * fn[:, None]
+    tilt /= np.linalg.norm(tilt, axis=2, keepdims=True)
+    angle = rng.uniform(0.0, np.radians(60.0), size=(F, 3, 1))
+    N = np.cos(angle) * fn[:, None] + np.sin(angle) * tilt
+    b = rng.dirichlet(np.ones(3), size=F)
+    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+    s = rng.uniform(-0.2, 0.2, size=F) * edge
+    X = np.einsum("fi,fik->fk", b, P) + s[:, None] * np.einsum("fi,fik->fk", b, N)
+    tol = 1e-9 * edge
+
+    for start in (s - 0.01 * edge, s + 0.01 * edge):
+        hb, hs, residual = host(P, N, X[:, None], start[:, None].copy(), iterations=12)
+        assert np.all(np.abs(hs[:, 0] - s) <= tol)
+        assert np.all(np.abs(hb[:, 0] - b).max(axis=1) <= 1e-9)
+        assert np.all(residual[:, 0] <= tol)
+
+    Array3 = dr.float64_array_t(mi.Vector3f)
+    vec = lambda a: Array3(*(a[:, k] for k in range(3)))
+    patch = types.SimpleNamespace(p=[vec(P[:, i]) for i in range(3)],
+                                  n=[vec(N[:, i]) for i in range(3)])
+    Float64 = dr.float64_array_t(mi.Float)
+    b1, b2, ks = kernel(patch, vec(X), Float64(s + 0.01 * edge))
+    assert np.all(np.abs(ks.numpy() - s) <= tol)
+    assert np.all(np.abs(np.stack([b1.numpy(), b2.numpy()], 1) - b[:, :2]).max(axis=1) <= 1e-9)
