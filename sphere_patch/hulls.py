@@ -78,6 +78,12 @@ MIN_COS = 0.1
 #: Patches with a corner normal this close to their plane (|cos| below it) get independent
 #: prisms (:func:`_loose_prisms`) instead of a shared shell.
 MIN_GUIDE_COS = 0.3
+#: Patches with a corner normal this far from their face normal (cos below it) are hard for
+#: Newton's prism starts: the walk gives a candidate on them that found nothing the seeded
+#: start and the bracket (:func:`hard_patches`). thingi68254.stl's rays closed by those
+#: starts were on patches at 0.49 and 0.577 (a CAD corner's averaged normal), drop.obj's on
+#: its needle tip at 0.45.
+LEANING_COS = 0.7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -252,15 +258,31 @@ def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
                             lambda: _build_hulls(patch_mesh, subdivisions, samples))
 
 
+def corner_cos(patch_mesh):
+    """(F, 3): cos of the angle between each corner normal and its face's normal."""
+    P = patch_mesh.vertices[patch_mesh.faces]
+    N = patch_mesh.normals[patch_mesh.faces]
+    return np.einsum("fik,fk->fi", unit(N), unit(triangle_normals(P)))
+
+
 def twisted_patches(patch_mesh):
     """(F,) bool: the patches with a corner normal within :data:`MIN_GUIDE_COS` of their
     plane, which get independent prisms (:func:`_loose_prisms`); the walk starts Newton in
     each of their prisms from that prism's own piece too (:func:`sphere_patch.intersect.trace`)."""
-    P = patch_mesh.vertices[patch_mesh.faces]
-    N = patch_mesh.normals[patch_mesh.faces]
-    fn = unit(triangle_normals(P))
-    return (np.abs(np.einsum("fik,fk->fi", unit(N), fn)).min(axis=1) < MIN_GUIDE_COS) & \
-        patch_mesh.valid
+    return (np.abs(corner_cos(patch_mesh)).min(axis=1) < MIN_GUIDE_COS) & patch_mesh.valid
+
+
+def hard_patches(patch_mesh, folds):
+    """(F,) bool: the patches on which the walk looks for a root beyond Newton's starts from
+    the prism (:func:`sphere_patch.intersect.trace`: the seeded start and the bracket, where
+    those found nothing): the folding ones (``folds``, :func:`sphere_patch.sheets.folding_patches`),
+    the twisted ones, and those with a corner normal further than :data:`LEANING_COS` from
+    the face normal. There the surface packs much of the parameter triangle into little
+    space near that corner, or its guide line through the root is tangent to its sphere, and
+    the prism's affine map can send Newton far from a root whose basin is small; elsewhere
+    those two starts cost every candidate that found nothing and closed no ray."""
+    return (folds | twisted_patches(patch_mesh) |
+            (corner_cos(patch_mesh).min(axis=1) < LEANING_COS)) & patch_mesh.valid
 
 
 def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:

@@ -949,7 +949,8 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                     res = res2
             # Both starts lost the patch: start once more from the surface point nearest
             # the ray among fixed seeds (_nearest_seed; only candidates that found nothing).
-            lost = test & ~res.hit & ~res.across
+            hard = dr.gather(mi.UInt32, ps.patch_hard, candidate, test) != 0
+            lost = test & ~res.hit & ~res.across & hard
             if dr.hint(lost, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res5 = _solve(ps, candidate, patch, ray, _nearest_seed(patch, o, d),
                               diameter, lost, iterations, t_in)
@@ -1003,7 +1004,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # patch), or none found (lost, or past an edge): bracket the first crossing along the ray
             # (bracket_root, the exact guide residual's sign), so that Newton starts in the
             # nearest root's basin, however small (thingi68254.stl's folding patches).
-            sought = test & (suspect | ~res.hit)
+            sought = test & (suspect | (~res.hit & hard))
             if dr.hint(sought, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res6 = _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter,
                                   sought, iterations)

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import sheets
 from .geometry import mitsuba_mesh
-from .hulls import twisted_patches
+from .hulls import hard_patches, twisted_patches
 from .records import INTERNAL, INVALID, PrismRecords, guess_maps, pack_prisms
 from .surface import PackedRows, PatchTable, pooled
 from .topology import position_interior_edges
@@ -61,6 +61,8 @@ class PatchSet:
     patch_folds: mi.UInt32        # per patch: 1 where it folds (sheets.folding_patches)
     patch_loose: mi.UInt32        # per patch: 1 where its prisms are independent
                                   # (hulls.twisted_patches)
+    patch_hard: mi.UInt32         # per patch: 1 where a candidate that found nothing gets
+                                  # the seeded start and the bracket (hulls.hard_patches)
     hulls: list
     reach: float
     prism_count: int
@@ -108,8 +110,9 @@ def patch_arrays(patch_mesh, hulls):
     ``cone_half`` (Q,), the patches' normal cones ``patch_cone`` (F, 4: axis, half-angle;
     :func:`~sphere_patch.sheets.patch_cones`), the ``corners`` (Q, 6, 3) and triangles
     ``prism_faces`` (Q, 8, 3) of the prisms, and the vertex ``stars``
-    (:mod:`sphere_patch.sheets`); per patch ``patch_folds`` (sheets.folding_patches) and
-    ``patch_loose`` (hulls.twisted_patches: its prisms are independent). Kept in
+    (:mod:`sphere_patch.sheets`); per patch ``patch_folds`` (sheets.folding_patches),
+    ``patch_loose`` (hulls.twisted_patches: its prisms are independent) and ``patch_hard``
+    (hulls.hard_patches). Kept in
     :mod:`sphere_patch.cache`."""
     import dataclasses
 
@@ -166,6 +169,7 @@ def _patch_arrays(patch_mesh, hulls):
     else:   # too many prisms for the walk analysis (sheets.sheet_spreads skips it)
         axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
     patch_axis, patch_half = sheets.patch_cones(axis, half, hulls.patch, F)
+    folds = sheets.folding_patches(patch_mesh)
     return {"diameter": diameter, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
@@ -178,8 +182,9 @@ def _patch_arrays(patch_mesh, hulls):
             "face_prism": hulls.face_prism, "face_kind": hulls.face_kind,
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
             "patch_first": first, "patch_level": level, "prism_local": prism_local,
-            "patch_folds": sheets.folding_patches(patch_mesh).astype(np.uint32),
+            "patch_folds": folds.astype(np.uint32),
             "patch_loose": twisted_patches(patch_mesh).astype(np.uint32),
+            "patch_hard": hard_patches(patch_mesh, folds).astype(np.uint32),
             "prism_level": hulls.subdivisions}
 
 
@@ -218,6 +223,7 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     patch_level=pooled(flat("patch_level", mi.UInt32)),
                     patch_folds=pooled(flat("patch_folds", mi.UInt32)),
                     patch_loose=pooled(flat("patch_loose", mi.UInt32)),
+                    patch_hard=pooled(flat("patch_hard", mi.UInt32)),
                     hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
                     scene=hull_scene, shape_count=shape_count,
                     extent=_extent(hull_scene),

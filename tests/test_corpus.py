@@ -525,29 +525,16 @@ def test_fixed_kernel_edge_leaks_stay_fixed(name, mitsuba_variant):
     float32 kernel, at a point of the surface: r_s at the reported patch and barycentrics
     (float64) within float32 rounding of the reported point (16 float32 spacings of the
     largest coordinate on the way, origins within 2 diagonals: 3 D), and that point off the
-    float32 ray by no more than Newton's acceptance distance (the same bound)."""
-    from sphere_patch.probes import _traced
-    from sphere_patch.query import scene_geometry
-
+    float32 ray by no more than Newton's acceptance distance (the same bound;
+    _kernel_hits_on_surface_and_ray)."""
     scene, m = _scene(mitsuba_variant, name)
     o, d, L, cos = _probe_set(m, name, 250_000)
     idx = np.array(KERNEL_EDGE_FIXED[name])
     holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
-    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
-    o32 = o[idx].astype(np.float32)
-    d32 = d[idx].astype(np.float32)
-    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
-    res = _traced(scene, ps, o32, d32)
-    b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
-    named = m.evaluate(res.patch.numpy().astype(np.int64), np.stack([b1, b2, 1 - b1 - b2], 1))
-    point = np.asarray(res.point.numpy(), np.float64).T
-    bound = 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
-    assert np.linalg.norm(point - named, axis=1).max() <= bound
-    dd = d32.astype(np.float64) / np.linalg.norm(d32.astype(np.float64), axis=1, keepdims=True)
-    w = point - o32.astype(np.float64)
-    off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
-    assert off.max() <= bound
+    hit, off_surface, off_ray, bound = _kernel_hits_on_surface_and_ray(scene, m, o[idx], d[idx])
+    assert hit.all()
+    assert off_surface.max() <= bound and off_ray.max() <= bound
 
 
 @pytest.mark.parametrize("name", ["torus3.obj", "rounded_cube.obj", "blub.obj"])
@@ -559,25 +546,12 @@ def test_render_kernel_edge_hits_lie_on_the_ray(name, mitsuba_variant):
     passing an edge 1e-5 D (30 to 100 such spacings) away is stopped there; and no false hit
     (probes.kernel_false_hits). Accepting every root within its uncertainty of the edge,
     without the distance test, fails the first check."""
-    from sphere_patch.probes import _traced
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
-
     scene, m = _scene(mitsuba_variant, name)
     o, d = near_miss_rays(m, CI_RAYS // 4, seed=31, offset=1e-5, on_edges=True)
     assert np.count_nonzero(kernel_false_hits(scene, o, d)) == 0
-    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
-    o32, d32 = o.astype(np.float32), d.astype(np.float32)
-    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
-    res = _traced(scene, ps, o32, d32)
-    hit = (res.patch != INVALID).numpy()
+    hit, off_surface, off_ray, bound = _kernel_hits_on_surface_and_ray(scene, m, o, d)
     assert np.count_nonzero(hit) > 0.5 * len(o)                    # the test has power
-    point = np.asarray(res.point.numpy(), np.float64).T[hit]
-    dd = d32.astype(np.float64)[hit]
-    dd /= np.linalg.norm(dd, axis=1, keepdims=True)
-    w = point - o32.astype(np.float64)[hit]
-    off = np.linalg.norm(w - np.einsum("ij,ij->i", w, dd)[:, None] * dd, axis=1)
-    assert off.max() <= 16 * np.spacing(np.float32(3 * m.prepared.bbox_diagonal))
+    assert off_ray.max() <= bound
 
 
 # -- issue 22i: the rim of open meshes ---------------------------------------------------------
@@ -980,3 +954,38 @@ def test_drop_tip_surface_lies_inside_its_own_shell():
         w = winding_numbers(pts, shells(h, np.full(len(b), face)))
         outside += np.count_nonzero(w < 1.0 - 1e-6)
     assert outside == 0
+
+
+#: The rays whose fixes are the seeded start (intersect._nearest_seed) and the bracket
+#: (intersect.bracket_root), by chunk of scripts/pinholes.py's seeds: the walk runs both only
+#: on hard patches (hulls.hard_patches), where the prism's starts found nothing.
+_SEEDED_OR_BRACKETED = {
+    "thingi68254.stl": [(22, i) for i in API_FIXED_22D["thingi68254.stl", "seeds"]] +
+    [(22 + a, i) for a, rays in API_FIXED_22G.items() for i in rays
+     if i not in REOPENED_22G.get(a, ())],
+    "drop.obj": [(22, i) for i in API_FIXED_22D["drop.obj", "seeds"]],
+}
+
+
+@pytest.mark.parametrize("name", sorted(_SEEDED_OR_BRACKETED))
+def test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches(name, mitsuba_variant):
+    """Every ray closed by the seeded start or the bracket hits a patch that
+    hulls.hard_patches flags (so the walk's gate keeps those starts there), and those
+    patches include some that are neither folding nor twisted (patch 64 of thingi68254.stl,
+    corner normals at n . N = 0.577; drop.obj's tip, 0.45): the corner-normal rule is what
+    keeps them, and the gate's other members alone would reopen them; on the meshes without
+    such corners the gate leaves no patch hard."""
+    from sphere_patch import hulls, sheets
+
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _fixed_rays(m, name, _SEEDED_OR_BRACKETED[name])
+    hit = m.intersect(o, d)
+    assert hit.mask.all()
+    folds = sheets.folding_patches(m)
+    hard = hulls.hard_patches(m, folds)
+    assert hard[hit.face].all(), np.unique(hit.face[~hard[hit.face]])
+    plain = ~folds[hit.face] & ~hulls.twisted_patches(m)[hit.face]
+    assert plain.any()
+    assert (hulls.corner_cos(m)[hit.face[plain]].min(axis=1) < hulls.LEANING_COS).all()
+    smooth = quiet_load(corpus("noisy_sphere.obj"))
+    assert not hulls.hard_patches(smooth, sheets.folding_patches(smooth)).any()
