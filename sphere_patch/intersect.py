@@ -237,6 +237,14 @@ BRACKET_SAMPLES = 8
 #: the basin of the bracketed root (superlinear; the basins next to thingi68254.stl's fold
 #: lines are 0.025 wide in barycentrics, the bracket a few hundredths of a prism).
 BRACKET_STEPS = 6
+#: Bisection steps that locate a tear of the surface (a jump of h, where a corner's root
+#: switches: surface.surface_jet's ``branches``) between two samples of bracket_root: a root
+#: within 2^-8 of a sample spacing of the tear is not told apart from it.
+TEAR_STEPS = 8
+#: Tears split per bracket, the first ones along the segment before its first sign change
+#: (thingi68254.stl's patch 65 has two corners whose roots switch: rays meet two tears,
+#: or one twice, before the root); past them the first sign change is taken as it is.
+MAX_TEARS = 3
 
 
 def guide_coordinates(patch, x, s, active=True):
@@ -270,13 +278,19 @@ def guide_residual(patch, x, s):
     guide coordinates (b, s) (:func:`guide_coordinates`, Newton from the given s), the
     surface point on that line is r_s(b) = p(b) + h(b) vg(b), and x - r_s(b) = (s - h) vg(b)
     exactly, so f = (x - r_s(b)) . vg(b) = (s - h) |vg|^2 is zero exactly on the surface
-    (its extension past the edges included) and changes sign wherever a line crosses it.
-    Returns (f, b1, b2, s)."""
+    (its extension past the edges included) and changes sign wherever a line crosses it,
+    and jumps where h does: where a corner's root switches between the two points of its
+    guide line on its sphere (``branches``, surface.surface_jet; a tear of the surface,
+    which a line passes through without meeting it). Returns (f, b1, b2, s, branches),
+    ``branches`` 0 for a construction that does not say (``point_and_branches``)."""
     b1, b2, s = guide_coordinates(patch, x, s)
-    r, _, _ = patch.jet(b1, b2, False)
+    if hasattr(patch, "point_and_branches"):
+        r, branches = patch.point_and_branches(b1, b2)
+    else:
+        (r, _, _), branches = patch.jet(b1, b2, False), dr.uint32_array_t(type(b1))(0)
     N = patch.n
     g = b1 * N[0] + b2 * N[1] + (1.0 - b1 - b2) * N[2]
-    return dr.dot(x - r, g), b1, b2, s
+    return dr.dot(x - r, g), b1, b2, s, branches
 
 
 def guide_start(patch, x, b):
@@ -309,15 +323,31 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
     meaningless). ``s_lo`` is a start for the guide coordinate s at t_lo
     (:func:`guide_start`); each point starts from its predecessor's s.
 
+    A pair whose samples take different roots of a corner's quadratic (``branches`` of
+    :func:`guide_residual`) holds a tear of the surface, where f jumps: its sign there says
+    nothing (a sign change without a crossing, or a crossing and the jump cancelling). Such
+    pairs before the first sign change of a pair without a tear (the first MAX_TEARS) are
+    split at their tear in order (:func:`_split_tear`), and each side tested on its own;
+    the first crossing found so wins, and where none is, that sign change is taken. On thingi68254.stl's patch 76 (corner 1's sphere nearly flat,
+    kappa 0.012) the first sign change was the tear, 0.037 before the root, and Newton from
+    there lost the patch; on patch 65 a root and the tear 0.14 past it fell between two
+    samples 0.33 apart, f of one sign at both, and the bracket took the next root, 1.4
+    farther.
+
     Returns (found, (b1, b2)): a bracket or a minimum was found, and the guide coordinates
     of its last point (Newton's start)."""
     Float = type(t_lo)
     span = t_hi - t_lo
     h = span * (1.0 / BRACKET_SAMPLES)
-    f_prev, _, _, s = guide_residual(patch, o + t_lo * d, s_lo)
+    f_prev, _, _, s, c_prev = guide_residual(patch, o + t_lo * d, s_lo)
     t_prev, s_prev = Float(t_lo), s
     found = mi.Bool(False)
     ta, fa, tb, fb, sa = Float(t_lo), Float(f_prev), Float(t_lo), Float(f_prev), Float(s)
+    UInt = type(c_prev)
+    tears = mi.UInt32(0)                 # pairs with a tear seen before any sign change
+    # the first MAX_TEARS of them: left end (t, f, s, branches), right end (t, f, usable)
+    slots = [(Float(t_lo), Float(f_prev), Float(s), UInt(c_prev), Float(t_lo), Float(f_prev),
+              mi.Bool(False)) for _ in range(MAX_TEARS)]
     dip = mi.Bool(False)                 # a strict local minimum of |f| seen (no bracket)
     t_dip, s_dip, a_dip = Float(t_lo), Float(s), Float(dr.inf)
     b_prev = (Float(0.0), Float(0.0))
@@ -325,9 +355,15 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
     a_prev2 = Float(dr.inf)              # |f| two samples back
     for k in range(1, BRACKET_SAMPLES + 1):
         t_k = t_lo + h * k
-        f_k, k1, k2, s = guide_residual(patch, o + t_k * d, s)
+        f_k, k1, k2, s, c_k = guide_residual(patch, o + t_k * d, s)
         usable = include_end if k == BRACKET_SAMPLES else mi.Bool(True)
-        change = active & ~found & usable & (f_prev * f_k < 0)
+        jump = c_k != c_prev
+        seen = active & ~found & jump
+        for j in range(MAX_TEARS):
+            slots[j] = tuple(dr.select(seen & (tears == j), new, old) for new, old in zip(
+                (t_prev, f_prev, s_prev, c_prev, t_k, f_k, mi.Bool(usable)), slots[j]))
+        tears = dr.select(seen, tears + 1, tears)
+        change = active & ~found & usable & ~jump & (f_prev * f_k < 0)
         ta, fa, sa = dr.select(change, t_prev, ta), dr.select(change, f_prev, fa), \
             dr.select(change, s_prev, sa)
         tb, fb = dr.select(change, t_k, tb), dr.select(change, f_k, fb)
@@ -339,7 +375,23 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
         b_dip = (dr.select(low, b_prev[0], b_dip[0]), dr.select(low, b_prev[1], b_dip[1]))
         dip |= low
         a_prev2 = a_prev
-        t_prev, f_prev, s_prev, b_prev = t_k, f_k, s, (k1, k2)
+        t_prev, f_prev, s_prev, b_prev, c_prev = t_k, f_k, s, (k1, k2), c_k
+    # Tears before the first sign change, in order: a crossing on either side of one comes
+    # first (where none does, the ray passed the surface there, through the tear or off it).
+    settled = mi.Bool(False)
+    for j in range(MAX_TEARS):
+        t_l, f_l, s_l, c_l, t_r, f_r, usable_r = slots[j]
+        torn = active & ~settled & (tears > j)
+        u, fu, w, fw, sw = _split_tear(patch, o, d, t_l, s_l, c_l, t_r, f_l, f_r, torn)
+        before = torn & (f_l * fu < 0)
+        after = torn & ~before & usable_r & (fw * f_r < 0)
+        ta, fa, sa = dr.select(before, t_l, dr.select(after, w, ta)), \
+            dr.select(before, f_l, dr.select(after, fw, fa)), \
+            dr.select(before, s_l, dr.select(after, sw, sa))
+        tb, fb = dr.select(before, u, dr.select(after, t_r, tb)), \
+            dr.select(before, fu, dr.select(after, f_r, fb))
+        settled |= before | after
+    found |= settled
     dip &= ~found
     # Illinois: the end kept twice in a row has its residual halved, so both ends move.
     # Golden section on |f| over the two intervals beside the minimum, in the same steps.
@@ -355,7 +407,7 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
         right = (hi - tc) > (tc - lo)
         probe = dr.select(right, tc + golden * (hi - tc), tc - golden * (tc - lo))
         tn = dr.select(dip, probe, falsi)
-        fc, c1, c2, sn = guide_residual(patch, o + tn * d, s)
+        fc, c1, c2, sn, _ = guide_residual(patch, o + tn * d, s)
         flip = fc * fb < 0
         ta, fa = dr.select(flip, tb, ta), dr.select(flip, fb, 0.5 * fa)
         tb, fb = tn, fc
@@ -369,6 +421,27 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
         fm = dr.select(better, dr.abs(fc), fm)
         b1, b2, s = dr.select(keep, c1, b1), dr.select(keep, c2, b2), dr.select(keep, sn, s)
     return found | dip, (b1, b2)
+
+
+@dr.syntax
+def _split_tear(patch, o, d, t_l, s_l, c_l, t_r, f_l, f_r, active):
+    """Where the ray's points at t_l and t_r take different roots of a corner's quadratic
+    (branches c_l at t_l), the tear between them narrowed by TEAR_STEPS bisection steps on
+    the branches: (u, f(u), w, f(w), s(w)), u < w the last points on the left's branches
+    and off them, f the guide residual there (f(u) and f(w) are then the surface's two
+    sides of the tear as seen from the ray). ``s_l`` starts the guide coordinate s.
+    Only lanes ``active`` pay for it (a tear is rare: a corner's root switches only where
+    its sphere is nearly flat and the guide line near tangent to it)."""
+    u, fu, su = type(t_l)(t_l), type(f_l)(f_l), type(s_l)(s_l)
+    w, fw, sw = type(t_r)(t_r), type(f_r)(f_r), type(s_l)(s_l)
+    if dr.hint(active, exclude=[c_l, d, o, patch]):
+        for _ in range(TEAR_STEPS):
+            tm = 0.5 * (u + w)
+            fm, _, _, sm, cm = guide_residual(patch, o + tm * d, su)
+            left = cm == c_l
+            u, fu, su = dr.select(left, tm, u), dr.select(left, fm, fu), dr.select(left, sm, su)
+            w, fw, sw = dr.select(left, w, tm), dr.select(left, fw, fm), dr.select(left, sw, sm)
+    return u, fu, w, fw, sw
 
 
 def _clamp(b1, b2, margin):
@@ -783,7 +856,7 @@ def _entry_side(patch, o, d, t_in, to_bary):
     the sign of the guide residual there (:func:`guide_residual`, exact; the surface normal
     at the prism map's barycentrics instead misjudged it where that map is coarse)."""
     x = o + t_in * d
-    side, _, _, _ = guide_residual(patch, x, guide_start(patch, x, to_bary(t_in)))
+    side, _, _, _, _ = guide_residual(patch, x, guide_start(patch, x, to_bary(t_in)))
     return side
 
 

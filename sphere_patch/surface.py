@@ -234,8 +234,16 @@ class Patch:
         """``(r, dr/db1, dr/db2)`` of this construction; see :func:`surface_jet`."""
         return surface_jet(self, b1, b2, derivatives)
 
+    def point_and_branches(self, b1, b2):
+        """``(r, branches)``: the surface point r_s(b) and which root of each corner's
+        quadratic it takes (:func:`surface_jet`'s ``branches``). The intersection kernel
+        uses it, where a construction provides it, to see where h jumps between two
+        points of a ray (:func:`sphere_patch.intersect.bracket_root`)."""
+        r, _, _, branches = surface_jet(self, b1, b2, False, branches=True)
+        return r, branches
 
-def surface_jet(patch: Patch, b1, b2, derivatives=True):
+
+def surface_jet(patch: Patch, b1, b2, derivatives=True, branches=False):
     """The surface point r_s(b) and its tangents dr_s/db1, dr_s/db2 (b3 = 1 - b1 - b2).
 
     Generic over the Dr.Jit array type of ``patch`` (float32 or float64, LLVM or CUDA).
@@ -244,6 +252,13 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
     the face normal (p2 - p1) x (p3 - p1).
 
     Returns ``(r, dr1, dr2)``; ``dr1`` and ``dr2`` are None when ``derivatives`` is False.
+    With ``branches``, also a UInt32 whose bit i says which root of corner i's quadratic
+    (guide line against interpolating sphere) is taken: set where its B >= 0. The root
+    nearest the triangle switches between the two roots where B changes sign; where the
+    other root is not far (a sphere nearly flat, kappa |vg|^2 small, and the guide line
+    near tangent: both roots about sqrt(-C / A) from the triangle) h, and the surface,
+    jump there: thingi68254.stl, patch 76, corner 1 at kappa 0.012, t from -2.48 to
+    +2.45, the surface torn by 0.077 (1e-3 of the diagonal) along that curve.
     """
     b = [b1, b2, 1.0 - b1 - b2]
     # Parameter directions: d/db1 moves weight from corner 3 to corner 1, d/db2 from 3 to 2.
@@ -256,6 +271,8 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
 
     h = 0.0
     dh = [0.0 for _ in dirs]
+    UInt = dr.uint32_array_t(type(b1)) if branches else None
+    code = UInt(0) if branches else None
     for i in range(3):
         j, k = (i + 1) % 3, (i + 2) % 3
         c, a = P[j] - P[i], P[k] - P[i]
@@ -284,6 +301,8 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
         ok_q = q != 0
         t = dr.select(ok_q, C / dr.select(ok_q, q, 1.0), 0.0)   # root nearest the triangle
         h += b[i] * t
+        if branches:
+            code = code | dr.select(B >= 0, UInt(1 << i), UInt(0))
 
         if derivatives:
             denom = 2.0 * A * t + B                           # dF/dt of the quadratic
@@ -310,11 +329,13 @@ def surface_jet(patch: Patch, b1, b2, derivatives=True):
     p = P[0] + b[1] * (P[1] - P[0]) + b[2] * (P[2] - P[0])
     r = p + h * g
     if not derivatives:
-        return r, None, None
+        return (r, None, None, code) if branches else (r, None, None)
     tangents = []
     for m, db in enumerate(dirs):
         dp = db[0] * P[0] + db[1] * P[1] + db[2] * P[2]
         tangents.append(dp + dh[m] * g + h * dg[m])
+    if branches:
+        return r, tangents[0], tangents[1], code
     return r, tangents[0], tangents[1]
 
 

@@ -778,34 +778,25 @@ def test_fixed_api_leaks_22g_stay_fixed(chunk, mitsuba_variant):
     v, f, _, _ = read_mesh_file(corpus(name))
     o, d, L, cos = pinhole_rays(m, 250_000, seed=22 + chunk,
                                 closed=position_topology(v, f)["closed"])
-    idx = np.array([i for i in API_FIXED_22G[chunk] if i not in REOPENED_22G.get(chunk, ())])
+    idx = np.array(API_FIXED_22G[chunk])
     assert (cos[idx] >= TRANSVERSAL_COS).all()
     holes = api_pinholes(m, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
 
 
 #: Of API_FIXED_22G, two rays that issue 22g's branch closed and the merge with issue 22f's
-#: branch opened again, through both APIs (scripts/pinholes.py's seeds; bisected on copies of
-#: the merged tree): 500000:197179 by 22f's cap move (hulls._keep_caps_outside: with it left
-#: out the ray hits), 750000:184862 by 22f's walk changes (the step, the second start, the
-#: stop test; not separated). Not analysed. The merged tree's whole count is in
-#: docs/bench/pinholes.txt (thingi68254.stl 19 transversal API pinholes in 10^6, against 24
-#: on 22g's branch and 48 before either).
-REOPENED_22G = {500_000: [197179], 750_000: [184862]}
-
-
-@pytest.mark.xfail(reason="reopened by the merge of issues 22f and 22g; not analysed",
-                   strict=False)
-@pytest.mark.parametrize("chunk", sorted(REOPENED_22G))
-def test_rays_reopened_by_the_22f_22g_merge(chunk, mitsuba_variant):
-    """The rays of REOPENED_22G hit within the pinhole slack through the NumPy API (expected
-    to fail until the interaction is found; an XPASS says it was)."""
-    name = "thingi68254.stl"
-    scene, m = _scene(mitsuba_variant, name)
-    o, d, L, cos = _probe_set(m, name, 250_000, seed=22 + chunk)
-    idx = np.array(REOPENED_22G[chunk])
-    assert not api_pinholes(m, o[idx], d[idx], L[idx]).any(), idx
-
+#: branch opened again, through both APIs (500000:197179, 750000:184862; bisected to 22f's cap
+#: move and walk changes, which only moved their prism entry and Newton's starts). Issue 22j:
+#: both cross a tear of their patch (surface.surface_jet, ``branches``: corner 1 of patch
+#: 76 and a corner of patch 65 have nearly flat spheres, and where their B changes sign the
+#: root nearest the triangle switches, h and the surface jump, by 0.077 on patch 76) before
+#: or next to their root, and intersect.bracket_root read the guide residual's jump there
+#: as a crossing (197179: the tear 0.037 before the root, Newton from it lost the patch) or
+#: missed the crossing it cancelled (184862: root and tear 0.14 apart between two samples
+#: 0.33 apart, the next root 1.4 farther taken). bracket_root now splits the first pair of
+#: samples holding a tear (intersect._split_tear); both rays are in the strict tests above
+#: and below, and the bracket's property is test_intersect's
+#: test_bracket_finds_the_first_crossing_past_a_tear.
 
 #: Of API_FIXED_22G, the two rays that the float32 kernel still lets through (chunk 500,000:
 #: 207282 and 216361, on folding patches 74 and 56); the other 22 it hits since issue 22g.
@@ -821,8 +812,7 @@ def test_fixed_kernel_leaks_22g_stay_fixed(chunk, mitsuba_variant):
     v, f, _, _ = read_mesh_file(corpus(name))
     o, d, L, cos = pinhole_rays(m, 250_000, seed=22 + chunk,
                                 closed=position_topology(v, f)["closed"])
-    idx = np.array([i for i in API_FIXED_22G[chunk]
-                    if i not in KERNEL_OPEN_22G.get(chunk, ()) and i not in REOPENED_22G.get(chunk, ())])
+    idx = np.array([i for i in API_FIXED_22G[chunk] if i not in KERNEL_OPEN_22G.get(chunk, ())])
     holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
     assert not holes.any(), idx[holes]
 

@@ -324,3 +324,108 @@ def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
     bary = np.stack([b1[k], b2[k], 1.0 - b1[k] - b2[k]], axis=1)
     cos = np.abs(np.einsum("ij,ij->i", m.normal(f0[k].astype(np.int64), bary), d[k]))
     assert np.all(cos < 0.05) and np.count_nonzero(differ & ~hit) == 0, cos
+
+
+def test_bracket_finds_the_first_crossing_past_a_tear():
+    """intersect.bracket_root, on segments of rays crossing thingi68254.stl's torn patches
+    once, leads Newton to that crossing. A tear: where a corner's B changes sign the root of
+    its quadratic nearest the triangle switches (surface.surface_jet's ``branches``), and on
+    patches whose corner sphere is nearly flat h jumps there (patch 76: by 0.077, 1e-3 of
+    the diagonal), and so does the guide residual. Segments through surface points next to
+    a tear (their branches differ from a neighbour's 1/200 of the patch away), at |cos|
+    >= 0.2, 0.3 of the patch's diameter long; the reference is the first sign change, in
+    1024 samples, of a pair of samples on the same branches, and only segments with one
+    such crossing, inside the patch, and a tear in the samples count. Reading the tear's
+    jump as a crossing, or missing a crossing it cancels between two of the bracket's
+    samples, fails here: with bracket_root blind to the branches (the tree before
+    intersect._split_tear), 7 of the 104 segments; with one tear split per bracket instead
+    of MAX_TEARS, 3 (patch 65: two tears, or one crossed twice, before the root)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from sphere_patch import intersect as I
+    from sphere_patch.geometry import grid_bary
+    from test_corpus import corpus, quiet_load
+
+    m = quiet_load(corpus("thingi68254.stl"))
+    tr = m.tracer()
+    ps, F, A3 = tr.patchset, tr.Float, tr.Array3
+    U = mi.UInt32
+    rng = np.random.default_rng(3)
+    G = grid_bary(200)
+    segs = []
+    for face in (76, 65):
+        patch = ps.table.fetch(U(np.full(len(G), face, np.uint32)))
+        _, code = patch.point_and_branches(F(G[:, 0]), F(G[:, 1]))
+        code = code.numpy()
+        # grid points whose step along b1 (the next grid row) takes other branches
+        step = np.rint(G[:, :2] * 200).astype(int)
+        lookup = -np.ones((202, 201), dtype=np.int64)
+        lookup[step[:, 0], step[:, 1]] = np.arange(len(G))
+        nb = lookup[step[:, 0] + 1, step[:, 1]]
+        nb = np.where(nb >= 0, nb, np.arange(len(G)))
+        near = np.flatnonzero(code != code[nb])
+        assert len(near) > 20, face                  # the patch is torn
+        pick = rng.choice(near, 2000)
+        b = G[pick] + rng.normal(scale=2e-3, size=(2000, 3)) * [1, 1, 0]
+        b[:, 2] = 1.0 - b[:, 0] - b[:, 1]
+        b = b[(b >= 0.02).all(axis=1)]
+        x0 = m.evaluate(np.full(len(b), face), b)
+        n = m.normal(np.full(len(b), face), b)
+        d = rng.normal(size=x0.shape)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        ok = np.abs(np.einsum("ij,ij->i", d, n)) >= 0.2
+        span = 0.3 * float(dr.gather(F, ps.diameter, U(face)).numpy()[0])
+        shift = rng.uniform(-0.8, -0.2, len(b)) * span   # the root 20 % to 80 % along
+        segs.append((np.full(ok.sum(), face), x0[ok] + shift[ok, None] * d[ok], d[ok], span))
+    face = np.concatenate([s[0] for s in segs])
+    o = np.concatenate([s[1] for s in segs])
+    d = np.concatenate([s[2] for s in segs])
+    span = np.concatenate([np.full(len(s[0]), s[3]) for s in segs])
+    n = len(face)
+
+    # the reference: dense samples of the residual, sign changes between samples on the
+    # same branches (the tears are where they differ); the root within one sample spacing
+    S = 1024
+    t = span[:, None] * np.linspace(0.0, 1.0, S + 1)[None]
+    lanes = np.repeat(np.arange(n), S + 1)
+    pt = U(np.repeat(face, S + 1).astype(np.uint32))
+    patch = ps.table.fetch(pt)
+    O, Dd = A3(o[lanes].T), A3(d[lanes].T)
+    x = O + F(t.ravel()) * Dd
+    s0 = I.guide_start(patch, x, (F(np.full(len(lanes), 1 / 3)), F(np.full(len(lanes), 1 / 3))))
+    for _ in range(3):
+        s0 = I.guide_coordinates(patch, x, s0)[2]
+    f, b1, b2, s, code = I.guide_residual(patch, x, s0)
+    moved = np.abs((s - s0).numpy()).reshape(n, S + 1).max(axis=1)   # converged: 0
+    f, code = f.numpy().reshape(n, S + 1), code.numpy().reshape(n, S + 1)
+    b1, b2 = b1.numpy().reshape(n, S + 1), b2.numpy().reshape(n, S + 1)
+    same = code[:, 1:] == code[:, :-1]
+    cross = same & (np.sign(f[:, 1:]) * np.sign(f[:, :-1]) < 0)
+    torn = (~same).any(axis=1)
+    bmin = np.minimum(np.minimum(b1, b2), 1.0 - b1 - b2)
+    first = np.argmax(cross, axis=1)
+    inside = bmin[np.arange(n), first] > 0.01
+    # only segments on one sheet of the guide field, near the patch (thingi's fields fold:
+    # points far outside the patch have preimages elsewhere, and the walk starts the
+    # bracket at a prism entry, on the patch's sheet)
+    sheet = (bmin.min(axis=1) > -0.2) & (np.abs(np.diff(b1, axis=1)).max(axis=1) < 0.01) & \
+        (np.abs(np.diff(b2, axis=1)).max(axis=1) < 0.01)
+    use = (cross.sum(axis=1) == 1) & torn & inside & sheet & (moved < 1e-9)
+    assert use.sum() > 60, use.sum()                   # the test has power
+    t_ref = t[np.arange(n), first] + 0.5 * span / S
+
+    # bracket_root over the segment, Newton from its start, per segment
+    idx = np.flatnonzero(use)
+    pt = U(face[idx].astype(np.uint32))
+    patch = ps.table.fetch(pt)
+    O, Dd = A3(o[idx].T), A3(d[idx].T)
+    t_hi = F(span[idx])
+    s_lo = F(s.numpy().reshape(n, S + 1)[idx, 0])      # (the walk's start: the prism map's)
+    found, b = I.bracket_root(patch, O, Dd, F(0.0), t_hi, s_lo, mi.Bool(True), mi.Bool(True))
+    e1, e2 = I._frame(Dd)
+    res = I.newton_patch(patch, O, Dd, e1, e2, b[0], b[1], dr.gather(F, ps.diameter, pt),
+                         found)
+    hit, t_got = res.hit.numpy(), res.t.numpy()
+    wrong = ~hit | (np.abs(t_got - t_ref[idx]) > 2.0 * span[idx] / S)
+    assert not wrong.any(), (np.count_nonzero(wrong), len(idx))
