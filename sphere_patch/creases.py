@@ -207,6 +207,46 @@ class SharpPatch:
         h2 = dr.dot(r2 - dp2 - h * dg2, g) * inv
         return h, h1, h2
 
+    def point_and_branches(self, b1, b2):
+        """``(r, branches)``: :meth:`jet`'s surface point and which roots of the base
+        patch's corner quadratics it takes (surface.Patch.point_and_branches): bits 0-2 at b,
+        bits 3 + 3e to 5 + 3e at sharp edge e's point b*, whose offset h' subtracts; 0
+        where the base construction does not say. Defined here, not left to the base
+        patch (``__getattr__``), whose point is not this surface's (the sharp edges'
+        offsets subtracted: thingi68254.stl, whose guide residual it made wrong)."""
+        import drjit as dr
+
+        UInt = dr.uint32_array_t(type(b1))
+
+        def offset(c1, c2):
+            if getattr(type(self.base), "point_and_branches", None) is None:
+                (r, _, _), code = self.base.jet(c1, c2, False), UInt(0)
+            else:
+                r, code = self.base.point_and_branches(c1, c2)
+            c = [c1, c2, 1.0 - c1 - c2]
+            p = c[0] * P[0] + c[1] * P[1] + c[2] * P[2]
+            g = c[0] * N[0] + c[1] * N[1] + c[2] * N[2]
+            gg = dr.squared_norm(g)
+            return dr.dot(r - p, g) * dr.select(gg > 0, 1.0 / dr.select(gg > 0, gg, 1.0), 0.0), code
+
+        P, N = self.p, self.n
+        h, code = offset(b1, b2)
+        b = [b1, b2, 1.0 - b1 - b2]
+        for e in range(3):
+            i, j = e, (e + 1) % 3
+            on = self.sharp[e] > 0
+            rho = b[i] + b[j]
+            ok = rho > 1e-6
+            s = dr.clip(dr.select(ok, b[j] / dr.select(ok, rho, 1.0), 0.5), -0.25, 1.25)
+            bs = [0.0, 0.0, 0.0]
+            bs[i], bs[j] = 1.0 - s, s
+            H, c_e = offset(b1 * 0.0 + bs[0], b1 * 0.0 + bs[1])
+            h = h - dr.select(on, rho * rho, 0.0) * H
+            code = code | dr.select(on, c_e << (3 * (e + 1)), UInt(0))
+        p = P[0] + b[1] * (P[1] - P[0]) + b[2] * (P[2] - P[0])
+        g = b[0] * N[0] + b[1] * N[1] + b[2] * N[2]
+        return p + h * g, code
+
     def jet(self, b1, b2, derivatives=True):
         import drjit as dr
 

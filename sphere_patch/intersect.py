@@ -284,7 +284,9 @@ def guide_residual(patch, x, s):
     which a line passes through without meeting it). Returns (f, b1, b2, s, branches),
     ``branches`` 0 for a construction that does not say (``point_and_branches``)."""
     b1, b2, s = guide_coordinates(patch, x, s)
-    if hasattr(patch, "point_and_branches"):
+    # (looked up on the class: creases.SharpPatch hands unknown names to its base patch,
+    # whose point is not its own)
+    if getattr(type(patch), "point_and_branches", None) is not None:
         r, branches = patch.point_and_branches(b1, b2)
     else:
         (r, _, _), branches = patch.jet(b1, b2, False), dr.uint32_array_t(type(b1))(0)

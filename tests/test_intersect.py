@@ -356,8 +356,11 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     segs = []
     for face in (76, 65):
         patch = ps.table.fetch(U(np.full(len(G), face, np.uint32)))
-        _, code = patch.point_and_branches(F(G[:, 0]), F(G[:, 1]))
+        r, code = patch.point_and_branches(F(G[:, 0]), F(G[:, 1]))
         code = code.numpy()
+        # the point is the surface's own (thingi's table is creases.SharpPatch, whose
+        # base patch's point differs where an edge is sharp)
+        assert np.array_equal(r.numpy(), patch.jet(F(G[:, 0]), F(G[:, 1]), False)[0].numpy())
         # grid points whose step along b1 (the next grid row) takes other branches
         step = np.rint(G[:, :2] * 200).astype(int)
         lookup = -np.ones((202, 201), dtype=np.int64)
