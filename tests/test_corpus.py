@@ -142,9 +142,10 @@ CI_RAYS = 20_000
 #: Measured leaking (transversal pinholes) in 10^6 rays per mesh (scripts/pinholes.py's seeds,
 #: the merged tree's run at the top of docs/bench/pinholes.txt): the NumPy API on
 #: thingi68254.stl, 19 per million after issue 22's fourth round (folded patches whose nearest
-#: root the coarse bracket skips, a near-double root, both roots of patch 20 missed;
-#: REOPENED_22G). A pass at CI_RAYS is the seed's luck there (exp(-20000 r): 68 % at 19 per
-#: million), so it stays an expected failure, non-strict, until the rate is 0; Embree's
+#: root the coarse bracket skips, a near-double root, both roots of patch 20 missed), 8 since
+#: issue 22j's tear split (docs/bench/pinholes_22j.txt). A pass at CI_RAYS is the seed's luck
+#: there (exp(-20000 r): 85 % at 8 per million; the kernel's XPASS here since then is that
+#: luck), so it stays an expected failure, non-strict, until the rate is 0; Embree's
 #: float32 traversal differs between CPUs too. The README table is the record.
 API_LEAKS = {"thingi68254.stl"}
 #: The kernel's leaks are the API's on it (the same walk). Strict: every other corpus mesh has
