@@ -952,8 +952,7 @@ def test_drop_tip_surface_lies_inside_its_own_shell():
 #: on hard patches (hulls.hard_patches), where the prism's starts found nothing.
 _SEEDED_OR_BRACKETED = {
     "thingi68254.stl": [(22, i) for i in API_FIXED_22D["thingi68254.stl", "seeds"]] +
-    [(22 + a, i) for a, rays in API_FIXED_22G.items() for i in rays
-     if i not in REOPENED_22G.get(a, ())],
+    [(22 + a, i) for a, rays in API_FIXED_22G.items() for i in rays],
     "drop.obj": [(22, i) for i in API_FIXED_22D["drop.obj", "seeds"]],
 }
 
