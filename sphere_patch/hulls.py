@@ -280,7 +280,8 @@ def hard_patches(patch_mesh, folds):
     the face normal. There the surface packs much of the parameter triangle into little
     space near that corner, or its guide line through the root is tangent to its sphere, and
     the prism's affine map can send Newton far from a root whose basin is small; elsewhere
-    those two starts cost every candidate that found nothing and closed no ray."""
+    those two starts cost every candidate that found nothing and closed no steep ray (the
+    seeded start still runs for rays oblique to the prism there)."""
     return (folds | twisted_patches(patch_mesh) |
             (corner_cos(patch_mesh).min(axis=1) < LEANING_COS)) & patch_mesh.valid
 

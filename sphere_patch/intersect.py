@@ -1023,9 +1023,13 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
                 if res2.hit | ~res.across:
                     res = res2
             # Both starts lost the patch: start once more from the surface point nearest
-            # the ray among fixed seeds (_nearest_seed; only candidates that found nothing).
+            # the ray among fixed seeds (_nearest_seed; only candidates that found nothing),
+            # on a hard patch (hulls.hard_patches), or where the ray is oblique to the prism:
+            # a grazing ray can meet a plain patch twice close together, where the seed
+            # finds the first root (avocado.obj, patch 172, n . N 0.92, |cos| 0.016: without
+            # it the walk took the second, 4e-4 farther).
             hard = dr.gather(mi.UInt32, ps.patch_hard, candidate, test) != 0
-            lost = test & ~res.hit & ~res.across & hard
+            lost = test & ~res.hit & ~res.across & (hard | oblique)
             if dr.hint(lost, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res5 = _solve(ps, candidate, patch, ray, _nearest_seed(patch, o, d),
                               diameter, lost, iterations, t_in)

@@ -979,3 +979,21 @@ def test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches(name, mitsub
     assert (hulls.corner_cos(m)[hit.face[plain]].min(axis=1) < hulls.LEANING_COS).all()
     smooth = quiet_load(corpus("noisy_sphere.obj"))
     assert not hulls.hard_patches(smooth, sheets.folding_patches(smooth)).any()
+
+
+#: A grazing ray that the seeded start closes on a plain patch (avocado.obj patch 172,
+#: corner normals at n . N >= 0.92; |cos| 0.016), as (chunk seed, index): it meets the
+#: patch twice close together, and with the seeds gated to hard patches alone the walk took
+#: the second root, 4e-4 of the diagonal beyond the target, through both APIs (issue 19f's
+#: 10^6-ray run); the seeds also run where the ray is oblique to the prism.
+OBLIQUE_SEEDED = {"avocado.obj": [(500_022, 205422)]}
+
+
+@pytest.mark.parametrize("name", sorted(OBLIQUE_SEEDED))
+def test_grazing_rays_that_needed_the_seeds_stay_fixed(name, mitsuba_variant):
+    """The rays of OBLIQUE_SEEDED hit within the pinhole slack of their target through both
+    APIs."""
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _fixed_rays(m, name, OBLIQUE_SEEDED[name])
+    assert not api_pinholes(m, o, d, L).any()
+    assert not kernel_pinholes(scene, o, d, L).any()
