@@ -1025,9 +1025,10 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # Both starts lost the patch: start once more from the surface point nearest
             # the ray among fixed seeds (_nearest_seed; only candidates that found nothing),
             # on a hard patch (hulls.hard_patches), or where the ray is oblique to the prism:
-            # a grazing ray can meet a plain patch twice close together, where the seed
-            # finds the first root (avocado.obj, patch 172, n . N 0.92, |cos| 0.016: without
-            # it the walk took the second, 4e-4 farther).
+            # a grazing ray can meet a plain patch twice close together, where the seed or
+            # the bracket below finds the first root (avocado.obj, patch 172, n . N 0.92,
+            # |cos| 0.016; bunny_simple.obj patches 4788 and 4703, |cos| 0.026 and 0.013:
+            # without them the walk took the second, 4e-4 to 1.4e-3 farther).
             hard = dr.gather(mi.UInt32, ps.patch_hard, candidate, test) != 0
             lost = test & ~res.hit & ~res.across & (hard | oblique)
             if dr.hint(lost, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
@@ -1083,7 +1084,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # patch), or none found (lost, or past an edge): bracket the first crossing along the ray
             # (bracket_root, the exact guide residual's sign), so that Newton starts in the
             # nearest root's basin, however small (thingi68254.stl's folding patches).
-            sought = test & (suspect | (~res.hit & hard))
+            sought = test & (suspect | (~res.hit & (hard | oblique)))
             if dr.hint(sought, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 res6 = _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter,
                                   sought, iterations)

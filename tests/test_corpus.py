@@ -981,16 +981,18 @@ def test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches(name, mitsub
     assert not hulls.hard_patches(smooth, sheets.folding_patches(smooth)).any()
 
 
-#: A grazing ray that the seeded start closes on a plain patch (avocado.obj patch 172,
-#: corner normals at n . N >= 0.92; |cos| 0.016), as (chunk seed, index): it meets the
-#: patch twice close together, and with the seeds gated to hard patches alone the walk took
-#: the second root, 4e-4 of the diagonal beyond the target, through both APIs (issue 19f's
-#: 10^6-ray run); the seeds also run where the ray is oblique to the prism.
-OBLIQUE_SEEDED = {"avocado.obj": [(500_022, 205422)]}
+#: Grazing rays that the seeded start or the bracket close on plain patches, as (chunk
+#: seed, index): avocado.obj patch 172 (corner normals at n . N >= 0.92; |cos| 0.016) and
+#: bunny_simple.obj patches 4788 and 4703 (|cos| 0.026, 0.013). Each meets its patch twice
+#: close together, and with those two starts gated to hard patches alone the walk took the
+#: second root, 4e-4 to 1.4e-3 of the diagonal beyond the target, through both APIs (issue
+#: 19f's 10^6-ray runs); both also run where the ray is oblique to the prism.
+OBLIQUE_SEEDED = {"avocado.obj": [(500_022, 205422)],
+                  "bunny_simple.obj": [(500_022, 180886), (500_022, 187568)]}
 
 
 @pytest.mark.parametrize("name", sorted(OBLIQUE_SEEDED))
-def test_grazing_rays_that_needed_the_seeds_stay_fixed(name, mitsuba_variant):
+def test_grazing_rays_that_needed_the_seeds_or_the_bracket_stay_fixed(name, mitsuba_variant):
     """The rays of OBLIQUE_SEEDED hit within the pinhole slack of their target through both
     APIs."""
     scene, m = _scene(mitsuba_variant, name)
