@@ -140,7 +140,7 @@ def test_corpus_with_creases_is_finite(name):
 CI_RAYS = 20_000
 
 #: Measured leaking (transversal pinholes) in 10^6 rays per mesh (scripts/pinholes.py's seeds,
-#: the merged tree's run at the top of docs/bench/pinholes.txt): the NumPy API on
+#: the whole-corpus run of docs/bench/pinholes.txt, below 19f's stopped one): the NumPy API on
 #: thingi68254.stl, 19 per million after issue 22's fourth round (folded patches whose nearest
 #: root the coarse bracket skips, a near-double root, both roots of patch 20 missed), 8 since
 #: issue 22j's tear split (docs/bench/pinholes_22j.txt). A pass at CI_RAYS is the seed's luck
