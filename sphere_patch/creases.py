@@ -207,6 +207,21 @@ class SharpPatch:
         h2 = dr.dot(r2 - dp2 - h * dg2, g) * inv
         return h, h1, h2
 
+    def _edge_foot(self, b, e):
+        """For barycentrics ``b`` (list of 3) and edge e (corners e, e+1): whether it is
+        sharp, rho = b_e + b_(e+1), and the barycentrics b* of the point of the edge that b
+        projects to from the opposite corner (clamped a quarter past the corners)."""
+        import drjit as dr
+
+        i, j = e, (e + 1) % 3
+        on = self.sharp[e] > 0
+        rho = b[i] + b[j]
+        ok = rho > 1e-6
+        s = dr.clip(dr.select(ok, b[j] / dr.select(ok, rho, 1.0), 0.5), -0.25, 1.25)
+        bs = [0.0, 0.0, 0.0]
+        bs[i], bs[j] = 1.0 - s, s
+        return on, rho, bs
+
     def point_and_branches(self, b1, b2):
         """``(r, branches)``: :meth:`jet`'s surface point and which roots of the base
         patch's corner quadratics it takes (surface.Patch.point_and_branches): bits 0-2 at b,
@@ -233,13 +248,7 @@ class SharpPatch:
         h, code = offset(b1, b2)
         b = [b1, b2, 1.0 - b1 - b2]
         for e in range(3):
-            i, j = e, (e + 1) % 3
-            on = self.sharp[e] > 0
-            rho = b[i] + b[j]
-            ok = rho > 1e-6
-            s = dr.clip(dr.select(ok, b[j] / dr.select(ok, rho, 1.0), 0.5), -0.25, 1.25)
-            bs = [0.0, 0.0, 0.0]
-            bs[i], bs[j] = 1.0 - s, s
+            on, rho, bs = self._edge_foot(b, e)
             H, c_e = offset(b1 * 0.0 + bs[0], b1 * 0.0 + bs[1])
             h = h - dr.select(on, rho * rho, 0.0) * H
             code = code | dr.select(on, c_e << (3 * (e + 1)), UInt(0))
@@ -254,13 +263,8 @@ class SharpPatch:
         b = [b1, b2, 1.0 - b1 - b2]
         dirs = [(1.0, 0.0, -1.0), (0.0, 1.0, -1.0)]
         for e in range(3):
-            i, j, k = e, (e + 1) % 3, (e + 2) % 3
-            on = self.sharp[e] > 0
-            rho = b[i] + b[j]
-            ok = rho > 1e-6
-            s = dr.clip(dr.select(ok, b[j] / dr.select(ok, rho, 1.0), 0.5), -0.25, 1.25)
-            bs = [0.0, 0.0, 0.0]
-            bs[i], bs[j] = 1.0 - s, s
+            i, j = e, (e + 1) % 3
+            on, rho, bs = self._edge_foot(b, e)
             # the base jet wants (b1*, b2*): corners 0 and 1
             H, H1, H2 = self._offset(b1 * 0.0 + bs[0], b1 * 0.0 + bs[1], derivatives)
             w = dr.select(on, rho * rho, 0.0)
