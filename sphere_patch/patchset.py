@@ -64,11 +64,14 @@ class PatchSet:
     patch_hard: mi.UInt32         # per patch: 1 where a candidate that found nothing gets
                                   # the seeded start and the bracket (hulls.hard_patches)
     hulls: list
-    reach: float
-    prism_count: int
+    # The three scalars the kernel reads are opaque (dr.opaque, one evaluated element), not
+    # literals: a literal is part of the kernel's source, and Dr.Jit's kernel cache is keyed
+    # by the source, so each mesh (each prism count) compiled the walk anew, 10-20 s.
+    reach: dr.ArrayBase           # Float (the table's precision): largest prism diameter
+    prism_count: mi.UInt32        # prisms (the patch rows of `prisms` follow them)
     scene: mi.Scene = None
     shape_count: int = 1
-    extent: float = 1.0
+    extent: dr.ArrayBase = 1.0    # Float: largest coordinate of the prisms
     frame_origin: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
 
     @property
@@ -218,15 +221,15 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     diameter=pooled(flat("diameter", Float)),
                     neighbor=pooled(flat("neighbor", mi.UInt32)),
                     prisms=prisms, face_code=pooled(mi.UInt32(face_code.astype(np.uint32))),
-                    prism_count=Q,
+                    prism_count=dr.opaque(mi.UInt32, Q),
                     patch_first=pooled(flat("patch_first", mi.UInt32)),
                     patch_level=pooled(flat("patch_level", mi.UInt32)),
                     patch_folds=pooled(flat("patch_folds", mi.UInt32)),
                     patch_loose=pooled(flat("patch_loose", mi.UInt32)),
                     patch_hard=pooled(flat("patch_hard", mi.UInt32)),
-                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=float(reach),
+                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=dr.opaque(Float, float(reach)),
                     scene=hull_scene, shape_count=shape_count,
-                    extent=_extent(hull_scene),
+                    extent=dr.opaque(Float, _extent(hull_scene)),
                     frame_origin=np.zeros(3) if frame_origin is None
                     else np.asarray(frame_origin, np.float64))
 

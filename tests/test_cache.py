@@ -231,6 +231,36 @@ def test_a_second_process_builds_nothing(store, tmp_path, ico_file):
     assert second["modules"] == []
 
 
+def test_another_mesh_compiles_no_walk_anew(store, tmp_path, ico_file):
+    """A second process rendering the same scene with another mesh (the 80-face icosphere
+    instead of the 320-face one: other prism count, prism sizes and extent) compiles no
+    kernel of the walk or the render: the mesh's scalars enter the kernel as opaque values
+    (PatchSet), not as literals of its source, by which Dr.Jit's kernel cache is keyed.
+    (With the prism count a literal, the walk compiled anew for every mesh: 10-20 s.)
+    Left to compile: the copy kernels of the second test, and three of 600 to 850
+    operations that set up the mesh's arrays and state their sizes, about 0.1 s each; the
+    render's kernel has 10^5."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import icosphere_ply
+
+    other = icosphere_ply(tmp_path, 1)
+    env = dict(os.environ, SPHERE_PATCH_CACHE=str(store), HOME=str(tmp_path / "home"))
+    os.makedirs(env["HOME"])
+
+    def run(path):
+        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, path], env=env,
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first, second = run(ico_file), run(other)
+    big = 1000  # operations: more than the setup kernels, a hundredth of the render's
+    assert max(first["compiled"]) > 10 * big and second["kernels"] > 10 * big
+    assert max(second["compiled"], default=0) < big, second["compiled"]
+
+
 def test_the_walk_analysis_is_hit_whatever_order_the_scene_lists_its_shapes(store, ico_file):
     """Mitsuba's parallel loading lists a scene's shapes in the order their constructors
     finish, which varies between loads; the walk analysis (keyed by the boxes of the other
