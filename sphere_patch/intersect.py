@@ -306,6 +306,7 @@ def guide_start(patch, x, b):
     return dr.dot(x - p, g) * dr.select(gg > 0, dr.rcp(dr.select(gg > 0, gg, 1.0)), 0.0)
 
 
+@dr.syntax
 def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
     """The first crossing of the patch (its extension past the edges included) by the ray
     o + t d on [t_lo, t_hi], bracketed: a start for Newton in the root's basin, whatever the
@@ -342,42 +343,47 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
     span = t_hi - t_lo
     h = span * (1.0 / BRACKET_SAMPLES)
     f_prev, _, _, s, c_prev = guide_residual(patch, o + t_lo * d, s_lo)
-    t_prev, s_prev = Float(t_lo), s
-    found = mi.Bool(False)
-    ta, fa, tb, fb, sa = Float(t_lo), Float(f_prev), Float(t_lo), Float(f_prev), Float(s)
     UInt = type(c_prev)
+    # The samples and the steps are symbolic loops, not unrolled: each compiles one guide
+    # residual instead of BRACKET_SAMPLES or BRACKET_STEPS copies in every walk kernel.
+    k = mi.UInt32(1)                     # loop state: the sample
+    t_prev, s_prev = Float(t_lo), Float(s)   # the previous sample's t and guide coordinate s
+    b_prev = (Float(0.0), Float(0.0))    # and its guide coordinates b
+    found = mi.Bool(False)               # a sign change seen: the bracket [ta, tb]
+    ta, fa, tb, fb, sa = Float(t_lo), Float(f_prev), Float(t_lo), Float(f_prev), Float(s)
     tears = mi.UInt32(0)                 # pairs with a tear seen before any sign change
     # the first MAX_TEARS of them: left end (t, f, s, branches), right end (t, f, usable)
     slots = [(Float(t_lo), Float(f_prev), Float(s), UInt(c_prev), Float(t_lo), Float(f_prev),
-              mi.Bool(False)) for _ in range(MAX_TEARS)]
+              mi.Bool(False)) for j in range(MAX_TEARS)]
     dip = mi.Bool(False)                 # a strict local minimum of |f| seen (no bracket)
     t_dip, s_dip, a_dip = Float(t_lo), Float(s), Float(dr.inf)
-    b_prev = (Float(0.0), Float(0.0))
     b_dip = b_prev
     a_prev2 = Float(dr.inf)              # |f| two samples back
-    for k in range(1, BRACKET_SAMPLES + 1):
-        t_k = t_lo + h * k
+    # Past the first sign change nothing the result reads changes: the loop stops there.
+    while dr.hint(active & ~found & (k <= BRACKET_SAMPLES),
+                  exclude=[Float, UInt, active, d, h, include_end, o, patch, t_lo]):
+        t_k = t_lo + h * Float(k)
         f_k, k1, k2, s, c_k = guide_residual(patch, o + t_k * d, s)
-        usable = include_end if k == BRACKET_SAMPLES else mi.Bool(True)
+        usable = include_end | (k != BRACKET_SAMPLES)
         jump = c_k != c_prev
-        seen = active & ~found & jump
-        for j in range(MAX_TEARS):
-            slots[j] = tuple(dr.select(seen & (tears == j), new, old) for new, old in zip(
-                (t_prev, f_prev, s_prev, c_prev, t_k, f_k, mi.Bool(usable)), slots[j]))
+        seen = jump
+        slots = _record_tear(slots, seen, tears,
+                             (t_prev, f_prev, s_prev, c_prev, t_k, f_k, mi.Bool(usable)))
         tears = dr.select(seen, tears + 1, tears)
-        change = active & ~found & usable & ~jump & (f_prev * f_k < 0)
+        change = usable & ~jump & (f_prev * f_k < 0)
         ta, fa, sa = dr.select(change, t_prev, ta), dr.select(change, f_prev, fa), \
             dr.select(change, s_prev, sa)
         tb, fb = dr.select(change, t_k, tb), dr.select(change, f_k, fb)
         found |= change
         a_prev = dr.abs(f_prev)
-        low = active & ~dip & (k >= 2) & (a_prev < a_prev2) & (a_prev < dr.abs(f_k))
+        low = ~dip & (k >= 2) & (a_prev < a_prev2) & (a_prev < dr.abs(f_k))
         t_dip, s_dip = dr.select(low, t_prev, t_dip), dr.select(low, s_prev, s_dip)
         a_dip = dr.select(low, a_prev, a_dip)
         b_dip = (dr.select(low, b_prev[0], b_dip[0]), dr.select(low, b_prev[1], b_dip[1]))
         dip |= low
         a_prev2 = a_prev
         t_prev, f_prev, s_prev, b_prev, c_prev = t_k, f_k, s, (k1, k2), c_k
+        k += 1
     # Tears before the first sign change, in order: a crossing on either side of one comes
     # first (where none does, the ray passed the surface there, through the tear or off it).
     settled = mi.Bool(False)
@@ -402,14 +408,16 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
     tc, s = dr.select(dip, t_dip, tb), dr.select(dip, s_dip, sa)
     fm = Float(a_dip)
     b1, b2 = b_dip
-    for _ in range(BRACKET_STEPS):
+    step = mi.UInt32(0)
+    while dr.hint(active & (found | dip) & (step < BRACKET_STEPS),
+                  exclude=[active, d, dip, found, golden, o, patch]):
         den = fb - fa
         falsi = dr.select(den != 0, (ta * fb - tb * fa) / dr.select(den != 0, den, 1.0), tb)
         # the golden point in the larger of the two parts on either side of the best so far
         right = (hi - tc) > (tc - lo)
         probe = dr.select(right, tc + golden * (hi - tc), tc - golden * (tc - lo))
         tn = dr.select(dip, probe, falsi)
-        fc, c1, c2, sn, _ = guide_residual(patch, o + tn * d, s)
+        fc, c1, c2, sn, cn = guide_residual(patch, o + tn * d, s)
         flip = fc * fb < 0
         ta, fa = dr.select(flip, tb, ta), dr.select(flip, fb, 0.5 * fa)
         tb, fb = tn, fc
@@ -422,7 +430,15 @@ def bracket_root(patch, o, d, t_lo, t_hi, s_lo, include_end, active):
         tc = dr.select(keep, tn, tc)
         fm = dr.select(better, dr.abs(fc), fm)
         b1, b2, s = dr.select(keep, c1, b1), dr.select(keep, c2, b2), dr.select(keep, sn, s)
+        step += 1
     return found | dip, (b1, b2)
+
+
+def _record_tear(slots, seen, tears, pair):
+    """bracket_root's tear slots with ``pair`` put into slot ``tears`` where ``seen`` (one
+    home, outside the symbolic loop: Dr.Jit's ``syntax`` takes no tuple targets)."""
+    return [tuple(dr.select(seen & (tears == j), new, old) for new, old in zip(pair, slot))
+            for j, slot in enumerate(slots)]
 
 
 @dr.syntax
@@ -436,13 +452,17 @@ def _split_tear(patch, o, d, t_l, s_l, c_l, t_r, f_l, f_r, active):
     its sphere is nearly flat and the guide line near tangent to it)."""
     u, fu, su = type(t_l)(t_l), type(f_l)(f_l), type(s_l)(s_l)
     w, fw, sw = type(t_r)(t_r), type(f_r)(f_r), type(s_l)(s_l)
-    if dr.hint(active, exclude=[c_l, d, o, patch]):
-        for _ in range(TEAR_STEPS):
-            tm = 0.5 * (u + w)
-            fm, _, _, sm, cm = guide_residual(patch, o + tm * d, su)
-            left = cm == c_l
-            u, fu, su = dr.select(left, tm, u), dr.select(left, fm, fu), dr.select(left, sm, su)
-            w, fw, sw = dr.select(left, w, tm), dr.select(left, fw, fm), dr.select(left, sw, sm)
+    step = mi.UInt32(0)
+    # A loop, not TEAR_STEPS copies of the guide residual: unrolled, the three splits of
+    # bracket_root put 24 of them into every walk kernel, and renders took 1.13x as long
+    # (scripts/bench_trees.py, the split's steps run or not).
+    while dr.hint(active & (step < TEAR_STEPS), exclude=[active, c_l, d, o, patch]):
+        tm = 0.5 * (u + w)
+        fm, bm1, bm2, sm, cm = guide_residual(patch, o + tm * d, su)
+        left = cm == c_l
+        u, fu, su = dr.select(left, tm, u), dr.select(left, fm, fu), dr.select(left, sm, su)
+        w, fw, sw = dr.select(left, w, tm), dr.select(left, fw, fm), dr.select(left, sw, sm)
+        step += 1
     return u, fu, w, fw, sw
 
 
