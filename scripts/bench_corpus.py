@@ -27,6 +27,10 @@ resident memory, :func:`peak_rss_mb`):
   its load (mesh reading and prisms) plus the integrator's scene geometry (kernel arrays,
   walk analysis, the prisms' Embree scene) is the preprocessing time;
 - ``smooth warm``: the same again, now with both caches filled (a second process);
+- ``smooth new mesh``: an empty preprocessing cache, but a ``HOME`` shared by the meshes
+  (its Dr.Jit kernel cache filled by the meshes before, and by a first render of this mesh
+  where it is the first): a user's first render of a mesh new to them, on a machine that
+  has rendered others (the walk's kernel does not depend on the mesh);
 - ``native tess``, ``native control``: Mitsuba's ``path`` loading the tessellation and the
   control mesh from PLY files (written here beforehand) and rendering once, kernel cache
   warm (Mitsuba's own load-and-render time).
@@ -287,6 +291,12 @@ def bench_mesh(args, path, work, log):
         os.makedirs(home)
         for kind, label in (("smooth", "smooth cold"), ("smooth", "smooth warm")):
             row[label] = run_child(args, kind, path, vpath, home, cache)
+        smooth_home = os.path.join(work, "smooth-home")   # shared: kernels warm after mesh 1
+        if not os.path.isdir(smooth_home):   # first use: fill Dr.Jit's kernel cache
+            os.makedirs(smooth_home)
+            run_child(args, "smooth", path, vpath, smooth_home, os.path.join(d, "cache-fill"))
+        row["smooth new mesh"] = run_child(args, "smooth", path, vpath, smooth_home,
+                                           os.path.join(d, "cache-new"))
         native_home = os.path.join(work, "native-home")   # shared: kernels warm after mesh 1
         os.makedirs(native_home, exist_ok=True)
         for label, ply in (("native tess", tess_ply), ("native control", ctrl_ply)):
@@ -363,7 +373,8 @@ def report_mesh(row, setups, log):
     log("| process (floor setup) | total (s) | import | load | geometry | first render | "
         "CPU (s) | peak RSS (MB) |")
     log("|---|---:|---:|---:|---:|---:|---:|---:|")
-    for label in ("smooth cold", "smooth warm", "native tess", "native control"):
+    for label in ("smooth cold", "smooth warm", "smooth new mesh", "native tess",
+                  "native control"):
         c = row.get(label)
         if c is None or "error" in c:
             continue
@@ -430,7 +441,8 @@ def summary(rows, setups, log):
     log(f"| kernel array bytes per patch | "
         f"{stats([get(r, 'smooth cold', 'kernel_bytes_per_patch') for r in rows])} |")
     log(f"| preprocessing (s, cold load + geometry) | {stats([preprocessing(r) for r in rows])} |")
-    for label in ("smooth cold", "smooth warm", "native tess", "native control"):
+    for label in ("smooth cold", "smooth warm", "smooth new mesh", "native tess",
+                  "native control"):
         log(f"| fresh process, {label}: total (s) | "
             f"{stats([get(r, label, 'total_s') for r in rows])} |")
     small = [r for r in rows if r["faces"] <= FIRST_PIXEL_FACES]
