@@ -47,7 +47,7 @@ scene property ``embree_use_robust_intersections``, false unless set; ``--robust
 it), a traversal that is not watertight: rays aimed exactly at vertices and edge points
 slip through.
 
-    .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [mesh names]
+    .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [--list] [mesh names]
     .venv/bin/python scripts/pinholes.py --native SEGMENTS [--rays N] [mesh names]
     (output: docs/bench/pinholes.txt and docs/bench/pinholes_grazing.txt, with the command
     at the top)
@@ -144,6 +144,38 @@ def probe(path, rays, seed=22, crease_angle=None):
     return out
 
 
+def list_api_pinholes(path, rays, seed=22, crease_angle=None):
+    """``--list``: one line per pinhole of the NumPy API (the rays of :func:`probe`, the same
+    seeds): the ray's chunk seed and index (``pinhole_rays(m, CHUNK, seed, ...)[index]``),
+    |cos| at the target, whether it aims at the open boundary, and what the API found
+    instead: the patch hit and how far beyond the target (in diagonals), and whether that
+    patch is hard (hulls.hard_patches) or folds (sheets.folding_patches); -1 for a miss."""
+    from sphere_patch import hulls, sheets
+
+    v, f, _, _ = read_mesh_file(path)
+    closed = position_topology(v, f)["closed"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", sp.MeshWarning)
+        m = shape_scene(path, crease_angle).shapes()[0].patch_mesh
+    folds = sheets.folding_patches(m)
+    hard = hulls.hard_patches(m, folds)
+    diag = m.prepared.bbox_diagonal
+    print(f"# {os.path.basename(path)}: NumPy API pinholes in {rays} rays")
+    print("| chunk seed | index | cos | rim | patch hit | beyond / diagonal | hard | folds |")
+    print("|---:|---:|---:|---|---:|---:|---|---|")
+    for a in range(0, rays, CHUNK):
+        n = min(CHUNK, rays - a)
+        o, d, L, cos, on_boundary = pinhole_rays(m, n, seed + a, closed, return_boundary=True)
+        k = np.flatnonzero(api_pinholes(m, o, d, L))
+        hit = m.intersect(o[k], d[k])
+        for j, i in enumerate(k):
+            face = int(hit.face[j]) if hit.mask[j] else -1
+            beyond = f"{(hit.t[j] - L[i]) / diag:.2e}" if hit.mask[j] else "miss"
+            flags = (str(bool(hard[face])), str(bool(folds[face]))) if face >= 0 else ("-", "-")
+            print(f"| {seed + a} | {i} | {cos[i]:.3f} | {'yes' if on_boundary[i] else 'no'} | "
+                  f"{face} | {beyond} | {flags[0]} | {flags[1]} |", flush=True)
+
+
 def native_probe(path, rays, segments, seed=22, robust=False):
     """The reference: Mitsuba's own float32 trace of a native mesh under the same probe,
     the mesh the file's triangles (``segments`` 0) or the smooth surface tessellated
@@ -199,6 +231,8 @@ def main(argv=None):
     ap.add_argument("--shells", default=None, metavar="T[:K]",
                     help="the prisms' per-patch choice with THICKNESS = T (and LEVELS up to K "
                          "only) instead of the module's (scripts/bench_shells.set_shell_setting)")
+    ap.add_argument("--list", action="store_true",
+                    help="instead: list each pinhole of the NumPy API (list_api_pinholes)")
     ap.add_argument("names", nargs="*", help="corpus meshes (file names without extension)")
     args = ap.parse_args(argv)
     if args.shells:
@@ -212,6 +246,10 @@ def main(argv=None):
     sp.plugins.register()
     if args.native is not None:
         return native_table(args)
+    if args.list:
+        for path in corpus_files(args.names):
+            list_api_pinholes(path, args.rays, crease_angle=args.crease_angle)
+        return
     print(f"{args.rays} rays per mesh, crease_angle {args.crease_angle}"
           f"{'' if not args.shells else f', prisms chosen with --shells {args.shells}'}; "
           "pinholes transversal / grazing")
