@@ -454,8 +454,8 @@ def _split_tear(patch, o, d, t_l, s_l, c_l, t_r, f_l, f_r, active):
     w, fw, sw = type(t_r)(t_r), type(f_r)(f_r), type(s_l)(s_l)
     step = mi.UInt32(0)
     # A loop, not TEAR_STEPS copies of the guide residual: unrolled, the three splits of
-    # bracket_root put 24 of them into every walk kernel, and renders took 1.13x as long
-    # (scripts/bench_trees.py, the split's steps run or not).
+    # bracket_root put 24 of them into every walk kernel, which slowed every render, torn
+    # or not (README, Performance, issue 19g).
     while dr.hint(active & (step < TEAR_STEPS), exclude=[active, c_l, d, o, patch]):
         tm = 0.5 * (u + w)
         fm, bm1, bm2, sm, cm = guide_residual(patch, o + tm * d, su)
