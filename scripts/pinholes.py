@@ -96,15 +96,20 @@ def shape_scene(path, crease_angle=None):
     return mi.load_dict({"type": "scene", "obj": shape})
 
 
-def probe(path, rays, seed=22, crease_angle=None):
-    """Counts for one mesh: dict with faces, closed, repairs, and per API (transversal,
-    grazing) pinholes and the rays traced."""
+def _loaded(path, crease_angle=None):
+    """(scene, its PatchMesh, the file's faces, closed by position) for one corpus mesh."""
     v, f, _, _ = read_mesh_file(path)
     closed = position_topology(v, f)["closed"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", sp.MeshWarning)
         scene = shape_scene(path, crease_angle)
-    m = scene.shapes()[0].patch_mesh
+    return scene, scene.shapes()[0].patch_mesh, f, closed
+
+
+def probe(path, rays, seed=22, crease_angle=None):
+    """Counts for one mesh: dict with faces, closed, repairs, and per API (transversal,
+    grazing) pinholes and the rays traced."""
+    scene, m, f, closed = _loaded(path, crease_angle)
     out = {"faces": len(f), "closed": closed, "repairs": len(m.prepared.repairs),
            "api": np.zeros(2, np.int64), "kernel": np.zeros(2, np.int64), "rays": 0,
            "boundary": np.zeros(2, np.int64), "inset": np.zeros((2, 2), np.int64),
@@ -152,11 +157,7 @@ def list_api_pinholes(path, rays, seed=22, crease_angle=None):
     patch is hard (hulls.hard_patches) or folds (sheets.folding_patches); -1 for a miss."""
     from sphere_patch import hulls, sheets
 
-    v, f, _, _ = read_mesh_file(path)
-    closed = position_topology(v, f)["closed"]
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", sp.MeshWarning)
-        m = shape_scene(path, crease_angle).shapes()[0].patch_mesh
+    _, m, _, closed = _loaded(path, crease_angle)
     folds = sheets.folding_patches(m)
     hard = hulls.hard_patches(m, folds)
     diag = m.prepared.bbox_diagonal

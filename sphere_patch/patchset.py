@@ -66,7 +66,7 @@ class PatchSet:
     hulls: list
     # The three scalars the kernel reads are opaque (dr.opaque, one evaluated element), not
     # literals: a literal is part of the kernel's source, and Dr.Jit's kernel cache is keyed
-    # by the source, so each mesh (each prism count) compiled the walk anew, 10-20 s.
+    # by the source, so each mesh (each prism count) compiled the walk anew.
     reach: dr.ArrayBase           # Float (the table's precision): largest prism diameter
     prism_count: mi.UInt32        # prisms (the patch rows of `prisms` follow them)
     scene: mi.Scene = None
@@ -227,7 +227,8 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     patch_folds=pooled(flat("patch_folds", mi.UInt32)),
                     patch_loose=pooled(flat("patch_loose", mi.UInt32)),
                     patch_hard=pooled(flat("patch_hard", mi.UInt32)),
-                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)], reach=dr.opaque(Float, float(reach)),
+                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)],
+                    reach=dr.opaque(Float, float(reach)),
                     scene=hull_scene, shape_count=shape_count,
                     extent=dr.opaque(Float, _extent(hull_scene)),
                     frame_origin=np.zeros(3) if frame_origin is None

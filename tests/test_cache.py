@@ -201,6 +201,25 @@ print(json.dumps({"compiled": [k["operation_count"] for k in kernels if not k.ge
 """
 
 
+def _process_runner(store, tmp_path):
+    """Runs SECOND_PROCESS on a mesh file in a fresh process, with the preprocessing cache
+    ``store`` and a HOME (so a Dr.Jit kernel cache) of the test's own, shared by its calls;
+    returns the process's JSON line."""
+    import json
+    import subprocess
+    import sys
+
+    env = dict(os.environ, SPHERE_PATCH_CACHE=str(store), HOME=str(tmp_path / "home"))
+    os.makedirs(env["HOME"])
+
+    def run(path):
+        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, path], env=env,
+                             capture_output=True, text=True, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    return run
+
+
 def test_a_second_process_builds_nothing(store, tmp_path, ico_file):
     """What a second process rendering the same scene does (issue 19: its first pixel within
     2 s of Mitsuba's own load and render): every preprocessing step is a cache hit (no new
@@ -210,19 +229,8 @@ def test_a_second_process_builds_nothing(store, tmp_path, ico_file):
     does all of these. (Left to compile: copy and scatter kernels of a few operations, whose
     code states the alignment of the NumPy buffer they read, 1 or 64 bytes, which differs
     between processes; each takes milliseconds. The render's kernel has thousands.)"""
-    import json
-    import subprocess
-    import sys
-
-    env = dict(os.environ, SPHERE_PATCH_CACHE=str(store), HOME=str(tmp_path / "home"))
-    os.makedirs(env["HOME"])
-
-    def run():
-        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, ico_file], env=env,
-                             capture_output=True, text=True, check=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
-
-    first, second = run(), run()
+    run = _process_runner(store, tmp_path)
+    first, second = run(ico_file), run(ico_file)
     big = 100   # operations: more than any copy or scatter kernel, far fewer than the walk's
     assert second["kernels"] > 10 * big               # the render's kernel is in the history
     assert max(first["compiled"]) > 10 * big and first["entries"] and "trimesh" in first["modules"]
@@ -236,25 +244,14 @@ def test_another_mesh_compiles_no_walk_anew(store, tmp_path, ico_file):
     instead of the 320-face one: other prism count, prism sizes and extent) compiles no
     kernel of the walk or the render: the mesh's scalars enter the kernel as opaque values
     (PatchSet), not as literals of its source, by which Dr.Jit's kernel cache is keyed.
-    (With the prism count a literal, the walk compiled anew for every mesh: 10-20 s.)
-    Left to compile: the copy kernels of the second test, and three of 600 to 850
-    operations that set up the mesh's arrays and state their sizes, about 0.1 s each; the
-    render's kernel has 10^5."""
-    import json
-    import subprocess
-    import sys
-
+    (With the prism count a literal, the walk compiled anew for every mesh.) Left to
+    compile: the copy kernels of the second test, and a few kernels of under a thousand
+    operations that set up the mesh's arrays and state their sizes; the render's kernel
+    has about a hundred times more."""
     from conftest import icosphere_ply
 
     other = icosphere_ply(tmp_path, 1)
-    env = dict(os.environ, SPHERE_PATCH_CACHE=str(store), HOME=str(tmp_path / "home"))
-    os.makedirs(env["HOME"])
-
-    def run(path):
-        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, path], env=env,
-                             capture_output=True, text=True, check=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
-
+    run = _process_runner(store, tmp_path)
     first, second = run(ico_file), run(other)
     big = 1000  # operations: more than the setup kernels, a hundredth of the render's
     assert max(first["compiled"]) > 10 * big and second["kernels"] > 10 * big
