@@ -1,6 +1,7 @@
 """Small pieces of triangle geometry shared across the package, one home each (NumPy, apart
 from :func:`mitsuba_mesh`): the barycentric grid of a triangle cut k x k, unit vectors, face
-normals, corner angles (the one Gouraud weighting), and an ``mi.Mesh`` from arrays.
+normals, corner angles (the one Gouraud weighting), winding numbers, and an ``mi.Mesh`` from
+arrays.
 """
 
 from __future__ import annotations
@@ -41,6 +42,18 @@ def grid_weights(segments: int):
 def grid_bary(segments: int):
     """(G, 3) float barycentric coordinates of :func:`barycentric_grid`'s points."""
     return grid_weights(segments) / int(segments)
+
+
+def winding_numbers(points, triangles):
+    """Generalized winding number of closed, outward-wound triangle sets (n, t, 3, 3) at
+    points (n, 3) (Van Oosterom and Strackee's solid angle): 1 inside, 0 outside, each
+    triangle set with its point."""
+    a, b, c = (triangles[:, :, i] - points[:, None] for i in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
+    dot = lambda x, y: np.einsum("...k,...k->...", x, y)
+    num = dot(a, np.cross(b, c))
+    den = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
+    return (2.0 * np.arctan2(num, den)).sum(axis=1) / (4.0 * np.pi)
 
 
 def unit(v, fallback=None):

@@ -37,7 +37,8 @@ import dataclasses
 
 import numpy as np
 
-from .geometry import barycentric_grid, grid_bary, grid_weights, triangle_normals, unit
+from .geometry import (barycentric_grid, grid_bary, grid_weights, triangle_normals, unit,
+                       winding_numbers)
 
 #: Triangles of a prism, as indices into its 6 corners (0-2 bottom B_i, 3-5 top T_i), for the
 #: two caps, wound outwards. Walls are added per edge with the outer diagonal.
@@ -84,6 +85,20 @@ MIN_GUIDE_COS = 0.3
 #: starts were on patches at 0.49 and 0.577 (a CAD corner's averaged normal), drop.obj's on
 #: its needle tip at 0.45.
 LEANING_COS = 0.7
+#: The hard patches' shells are checked against samples of their surface on each
+#: sub-triangle's grid of this many steps (:func:`uncontained_patches`) ...
+CHECK_SAMPLES = 8
+#: ... and those that do not hold every sample get enclosing prisms instead
+#: (:func:`_enclosing_prisms`), each bounding samples on its sub-triangle's own grid of this
+#: many steps.
+ENCLOSE_SAMPLES = 8
+#: Point-triangle pairs per winding-number launch of :func:`uncontained_patches` (bounds
+#: its memory).
+CHECK_CHUNK = 2_000_000
+#: An enclosing prism's chord triangle whose smallest height is below this fraction of its
+#: longest edge (twice its area below this times the edge squared) is a sliver: its edges'
+#: meeting points would lie far off (see :func:`_enclosing_prisms`).
+MIN_CHORD_HEIGHT = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,6 +137,9 @@ class Hulls:
         without crossing one of its prisms).
     subdivisions : (Q,) int8
         k of each prism's patch.
+    loose : (Q,) bool
+        The prism is a polyhedron of its own (its 8 faces traced; :func:`_loose_prisms`,
+        :func:`_enclosing_prisms`), not a piece of its patch's shared shell.
     """
 
     vertices: np.ndarray
@@ -138,6 +156,7 @@ class Hulls:
     diameter: np.ndarray
     s_mean: np.ndarray
     subdivisions: np.ndarray
+    loose: np.ndarray
 
     def translated(self, offset) -> "Hulls":
         """The same prisms moved by ``offset`` (3,) (every position field shifted)."""
@@ -244,18 +263,21 @@ def choose_subdivisions(h, edge):
     return np.where(ok.any(axis=1), levels[np.argmax(ok, axis=1)], levels[-1])
 
 
-def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES) -> Hulls:
+def build_hulls(patch_mesh, subdivisions=None, samples=SAMPLES, enclose=True) -> Hulls:
     """Bounding prisms of all valid patches of a :class:`~sphere_patch.PatchMesh`:
     ``k^2`` per patch, k chosen per patch by :func:`choose_subdivisions` or, if
-    ``subdivisions`` is given, that k for all. Kept in :mod:`sphere_patch.cache`."""
+    ``subdivisions`` is given, that k for all. With ``enclose`` (the default) the folding
+    and twisted patches whose guide-field prisms miss a sample of their surface get
+    enclosing prisms instead (:func:`_enclosing_prisms`); without, they keep them (for
+    comparisons). Kept in :mod:`sphere_patch.cache`."""
     from .cache import cached_dataclass
 
     # (the choice's module settings too: a benchmark may set them at run time, which the
     # cache's hash of the source would not see)
     choice = [LEVELS, THICKNESS, MAX_PRISMS] if subdivisions is None else []
     return cached_dataclass(Hulls, "hulls", [patch_mesh.cache_key(), subdivisions, samples,
-                                             *choice],
-                            lambda: _build_hulls(patch_mesh, subdivisions, samples))
+                                             bool(enclose), *choice],
+                            lambda: _build_hulls(patch_mesh, subdivisions, samples, enclose))
 
 
 def corner_cos(patch_mesh):
@@ -286,7 +308,7 @@ def hard_patches(patch_mesh, folds):
             (corner_cos(patch_mesh).min(axis=1) < LEANING_COS)) & patch_mesh.valid
 
 
-def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:
+def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
     h, fids = offset_samples(patch_mesh, MIN_STEPS)
     P = patch_mesh.vertices[patch_mesh.faces[fids]]
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
@@ -305,6 +327,28 @@ def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:
             parts.append(build(patch_mesh, fids[sel], hk, int(k), m))
     if not parts:   # no valid patch: an empty set of prisms
         parts.append(_shell(patch_mesh, fids, h, 1, MIN_STEPS))
+    hulls = _joined(parts)
+    # The guide-field shells' bounds (flat faces against curved level sets, second order)
+    # assume that the guide lines do not cross over the patch; on a folding or twisted patch
+    # they can, and the shell can miss pieces of it (thingi68254.stl: 401 of 37,050 samples
+    # of 7 patches outside, pinholes through them). Those patches are checked, and the ones
+    # whose shell misses a sample get prisms built from their surface samples instead.
+    from .sheets import folding_patches
+
+    at_risk = (folding_patches(patch_mesh) | twisted_patches(patch_mesh)) & patch_mesh.valid
+    leaky = uncontained_patches(patch_mesh, hulls, np.flatnonzero(at_risk & enclose))
+    if len(leaky):
+        k_of = np.zeros(patch_mesh.face_count, dtype=np.int64)
+        k_of[hulls.patch] = hulls.subdivisions
+        parts = [_subset(hulls, ~np.isin(hulls.patch, leaky))]
+        parts += [_enclosing_prisms(patch_mesh, leaky[k_of[leaky] == k], int(k))
+                  for k in np.unique(k_of[leaky])]
+        hulls = _joined(parts)
+    return hulls
+
+
+def _joined(parts) -> Hulls:
+    """One :class:`Hulls` of the prisms of ``parts`` (each holding whole patches)."""
     offset = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
     first = np.cumsum([0] + [len(p.patch) for p in parts[:-1]])
     cat = lambda name: np.concatenate([getattr(p, name) for p in parts])
@@ -316,7 +360,74 @@ def _build_hulls(patch_mesh, subdivisions, samples) -> Hulls:
                  patch=cat("patch"), corner_bary=cat("corner_bary"),
                  surface_corners=cat("surface_corners"), wall_edge=cat("wall_edge"),
                  offsets=cat("offsets"), diameter=cat("diameter"), s_mean=cat("s_mean"),
-                 subdivisions=cat("subdivisions"))
+                 subdivisions=cat("subdivisions"), loose=cat("loose"))
+
+
+def _subset(hulls, keep) -> Hulls:
+    """The prisms ``keep`` (Q,) bool of ``hulls`` (whole patches), their triangles and the
+    vertices those use."""
+    new_prism = np.cumsum(keep) - 1
+    tri = keep[hulls.face_prism]
+    used, faces = np.unique(hulls.faces[tri], return_inverse=True)
+    per_prism = {f.name: getattr(hulls, f.name)[keep] for f in dataclasses.fields(hulls)
+                 if f.name not in ("vertices", "faces", "face_prism", "face_kind")}
+    return Hulls(vertices=hulls.vertices[used], faces=faces.reshape(-1, 3).astype(np.int64),
+                 face_prism=new_prism[hulls.face_prism[tri]], face_kind=hulls.face_kind[tri],
+                 **per_prism)
+
+
+def uncontained_patches(patch_mesh, hulls, fids):
+    """The patches among ``fids`` whose traced triangles in ``hulls`` (their shell, or their
+    own prisms) do not hold every sample of their surface: per sub-triangle its own grid of
+    :data:`CHECK_SAMPLES` steps, drawn in by 1e-4 of it towards its centre (so that each
+    sample has one sub-triangle). A sample is held when its winding number, first in the
+    prism over its own sub-triangle (8 triangles), else in the patch's whole traced set, is
+    at least 1 - 1e-6 (far above the rounding of a sum of a few hundred solid angles,
+    ~1e-13, and far below the 1/2 of a point on a face). Vectorized over patches of the
+    same level, then over the few samples left."""
+    fids = np.asarray(fids, dtype=np.int64)
+    if not len(fids):
+        return fids
+    first = np.zeros(patch_mesh.face_count, dtype=np.int64)
+    ids, start = np.unique(hulls.patch, return_index=True)    # a patch's prisms are consecutive
+    first[ids] = start
+    k_of = np.zeros(patch_mesh.face_count, dtype=np.int64)
+    k_of[hulls.patch] = hulls.subdivisions
+    left_face, left_point = [], []
+    for k in np.unique(k_of[fids]):
+        sel = fids[k_of[fids] == k]
+        corners_b, _, lam = sub_triangles(int(k), CHECK_SAMPLES)
+        lam = (1.0 - 1e-4) * lam + 1e-4 / 3.0
+        b = np.einsum("ma,tai->tmi", lam, corners_b).reshape(-1, 3)     # (T M, 3)
+        t = np.repeat(np.arange(len(corners_b)), len(lam))
+        per = max(1, CHECK_CHUNK // (8 * len(b)))
+        for a in range(0, len(sel), per):      # chunks of patches: bounded memory
+            rows = sel[a:a + per]
+            face = np.repeat(rows, len(b))
+            pts = patch_mesh.evaluate(face, np.tile(b, (len(rows), 1)))
+            own = (first[rows][:, None] + t[None, :]).ravel()
+            w = winding_numbers(pts, hulls.prism_triangles(own))
+            out = w < 1.0 - 1e-6
+            left_face.append(face[out])
+            left_point.append(pts[out])
+    face = np.concatenate(left_face)
+    pts = np.concatenate(left_point)
+    if not len(face):
+        return face
+    # the samples outside their own prism, in the patch's whole traced set
+    tri_patch = hulls.patch[hulls.face_prism]
+    order = np.argsort(tri_patch, kind="stable")
+    start = np.searchsorted(tri_patch[order], face)
+    count = np.searchsorted(tri_patch[order], face, side="right") - start
+    tri = hulls.vertices[hulls.faces]
+    bad = np.zeros(len(face), dtype=bool)
+    for n in np.unique(count):
+        rows = np.flatnonzero(count == n)
+        for a in range(0, len(rows), max(1, CHECK_CHUNK // n)):
+            r = rows[a:a + max(1, CHECK_CHUNK // n)]
+            shell = tri[order[start[r, None] + np.arange(n)]]                # (r, n, 3, 3)
+            bad[r] = winding_numbers(pts[r], shell) < 1.0 - 1e-6
+    return np.unique(face[bad])
 
 
 def _on_edges(bary):
@@ -372,7 +483,11 @@ def _deviations(patch_mesh, fids, h, k, samples):
     H = hs[:, :, corner_idx]                                   # (F, T, 3) h at the corners
     dev = hs - np.einsum("ma,fta->ftm", lam, H)
     d_plus, d_minus = dev.max(axis=2), -dev.min(axis=2)
-    pad = MARGIN_REL * (d_plus + d_minus) + MARGIN_ABS * edge[:, None]
+    # Between the samples h leaves their piecewise-linear interpolant: by less than the sag
+    # of a chord two steps long (:func:`_chord_sag`) (thingi68254.stl, patch 41: a band of
+    # its surface between two rows of samples lay above its shell's cap).
+    sag = _chord_sag(h[..., None], k * samples)
+    pad = MARGIN_REL * (d_plus + d_minus) + (sag + MARGIN_ABS * edge)[:, None]
     return corners_b, P, N, H, d_plus, d_minus, pad
 
 
@@ -587,7 +702,7 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
                  offsets=np.stack([down[:, tris].mean(axis=2).reshape(-1),
                                    up[:, tris].mean(axis=2).reshape(-1)], axis=1),
                  diameter=diameter, s_mean=np.repeat(h.mean(axis=1), T),
-                 subdivisions=np.full(Q, k, dtype=np.int8))
+                 subdivisions=np.full(Q, k, dtype=np.int8), loose=np.zeros(Q, dtype=bool))
 
 
 def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
@@ -634,4 +749,132 @@ def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
                  wall_edge=np.tile(wall_edge, (len(fids), 1)),
                  offsets=np.stack([-lo.reshape(-1), hi.reshape(-1)], axis=1),
                  diameter=diameter, s_mean=np.repeat(h.mean(axis=1), T),
-                 subdivisions=np.full(len(fids) * T, k, dtype=np.int8))
+                 subdivisions=np.full(Q, k, dtype=np.int8), loose=np.ones(Q, dtype=bool))
+
+
+def _enclosing_prisms(patch_mesh, fids, k) -> Hulls:
+    """Independent prisms for the patches ``fids`` cut k x k, built from samples of the
+    surface rather than from the guide field (for patches whose guide-field shell misses
+    pieces of them, :func:`uncontained_patches`).
+
+    Over each sub-triangle, a right prism on the plane of its piece's chord triangle (the
+    surface points at its corners): its cross-section that triangle with each edge moved
+    out past every sample of the piece (projected onto the plane), its caps below the
+    lowest and above the highest sample, all moved out by a margin. Where the chord
+    triangle is a sliver (smallest height below :data:`MIN_CHORD_HEIGHT` of its longest
+    edge: a needle patch, or a piece folded onto a line) the plane is the patch's and the
+    cross-section an equilateral triangle around the projected samples. The samples lie on
+    the sub-triangle's grid of :data:`ENCLOSE_SAMPLES` steps; between them the surface
+    leaves their piecewise-linear interpolant (which the convex prism holds) by less than
+    the largest chord sag on the patch (:func:`_chord_sag`), the margin, plus
+    :data:`MARGIN_ABS` of its edge."""
+    S = k * ENCLOSE_SAMPLES
+    corners_b, fine, _ = sub_triangles(k, ENCLOSE_SAMPLES)    # (T, 3, 3), (T, M)
+    bary = grid_bary(S)
+    F, T, G = len(fids), len(corners_b), len(bary)
+    P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
+    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+    pts = patch_mesh.evaluate(np.repeat(fids, G), np.tile(bary, (F, 1))).reshape(F, G, 3)
+    margin = (_chord_sag(pts, S) + MARGIN_ABS * edge)[:, None]   # (F, 1)
+    ij, _ = barycentric_grid(S)
+    index = -np.ones((S + 1, S + 1), dtype=np.int64)
+    index[ij[:, 0], ij[:, 1]] = np.arange(G)
+    at = np.rint(corners_b * S).astype(np.int64)               # the sub-corners on the grid
+    chord = pts[:, index[at[..., 0], at[..., 1]]]              # (F, T, 3, 3)
+    piece = pts[:, fine]                                       # (F, T, M, 3)
+
+    # the plane: the chord triangle's, or the patch's where that is a sliver
+    area2 = np.linalg.norm(triangle_normals(chord), axis=-1)
+    longest = np.linalg.norm(chord - np.roll(chord, -1, axis=2), axis=-1).max(axis=-1)
+    fat = area2 >= MIN_CHORD_HEIGHT * np.maximum(longest, 1e-300) ** 2
+    fn = np.broadcast_to(unit(triangle_normals(P))[:, None], (F, T, 3))
+    nrm = np.where(fat[..., None], unit(triangle_normals(chord)), fn)
+    eu = unit(np.cross(nrm, np.where(np.abs(nrm[..., :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])))
+    frame = np.stack([eu, np.cross(nrm, eu)], axis=-2)         # (F, T, 2, 3), right-handed with nrm
+    origin = chord[:, :, 0]
+    xy = np.einsum("ftmk,ftck->ftmc", piece - origin[:, :, None], frame)
+    z = np.einsum("ftmk,ftk->ftm", piece - origin[:, :, None], nrm)
+    tri2 = np.einsum("ftak,ftck->ftac", chord - origin[:, :, None], frame)   # (F, T, 3, 2)
+
+    # fat: the chord triangle's edges moved out past the samples, corners where they meet
+    normal2, push = [], []
+    for a in range(3):   # edge a -> a+1: outward unit normal (counter-clockwise triangle)
+        e = tri2[:, :, (a + 1) % 3] - tri2[:, :, a]
+        n = unit(np.stack([e[..., 1], -e[..., 0], np.zeros_like(e[..., 0])], axis=-1))[..., :2]
+        beyond = np.einsum("ftmc,ftc->ftm", xy - tri2[:, :, a, None], n).max(axis=2)
+        normal2.append(n)
+        push.append(np.maximum(beyond, 0.0) + margin)
+    corner2 = []
+    for a in range(3):   # corner a: where the moved edges a - 1 and a meet
+        n1, n2 = normal2[(a + 2) % 3], normal2[a]
+        r1 = np.einsum("ftc,ftc->ft", n1, tri2[:, :, a]) + push[(a + 2) % 3]
+        r2 = np.einsum("ftc,ftc->ft", n2, tri2[:, :, a]) + push[a]
+        det = n1[..., 0] * n2[..., 1] - n1[..., 1] * n2[..., 0]
+        det = np.where(fat, det, 1.0)
+        corner2.append(np.stack([(r1 * n2[..., 1] - r2 * n1[..., 1]) / det,
+                                 (n1[..., 0] * r2 - n2[..., 0] * r1) / det], axis=-1))
+    corner2 = np.stack(corner2, axis=2)                        # (F, T, 3, 2)
+    # sliver: an equilateral triangle (counter-clockwise) around the samples' bounding circle
+    centre = 0.5 * (xy.min(axis=2) + xy.max(axis=2))           # (F, T, 2)
+    radius = np.linalg.norm(xy - centre[:, :, None], axis=-1).max(axis=2) + margin
+    angle = 2.0 * np.pi * np.arange(3) / 3.0
+    around = centre[:, :, None] + 2.0 * radius[..., None, None] * np.stack(
+        [np.cos(angle), np.sin(angle)], axis=-1)
+    corner2 = np.where(fat[..., None, None], corner2, around)
+
+    lo = z.min(axis=2) - margin                                # (F, T)
+    hi = z.max(axis=2) + margin
+    base = origin[:, :, None] + np.einsum("ftac,ftck->ftak", corner2, frame)
+    corners = np.concatenate([base + lo[..., None, None] * nrm[:, :, None],
+                              base + hi[..., None, None] * nrm[:, :, None]], axis=2)
+    corners = corners.reshape(-1, 6, 3)                        # (Q, 6, 3)
+    mid = corners.mean(axis=1, keepdims=True)
+    # Grow by HULL_GROWTH, and by at least a few float32 ulps of the position (as the
+    # other prisms: Embree traces them in float32).
+    size = np.linalg.norm(corners - mid, axis=2).max(axis=1, keepdims=True)
+    ulps = 4.0 * 2.0 ** -24 * np.abs(mid).max(axis=2)
+    growth = np.maximum(HULL_GROWTH, ulps / np.maximum(size, 1e-300))
+    corners = mid + (1.0 + growth[:, :, None]) * (corners - mid)
+
+    Q = len(corners)
+    # the walls' diagonals as for a cross-section over the chord triangle (any split of
+    # these planar walls holds the prism)
+    local = _prism_faces(corners, base.reshape(-1, 3, 3), nrm.reshape(-1, 3))
+    faces = (local + 6 * np.arange(Q)[:, None, None]).reshape(-1, 3)
+    diameter = np.max(np.linalg.norm(corners[:, :, None] - corners[:, None, :], axis=-1), axis=(1, 2))
+    h, _ = offset_samples(patch_mesh, MIN_STEPS, fids)
+    return Hulls(vertices=corners.reshape(-1, 3), faces=faces.astype(np.int64),
+                 face_prism=np.repeat(np.arange(Q), 8), face_kind=np.tile(np.arange(8, dtype=np.int8), Q),
+                 corners=corners, prism_faces=local,
+                 patch=np.repeat(fids, T),
+                 corner_bary=np.broadcast_to(corners_b, (F, T, 3, 3)).reshape(-1, 3, 3).copy(),
+                 surface_corners=chord.reshape(-1, 3, 3),
+                 wall_edge=np.tile(_wall_edges(corners_b), (F, 1)),
+                 offsets=np.stack([-lo.reshape(-1), hi.reshape(-1)], axis=1),
+                 diameter=diameter, s_mean=np.repeat(h.mean(axis=1), T),
+                 subdivisions=np.full(Q, k, dtype=np.int8), loose=np.ones(Q, dtype=bool))
+
+
+def _chord_sag(pts, S):
+    """(F,): the largest distance between a sample of ``pts`` (F, G, c), on the barycentric
+    grid of ``S`` steps, and the midpoint of the chord between its two neighbours one step
+    away along a grid line (each of the grid's three directions).
+
+    What it bounds: how far a smooth function leaves its piecewise-linear interpolant on
+    that grid's triangles. To second order (the function quadratic over a few steps) the
+    sag of a chord two steps long is four times the interpolant's error at a one-step
+    edge's midpoint, and the error inside a grid triangle is at most 4/3 of the largest at
+    its edges' midpoints: the sag covers it three times over."""
+    ij, _ = barycentric_grid(S)
+    index = -np.ones((S + 3, S + 3), dtype=np.int64)
+    index[ij[:, 0], ij[:, 1]] = np.arange(len(ij))
+    sag = np.zeros(len(pts))
+    for di, dj in ((1, 0), (0, 1), (1, -1)):
+        i, j = ij[:, 0], ij[:, 1]
+        mid = index[i + di, j + dj] if dj >= 0 else index[i + di, np.maximum(j + dj, 0)]
+        far = index[i + 2 * di, j + 2 * dj] if dj >= 0 else index[i + 2 * di, np.maximum(j + 2 * dj, 0)]
+        ok = (mid >= 0) & (far >= 0) & (j + 2 * dj >= 0)
+        a, c, b = np.arange(len(ij))[ok], far[ok], mid[ok]
+        d = np.linalg.norm(pts[:, b] - 0.5 * (pts[:, a] + pts[:, c]), axis=-1)
+        sag = np.maximum(sag, d.max(axis=1) if d.size else 0.0)
+    return sag

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import sheets
 from .geometry import mitsuba_mesh
-from .hulls import hard_patches, twisted_patches
+from .hulls import hard_patches
 from .records import INTERNAL, INVALID, PrismRecords, guess_maps, pack_prisms
 from .surface import PackedRows, PatchTable, pooled
 from .topology import position_interior_edges
@@ -60,7 +60,7 @@ class PatchSet:
     patch_level: mi.UInt32        # per patch
     patch_folds: mi.UInt32        # per patch: 1 where it folds (sheets.folding_patches)
     patch_loose: mi.UInt32        # per patch: 1 where its prisms are independent
-                                  # (hulls.twisted_patches)
+                                  # (Hulls.loose)
     patch_hard: mi.UInt32         # per patch: 1 where a candidate that found nothing gets
                                   # the seeded start and the bracket (hulls.hard_patches)
     hulls: list
@@ -114,7 +114,7 @@ def patch_arrays(patch_mesh, hulls):
     :func:`~sphere_patch.sheets.patch_cones`), the ``corners`` (Q, 6, 3) and triangles
     ``prism_faces`` (Q, 8, 3) of the prisms, and the vertex ``stars``
     (:mod:`sphere_patch.sheets`); per patch ``patch_folds`` (sheets.folding_patches),
-    ``patch_loose`` (hulls.twisted_patches: its prisms are independent) and ``patch_hard``
+    ``patch_loose`` (Hulls.loose: its prisms are independent) and ``patch_hard``
     (hulls.hard_patches). Kept in
     :mod:`sphere_patch.cache`."""
     import dataclasses
@@ -173,6 +173,8 @@ def _patch_arrays(patch_mesh, hulls):
         axis, half = np.zeros((Q, 3)), np.full(Q, np.pi / 2)
     patch_axis, patch_half = sheets.patch_cones(axis, half, hulls.patch, F)
     folds = sheets.folding_patches(patch_mesh)
+    loose = np.zeros(F, dtype=bool)
+    loose[hulls.patch[hulls.loose]] = True
     return {"diameter": diameter, "neighbor": neighbor,
             "wall_patch": wall_patch.astype(np.uint32),
             "prism_guess": guess_maps(hulls.surface_corners, hulls.corner_bary),
@@ -186,7 +188,7 @@ def _patch_arrays(patch_mesh, hulls):
             "stars": sheets.star_keys(patch_mesh.faces, patch_mesh.valid),
             "patch_first": first, "patch_level": level, "prism_local": prism_local,
             "patch_folds": folds.astype(np.uint32),
-            "patch_loose": twisted_patches(patch_mesh).astype(np.uint32),
+            "patch_loose": loose.astype(np.uint32),
             "patch_hard": hard_patches(patch_mesh, folds).astype(np.uint32),
             "prism_level": hulls.subdivisions}
 

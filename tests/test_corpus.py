@@ -204,7 +204,8 @@ def test_acute_patch_corner_keeps_the_shell_on_the_patch():
     (46 of 47 samples there lay outside their own shell) is held since
     hulls._keep_caps_outside: test_drop_tip_surface_lies_inside_its_own_shell."""
     from sphere_patch.hulls import build_hulls
-    from test_hulls import shells, winding_numbers
+    from sphere_patch.geometry import winding_numbers
+    from test_hulls import shells
 
     m = quiet_load(corpus("drop.obj"))
     tip = int(np.argmax(m.vertices[:, 1]))                        # the drop points along +y
@@ -914,7 +915,8 @@ def test_drop_tip_surface_lies_inside_its_own_shell():
     points moved sideways at fixed s cut into a surface rising 10 per barycentric unit);
     the mutant skipping that correction fails here."""
     from sphere_patch.hulls import build_hulls
-    from test_hulls import shells, winding_numbers
+    from sphere_patch.geometry import winding_numbers
+    from test_hulls import shells
 
     m = quiet_load(corpus("drop.obj"))
     tip = int(np.argmax(m.vertices[:, 1]))                        # the drop points along +y

@@ -6,20 +6,9 @@ import pytest
 
 import sphere_patch as sp
 from sphere_patch.hulls import build_hulls
-from sphere_patch.geometry import barycentric_grid
+from sphere_patch.geometry import barycentric_grid, winding_numbers
 
 from conftest import icosphere
-
-
-def winding_numbers(points, triangles):
-    """Generalized winding number of closed, outward-wound triangle sets (n, 8, 3, 3) at
-    points (n, 3) (Van Oosterom and Strackee's solid angle): 1 inside, 0 outside."""
-    a, b, c = (triangles[:, :, i] - points[:, None] for i in range(3))
-    la, lb, lc = (np.linalg.norm(x, axis=-1) for x in (a, b, c))
-    dot = lambda x, y: np.einsum("...k,...k->...", x, y)
-    num = dot(a, np.cross(b, c))
-    den = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
-    return (2.0 * np.arctan2(num, den)).sum(axis=1) / (4.0 * np.pi)
 
 
 def torus(n_ring, n_tube, major=2.0, minor=1.0):
