@@ -852,7 +852,7 @@ def _ball_exit(ps: PatchSet, origin: Origin, o, d, t_cur, active):
     return dr.select(once, dr.maximum(t_cur, Float(t_exit)), t_cur)
 
 
-def _solve(ps, candidate, patch, ray, b, diameter, active, iterations, t_base=0.0):
+def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0):
     """:func:`newton_patch` of ``ray`` = (o, d, e1, e2) on patch ``candidate`` from
     barycentrics b = (b1, b2), a root just past an edge settled by :func:`_accept_near`.
 
@@ -861,16 +861,25 @@ def _solve(ps, candidate, patch, ray, b, diameter, active, iterations, t_base=0.
     grazing ray turns that across-ray error into one along it over |cos| (float32, rays
     from 2 diagonals: roots on the right patch 1e-4 to 9e-4 of the diagonal beyond the
     target at |cos| 1e-4 to 4e-3, cuboid.obj and noisy_sphere.obj). The point itself
-    rounds at an ulp of coordinates near the mesh, moving the ray by that much."""
+    rounds at an ulp of coordinates near the mesh, moving the ray by that much.
+
+    Newton runs as a symbolic call (``dr.switch`` with one target, :func:`one_body`)."""
     o, d, e1, e2 = ray
+    Float = type(b[0])
 
-    def open_edge(edge, lanes):    # the candidate's edge has no patch across (the rim)
-        return dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + edge, lanes) == INVALID
+    def solve(active, candidate, o, d, e1, e2, b1, b2, diameter, t_base):
+        patch = ps.table.fetch(candidate, active)
 
-    res = newton_patch(patch, o + t_base * d, d, e1, e2, b[0], b[1], diameter, active,
-                       iterations, open_edge)
-    res.t = res.t + t_base
-    return _accept_near(ps, candidate, res, active)
+        def open_edge(edge, lanes):    # the candidate's edge has no patch across (the rim)
+            return dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + edge, lanes) == INVALID
+
+        res = newton_patch(patch, o + t_base * d, d, e1, e2, b1, b2, diameter, active,
+                           iterations, open_edge)
+        res.t = res.t + t_base
+        return _accept_near(ps, candidate, res, active)
+
+    return one_body(solve, mi.Bool(active), candidate, o, d, e1, e2, Float(b[0]), Float(b[1]),
+                    Float(diameter), Float(t_base))
 
 
 def _entry_side(patch, o, d, t_in, to_bary):
@@ -893,10 +902,9 @@ def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, act
     x = o + t_in * d
     found, b = bracket_root(patch, o, d, t_in, t_hi, guide_start(patch, x, to_bary(t_in)),
                             ~res.hit, active)
-    return _solve(ps, candidate, patch, ray, b, diameter, active & found, iterations, t_in)
+    return _solve(ps, candidate, ray, b, diameter, active & found, iterations, t_in)
 
 
-@dr.syntax
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
           iterations: int = NEWTON_ITERATIONS, any_hit: bool = False,
           origin: Origin = None) -> TraceResult:
@@ -923,7 +931,34 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     ``iterations``   Newton iterations per candidate at most
     ``any_hit``      stop at the first hit (shadow rays)
     ``origin``       where the ray leaves a patch (:class:`Origin`), or None
-    ===============  ============================================================="""
+    ===============  =============================================================
+
+    The walk runs as a symbolic call (:func:`one_body`): an integrator tracing several rays
+    per bounce (the next hit, shadow rays) compiles it once per kind (nearest, any hit)."""
+    Float = type(o.x)
+
+    def walk(active, o, d, tmin, tmax, origin):
+        return _walk(scene, ps, o, d, tmin, tmax, active, iterations, any_hit, origin)
+
+    return one_body(walk, mi.Bool(active), o, d, Float(tmin), Float(tmax), origin)
+
+
+def one_body(function, active, *args):
+    """``function(active, *args)`` as a symbolic call (``dr.switch`` with one target).
+
+    Dr.Jit records a symbolic call's body once per kernel whatever the number of call
+    sites (identical bodies share one callable), where inlined code is compiled again at
+    every site: the walk calls Newton from eight starts, and an integrator calls the walk
+    for each ray it traces per bounce. The mask is an ordinary first argument, not
+    ``dr.switch``'s ``active``: every lane makes the call, as if the code were inlined,
+    and inactive lanes return what the function returns for them (``dr.switch`` would
+    zero them)."""
+    return dr.switch(mi.UInt32(0), [function], active, *args)
+
+
+@dr.syntax
+def _walk(scene, ps: PatchSet, o, d, tmin, tmax, active, iterations, any_hit, origin) -> TraceResult:
+    """The body of :func:`trace`."""
     Float = type(o.x)
     e1, e2 = _frame(d)
     # o in the frame of the prisms and tables (PatchSet.frame_origin), for all but the
@@ -1017,11 +1052,11 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique, far, to_bary = _initial_guesses(
                 ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
-            res = _solve(ps, candidate, patch, ray, first, diameter, test, iterations, t_in)
+            res = _solve(ps, candidate, ray, first, diameter, test, iterations, t_in)
             newton_its += res.iterations
             loose = test & ~use_pending & (dr.gather(mi.UInt32, ps.patch_loose, candidate, test) != 0)
             if dr.hint(loose, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
-                res6 = _solve(ps, candidate, patch, ray, _loose_start(info.local, info.level, Float),
+                res6 = _solve(ps, candidate, ray, _loose_start(info.local, info.level, Float),
                               diameter, loose, iterations, t_in)
                 newton_its += res6.iterations
                 if dr.hint(_nearer(res6, res, tmin), exclude=[Float, d, iterations, o, ps, ray,
@@ -1038,7 +1073,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             # candidates that found nothing pay for it.
             retry = test & ~res.hit
             if dr.hint(retry, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
-                res2 = _solve(ps, candidate, patch, ray, second, diameter, retry, iterations, t_in)
+                res2 = _solve(ps, candidate, ray, second, diameter, retry, iterations, t_in)
                 newton_its += res2.iterations
                 if res2.hit | ~res.across:
                     res = res2
@@ -1052,7 +1087,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             hard = dr.gather(mi.UInt32, ps.patch_hard, candidate, test) != 0
             lost = test & ~res.hit & ~res.across & (hard | oblique)
             if dr.hint(lost, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
-                res5 = _solve(ps, candidate, patch, ray, _nearest_seed(patch, o, d),
+                res5 = _solve(ps, candidate, ray, _nearest_seed(patch, o, d),
                               diameter, lost, iterations, t_in)
                 newton_its += res5.iterations
                 if res5.hit | res5.across:
@@ -1068,7 +1103,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             nearer = test & res.hit & oblique & (res.t < t_in) & (res.t >= tmin)
             if dr.hint(farther | nearer, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
                 mid = to_bary(dr.select(farther, t_in + 0.5 * (res.t - t_in), res.t - 0.5 * far))
-                res3 = _solve(ps, candidate, patch, ray, mid, diameter, farther | nearer, iterations,
+                res3 = _solve(ps, candidate, ray, mid, diameter, farther | nearer, iterations,
                               t_in)
                 newton_its += res3.iterations
                 nearer3 = res3.hit & (res3.t >= tmin) & (res3.t < res.t)
@@ -1093,7 +1128,7 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
             suspect = later | mi.Bool(False)      # (a copy: `later` shrinks below)
             for frac in (0.0, 0.5):
                 if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
-                    res4 = _solve(ps, candidate, patch, ray, to_bary(t_in + frac * (res.t - t_in)),
+                    res4 = _solve(ps, candidate, ray, to_bary(t_in + frac * (res.t - t_in)),
                                   diameter, later, iterations, t_in)
                     newton_its += res4.iterations
                     nearer4 = later & res4.hit & (res4.t >= tmin) & (res4.t < res.t)
