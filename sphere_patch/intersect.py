@@ -852,7 +852,7 @@ def _ball_exit(ps: PatchSet, origin: Origin, o, d, t_cur, active):
     return dr.select(once, dr.maximum(t_cur, Float(t_exit)), t_cur)
 
 
-def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0):
+def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0, inline=False):
     """:func:`newton_patch` of ``ray`` = (o, d, e1, e2) on patch ``candidate`` from
     barycentrics b = (b1, b2), a root just past an edge settled by :func:`_accept_near`.
 
@@ -863,7 +863,10 @@ def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0):
     target at |cos| 1e-4 to 4e-3, cuboid.obj and noisy_sphere.obj). The point itself
     rounds at an ulp of coordinates near the mesh, moving the ray by that much.
 
-    Newton runs as a symbolic call (``dr.switch`` with one target, :func:`one_body`)."""
+    Newton runs as a symbolic call (``dr.switch`` with one target, :func:`one_body`), or
+    ``inline``: the walk inlines its first start, which every candidate makes, and calls
+    one body for the other seven, which few lanes need (a call passes its arguments
+    through memory)."""
     o, d, e1, e2 = ray
     Float = type(b[0])
 
@@ -878,8 +881,9 @@ def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0):
         res.t = res.t + t_base
         return _accept_near(ps, candidate, res, active)
 
-    return one_body(solve, mi.Bool(active), candidate, o, d, e1, e2, Float(b[0]), Float(b[1]),
-                    Float(diameter), Float(t_base))
+    args = (mi.Bool(active), candidate, o, d, e1, e2, Float(b[0]), Float(b[1]),
+            Float(diameter), Float(t_base))
+    return solve(*args) if inline else one_body(solve, *args)
 
 
 def _entry_side(patch, o, d, t_in, to_bary):
@@ -1052,7 +1056,7 @@ def _walk(scene, ps: PatchSet, o, d, tmin, tmax, active, iterations, any_hit, or
             t_in = dr.maximum(t_c, tmin)
             first, second, oblique, far, to_bary = _initial_guesses(
                 ps, candidate, prism, test & ~use_pending, info.diameter, o, d, t_in, test)
-            res = _solve(ps, candidate, ray, first, diameter, test, iterations, t_in)
+            res = _solve(ps, candidate, ray, first, diameter, test, iterations, t_in, inline=True)
             newton_its += res.iterations
             loose = test & ~use_pending & (dr.gather(mi.UInt32, ps.patch_loose, candidate, test) != 0)
             if dr.hint(loose, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
