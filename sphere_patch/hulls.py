@@ -26,6 +26,12 @@ polyhedron of its caps and three walls (:meth:`Hulls.prism_triangles`), for the 
 (:mod:`sphere_patch.sheets`). The containment of the surface is checked by tests (winding
 numbers of dense surface samples).
 
+The bounds above assume that the guide lines do not cross over the patch. Where they can
+(folding and twisted patches) the prisms are checked against samples of the surface
+(:func:`uncontained_patches`), and a patch whose prisms miss one gets *enclosing prisms*
+instead (:func:`_enclosing_prisms`): per sub-triangle a right prism over the plane of its
+piece, bounding the piece's samples plus the largest chord sag between them.
+
 ``k = 1`` is one prism per patch; finer shells cost Embree more triangles (2k^2 + 6k per
 patch) but make rays that cross a shell without meeting its patch rare, and give Newton a
 start next to the root.
@@ -486,8 +492,8 @@ def _deviations(patch_mesh, fids, h, k, samples):
     # Between the samples h leaves their piecewise-linear interpolant: by less than the sag
     # of a chord two steps long (:func:`_chord_sag`) (thingi68254.stl, patch 41: a band of
     # its surface between two rows of samples lay above its shell's cap).
-    sag = _chord_sag(h[..., None], k * samples)
-    pad = MARGIN_REL * (d_plus + d_minus) + (sag + MARGIN_ABS * edge)[:, None]
+    sag = _chord_sag(hs[..., None], samples)                   # (F, T)
+    pad = MARGIN_REL * (d_plus + d_minus) + sag + MARGIN_ABS * edge[:, None]
     return corners_b, P, N, H, d_plus, d_minus, pad
 
 
@@ -766,7 +772,7 @@ def _enclosing_prisms(patch_mesh, fids, k) -> Hulls:
     cross-section an equilateral triangle around the projected samples. The samples lie on
     the sub-triangle's grid of :data:`ENCLOSE_SAMPLES` steps; between them the surface
     leaves their piecewise-linear interpolant (which the convex prism holds) by less than
-    the largest chord sag on the patch (:func:`_chord_sag`), the margin, plus
+    the largest chord sag of the piece (:func:`_chord_sag`), the margin, plus
     :data:`MARGIN_ABS` of its edge."""
     S = k * ENCLOSE_SAMPLES
     corners_b, fine, _ = sub_triangles(k, ENCLOSE_SAMPLES)    # (T, 3, 3), (T, M)
@@ -775,7 +781,7 @@ def _enclosing_prisms(patch_mesh, fids, k) -> Hulls:
     P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
     pts = patch_mesh.evaluate(np.repeat(fids, G), np.tile(bary, (F, 1))).reshape(F, G, 3)
-    margin = (_chord_sag(pts, S) + MARGIN_ABS * edge)[:, None]   # (F, 1)
+    margin = _chord_sag(pts[:, fine], ENCLOSE_SAMPLES) + MARGIN_ABS * edge[:, None]   # (F, T)
     ij, _ = barycentric_grid(S)
     index = -np.ones((S + 1, S + 1), dtype=np.int64)
     index[ij[:, 0], ij[:, 1]] = np.arange(G)
@@ -855,26 +861,37 @@ def _enclosing_prisms(patch_mesh, fids, k) -> Hulls:
                  subdivisions=np.full(Q, k, dtype=np.int8), loose=np.ones(Q, dtype=bool))
 
 
-def _chord_sag(pts, S):
-    """(F,): the largest distance between a sample of ``pts`` (F, G, c), on the barycentric
-    grid of ``S`` steps, and the midpoint of the chord between its two neighbours one step
-    away along a grid line (each of the grid's three directions).
+def _chord_sag(pieces, samples):
+    """(...,): per piece, the largest distance between a sample of ``pieces`` (..., M, c),
+    each on its sub-triangle's grid of ``samples`` steps (the order of
+    :func:`sub_triangles`' fine points), and the midpoint of the chord between its two
+    neighbours one step away along a grid line (each of the grid's three directions).
 
     What it bounds: how far a smooth function leaves its piecewise-linear interpolant on
     that grid's triangles. To second order (the function quadratic over a few steps) the
     sag of a chord two steps long is four times the interpolant's error at a one-step
     edge's midpoint, and the error inside a grid triangle is at most 4/3 of the largest at
-    its edges' midpoints: the sag covers it three times over."""
-    ij, _ = barycentric_grid(S)
-    index = -np.ones((S + 3, S + 3), dtype=np.int64)
+    its edges' midpoints: the sag covers it three times over. Per piece, so that a piece
+    where the surface tears (a jump: the sag does not shrink with the step) widens only
+    its own prism."""
+    a, mid, c = _chord_triples(samples).T
+    d = np.linalg.norm(pieces[..., mid, :] - 0.5 * (pieces[..., a, :] + pieces[..., c, :]), axis=-1)
+    return d.max(axis=-1) if d.shape[-1] else np.zeros(d.shape[:-1])
+
+
+def _chord_triples(samples):
+    """(n, 3): the (end, midpoint, end) index triples of a sub-triangle's grid of ``samples``
+    steps (:func:`~sphere_patch.geometry.barycentric_grid` order), two steps along a grid
+    line in each of the three directions."""
+    ij, _ = barycentric_grid(samples)
+    index = -np.ones((samples + 3, samples + 3), dtype=np.int64)
     index[ij[:, 0], ij[:, 1]] = np.arange(len(ij))
-    sag = np.zeros(len(pts))
+    out = []
     for di, dj in ((1, 0), (0, 1), (1, -1)):
         i, j = ij[:, 0], ij[:, 1]
-        mid = index[i + di, j + dj] if dj >= 0 else index[i + di, np.maximum(j + dj, 0)]
-        far = index[i + 2 * di, j + 2 * dj] if dj >= 0 else index[i + 2 * di, np.maximum(j + 2 * dj, 0)]
-        ok = (mid >= 0) & (far >= 0) & (j + 2 * dj >= 0)
-        a, c, b = np.arange(len(ij))[ok], far[ok], mid[ok]
-        d = np.linalg.norm(pts[:, b] - 0.5 * (pts[:, a] + pts[:, c]), axis=-1)
-        sag = np.maximum(sag, d.max(axis=1) if d.size else 0.0)
-    return sag
+        ok = (j + 2 * dj >= 0)
+        mid = np.where(ok, index[i + di, np.maximum(j + dj, 0)], -1)
+        far = np.where(ok, index[i + 2 * di, np.maximum(j + 2 * dj, 0)], -1)
+        keep = (mid >= 0) & (far >= 0)
+        out.append(np.stack([np.arange(len(ij))[keep], mid[keep], far[keep]], axis=1))
+    return np.concatenate(out)

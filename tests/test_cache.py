@@ -187,14 +187,21 @@ T = mi.ScalarTransform4f
 scene = mi.load_dict({
     "type": "scene", "integrator": {"type": "spherepatch_path", "max_depth": 3},
     "sensor": {"type": "perspective", "fov": 40, "to_world": T().look_at([0, -4, 1.5], [0, 0, 0], [0, 0, 1]),
-               "film": {"type": "hdrfilm", "width": 24, "height": 16}},
+               "film": {"type": "hdrfilm", "width": 24, "height": 16, "rfilter": {"type": "box"}}},
     "obj": {"type": "spherepatch", "filename": sys.argv[1]},
     "floor": {"type": "rectangle", "to_world": T().translate([0, 0, -1]).scale(5)},
     "sky": {"type": "constant"}})
-img = mi.render(scene, spp=2, seed=0)
+seed0 = int(sys.argv[3]) if len(sys.argv) > 3 else 0
+img = mi.render(scene, spp=2, seed=seed0)
 dr.eval(img)
 kernels = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+again = []       # renders after the first, the next seeds: argv[2] of them (default none)
+for seed in range(seed0 + 1, seed0 + 1 + (int(sys.argv[2]) if len(sys.argv) > 2 else 0)):
+    dr.eval(mi.render(scene, spp=2, seed=seed))
+    again += [k["operation_count"] for k in dr.kernel_history()
+              if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")]
 print(json.dumps({"compiled": [k["operation_count"] for k in kernels if not k.get("cache_hit")],
+                  "again": again,
                   "kernels": max(k["operation_count"] for k in kernels),
                   "entries": sorted(os.listdir(os.environ["SPHERE_PATCH_CACHE"])),
                   "modules": [m for m in ("trimesh", "scipy") if m in sys.modules]}))
@@ -212,9 +219,9 @@ def _process_runner(store, tmp_path):
     env = dict(os.environ, SPHERE_PATCH_CACHE=str(store), HOME=str(tmp_path / "home"))
     os.makedirs(env["HOME"])
 
-    def run(path):
-        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, path], env=env,
-                             capture_output=True, text=True, check=True)
+    def run(path, renders_after=0, seed=0):
+        out = subprocess.run([sys.executable, "-c", SECOND_PROCESS, path, str(renders_after),
+                              str(seed)], env=env, capture_output=True, text=True, check=True)
         return json.loads(out.stdout.strip().splitlines()[-1])
 
     return run
@@ -256,6 +263,24 @@ def test_another_mesh_compiles_no_walk_anew(store, tmp_path, ico_file):
     big = 1000  # operations: more than the setup kernels, a hundredth of the render's
     assert max(first["compiled"]) > 10 * big and second["kernels"] > 10 * big
     assert max(second["compiled"], default=0) < big, second["compiled"]
+
+
+def test_a_second_render_compiles_nothing(store, tmp_path, ico_file):
+    """In one process with an empty kernel cache, the renders after the first (the next
+    seeds) compile nothing: the first render's kernel is every later render's. (From seed
+    1, and with a box filter: Mitsuba compiles seed 0 apart, and the Gaussian filter's
+    constants in another order after the first render, for its own ``path`` on a mesh
+    too.) With the walk and
+    Newton inlined at each of their call sites they were not: Mitsuba's first render holds a
+    literal that later renders hold as an opaque value, and with it Dr.Jit's value numbering
+    merged a literal of the walk's (its hull mesh's pointer) differently, so every scene
+    compiled its render kernel twice (here, on the tree before: again 63,085 operations).
+    Inside a symbolic call (intersect.one_body) the walk's literals are its own."""
+    run = _process_runner(store, tmp_path)
+    out = run(ico_file, renders_after=2, seed=1)
+    big = 1000  # operations: more than the setup kernels, a hundredth of the render's
+    assert out["kernels"] > 10 * big and max(out["compiled"]) > 10 * big
+    assert max(out["again"], default=0) < big, out["again"]
 
 
 def test_the_walk_analysis_is_hit_whatever_order_the_scene_lists_its_shapes(store, ico_file):

@@ -36,14 +36,14 @@ def shells(hulls, faces):
     return tri[order[start[:, None] + np.arange(count[0])]]
 
 
-def containment(m, k, steps=12):
+def containment(m, k, steps=12, enclose=True):
     """Winding number, for every sample of a dense grid on every patch, of the shell that
     holds it: its own patch's or, where that misses a point on the patch's boundary (the
     patches of an edge meet there, and the shells overlap), the largest of the shells of the
     faces that share a vertex with it."""
     import scipy.sparse
 
-    hulls = build_hulls(m, subdivisions=k)
+    hulls = build_hulls(m, subdivisions=k, enclose=enclose)
     ij, _ = barycentric_grid(steps)
     bary = np.stack([ij[:, 0], ij[:, 1], steps - ij.sum(axis=1)], axis=1) / steps
     rows = np.flatnonzero(m.valid)
@@ -197,3 +197,18 @@ def test_guide_coordinates_invert_the_guide_field_on_host_and_in_the_kernel():
     b1, b2, ks = kernel(patch, vec(X), Float64(s + 0.01 * edge))
     assert np.all(np.abs(ks.numpy() - s) <= tol)
     assert np.all(np.abs(np.stack([b1.numpy(), b2.numpy()], 1) - b[:, :2]).max(axis=1) <= 1e-9)
+
+
+def test_folding_patches_of_a_real_mesh_lie_inside_their_prisms():
+    """thingi68254.stl (a CAD part's STL, corner normals at up to 55 degrees off their faces,
+    folding guide fields): every sample of a 30-step grid on every patch lies inside its
+    patch's prisms. Its guide-field prisms alone (``enclose=False``, the tree before
+    hulls._enclosing_prisms) leave samples of folding patches outside, so the test has
+    power; before the shells' chord-sag margin (hulls._deviations) a band of patch 41 lay
+    outside too (at the 24-step grid: 401 of 37,050 samples outside on 7 patches, then 4
+    on patch 41, now none)."""
+    from test_corpus import corpus, quiet_load
+
+    m = quiet_load(corpus("thingi68254.stl"))
+    assert np.all(containment(m, None, steps=30) > 1.0 - 1e-6)
+    assert np.count_nonzero(containment(m, None, steps=30, enclose=False) < 1.0 - 1e-6) > 100
