@@ -336,8 +336,8 @@ def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
     hulls = _joined(parts)
     # The guide-field shells' bounds (flat faces against curved level sets, second order)
     # assume that the guide lines do not cross over the patch; on a folding or twisted patch
-    # they can, and the shell can miss pieces of it (thingi68254.stl: 401 of 37,050 samples
-    # of 7 patches outside, pinholes through them). Those patches are checked, and the ones
+    # they can, and the shell can miss pieces of it (thingi68254.stl's folding patches:
+    # pinholes through the pieces missed). Those patches are checked, and the ones
     # whose shell misses a sample get prisms built from their surface samples instead.
     from .sheets import folding_patches
 
