@@ -941,7 +941,10 @@ def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
     per bounce (the next hit, shadow rays) compiles it once per kind (nearest, any hit)."""
     Float = type(o.x)
 
-    return _walk(scene, ps, o, d, tmin, tmax, active, iterations, any_hit, origin)
+    def walk(active, o, d, tmin, tmax, origin):
+        return _walk(scene, ps, o, d, tmin, tmax, active, iterations, any_hit, origin)
+
+    return one_body(walk, mi.Bool(active), o, d, Float(tmin), Float(tmax), origin)
 
 
 def one_body(function, active, *args):

@@ -229,21 +229,12 @@ def build_patch_set(table, a, prism_patch, hull_scene, reach, Float, blockers=()
                     patch_folds=pooled(flat("patch_folds", mi.UInt32)),
                     patch_loose=pooled(flat("patch_loose", mi.UInt32)),
                     patch_hard=pooled(flat("patch_hard", mi.UInt32)),
-                    hulls=[(_opaque_pointer(hull_scene.shapes()[0]), 0)],
+                    hulls=[(mi.ShapePtr(hull_scene.shapes()[0]), 0)],
                     reach=dr.opaque(Float, float(reach)),
                     scene=hull_scene, shape_count=shape_count,
                     extent=dr.opaque(Float, _extent(hull_scene)),
                     frame_origin=np.zeros(3) if frame_origin is None
                     else np.asarray(frame_origin, np.float64))
-
-
-def _opaque_pointer(shape):
-    """``mi.ShapePtr`` of ``shape`` as an opaque value: a literal pointer in the walk would be
-    merged by Dr.Jit's value numbering with an equal literal of Mitsuba's that its first
-    render holds and later renders do not, so every scene's render kernel compiled twice."""
-    ptr = mi.ShapePtr(shape)
-    dr.make_opaque(ptr)
-    return ptr
 
 
 def _extent(scene):
