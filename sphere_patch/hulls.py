@@ -711,6 +711,17 @@ def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
                  subdivisions=np.full(Q, k, dtype=np.int8), loose=np.zeros(Q, dtype=bool))
 
 
+def _grown(corners):
+    """Independent prisms' ``corners`` (Q, 6, 3) scaled about their centres by 1 +
+    :data:`HULL_GROWTH`, and by at least a few float32 ulps of the position: Embree traces
+    the prisms in float32, which far from the origin is coarser than HULL_GROWTH."""
+    centre = corners.mean(axis=1, keepdims=True)
+    radius = np.linalg.norm(corners - centre, axis=2).max(axis=1, keepdims=True)
+    ulps = 4.0 * 2.0 ** -24 * np.abs(centre).max(axis=2)
+    growth = np.maximum(HULL_GROWTH, ulps / np.maximum(radius, 1e-300))
+    return centre + (1.0 + growth[:, :, None]) * (corners - centre)
+
+
 def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
     """Independent prisms (each with its own corners and all 8 faces traced) for the patches
     ``fids`` whose guides lie nearly in their plane (see :data:`MIN_GUIDE_COS`): each prism
@@ -731,14 +742,7 @@ def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
     spread = lambda x: np.linalg.norm(x[:, :, :, None] - x[:, :, None, :], axis=-1).max(axis=(2, 3))
     dh = np.abs(H[:, :, :, None] - H[:, :, None, :]).max(axis=(2, 3))
     gap = (dh * spread(vg) / 3.0).reshape(-1)
-    corners = _mitred_offset(corners, gap)
-    centre = corners.mean(axis=1, keepdims=True)
-    # Grow by HULL_GROWTH, and by at least a few float32 ulps of the position: Embree
-    # traces the prisms in float32, which far from the origin is coarser than HULL_GROWTH.
-    radius = np.linalg.norm(corners - centre, axis=2).max(axis=1, keepdims=True)
-    ulps = 4.0 * 2.0 ** -24 * np.abs(centre).max(axis=2)
-    growth = np.maximum(HULL_GROWTH, ulps / np.maximum(radius, 1e-300))
-    corners = centre + (1.0 + growth[:, :, None]) * (corners - centre)
+    corners = _grown(_mitred_offset(corners, gap))
 
     Q = len(corners)
     local = _prism_faces(corners, pf.reshape(-1, 3, 3),
@@ -833,14 +837,7 @@ def _enclosing_prisms(patch_mesh, fids, k) -> Hulls:
     base = origin[:, :, None] + np.einsum("ftac,ftck->ftak", corner2, frame)
     corners = np.concatenate([base + lo[..., None, None] * nrm[:, :, None],
                               base + hi[..., None, None] * nrm[:, :, None]], axis=2)
-    corners = corners.reshape(-1, 6, 3)                        # (Q, 6, 3)
-    mid = corners.mean(axis=1, keepdims=True)
-    # Grow by HULL_GROWTH, and by at least a few float32 ulps of the position (as the
-    # other prisms: Embree traces them in float32).
-    size = np.linalg.norm(corners - mid, axis=2).max(axis=1, keepdims=True)
-    ulps = 4.0 * 2.0 ** -24 * np.abs(mid).max(axis=2)
-    growth = np.maximum(HULL_GROWTH, ulps / np.maximum(size, 1e-300))
-    corners = mid + (1.0 + growth[:, :, None]) * (corners - mid)
+    corners = _grown(corners.reshape(-1, 6, 3))                # (Q, 6, 3)
 
     Q = len(corners)
     # the walls' diagonals as for a cross-section over the chord triangle (any split of
