@@ -323,6 +323,10 @@ def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
     if subdivisions is None and np.sum(ks ** 2) > MAX_PRISMS:
         ks[:] = 1   # a dense mesh: its patches are small, one prism each is a thin shell
     twisted = twisted_patches(patch_mesh)[fids]
+    from .sheets import folding_patches
+
+    folds = folding_patches(patch_mesh)
+    hard = hard_patches(patch_mesh, folds)
     parts = []
     for k in np.unique(ks):   # a few levels, each vectorized over its patches
         for build, sel in ((_shell, (ks == k) & ~twisted), (_loose_prisms, (ks == k) & twisted)):
@@ -330,18 +334,16 @@ def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
                 continue
             m = max(int(samples), -(-MIN_STEPS // k))
             hk = h[sel] if k * m == MIN_STEPS else offset_samples(patch_mesh, k * m, fids[sel])[0]
-            parts.append(build(patch_mesh, fids[sel], hk, int(k), m))
+            parts.append(build(patch_mesh, fids[sel], hk, int(k), m, hard[fids[sel]]))
     if not parts:   # no valid patch: an empty set of prisms
-        parts.append(_shell(patch_mesh, fids, h, 1, MIN_STEPS))
+        parts.append(_shell(patch_mesh, fids, h, 1, MIN_STEPS, hard[fids]))
     hulls = _joined(parts)
     # The guide-field shells' bounds (flat faces against curved level sets, second order)
     # assume that the guide lines do not cross over the patch; on a folding or twisted patch
     # they can, and the shell can miss pieces of it (thingi68254.stl's folding patches:
     # pinholes through the pieces missed). Those patches are checked, and the ones
     # whose shell misses a sample get prisms built from their surface samples instead.
-    from .sheets import folding_patches
-
-    at_risk = (folding_patches(patch_mesh) | twisted_patches(patch_mesh)) & patch_mesh.valid
+    at_risk = (folds | twisted_patches(patch_mesh)) & patch_mesh.valid
     leaky = uncontained_patches(patch_mesh, hulls, np.flatnonzero(at_risk & enclose))
     if len(leaky):
         k_of = np.zeros(patch_mesh.face_count, dtype=np.int64)
@@ -475,7 +477,7 @@ def _wall_edges(corners_b):
     return wall_edge
 
 
-def _deviations(patch_mesh, fids, h, k, samples):
+def _deviations(patch_mesh, fids, h, k, samples, hard):
     """Per sub-triangle of the patches ``fids`` (offsets h on the grid of ``k * samples``
     steps): its corners' barycentrics (T, 3, 3), the patches' corners P and normals N
     (F, 3, 3), h at the sub-triangle's corners H (F, T, 3), how far h rises above and falls
@@ -489,10 +491,13 @@ def _deviations(patch_mesh, fids, h, k, samples):
     H = hs[:, :, corner_idx]                                   # (F, T, 3) h at the corners
     dev = hs - np.einsum("ma,fta->ftm", lam, H)
     d_plus, d_minus = dev.max(axis=2), -dev.min(axis=2)
-    # Between the samples h leaves their piecewise-linear interpolant: by less than the sag
-    # of a chord two steps long (:func:`_chord_sag`) (thingi68254.stl, patch 41: a band of
-    # its surface between two rows of samples lay above its shell's cap).
-    sag = _chord_sag(hs[..., None], samples)                   # (F, T)
+    # On a hard patch (``hard`` (F,) bool, :func:`hard_patches`: corner normals leaning far
+    # off the face) h can leave the samples' piecewise-linear interpolant between them by
+    # more than the relative margin: by less than the sag of a chord two steps long
+    # (:func:`_chord_sag`) (thingi68254.stl, patch 41: a band of its surface between two
+    # rows of samples lay above its shell's cap). Elsewhere the relative margin holds (the
+    # containment tests), and a thicker shell only changes which starts Newton gets.
+    sag = np.where(hard[:, None], _chord_sag(hs[..., None], samples), 0.0)   # (F, T)
     pad = MARGIN_REL * (d_plus + d_minus) + sag + MARGIN_ABS * edge[:, None]
     return corners_b, P, N, H, d_plus, d_minus, pad
 
@@ -601,10 +606,10 @@ def _keep_caps_outside(P, N, cap, s_cap, grid_b, corners_b, tris, side):
     return cap + np.where(ok, side * need, 0.0)[..., None] * vg
 
 
-def _shell(patch_mesh, fids, h, k, samples) -> Hulls:
+def _shell(patch_mesh, fids, h, k, samples, hard) -> Hulls:
     """The k^2 prisms of each patch ``fids``, from its offsets h on the grid of
     ``k * samples`` steps."""
-    corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples)
+    corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples, hard)
     ij, tris = barycentric_grid(k)                             # (G, 2), (T, 3): the same grid
     grid_b = grid_bary(k)                                      # (G, 3)
     G, T, F = len(ij), len(tris), len(fids)
@@ -722,12 +727,12 @@ def _grown(corners):
     return centre + (1.0 + growth[:, :, None]) * (corners - centre)
 
 
-def _loose_prisms(patch_mesh, fids, h, k, samples) -> Hulls:
+def _loose_prisms(patch_mesh, fids, h, k, samples, hard) -> Hulls:
     """Independent prisms (each with its own corners and all 8 faces traced) for the patches
     ``fids`` whose guides lie nearly in their plane (see :data:`MIN_GUIDE_COS`): each prism
     is offset on its own (a mitre at each corner), which holds such twisted pieces where the
     shared cap sheets of :func:`_shell` may not."""
-    corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples)
+    corners_b, P, N, H, d_plus, d_minus, pad = _deviations(patch_mesh, fids, h, k, samples, hard)
     T = len(corners_b)
     lo, hi = -(d_minus + pad), d_plus + pad                    # (F, T)
 
