@@ -135,7 +135,8 @@ class Hulls:
         wall lies inside the patch.
     offsets : (Q, 2) float64
         ``(delta_minus, delta_plus)``: how far below and above the corners' linear
-        interpolation the prism reaches, in units of s.
+        interpolation the prism reaches, in units of s (enclosing prisms: how far below and
+        above their plane their caps lie).
     diameter : (Q,) float64
         Diameter of each prism's corner set (bounds every chord through it).
     s_mean : (Q,) float64
