@@ -347,13 +347,19 @@ def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
     at_risk = (folds | twisted_patches(patch_mesh)) & patch_mesh.valid
     leaky = uncontained_patches(patch_mesh, hulls, np.flatnonzero(at_risk & enclose))
     if len(leaky):
-        k_of = np.zeros(patch_mesh.face_count, dtype=np.int64)
-        k_of[hulls.patch] = hulls.subdivisions
+        k_of = _levels(hulls, patch_mesh.face_count)
         parts = [_subset(hulls, ~np.isin(hulls.patch, leaky))]
         parts += [_enclosing_prisms(patch_mesh, leaky[k_of[leaky] == k], int(k))
                   for k in np.unique(k_of[leaky])]
         hulls = _joined(parts)
     return hulls
+
+
+def _levels(hulls, face_count):
+    """(face_count,) int64: k of each patch's prisms (0 for patches without)."""
+    k_of = np.zeros(face_count, dtype=np.int64)
+    k_of[hulls.patch] = hulls.subdivisions
+    return k_of
 
 
 def _joined(parts) -> Hulls:
@@ -400,8 +406,7 @@ def uncontained_patches(patch_mesh, hulls, fids):
     first = np.zeros(patch_mesh.face_count, dtype=np.int64)
     ids, start = np.unique(hulls.patch, return_index=True)    # a patch's prisms are consecutive
     first[ids] = start
-    k_of = np.zeros(patch_mesh.face_count, dtype=np.int64)
-    k_of[hulls.patch] = hulls.subdivisions
+    k_of = _levels(hulls, patch_mesh.face_count)
     left_face, left_point = [], []
     for k in np.unique(k_of[fids]):
         sel = fids[k_of[fids] == k]
@@ -785,18 +790,14 @@ def _enclosing_prisms(patch_mesh, fids, k) -> Hulls:
     the largest chord sag of the piece (:func:`_chord_sag`), the margin, plus
     :data:`MARGIN_ABS` of its edge."""
     S = k * ENCLOSE_SAMPLES
-    corners_b, fine, _ = sub_triangles(k, ENCLOSE_SAMPLES)    # (T, 3, 3), (T, M)
+    corners_b, fine, lam = sub_triangles(k, ENCLOSE_SAMPLES)  # (T, 3, 3), (T, M), (M, 3)
     bary = grid_bary(S)
     F, T, G = len(fids), len(corners_b), len(bary)
     P = patch_mesh.vertices[patch_mesh.faces[fids]]            # (F, 3, 3)
     edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
     pts = patch_mesh.evaluate(np.repeat(fids, G), np.tile(bary, (F, 1))).reshape(F, G, 3)
     margin = _chord_sag(pts[:, fine], ENCLOSE_SAMPLES) + MARGIN_ABS * edge[:, None]   # (F, T)
-    ij, _ = barycentric_grid(S)
-    index = -np.ones((S + 1, S + 1), dtype=np.int64)
-    index[ij[:, 0], ij[:, 1]] = np.arange(G)
-    at = np.rint(corners_b * S).astype(np.int64)               # the sub-corners on the grid
-    chord = pts[:, index[at[..., 0], at[..., 1]]]              # (F, T, 3, 3)
+    chord = pts[:, fine[:, np.argmax(lam, axis=0)]]           # (F, T, 3, 3) at the sub-corners
     piece = pts[:, fine]                                       # (F, T, M, 3)
 
     # the plane: the chord triangle's, or the patch's where that is a sliver
