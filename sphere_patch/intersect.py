@@ -237,6 +237,9 @@ BRACKET_SAMPLES = 8
 #: the basin of the bracketed root (superlinear; the basins next to thingi68254.stl's fold
 #: lines are 0.025 wide in barycentrics, the bracket a few hundredths of a prism).
 BRACKET_STEPS = 6
+#: Rounds of the bracket per candidate: a round whose root lies on the patch's extension
+#: past an edge is followed by one on the rest of the segment (:func:`_bracketed`).
+BRACKET_ROUNDS = 2
 #: Bisection steps that locate a tear of the surface (a jump of h, where a corner's root
 #: switches: surface.surface_jet's ``branches``) between two samples of bracket_root: a root
 #: within 2^-8 of a sample spacing of the tear is not told apart from it.
@@ -284,15 +287,22 @@ def guide_residual(patch, x, s):
     which a line passes through without meeting it). Returns (f, b1, b2, s, branches),
     ``branches`` 0 for a construction that does not say (``point_and_branches``)."""
     b1, b2, s = guide_coordinates(patch, x, s)
-    # (looked up on the class: creases.SharpPatch hands unknown names to its base patch,
-    # whose point is not its own)
-    if getattr(type(patch), "point_and_branches", None) is not None:
-        r, branches = patch.point_and_branches(b1, b2)
-    else:
-        (r, _, _), branches = patch.jet(b1, b2, False), dr.uint32_array_t(type(b1))(0)
+    r, branches = point_and_branches(patch, b1, b2)
     N = patch.n
     g = b1 * N[0] + b2 * N[1] + (1.0 - b1 - b2) * N[2]
     return dr.dot(x - r, g), b1, b2, s, branches
+
+
+def point_and_branches(patch, b1, b2):
+    """The patch's surface point at (b1, b2) and its ``branches`` (which root of each
+    corner's quadratic it takes, surface.Patch.point_and_branches), 0 for a construction
+    that does not say."""
+    # (looked up on the class: creases.SharpPatch hands unknown names to its base patch,
+    # whose point is not its own)
+    if getattr(type(patch), "point_and_branches", None) is not None:
+        return patch.point_and_branches(b1, b2)
+    (r, _, _), branches = patch.jet(b1, b2, False), dr.uint32_array_t(type(b1))(0)
+    return r, branches
 
 
 def guide_start(patch, x, b):
@@ -887,26 +897,49 @@ def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0, inli
 
 
 def _entry_side(patch, o, d, t_in, to_bary):
-    """The side of the patch's surface the ray's point at ``t_in`` (its prism entry) lies on:
-    the sign of the guide residual there (:func:`guide_residual`, exact; the surface normal
-    at the prism map's barycentrics instead misjudged it where that map is coarse)."""
+    """The side of the patch's surface the ray's point at ``t_in`` (its prism entry) lies on,
+    and the branches there: the sign of the guide residual (:func:`guide_residual`, exact;
+    the surface normal at the prism map's barycentrics instead misjudged it where that map
+    is coarse) and the corner roots its guide line's surface point takes."""
     x = o + t_in * d
-    side, _, _, _, _ = guide_residual(patch, x, guide_start(patch, x, to_bary(t_in)))
-    return side
+    side, _, _, _, branches = guide_residual(patch, x, guide_start(patch, x, to_bary(t_in)))
+    return side, branches
 
 
+@dr.syntax
 def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, active,
                iterations):
     """Newton (:func:`_solve`) from the first crossing bracketed (:func:`bracket_root`) on
     the ray's segment from the prism entry ``t_in`` to the root found (``res``), or, where
     none was, to a prism diameter ``far`` past the entry (the prism lies within it). Lanes
-    without a bracket get no hit (Newton is not run for them)."""
+    without a bracket get no hit (Newton is not run for them).
+
+    A crossing of the patch's extension past an edge is no hit: the segment past it is
+    bracketed again (up to BRACKET_ROUNDS rounds), for the patch itself may come next. On
+    thingi68254.stl the first crossing of patches 21, 67 and 74 by steep rays lay past an
+    edge (0.01 to 0.05 in barycentrics), the patch's own 0.4 to 0.9 farther, beyond a
+    tear; the bracket stopped at the first, and the walk took a farther patch or none."""
     o, d, _, _ = ray
     t_hi = dr.select(res.hit, res.t, t_in + far)
-    x = o + t_in * d
-    found, b = bracket_root(patch, o, d, t_in, t_hi, guide_start(patch, x, to_bary(t_in)),
-                            ~res.hit, active)
-    return _solve(ps, candidate, ray, b, diameter, active & found, iterations, t_in)
+    out = dataclasses.replace(res, hit=mi.Bool(False))   # loop state: the last round's root
+    t_lo = type(t_in)(t_in)                 # loop state: where the round's segment starts
+    going = mi.Bool(active)                 # loop state: lanes bracketing another round
+    rounds = mi.UInt32(0)
+    its = mi.UInt32(0)                      # loop state: Newton iterations, all rounds
+    while dr.hint(going & (rounds < BRACKET_ROUNDS),
+                  exclude=[active, d, diameter, far, iterations, o, patch, ps, ray, t_hi, t_in]):
+        x = o + t_lo * d
+        found, b = bracket_root(patch, o, d, t_lo, t_hi, guide_start(patch, x, to_bary(t_lo)),
+                                ~res.hit, going)
+        r = _solve(ps, candidate, ray, b, diameter, going & found, iterations, t_in)
+        out = dr.select(going, r, out)
+        its += dr.select(going, r.iterations, 0)
+        # past that root by a 32nd of a sample spacing: f is zero there up to rounding
+        going &= found & ~r.hit & r.across & (r.t > t_lo) & (r.t < t_hi)
+        t_lo = dr.select(going, r.t + (t_hi - r.t) * (1.0 / (32 * BRACKET_SAMPLES)), t_lo)
+        rounds += 1
+    out.iterations = its
+    return out
 
 
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
@@ -1126,9 +1159,16 @@ def _walk(scene, ps: PatchSet, o, d, tmin, tmax, active, iterations, any_hit, or
             # apart, Newton on the farther one, the parity that of the first).
             later = test & res.hit & (res.t > t_in)
             if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):
-                side = _entry_side(patch, o, d, t_in, to_bary)
+                side, entry_branches = _entry_side(patch, o, d, t_in, to_bary)
                 folds = dr.gather(mi.UInt32, ps.patch_folds, candidate, later) != 0
-                later &= folds | (side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0)
+                # Where h jumps between the entry and the root (a tear: the two points'
+                # guide lines take different corner roots, on a hard patch), the residual's
+                # sign jumps with it and the parity says nothing (thingi68254.stl, patch
+                # 64: a ray at |cos| 0.92 crossed it, passed a tear 0.07 on, and Newton
+                # took the crossing 0.34 past the first, of the entry's parity).
+                root_branches = point_and_branches(patch, res.b1, res.b2)[1]
+                torn = hard & (root_branches != entry_branches)
+                later &= folds | torn | (side * dr.dot(d, dr.cross(res.dr1, res.dr2)) > 0)
             suspect = later | mi.Bool(False)      # (a copy: `later` shrinks below)
             for frac in (0.0, 0.5):
                 if dr.hint(later, exclude=[Float, d, iterations, o, ps, ray, t_reach, tmin]):

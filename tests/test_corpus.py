@@ -983,6 +983,32 @@ def test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches(name, mitsub
     assert not hulls.hard_patches(smooth, sheets.folding_patches(smooth)).any()
 
 
+#: Transversal rays that leaked through both APIs on thingi68254.stl after issue 22k (as
+#: (chunk seed, index) of scripts/pinholes.py's 10^6 rays), by what closed them (issue 22l):
+#: "tear": the walk's parity check read a root as the first crossing, but h jumps between
+#: the prism entry and the root (patches 64 and 42: the entry's and the root's guide lines
+#: take different corner roots), so the sign the parity compares jumps too; the check now
+#: compares the two points' branches and brackets where they differ. "extension": the
+#: bracket's first crossing lay on the patch's extension past an edge (no hit), the
+#: patch's own crossing 0.4 to 0.9 farther, past a tear on three of the four; the bracket
+#: now goes on past such a root (intersect.BRACKET_ROUNDS).
+FIXED_22L = {"tear": [(250_022, 228045), (500_022, 182213), (750_022, 187998)],
+             "extension": [(22, 205191), (250_022, 191336), (500_022, 215604),
+                           (750_022, 182704)]}
+
+
+@pytest.mark.parametrize("fix", sorted(FIXED_22L))
+def test_fixed_leaks_22l_stay_fixed(fix, mitsuba_variant):
+    """The rays of FIXED_22L hit thingi68254.stl within the pinhole slack of their target
+    through both APIs; every one is transversal."""
+    name = "thingi68254.stl"
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _fixed_rays(m, name, FIXED_22L[fix])
+    assert (cos >= TRANSVERSAL_COS).all()
+    assert not api_pinholes(m, o, d, L).any()
+    assert not kernel_pinholes(scene, o, d, L).any()
+
+
 #: Grazing rays that the seeded start or the bracket close on plain patches, as (chunk
 #: seed, index): avocado.obj patch 172 (corner normals at n . N >= 0.92; |cos| 0.016) and
 #: bunny_simple.obj patches 4788 and 4703 (|cos| 0.026, 0.013). Each meets its patch twice
