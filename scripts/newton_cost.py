@@ -6,8 +6,11 @@ Rays from a sphere of twice the diagonal aimed at uniform random points of the m
 bounding box (as a frame's camera rays: most cross the surface, some graze it or miss);
 the same rays (seed 5) in every tree, so two trees' outputs compare line by line.
 
-    .venv/bin/python scripts/newton_cost.py [--rays N] [mesh names]
+    .venv/bin/python scripts/newton_cost.py [--rays N] [--method paper|smooth] [mesh names]
     (prints a table; docs/bench/pinholes_22d.txt holds the runs of issue 22d)
+
+The tail columns say where the iterations go: the 99th percentile per ray, and the share
+of all iterations spent on rays that take more than 50.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from pinholes import corpus_files, shape_scene
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rays", type=int, default=200_000)
+    ap.add_argument("--method", default="paper", help="the spherepatch shape's construction")
     ap.add_argument("names", nargs="*")
     args = ap.parse_args(argv)
     import mitsuba as mi
@@ -38,13 +42,15 @@ def main(argv=None):
     from sphere_patch.query import scene_geometry
     from sphere_patch.records import INVALID
 
-    print(f"{args.rays} rays per mesh aimed at random points of its bounding box")
-    print("| mesh | hits | Newton iterations per ray | walk steps per ray |")
-    print("|---|---:|---:|---:|")
+    print(f"{args.rays} rays per mesh aimed at random points of its bounding box; "
+          f"method={args.method}")
+    print("| mesh | hits | Newton iterations per ray | walk steps per ray | iterations, 99th "
+          "percentile | rays over 50 iterations | their share of the iterations |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for path in corpus_files(args.names):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", sp.MeshWarning)
-            scene = shape_scene(path)
+            scene = shape_scene(path, method=args.method)
         geo = scene_geometry(scene, sp.plugins.shape_class())
         m = geo.shapes[0].patch_mesh
         lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
@@ -60,8 +66,10 @@ def main(argv=None):
         dr.eval(res.newton_iterations, res.steps)
         hits = np.count_nonzero((res.patch != INVALID).numpy())
         its, steps = res.newton_iterations.numpy(), res.steps.numpy()
-        print(f"| {os.path.basename(path)} | {hits} | {its.mean():.3f} | {steps.mean():.3f} |",
-              flush=True)
+        heavy = its > 50
+        share = its[heavy].sum() / max(its.sum(), 1)
+        print(f"| {os.path.basename(path)} | {hits} | {its.mean():.3f} | {steps.mean():.3f} | "
+              f"{np.percentile(its, 99):.0f} | {heavy.mean():.4f} | {share:.3f} |", flush=True)
 
 
 if __name__ == "__main__":

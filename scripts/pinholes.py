@@ -87,10 +87,11 @@ def corpus_files(names=()):
     return files
 
 
-def shape_scene(path, crease_angle=None):
+def shape_scene(path, crease_angle=None, method="paper"):
     import mitsuba as mi
 
-    shape = {"type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"}}
+    shape = {"type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
+             "method": method}
     if crease_angle is not None:
         shape["crease_angle"] = float(crease_angle)
     return mi.load_dict({"type": "scene", "obj": shape})

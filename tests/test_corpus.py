@@ -139,22 +139,22 @@ def test_corpus_with_creases_is_finite(name):
 #: probability 1 - exp(-0.06)(1 + 0.06) = 0.2 %.
 CI_RAYS = 20_000
 
-#: Measured leaking (transversal pinholes) in 10^6 rays per mesh (scripts/pinholes.py's seeds,
-#: the whole-corpus run of docs/bench/pinholes.txt, below 19f's stopped one): the NumPy API on
-#: thingi68254.stl, 19 per million after issue 22's fourth round (folded patches whose nearest
-#: root the coarse bracket skips, a near-double root, both roots of patch 20 missed), 8 since
-#: issue 22j's tear split (docs/bench/pinholes_22j.txt). A pass at CI_RAYS is the seed's luck
-#: there (exp(-20000 r): 85 % at 8 per million; the kernel's XPASS here since then is that
-#: luck), so it stays an expected failure, non-strict, until the rate is 0; Embree's
-#: float32 traversal differs between CPUs too. The README table is the record.
-API_LEAKS = {"thingi68254.stl"}
-#: The kernel's leaks are the API's on it (the same walk). Strict: every other corpus mesh has
-#: no transversal pinhole in 10^6 through either API since this round. blub, bunny_simple and
-#: torus3 since the edge fix of KERNEL_EDGE_FIXED and Newton measuring the ray from its prism
-#: entry; drop.obj, rounded_cube.obj and avocado.obj since issue 22f (KERNEL_FIXED_22F);
-#: moebius.ply since issue 22h (API_FIXED_22H) and the merged round; mixed_faring, prout and
-#: stanford_bunny had none off the rim even before (their 14 to 54 were all aimed at the rim),
-#: and none at the rim either since the rim fix of KERNEL_FIXED_22I.
+#: Expected failures (transversal pinholes measured in 10^6 rays per mesh, scripts/pinholes.py's
+#: seeds, the whole-corpus runs of docs/bench/pinholes.txt): none since issue 22l. Until then
+#: thingi68254.stl was one (19 per million through the NumPy API after issue 22's fourth
+#: round, 8 after 22j and 22k; a pass at CI_RAYS was the seed's luck, exp(-20000 r): 85 % at
+#: 8 per million). Since 22l it leaks 1 per million through the NumPy API and 0 through the
+#: kernel, and moebius.ply 1 through each (README, robustness (21): roots closer together
+#: than the bracket's samples): at that rate a strict test at CI_RAYS passes with
+#: probability 98 %, so both are strict, like every other corpus mesh, and the README table
+#: is the record of the rate. Every other mesh has had no transversal pinhole in 10^6
+#: through either API since: blub, bunny_simple and torus3 the edge fix of KERNEL_EDGE_FIXED
+#: and Newton measuring the ray from its prism entry; drop.obj, rounded_cube.obj and
+#: avocado.obj issue 22f (KERNEL_FIXED_22F); mixed_faring, prout and stanford_bunny had none
+#: off the rim even before (their 14 to 54 were all aimed at the rim), and none at the rim
+#: either since the rim fix of KERNEL_FIXED_22I.
+API_LEAKS: set = set()
+#: The kernel's leaks are the API's (the same walk).
 KERNEL_LEAKS = API_LEAKS
 
 
