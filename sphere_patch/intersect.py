@@ -924,7 +924,7 @@ def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, act
     out = dataclasses.replace(res, hit=mi.Bool(False))   # loop state: the last round's root
     t_lo = type(t_in)(t_in)                 # loop state: where the round's segment starts
     going = mi.Bool(active)                 # loop state: lanes bracketing another round
-    rounds = mi.UInt32(0)
+    rounds = mi.UInt32(0)                   # loop state: rounds run
     its = mi.UInt32(0)                      # loop state: Newton iterations, all rounds
     while dr.hint(going & (rounds < BRACKET_ROUNDS),
                   exclude=[active, d, diameter, far, iterations, o, patch, ps, ray, t_hi, t_in]):
