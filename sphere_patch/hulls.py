@@ -323,7 +323,8 @@ def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
           else choose_subdivisions(h, edge))
     if subdivisions is None and np.sum(ks ** 2) > MAX_PRISMS:
         ks[:] = 1   # a dense mesh: its patches are small, one prism each is a thin shell
-    twisted = twisted_patches(patch_mesh)[fids]
+    twisted_all = twisted_patches(patch_mesh)                  # (F,) bool
+    twisted = twisted_all[fids]
     from .sheets import folding_patches
 
     folds = folding_patches(patch_mesh)
@@ -344,7 +345,7 @@ def _build_hulls(patch_mesh, subdivisions, samples, enclose=True) -> Hulls:
     # they can, and the shell can miss pieces of it (thingi68254.stl's folding patches:
     # pinholes through the pieces missed). Those patches are checked, and the ones
     # whose shell misses a sample get prisms built from their surface samples instead.
-    at_risk = (folds | twisted_patches(patch_mesh)) & patch_mesh.valid
+    at_risk = (folds | twisted_all) & patch_mesh.valid
     leaky = uncontained_patches(patch_mesh, hulls, np.flatnonzero(at_risk & enclose))
     if len(leaky):
         k_of = _levels(hulls, patch_mesh.face_count)

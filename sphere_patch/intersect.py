@@ -985,8 +985,8 @@ def one_body(function, active, *args):
 
     Dr.Jit records a symbolic call's body once per kernel whatever the number of call
     sites (identical bodies share one callable), where inlined code is compiled again at
-    every site: the walk calls Newton from seven of its eight starts, and an integrator calls the walk
-    for each ray it traces per bounce. The mask is an ordinary first argument, not
+    every site: the walk calls Newton from seven of its eight starts, and an integrator
+    calls the walk for each ray it traces per bounce. The mask is an ordinary first argument, not
     ``dr.switch``'s ``active``: every lane makes the call, as if the code were inlined,
     and inactive lanes return what the function returns for them (``dr.switch`` would
     zero them)."""

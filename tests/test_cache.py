@@ -270,11 +270,11 @@ def test_a_second_render_compiles_nothing(store, tmp_path, ico_file):
     seeds) compile nothing: the first render's kernel is every later render's. (From seed
     1, and with a box filter: Mitsuba compiles seed 0 apart, and the Gaussian filter's
     constants in another order after the first render, for its own ``path`` on a mesh
-    too.) With the walk and
-    Newton inlined at each of their call sites they were not: Mitsuba's first render holds a
-    literal that later renders hold as an opaque value, and with it Dr.Jit's value numbering
-    merged a literal of the walk's (its hull mesh's pointer) differently, so every scene
-    compiled its render kernel twice (here, on the tree before: again 63,085 operations).
+    too.) With the walk and Newton inlined at each of their call sites they were not:
+    Mitsuba's first render holds a literal that later renders hold as an opaque value, and
+    with it Dr.Jit's value numbering merged a literal of the walk's (its hull mesh's
+    pointer) differently, so every scene compiled its render kernel twice (here, on the
+    tree before: again 63,085 operations).
     Inside a symbolic call (intersect.one_body) the walk's literals are its own."""
     run = _process_runner(store, tmp_path)
     out = run(ico_file, renders_after=2, seed=1)
