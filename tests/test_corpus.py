@@ -1009,6 +1009,31 @@ def test_fixed_leaks_22l_stay_fixed(fix, mitsuba_variant):
     assert not kernel_pinholes(scene, o, d, L).any()
 
 
+#: The last two transversal rays that leaked at 10^6 after issue 22l, as (mesh, chunk seed,
+#: index), by what closed them (issue 22m). "beside an extension root": thingi68254.stl,
+#: patch 25, |cos| 0.061; the walk's Newton converged on the patch's extension 0.108 past
+#: the patch's own root, both within one of the bracket's sample spacings; the bracket now
+#: runs up to that root first, and its start at the prism entry (mapped to a corner) now
+#: takes the guide line through the patch instead of a far sheet of the cubic
+#: (intersect.guide_start). "strip between tears": moebius.ply, patch 1449, |cos| 0.19;
+#: the root on a strip 0.002 long between two tears inside one sample spacing; the
+#: bracket now splits the side past a tear again where a second one follows.
+FIXED_22M = {"beside an extension root": ("thingi68254.stl", 500_022, 230023),
+             "strip between tears": ("moebius.ply", 750_022, 162321)}
+
+
+@pytest.mark.parametrize("fix", sorted(FIXED_22M))
+def test_fixed_leaks_22m_stay_fixed(fix, mitsuba_variant):
+    """The rays of FIXED_22M hit their mesh within the pinhole slack of their target
+    through both APIs; both are transversal."""
+    name, seed, index = FIXED_22M[fix]
+    scene, m = _scene(mitsuba_variant, name)
+    o, d, L, cos = _fixed_rays(m, name, [(seed, index)])
+    assert (cos >= TRANSVERSAL_COS).all()
+    assert not api_pinholes(m, o, d, L).any()
+    assert not kernel_pinholes(scene, o, d, L).any()
+
+
 #: Grazing rays that the seeded start or the bracket close on plain patches, as (chunk
 #: seed, index): avocado.obj patch 172 (corner normals at n . N >= 0.92; |cos| 0.016) and
 #: bunny_simple.obj patches 4788 and 4703 (|cos| 0.026, 0.013). Each meets its patch twice

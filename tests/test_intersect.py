@@ -348,7 +348,11 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     jump as a crossing, or missing a crossing it cancels between two of the bracket's
     samples, fails here: with bracket_root blind to the branches (the tree before
     intersect._split_tear), 7 of the 104 segments; with one tear split per bracket instead
-    of MAX_TEARS, 3 (patch 65: two tears, or one crossed twice, before the root)."""
+    of MAX_TEARS, 3 (patch 65: two tears, or one crossed twice, before the root). Since the
+    reference's starts come from intersect.guide_start (the guide line nearest the given
+    barycentrics; issue 22m), 213 segments qualify; one of the new ones (patch 76) failed
+    until guide_residual checked each sample's b against its predecessor's (GUIDE_JUMP):
+    its second sample had jumped to a far sheet of the guide cubic."""
     import drjit as dr
     import mitsuba as mi
 
@@ -433,11 +437,101 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     patch = ps.table.fetch(pt)
     O, Dd = A3(o[idx].T), A3(d[idx].T)
     t_hi = F(span[idx])
-    s_lo = F(s.numpy().reshape(n, S + 1)[idx, 0])      # (the walk's start: the prism map's)
-    found, b = I.bracket_root(patch, O, Dd, F(0.0), t_hi, s_lo, mi.Bool(True), mi.Bool(True))
+    b_lo = (F(b1[idx, 0]), F(b2[idx, 0]))              # (the walk's: the prism map's)
+    found, b = I.bracket_root(patch, O, Dd, F(0.0), t_hi, b_lo, mi.Bool(True), mi.Bool(True))
     e1, e2 = I._frame(Dd)
     res = I.newton_patch(patch, O, Dd, e1, e2, b[0], b[1], dr.gather(F, ps.diameter, pt),
                          found)
     hit, t_got = res.hit.numpy(), res.t.numpy()
     wrong = ~hit | (np.abs(t_got - t_ref[idx]) > 2.0 * span[idx] / S)
     assert not wrong.any(), (np.count_nonzero(wrong), len(idx))
+
+
+def test_cubic_pieces_and_their_roots_find_every_real_root_in_range():
+    """intersect._cubic_pieces and _piece_root, guide_start's root finder, on cubics of known roots in
+    [-1, 1] searched on [-4, 4]: every root found (to 1e-5, well inside
+    the basin of guide_coordinates' Newton, which polishes it; two roots 1e-3 apart and a
+    leading coefficient of 1e-3 included), none reported that is not one, and the
+    degenerate cubics of a flat patch's parallel normals (c3 = c2 = 0, or c3 = 1e-9 beside
+    a linear term) give their one root. A root finder that stalls (regula falsi alone,
+    which guide_start first used, stayed 1e-2 off on wide pieces) or drops a piece fails."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from sphere_patch import intersect as I
+
+    mi.set_variant("llvm_ad_rgb")
+    F = dr.float64_array_t(mi.Float)
+    rng = np.random.default_rng(11)
+    n = 4000
+    roots = rng.uniform(-1.0, 1.0, (n, 3))
+    roots[: n // 8, 1] = roots[: n // 8, 0] + 1e-3           # close pairs
+    lead = rng.choice([1.0, 1e-3, 1e-9, 0.0], n)
+    coeffs = np.stack([np.poly(r)[::-1] for r in roots]) * lead[:, None]
+    flat = lead <= 1e-9                                        # plus a linear term
+    coeffs[flat, 0] += -roots[flat, 0]
+    coeffs[flat, 1] += 1.0
+    c = tuple(F(coeffs[:, k]) for k in range(4))
+    ends = I._cubic_pieces(c, F(-4.0), F(4.0))
+    out = [I._piece_root(c, ends[j], ends[j + 1]) for j in range(3)]
+    got = np.stack([t.numpy() for t, _ in out], axis=1)
+    valid = np.stack([v.numpy() for _, v in out], axis=1)
+    for i in range(n):
+        ref = np.roots(coeffs[i, ::-1])
+        ref = np.sort(ref[np.abs(ref.imag) < 1e-9].real)
+        ref = ref[np.abs(ref) <= 4.0]
+        g = np.sort(got[i, valid[i]])
+        assert len(g) == len(ref), (i, g, ref)
+        assert np.abs(g - ref).max() <= 1e-5, (i, g, ref)
+
+
+def test_guide_start_takes_the_guide_line_nearest_the_prism_map():
+    """intersect.guide_start, from barycentrics b' near the true b (Gaussian 0.03, clamped
+    into the triangle as a prism entry's map is), on thingi68254.stl's patches (corner normals
+    up to 60 degrees apart: the guide cubic has three real roots near the patch) at points
+    X = p(b) + s vg(b), b up to 0.13 past the edges and s within 0.15 of the patch's size:
+    guide_coordinates from that start recovers b wherever no other root of the cubic has
+    barycentrics nearer b' (the rule it follows; 0.1 % of the points are so ambiguous).
+    The start it replaced, X's offset along vg(b') from p(b'), led Newton to another root
+    on about 10 % (thingi68254.stl's patch 25: a ray's points read a far sheet of the field
+    and the bracket missed the patch), which is checked too, so the test has power."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from sphere_patch import intersect as I
+    from test_corpus import corpus, quiet_load
+
+    m = quiet_load(corpus("thingi68254.stl"))
+    tr = m.tracer()
+    ps, F, A3 = tr.patchset, tr.Float, tr.Array3
+    rng = np.random.default_rng(1)
+    n = 50000
+    face = rng.choice(np.flatnonzero(m.valid), n)
+    b = rng.dirichlet([1.0, 1.0, 1.0], n) * 1.2 - 0.4 / 3
+    b[:, 2] = 1.0 - b[:, 0] - b[:, 1]
+    patch = ps.table.fetch(mi.UInt32(face.astype(np.uint32)))
+    P = [np.stack([c.numpy() for c in patch.p[k]], axis=1) for k in range(3)]
+    N = [np.stack([c.numpy() for c in patch.n[k]], axis=1) for k in range(3)]
+    size = np.linalg.norm(P[1] - P[0], axis=1) + np.linalg.norm(P[2] - P[0], axis=1)
+    s = rng.uniform(-0.15, 0.15, n) * size
+    x = sum(b[:, k, None] * (P[k] + s[:, None] * N[k]) for k in range(3))
+    given = np.clip(b[:, :2] + rng.normal(scale=0.03, size=(n, 2)), 0.0, 1.0)
+    given /= np.maximum(given.sum(axis=1, keepdims=True), 1.0)
+    X, B = A3(x.T), (F(given[:, 0]), F(given[:, 1]))
+
+    def dist(b1, b2):
+        return (b1 - given[:, 0]) ** 2 + (b2 - given[:, 1]) ** 2 + \
+            (b1 + b2 - given.sum(axis=1)) ** 2
+
+    b1, b2, _ = I.guide_coordinates(patch, X, I.guide_start(patch, X, B))
+    b1, b2 = b1.numpy(), b2.numpy()
+    wrong = np.abs(b1 - b[:, 0]) + np.abs(b2 - b[:, 1]) > 1e-6
+    assert (dist(b1, b2)[wrong] <= dist(b[:, 0], b[:, 1])[wrong]).all()
+    assert wrong.mean() < 0.005, wrong.mean()
+
+    b3 = 1.0 - given[:, 0] - given[:, 1]
+    g = sum(w[:, None] * N[k] for k, w in enumerate((given[:, 0], given[:, 1], b3)))
+    p = sum(w[:, None] * P[k] for k, w in enumerate((given[:, 0], given[:, 1], b3)))
+    offset = np.einsum("ij,ij->i", x - p, g) / np.einsum("ij,ij->i", g, g)
+    o1, o2, _ = I.guide_coordinates(patch, X, F(offset))
+    assert (np.abs(o1.numpy() - b[:, 0]) + np.abs(o2.numpy() - b[:, 1]) > 1e-6).mean() > 0.05
