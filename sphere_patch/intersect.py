@@ -314,12 +314,23 @@ def guide_residual(patch, x, s, b_ref=None):
     b1, b2, s = guide_coordinates(patch, x, s)
     if b_ref is not None:
         jump = ~(dr.abs(b1 - b_ref[0]) + dr.abs(b2 - b_ref[1]) <= GUIDE_JUMP)   # NaN too
-        again = guide_coordinates(patch, x, guide_start(patch, x, b_ref, jump), jump)
-        b1, b2, s = (dr.select(jump, a, b) for a, b in zip(again, (b1, b2, s)))
+        b1, b2, s = _restart(patch, x, b_ref, jump, b1, b2, s)
     r, branches = point_and_branches(patch, b1, b2)
     N = patch.n
     g = b1 * N[0] + b2 * N[1] + (1.0 - b1 - b2) * N[2]
     return dr.dot(x - r, g), b1, b2, s, branches
+
+
+@dr.syntax
+def _restart(patch, x, b_ref, jump, b1, b2, s):
+    """(b1, b2, s) found again from :func:`guide_start` at b_ref on lanes ``jump``. A loop
+    run once, not an ``if``: on the LLVM backend a symbolic ``if`` runs both sides for
+    every lane, while a loop skips a packet with no lane in it (most have none)."""
+    once = mi.Bool(jump)
+    while dr.hint(once, exclude=[b_ref, jump, patch, x]):
+        b1, b2, s = guide_coordinates(patch, x, guide_start(patch, x, b_ref, once), once)
+        once = mi.Bool(False)
+    return b1, b2, s
 
 
 def point_and_branches(patch, b1, b2):
