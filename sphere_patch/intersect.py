@@ -287,11 +287,18 @@ def guide_coordinates(patch, x, s, active=True):
         step = dr.select(slope != 0, value / dr.select(slope != 0, slope, 1.0), 0.0)
         s = s - dr.clip(step, -reach, reach)
         k += 1
-    q = [P[i] + s * N[i] - x for i in range(3)]
+    b1, b2, _ = _offset_bary(P, N, x, s)
+    return b1, b2, s
+
+
+def _offset_bary(P, N, x, s):
+    """x's barycentrics (b1, b2) in the offset triangle T(s), corners P_i + s N_i, and the
+    squared norm of that triangle's normal (0 where it is degenerate, and b then 0)."""
+    q = [P[0] + s * N[0] - x, P[1] + s * N[1] - x, P[2] + s * N[2] - x]
     nt = dr.cross(q[1] - q[0], q[2] - q[0])
     nn = dr.squared_norm(nt)
     inv = dr.select(nn > 0, dr.rcp(dr.select(nn > 0, nn, 1.0)), 0.0)
-    return dr.dot(dr.cross(q[1], q[2]), nt) * inv, dr.dot(dr.cross(q[2], q[0]), nt) * inv, s
+    return dr.dot(dr.cross(q[1], q[2]), nt) * inv, dr.dot(dr.cross(q[2], q[0]), nt) * inv, nn
 
 
 def guide_residual(patch, x, s, b_ref=None):
@@ -373,11 +380,7 @@ def guide_start(patch, x, b, active=True):
         s, valid = _piece_root(c, dr.select(j == 0, ends[0], dr.select(j == 1, ends[1], ends[2])),
                                dr.select(j == 0, ends[1], dr.select(j == 1, ends[2], ends[3])),
                                active)
-        q = [P[0] + s * N[0] - x, P[1] + s * N[1] - x, P[2] + s * N[2] - x]
-        nt = dr.cross(q[1] - q[0], q[2] - q[0])
-        nn = dr.squared_norm(nt)
-        inv = dr.select(nn > 0, dr.rcp(dr.select(nn > 0, nn, 1.0)), 0.0)
-        r1, r2 = dr.dot(dr.cross(q[1], q[2]), nt) * inv, dr.dot(dr.cross(q[2], q[0]), nt) * inv
+        r1, r2, nn = _offset_bary(P, N, x, s)
         dist = dr.square(r1 - b[0]) + dr.square(r2 - b[1]) + dr.square(r1 + r2 - b[0] - b[1])
         closer = valid & (nn > 0) & (dist < best)
         best, s_best = dr.select(closer, dist, best), dr.select(closer, s, s_best)
@@ -1119,14 +1122,12 @@ def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, act
         r = _solve(ps, candidate, ray, b, diameter, going & found, iterations, t_in)
         out = dr.select(going, r, out)
         its += dr.select(going, r.iterations, 0)
-        # a root on the extension inside the segment: the rest of the segment next, from
-        # past that root by a 32nd of a sample spacing (f is zero there up to rounding) ...
+        # a root on the extension inside the segment: the rest of the segment next ...
         past = going & found & ~r.hit & r.across & (r.t > t_lo) & (r.t < t_hi)
         # ... else, with no hit before res's root on the extension, the segment past it
         on = going & ~r.hit & ~past & rest
-        t_lo = dr.select(past, r.t + (t_hi - r.t) * (1.0 / (32 * BRACKET_SAMPLES)),
-                         dr.select(on, res.t + (t_far - res.t) * (1.0 / (32 * BRACKET_SAMPLES)),
-                                   t_lo))
+        t_lo = dr.select(past, _just_past(r.t, t_hi),
+                         dr.select(on, _just_past(res.t, t_far), t_lo))
         t_hi = dr.select(on, t_far, t_hi)
         include_end |= on
         rest &= ~on
@@ -1134,6 +1135,12 @@ def _bracketed(ps, candidate, patch, ray, res, t_in, far, to_bary, diameter, act
         rounds += 1
     out.iterations = its
     return out
+
+
+def _just_past(t_root, t_end):
+    """A start for the segment past a root at t_root towards t_end: past it by a 32nd of
+    a bracket sample spacing (f is zero at the root up to rounding)."""
+    return t_root + (t_end - t_root) * (1.0 / (32 * BRACKET_SAMPLES))
 
 
 def trace(scene, ps: PatchSet, o, d, tmin, tmax, active=True,
