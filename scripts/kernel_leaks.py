@@ -11,7 +11,9 @@ chunks of 250,000), kernel pinholes not aimed at an open rim, counted by
 
 With ``--list`` each kernel-only pinhole is printed: its global index (chunk start + index
 in the chunk), kind, |cos|, target face and barycentrics, what the kernel returned (patch,
-t) and what the exact trace did.
+t) and what the exact trace did, and for a kernel hit how far it lies off the exact hit
+*across* the ray, in float32 spacings of the hit's coordinates in the frame the kernel
+traces in (:func:`sphere_patch.probes.across_ray_ulps`).
 
     .venv/bin/python scripts/kernel_leaks.py [--rays N] [--list] mesh [mesh ...]
 """
@@ -30,28 +32,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from pinholes import CHUNK, corpus_files, shape_scene  # noqa: E402
 
 
-def _targets(m, rays, seed):
-    """Faces and barycentrics of pinhole_rays' targets, from the same random stream (its
-    first draws)."""
-    rng = np.random.default_rng(seed)
-    ok = np.flatnonzero(m.valid)
-    nv, ne = 3 * rays // 10, 3 * rays // 10
-    faces = rng.choice(ok, rays)
-    bary = rng.dirichlet([1.0, 1.0, 1.0], rays)
-    bary[:nv] = np.eye(3)[rng.integers(0, 3, nv)]
-    e = rng.integers(0, 3, ne)
-    t = rng.random(ne)
-    be = np.zeros((ne, 3))
-    be[np.arange(ne), e], be[np.arange(ne), (e + 1) % 3] = 1.0 - t, t
-    bary[nv:nv + ne] = be
-    return faces, bary
-
-
 def classify(path, rays, listing=False, seed=22):
     import sphere_patch as sp
     from sphere_patch.mesh import read_mesh_file
-    from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, _traced, kernel_pinholes,
-                                     pinhole_rays)
+    from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, _probe_targets, _traced,
+                                     across_ray_ulps, kernel_pinholes, pinhole_rays)
     from sphere_patch.query import scene_geometry
     from sphere_patch.records import INVALID
     from sphere_patch.topology import position_topology
@@ -63,6 +48,7 @@ def classify(path, rays, listing=False, seed=22):
         scene = shape_scene(path)
     m = scene.shapes()[0].patch_mesh
     ps = scene_geometry(scene, sp.plugins.shape_class()).ps
+    frame = ps.frame_origin
     D = m.prepared.bbox_diagonal
     counts = {}
     for a in range(0, rays, CHUNK):
@@ -80,16 +66,21 @@ def classify(path, rays, listing=False, seed=22):
             key = ("transversal" if s else "grazing", "shared" if sh else "kernel-only", k)
             counts[key] = counts.get(key, 0) + 1
         if listing and len(idx):
-            faces, bary = _targets(m, n, seed + a)
+            faces, bary = _probe_targets(np.random.default_rng(seed + a), m.valid, n)[:2]
             res = _traced(scene, ps, o32, d32)
             patch, t = res.patch.numpy(), res.t.numpy()
+            with np.errstate(invalid="ignore"):
+                across = across_ray_ulps(t, ex.t, np.nan_to_num(ex.point),
+                                         np.nan_to_num(ex.normal), d32, frame)
             for j, i in enumerate(idx):
                 if shared[j]:
                     continue
-                got = "miss" if patch[j] == INVALID else f"patch {patch[j]} t {t[j]:.6g}"
+                got = "miss" if patch[j] == INVALID else f"patch {patch[j]} t {t[j]:.7g}"
+                if patch[j] != INVALID:
+                    got += f" ({across[j]:+.2f} ulp across)"
                 print(f"  {a + i} {kind[j]} |cos| {cos[i]:.4f} face {faces[i]} b "
                       f"{np.array2string(bary[i], precision=4)}: kernel {got}; exact face "
-                      f"{ex.face[j]} t {ex.t[j]:.6g} (target {L[i]:.6g})")
+                      f"{ex.face[j]} t {ex.t[j]:.7g} (target {L[i]:.7g}, slack {PINHOLE_SLACK * D:.3g})")
     return counts
 
 

@@ -652,6 +652,19 @@ def _split_tear(patch, o, d, t_l, s_l, c_l, t_r, f_l, f_r, c_r, active):
     return u, fu, w, fw, sw, cw
 
 
+def ray_point(o, d, t):
+    """The ray's point o + t d, rounded once (a fused multiply-add), where Newton measures
+    the ray from (:func:`_solve`). Rounding t d first moves the point off the ray by up to
+    an ulp of |t d|, the distance from the origin, where one rounding moves it by half an
+    ulp of the point's own coordinates; a grazing ray turns that across-ray error into one
+    along it, over |cos| (README, *Grazing pinholes*: the float32 kernel against Mitsuba's
+    own sphere). The walk's Embree queries keep o + t d, whose two roundings :func:`_step`
+    allows for: fused there too, the walk's steps through drop.obj's tip fan (a hundred
+    needle prisms narrower than a step) changed, and one ray of 10^6 stepped over its
+    patch's prisms."""
+    return dr.fma(d, t, o)
+
+
 def _clamp(b1, b2, margin):
     b1 = dr.maximum(b1, -margin)
     b2 = dr.maximum(b2, -margin)
@@ -1047,7 +1060,7 @@ def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0, inli
     grazing ray turns that across-ray error into one along it over |cos| (float32, rays
     from 2 diagonals: roots on the right patch 1e-4 to 9e-4 of the diagonal beyond the
     target at |cos| 1e-4 to 4e-3, cuboid.obj and noisy_sphere.obj). The point itself
-    rounds at an ulp of coordinates near the mesh, moving the ray by that much.
+    rounds once (:func:`ray_point`), at half an ulp of coordinates near the mesh.
 
     Newton runs as a symbolic call (``dr.switch`` with one target, :func:`one_body`), or
     ``inline``: the walk inlines its first start, which every candidate makes, and calls
@@ -1062,8 +1075,8 @@ def _solve(ps, candidate, ray, b, diameter, active, iterations, t_base=0.0, inli
         def open_edge(edge, lanes):    # the candidate's edge has no patch across (the rim)
             return dr.gather(mi.UInt32, ps.neighbor, candidate * 3 + edge, lanes) == INVALID
 
-        res = newton_patch(patch, o + t_base * d, d, e1, e2, b1, b2, diameter, active,
-                           iterations, open_edge)
+        res = newton_patch(patch, ray_point(o, d, t_base), d, e1, e2, b1, b2, diameter,
+                           active, iterations, open_edge)
         res.t = res.t + t_base
         return _accept_near(ps, candidate, res, active)
 

@@ -72,6 +72,36 @@ def _traced(scene, ps, o32, d32):
     return res
 
 
+def across_ray_ulps(t, t_exact, p_exact, n_exact, d, frame=0.0):
+    """How far a float32 tracer's hit at ``t`` lies off the exact hit (``t_exact``, point
+    ``p_exact``, unit normal ``n_exact``) of the same ray (direction ``d``, t in its units)
+    *across* the ray: (t - t_exact) |cos|, in float32 spacings (ulps) of the exact hit's
+    largest coordinate in the frame whose origin is ``frame`` (where the tracer holds the
+    surface). That is the resolution at which float32 positions can place a crossing at
+    all; over |cos| it is the resolution along the ray (at |cos| 1e-3 one ulp across is
+    1000 along). Positive: beyond the exact hit. Arrays (n,) from (n,), (n, 3)."""
+    d = np.asarray(d, np.float64)
+    cos = np.abs(np.einsum("ij,ij->i", n_exact, d)) / np.linalg.norm(d, axis=1)
+    big = np.abs(np.asarray(p_exact, np.float64) - frame).max(axis=1)
+    return (t - t_exact) * cos / np.spacing(big.astype(np.float32)).astype(np.float64)
+
+
+def unit_sphere_first_hit(o, d):
+    """The exact first crossing at t > 0 of the rays (o, d) (float64; d need not be unit,
+    t is in its units) with the unit sphere at the origin: (t, inf where they miss; the
+    hit points). The quadratic in its stable form (no cancellation between its roots)."""
+    a = np.einsum("ij,ij->i", d, d)
+    b = np.einsum("ij,ij->i", o, d)
+    c = np.einsum("ij,ij->i", o, o) - 1.0
+    disc = b * b - a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        q = -(b + np.copysign(np.sqrt(disc), b))
+        t0, t1 = np.minimum(q / a, c / q), np.maximum(q / a, c / q)
+        t = np.where(t0 > 0, t0, t1)
+        t = np.where((disc >= 0) & (t > 0), t, np.inf)
+    return t, o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+
+
 #: A pinhole: a ray aimed at a point of the surface (or just inside a closed one) that misses,
 #: or hits beyond its target by more than this fraction of the bounding-box diagonal.
 PINHOLE_SLACK = 1e-4

@@ -379,20 +379,24 @@ def test_fixed_kernel_false_hits_stay_fixed(name, mitsuba_variant):
     assert not kernel_false_hits(scene, o[idx], d[idx]).any()
 
 
-#: Grazing rays (indices into ``pinhole_rays(m, 250_000, seed=22, closed=True)``, the first
-#: chunk of scripts/pinholes.py at 10^6 rays) that the float32 kernel reported 1e-4 to 9e-4
-#: of the diagonal beyond their target, at |cos| 9e-5 to 4e-3, on the right patch (or the
-#: neighbour at the vertex aimed at), while the exact float64 trace of the same float32 ray
-#: meets the surface within 4e-5 of the diagonal of it. Newton measured the residual
-#: r_s - o from the ray's origin, two diagonals off: it rounds at an ulp of that distance
-#: (here 5e-7 of 4.7 across the ray, 6 ulps of the mesh's coordinates), and at |cos| 3e-4
-#: that is 4e-4 of the diagonal along the ray. Newton now measures the ray from where it
-#: enters the candidate's prism (intersect._solve); these rays then land within 0.3 to
-#: 1.4 ulps of the mesh's coordinates across the ray of the exact root.
+#: Grazing rays (indices into ``pinhole_rays(m, 250_000, seed, closed)``, a chunk of
+#: scripts/pinholes.py at 10^6 rays; closed meshes: the first chunk) that the float32 kernel
+#: reported 1e-4 to 9e-4 of the diagonal beyond their target, at |cos| 9e-5 to 4e-3, on the
+#: right patch (or the neighbour at the vertex aimed at), while the exact float64 trace of
+#: the same float32 ray meets the surface within 4e-5 of the diagonal of it. Newton
+#: measured the residual r_s - o from the ray's origin, two diagonals off: it rounds at an
+#: ulp of that distance (here 5e-7 of 4.7 across the ray, 6 ulps of the mesh's coordinates),
+#: and at |cos| 3e-4 that is 4e-4 of the diagonal along the ray. Newton now measures the ray
+#: from where it enters the candidate's prism (intersect._solve); these rays then land
+#: within 0.3 to 1.4 ulps of the mesh's coordinates across the ray of the exact root.
+#: moebius.ply's (22n): the prism entry itself, o + t d, rounded t d first, at an ulp of
+#: the distance to the origin: the kernel's hit 2.45 ulps across from the exact one, 0.9
+#: after (intersect.ray_point, one rounding).
 GRAZING_FIXED = {
-    "cuboid.obj": [697, 10119, 14934, 16280, 29084, 30011, 35537, 54511, 54831, 54987, 69614,
-                   72151, 80340, 82283, 82352, 87732, 109554, 146192],
-    "noisy_sphere.obj": [12062, 136248, 154134, 177616, 195670],
+    "cuboid.obj": (22, True, [697, 10119, 14934, 16280, 29084, 30011, 35537, 54511, 54831,
+                              54987, 69614, 72151, 80340, 82283, 82352, 87732, 109554, 146192]),
+    "noisy_sphere.obj": (22, True, [12062, 136248, 154134, 177616, 195670]),
+    "moebius.ply": (250_022, False, [156969]),
 }
 
 
@@ -401,12 +405,13 @@ def test_fixed_grazing_depth_errors_stay_fixed(name, mitsuba_variant):
     """The rays of GRAZING_FIXED: the exact (float64) trace of each float32-rounded ray
     meets the surface within half the pinhole slack of the target (so the ray itself is no
     pinhole, whatever traces it: the test's premise), and the float32 kernel is no pinhole
-    on any of them (before the fix every one was, by 1.0 to 9 slacks)."""
+    on any of them (before the fixes every one was, by 1.0 to 9 slacks)."""
     from sphere_patch.probes import PINHOLE_SLACK, rounded_ray_pinholes
 
     scene, m = _scene(mitsuba_variant, name)
-    o, d, L, cos = pinhole_rays(m, 250_000, seed=22, closed=True)
-    idx = np.array(GRAZING_FIXED[name])
+    seed, closed, idx = GRAZING_FIXED[name]
+    o, d, L, cos = pinhole_rays(m, 250_000, seed=seed, closed=closed)
+    idx = np.array(idx)
     o, d, L, cos = o[idx], d[idx], L[idx], cos[idx]
     assert (cos < TRANSVERSAL_COS).all()
     L_half = L - 0.5 * PINHOLE_SLACK * m.prepared.bbox_diagonal

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 import sphere_patch as sp
 from sphere_patch.geometry import unit_face_normals
 from sphere_patch.topology import position_ids, position_interior_edges
-from sphere_patch.probes import kernel_slips, rays_at_surface
+from sphere_patch.probes import across_ray_ulps, kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path
 from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vertex_samples
@@ -406,6 +406,70 @@ def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_pat
     assert meets.sum() > 0.95 * len(o)
     assert np.count_nonzero(slip & (cos >= 0.05)) == 0
     assert np.all(cos[slip] < 0.01), np.sort(cos[slip])[-5:]
+
+
+def grazing_across_ulps(tmp_path, rays=100000):
+    """Of the grazing hits (|cos| < 0.05) on rays the exact trace meets, how far each lies
+    off that exact hit across the ray, in float32 ulps (probes.across_ray_ulps), for the
+    render kernel on a unit icosphere with exact normals (its smooth surface is the unit
+    sphere) and for Mitsuba's own analytic ``sphere``: the same float32 rays from two
+    diagonals, aimed at points of our surface (at their radial projection for Mitsuba's).
+    Returns (ours, Mitsuba's) absolute values."""
+    import mitsuba as mi
+    import trimesh
+
+    from sphere_patch.plugins import shape_class
+    from sphere_patch.probes import _traced, rounded_rays, unit_sphere_first_hit
+    from sphere_patch.query import scene_geometry
+    from sphere_patch.records import INVALID
+
+    mi.set_variant("llvm_ad_rgb")
+    sp.plugins.register()
+    v, f, n = icosphere(2)
+    path = str(tmp_path / "ico.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path)
+    ours = mi.load_dict({"type": "scene", "obj": {"type": "spherepatch", "filename": path,
+                                                  "bsdf": {"type": "diffuse"}}})
+    native = mi.load_dict({"type": "scene", "s": {"type": "sphere"}})
+    m = ours.shapes()[0].patch_mesh
+    o, d, L, _ = rays_at_surface(m, rays, seed=23)
+    radial = o + L[:, None] * d
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    out = []
+    for scene, aim in ((ours, d), (native, radial - o)):
+        o32, d32 = rounded_rays(o, aim)
+        o64, d64 = o32.astype(np.float64), d32.astype(np.float64)
+        if scene is ours:
+            res = _traced(ours, scene_geometry(ours, shape_class()).ps, o32, d32)
+            t, hit = res.t.numpy().astype(np.float64), (res.patch != INVALID).numpy()
+            ex = m.intersect(o64, d64)
+            meets, te, pe, ne = ex.mask, ex.t, ex.point, ex.normal
+        else:
+            pi = native.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o32.T), mi.Vector3f(d32.T)))
+            t, hit = pi.t.numpy().astype(np.float64), pi.is_valid().numpy()
+            te, pe = unit_sphere_first_hit(o64, d64)
+            meets = np.isfinite(te)
+            ne = pe / np.maximum(np.linalg.norm(pe, axis=1, keepdims=True), 1e-300)
+        k = hit & meets
+        cos = np.abs(np.einsum("ij,ij->i", ne[k], d64[k]))
+        across = across_ray_ulps(t[k], te[k], pe[k], ne[k], d64[k])
+        out.append(np.abs(across[cos < 0.05]))
+    return out
+
+
+def test_grazing_hits_of_the_render_kernel_are_as_precise_as_mitsubas_own_sphere(tmp_path):
+    """At grazing incidence an error across the ray becomes one along it over |cos|, so a
+    float32 tracer can place the crossing only to within its ulps across. The kernel's
+    grazing hits (grazing_across_ulps) lie within twice Mitsuba's own sphere's distance
+    from the exact hit, at the median and at the 99th percentile. Computing the ray's
+    point as o + t d with t d rounded first (intersect.ray_point) made them 3 to 5 times
+    Mitsuba's (README, *Grazing pinholes*): Newton measures the ray from its prism entry,
+    and that point was off the ray by an ulp of its distance to the origin."""
+    ours, mitsuba = grazing_across_ulps(tmp_path)
+    assert len(ours) > 3000 and len(mitsuba) > 3000       # 5 % of the rays graze
+    for q in (0.5, 0.99):
+        assert np.quantile(ours, q) <= 2.0 * np.quantile(mitsuba, q), (
+            q, np.quantile(ours, q), np.quantile(mitsuba, q))
 
 
 @pytest.mark.parametrize("bad, match", [("zero", "zero-length normals"),
