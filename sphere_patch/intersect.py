@@ -50,6 +50,11 @@ STALL_RATIO = 0.9
 #: Newton has converged once its step (barycentric units) is below CONVERGED * sqrt(eps):
 #: the next one would be below eps (quadratic convergence).
 CONVERGED = 3.0
+#: A converged point farther than this many float32 spacings of the coordinates off the ray
+#: gets one more Newton step (:func:`_polish`).
+POLISH_ULPS = 4.0
+#: ... where the ray grazes the surface: |cos| below this between ray and surface normal.
+POLISH_COS = 0.05
 #: Largest barycentric step of one Newton iteration.
 TRUST_STEP = 0.25
 #: A converged point is accepted up to this far outside its patch (barycentric units): the
@@ -665,6 +670,67 @@ def ray_point(o, d, t):
     return dr.fma(d, t, o)
 
 
+def _newton_step(v, t1, t2, e1, e2):
+    """Newton's step for r_s(b) = o + t d from the surface point's offset v = r_s - o and
+    its tangents (t1, t2): the residual (g1, g2) across the ray (along e1, e2), the step
+    (s1, s2) = J^-1 g in barycentrics (zero where J, the tangents seen across the ray, is
+    singular) and det J."""
+    g1, g2 = dr.dot(v, e1), dr.dot(v, e2)
+    j11, j12 = dr.dot(t1, e1), dr.dot(t2, e1)
+    j21, j22 = dr.dot(t1, e2), dr.dot(t2, e2)
+    det = j11 * j22 - j12 * j21
+    inv = dr.select(det != 0, dr.rcp(det), 0.0)
+    return g1, g2, (j22 * g1 - j12 * g2) * inv, (j11 * g2 - j21 * g1) * inv, det
+
+
+def _polish(patch, o, d, e1, e2, b1, b2, r, t1, t2, scale, active):
+    """One more Newton step, kept where it brings the surface point nearer the ray, on lanes
+    ``active`` where the ray grazes the surface (|cos| below POLISH_COS against the normal
+    at r, from its tangents t1, t2 at b) and the point lies off the ray by more than
+    POLISH_ULPS float32 spacings of the coordinates (``scale``); returns (b1, b2, r, t1, t2).
+
+    Newton stops once its step is below ``converged`` and its iterate lies on the ray within
+    the acceptance distance, which reaches 16 eps of the coordinates and more: where the ray
+    grazes, J is near singular, the last step's remainder is large, and the distance left
+    across the ray, over |cos|, is one along it (thingi68254.stl: 18 ulps off the ray at
+    |cos| 1e-3, the hit 0.013 beyond the exact one; README, robustness (23)).
+    Only grazing rays, since the error along the ray is the one across it over |cos|: at
+    steeper incidence a few ulps across stay far below any slack, and a third of all hits
+    lie more than 4 ulps off (polishing them all cost hot renders several percent). A loop
+    run once, so a packet with no such lane skips it (the LLVM backend runs both sides of an
+    ``if`` for every lane). In float64 (the NumPy API) a point that far off
+    is far below the slacks, and nothing is polished."""
+    eps = dr.epsilon(type(b1))
+    if eps < 1e-10:
+        return b1, b2, r, t1, t2
+    n = dr.cross(t1, t2)
+    grazing = dr.abs(dr.dot(n, d)) < POLISH_COS * dr.norm(n)
+    off = active & grazing & (_off_ray(r - o, d) > POLISH_ULPS * 2.0 * eps * scale)
+    return _polish_once(patch, o, d, e1, e2, b1, b2, r, t1, t2, off)
+
+
+def _off_ray(v, d):
+    """How far the offset v from the ray's origin lies off the ray (d unit)."""
+    return dr.norm(v - dr.dot(v, d) * d)
+
+
+@dr.syntax
+def _polish_once(patch, o, d, e1, e2, b1, b2, r, t1, t2, once):
+    """:func:`_polish`'s step on lanes ``once``."""
+    v = r - o
+    off = _off_ray(v, d)
+    while dr.hint(once, exclude=[d, e1, e2, o, off, patch, v]):
+        _, _, s1, s2, _ = _newton_step(v, t1, t2, e1, e2)
+        n1, n2 = _clamp(b1 - s1, b2 - s2, CLAMP_MARGIN)
+        rn, tn1, tn2 = patch.jet(n1, n2)
+        vn = rn - o
+        better = once & (_off_ray(vn, d) < off)
+        b1, b2 = dr.select(better, n1, b1), dr.select(better, n2, b2)
+        r, t1, t2 = dr.select(better, rn, r), dr.select(better, tn1, t1), dr.select(better, tn2, t2)
+        once = mi.Bool(False)
+    return b1, b2, r, t1, t2
+
+
 def _clamp(b1, b2, margin):
     b1 = dr.maximum(b1, -margin)
     b2 = dr.maximum(b2, -margin)
@@ -708,14 +774,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     # or Dr.Jit records the body a second time without them; tests/test_recording.py)
     while dr.hint(~done & (it < iterations), exclude=[o, e1, e2, patch, converged, iterations]):
         r, t1, t2 = patch.jet(b1, b2)
-        v = r - o
-        g1, g2 = dr.dot(v, e1), dr.dot(v, e2)
-        j11, j12 = dr.dot(t1, e1), dr.dot(t2, e1)
-        j21, j22 = dr.dot(t1, e2), dr.dot(t2, e2)
-        det = j11 * j22 - j12 * j21
-        inv = dr.select(det != 0, dr.rcp(det), 0.0)
-        s1 = (j22 * g1 - j12 * g2) * inv
-        s2 = (j11 * g2 - j21 * g1) * inv
+        g1, g2, s1, s2, det = _newton_step(r - o, t1, t2, e1, e2)
         size = dr.maximum(dr.abs(s1), dr.abs(s2))
         # Newton converges at least linearly near a root (quadratically unless the ray grazes);
         # a residual that stops shrinking means there is no root here: give up early.
@@ -761,9 +820,11 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
     r = r + t1 * db1 + t2 * db2
     if active & ~gave_up:
         r, t1, t2 = patch.jet(b1, b2)
+    scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
+    b1, b2, r, t1, t2 = _polish(patch, o, d, e1, e2, b1, b2, r, t1, t2, scale,
+                                active & ~gave_up)
     v = r - o
     t = dr.dot(v, d)
-    scale = dr.maximum(dr.max(dr.abs(r)), dr.max(dr.abs(o)))
     converged = active & ~gave_up & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
     b3 = 1.0 - b1 - b2
     b_min = dr.minimum(dr.minimum(b1, b2), b3)

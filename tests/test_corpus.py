@@ -391,12 +391,16 @@ def test_fixed_kernel_false_hits_stay_fixed(name, mitsuba_variant):
 #: within 0.3 to 1.4 ulps of the mesh's coordinates across the ray of the exact root.
 #: moebius.ply's (22n): the prism entry itself, o + t d, rounded t d first, at an ulp of
 #: the distance to the origin: the kernel's hit 2.45 ulps across from the exact one, 0.9
-#: after (intersect.ray_point, one rounding).
+#: after (intersect.ray_point, one rounding). thingi68254.stl's: Newton stopped with its
+#: point 18 ulps off the ray (within the acceptance distance) at |cos| 1e-3, the hit 0.013
+#: beyond the exact one; one more step where a grazing point lies that far off
+#: (intersect._polish) brings it to 2.5 ulps off, 1.0 across from the exact hit.
 GRAZING_FIXED = {
     "cuboid.obj": (22, True, [697, 10119, 14934, 16280, 29084, 30011, 35537, 54511, 54831,
                               54987, 69614, 72151, 80340, 82283, 82352, 87732, 109554, 146192]),
     "noisy_sphere.obj": (22, True, [12062, 136248, 154134, 177616, 195670]),
     "moebius.ply": (250_022, False, [156969]),
+    "thingi68254.stl": (500_022, False, [157304]),
 }
 
 
