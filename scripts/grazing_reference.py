@@ -25,6 +25,8 @@ tracer can place a crossing at all. At |cos| 1e-3 one ulp across is 1000 ulps al
 ray; at a unit sphere seen from 7 units, 1e-4 of the diagonal is 2.9 ulps across at
 |cos| 1e-3 and 0.29 at 1e-4.
 
+The s column: seconds of each float32 trace together with its exact (float64) twin.
+
     .venv/bin/python scripts/grazing_reference.py [--rays N] [--subdivisions S]
     (output: docs/bench/grazing_reference.txt, with the command at the top)
 """
@@ -109,43 +111,27 @@ def main(argv=None):
 
     mi.set_variant("llvm_ad_rgb")
     import sphere_patch as sp
-    from sphere_patch.plugins import shape_class
-    from sphere_patch.probes import _traced, rounded_rays, unit_sphere_first_hit
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
+    from sphere_patch.probes import float32_and_exact_hits, rounded_rays
 
     sp.plugins.register()
     native = mi.load_dict({"type": "scene", "s": {"type": "sphere", "radius": 1.0}})
     with tempfile.TemporaryDirectory() as tmp:
         ours, faces = icosphere_scene(args.subdivisions, tmp)
     m = ours.shapes()[0].patch_mesh
-    ps = scene_geometry(ours, shape_class()).ps
     slack = 1e-4 * DIAGONAL
     total = {}
-    seconds = {"mitsuba": 0.0, "kernel": 0.0, "api": 0.0}
+    seconds = {"mitsuba": 0.0, "kernel": 0.0, "api": 0.0}   # (a float32 trace with its exact twin)
     api = np.zeros(2, np.int64)
     grazing = 0
     for a in range(0, args.rays, CHUNK):
         n = min(CHUNK, args.rays - a)
         o, on_ours, on_sphere = sphere_rays(m, n, 22 + a)
-        for key, (d, L, cos) in (("mitsuba", on_sphere), ("kernel", on_ours)):
+        for key, scene, (d, L, cos) in (("mitsuba", native, on_sphere), ("kernel", ours, on_ours)):
             o32, d32 = rounded_rays(o, d)
             t0 = time.perf_counter()
-            if key == "mitsuba":
-                pi = native.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o32.T),
-                                                               mi.Vector3f(d32.T)))
-                t, hit = pi.t.numpy().astype(np.float64), pi.is_valid().numpy()
-            else:
-                res = _traced(ours, ps, o32, d32)
-                t, hit = res.t.numpy().astype(np.float64), (res.patch != INVALID).numpy()
+            # (the exact answer: for Mitsuba's sphere the quadratic, for ours the NumPy API)
+            t, hit, te, pe, ne = float32_and_exact_hits(scene, o32, d32)
             seconds[key] += time.perf_counter() - t0
-            if key == "mitsuba":      # the exact answer: the quadratic, or our float64 API
-                te, pe = unit_sphere_first_hit(o32.astype(np.float64), d32.astype(np.float64))
-                ne = pe / np.maximum(np.linalg.norm(pe, axis=1, keepdims=True), 1e-300)
-            else:
-                ex = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
-                te, pe, ne = (np.where(ex.mask, ex.t, np.inf), np.nan_to_num(ex.point),
-                              np.nan_to_num(ex.normal))
             for k, v in counts(t, hit, te, pe, ne, d32, L, cos, slack).items():
                 total.setdefault(key, {}).setdefault(k, []).append(v)
         d, L, cos = on_ours

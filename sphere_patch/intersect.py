@@ -705,8 +705,10 @@ def _polish(patch, o, d, e1, e2, b1, b2, r, t1, t2, scale, active):
         return b1, b2, r, t1, t2
     n = dr.cross(t1, t2)
     grazing = dr.abs(dr.dot(n, d)) < POLISH_COS * dr.norm(n)
-    off = active & grazing & (_off_ray(r - o, d) > POLISH_ULPS * 2.0 * eps * scale)
-    return _polish_once(patch, o, d, e1, e2, b1, b2, r, t1, t2, off)
+    v = r - o
+    off = _off_ray(v, d)
+    lanes = active & grazing & (off > POLISH_ULPS * 2.0 * eps * scale)
+    return _polish_once(patch, o, d, e1, e2, b1, b2, r, t1, t2, v, off, lanes)
 
 
 def _off_ray(v, d):
@@ -715,10 +717,9 @@ def _off_ray(v, d):
 
 
 @dr.syntax
-def _polish_once(patch, o, d, e1, e2, b1, b2, r, t1, t2, once):
-    """:func:`_polish`'s step on lanes ``once``."""
-    v = r - o
-    off = _off_ray(v, d)
+def _polish_once(patch, o, d, e1, e2, b1, b2, r, t1, t2, v, off, once):
+    """:func:`_polish`'s step on lanes ``once``, from r's offset v from o and its distance
+    ``off`` from the ray."""
     while dr.hint(once, exclude=[d, e1, e2, o, off, patch, v]):
         _, _, s1, s2, _ = _newton_step(v, t1, t2, e1, e2)
         n1, n2 = _clamp(b1 - s1, b2 - s2, CLAMP_MARGIN)
@@ -825,7 +826,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
                                 active & ~gave_up)
     v = r - o
     t = dr.dot(v, d)
-    converged = active & ~gave_up & (dr.norm(v - t * d) <= tol + 16.0 * eps * scale)
+    converged = active & ~gave_up & (_off_ray(v, d) <= tol + 16.0 * eps * scale)
     b3 = 1.0 - b1 - b2
     b_min = dr.minimum(dr.minimum(b1, b2), b3)
     # The root is known to within the distance accepted above, delta, across the ray; through
@@ -887,7 +888,7 @@ def newton_patch(patch, o, d, e1, e2, b1, b2, diameter, active,
         rc, tc1, tc2 = patch.jet(e1b, e2b)
         vc = rc - o
         tc = dr.dot(vc, d)
-        onto = beyond & (dr.norm(vc - tc * d) <= delta)
+        onto = beyond & (_off_ray(vc, d) <= delta)
         r = dr.select(onto, rc, r)
         t1 = dr.select(onto, tc1, t1)
         t2 = dr.select(onto, tc2, t2)

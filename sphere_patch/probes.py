@@ -102,6 +102,32 @@ def unit_sphere_first_hit(o, d):
     return t, o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
 
 
+def float32_and_exact_hits(scene, o32, d32):
+    """The first hits of float32 rays (o32, d32) (n, 3) in ``scene`` and the exact (float64)
+    first hits of the same rays: (t, hit, t_exact (inf for none), its point, its unit
+    normal), t in units of d32. ``scene`` holds one ``spherepatch`` shape (traced by the
+    render kernel, the exact trace its NumPy API) or one Mitsuba ``sphere`` of radius 1 at
+    the origin (Mitsuba's own trace, the exact one the quadratic,
+    :func:`unit_sphere_first_hit`)."""
+    import mitsuba as mi
+
+    from .plugins import shape_class
+    from .query import scene_geometry
+    from .records import INVALID
+
+    o64, d64 = o32.astype(np.float64), d32.astype(np.float64)
+    if isinstance(scene.shapes()[0], shape_class()):
+        res = _traced(scene, scene_geometry(scene, shape_class()).ps, o32, d32)
+        ex = scene.shapes()[0].patch_mesh.intersect(o64, d64)
+        return (res.t.numpy().astype(np.float64), (res.patch != INVALID).numpy(),
+                np.where(ex.mask, ex.t, np.inf), np.nan_to_num(ex.point),
+                np.nan_to_num(ex.normal))
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o32.T), mi.Vector3f(d32.T)))
+    te, pe = unit_sphere_first_hit(o64, d64)
+    ne = pe / np.maximum(np.linalg.norm(pe, axis=1, keepdims=True), 1e-300)
+    return pi.t.numpy().astype(np.float64), pi.is_valid().numpy(), te, pe, ne
+
+
 #: A pinhole: a ray aimed at a point of the surface (or just inside a closed one) that misses,
 #: or hits beyond its target by more than this fraction of the bounding-box diagonal.
 PINHOLE_SLACK = 1e-4

@@ -418,10 +418,7 @@ def grazing_across_ulps(tmp_path, rays=100000):
     import mitsuba as mi
     import trimesh
 
-    from sphere_patch.plugins import shape_class
-    from sphere_patch.probes import _traced, rounded_rays, unit_sphere_first_hit
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
+    from sphere_patch.probes import float32_and_exact_hits, rounded_rays
 
     mi.set_variant("llvm_ad_rgb")
     sp.plugins.register()
@@ -431,29 +428,17 @@ def grazing_across_ulps(tmp_path, rays=100000):
     ours = mi.load_dict({"type": "scene", "obj": {"type": "spherepatch", "filename": path,
                                                   "bsdf": {"type": "diffuse"}}})
     native = mi.load_dict({"type": "scene", "s": {"type": "sphere"}})
-    m = ours.shapes()[0].patch_mesh
-    o, d, L, _ = rays_at_surface(m, rays, seed=23)
+    o, d, L, _ = rays_at_surface(ours.shapes()[0].patch_mesh, rays, seed=23)
     radial = o + L[:, None] * d
     radial /= np.linalg.norm(radial, axis=1, keepdims=True)
     out = []
     for scene, aim in ((ours, d), (native, radial - o)):
         o32, d32 = rounded_rays(o, aim)
-        o64, d64 = o32.astype(np.float64), d32.astype(np.float64)
-        if scene is ours:
-            res = _traced(ours, scene_geometry(ours, shape_class()).ps, o32, d32)
-            t, hit = res.t.numpy().astype(np.float64), (res.patch != INVALID).numpy()
-            ex = m.intersect(o64, d64)
-            meets, te, pe, ne = ex.mask, ex.t, ex.point, ex.normal
-        else:
-            pi = native.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(o32.T), mi.Vector3f(d32.T)))
-            t, hit = pi.t.numpy().astype(np.float64), pi.is_valid().numpy()
-            te, pe = unit_sphere_first_hit(o64, d64)
-            meets = np.isfinite(te)
-            ne = pe / np.maximum(np.linalg.norm(pe, axis=1, keepdims=True), 1e-300)
-        k = hit & meets
-        cos = np.abs(np.einsum("ij,ij->i", ne[k], d64[k]))
-        across = across_ray_ulps(t[k], te[k], pe[k], ne[k], d64[k])
-        out.append(np.abs(across[cos < 0.05]))
+        t, hit, te, pe, ne = float32_and_exact_hits(scene, o32, d32)
+        k = hit & np.isfinite(te)
+        d64 = d32.astype(np.float64)[k]
+        cos = np.abs(np.einsum("ij,ij->i", ne[k], d64))
+        out.append(np.abs(across_ray_ulps(t[k], te[k], pe[k], ne[k], d64)[cos < 0.05]))
     return out
 
 
