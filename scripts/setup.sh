@@ -17,6 +17,8 @@ apt_install() {  # apt_install PKG...: install as root (or via sudo), updating l
 
 # A libLLVM >= 16 for Dr.Jit (apt, as root); see setup_llvm.sh.
 bash "$root/scripts/setup_llvm.sh"
+# A C++ compiler for the native exact-mode shape (apt, as root); see setup_compiler.sh.
+bash "$root/scripts/setup_compiler.sh"
 
 if [ ! -x .venv/bin/python ]; then
   echo "==> creating .venv"
@@ -37,3 +39,10 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ] || ! .venv/bin/python -
   .venv/bin/python -m pip install -q -e ".[test]"
   echo "$want" > "$stamp"
 fi
+
+# The native exact-mode shape, compiled against the installed Mitsuba and Dr.Jit wheels;
+# rebuilt only when its sources or the wheels changed (sphere_patch/native), or when
+# SPHERE_PATCH_REBUILD_NATIVE=1 asks for it (CI does, to exercise the build).
+native_args=()
+if [ "${SPHERE_PATCH_REBUILD_NATIVE:-0}" = 1 ]; then native_args+=(--force); fi
+.venv/bin/python -m sphere_patch.native "${native_args[@]}"

@@ -22,8 +22,9 @@ def register(variant=None):
     from .shape import make_classes, make_scalar_refusal
 
     if variant.startswith("scalar"):
-        # both plugins, so that whichever a scene names first says what to do
-        mi.register_shape("spherepatch", make_scalar_refusal(mi, "spherepatch"))
+        # the native exact shape, else (and for the integrators) what to do instead
+        mi.register_shape("spherepatch", shape_factory(mi, None,
+                                                       make_scalar_refusal(mi, "spherepatch")))
         for name in ("spherepatch_path", "spherepatch_volpath", "spherepatch_aov"):
             mi.register_integrator(name, make_scalar_refusal(mi, name))
         _REGISTERED[variant] = None
@@ -37,7 +38,7 @@ def register(variant=None):
     integrator_cls = make_integrator_class(shape_cls)
     volpath_cls = make_volpath_class(integrator_cls)
     aov_cls = make_aov_class()
-    mi.register_shape("spherepatch", lambda props: shape_cls(props))
+    mi.register_shape("spherepatch", shape_factory(mi, shape_cls))
     mi.register_integrator("spherepatch_path", lambda props: integrator_cls(checked(props)))
     mi.register_integrator("spherepatch_volpath",
                            lambda props: volpath_cls(checked(props, "spherepatch_volpath")))
@@ -46,6 +47,31 @@ def register(variant=None):
                                                          AOV_PROPERTIES)))
     _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls, aov_cls)
     return _REGISTERED[variant]
+
+
+def shape_factory(mi, shape_cls, refuse=None):
+    """The ``spherepatch`` plugin's constructor: the native shape where it serves
+    (:mod:`sphere_patch.native.shape`), else the Dr.Jit route's ``shape_cls`` (or ``refuse``,
+    which raises, in a scalar variant)."""
+    from .native.shape import fallback_reason, native_exact_shape
+    from .shape import shape_props
+
+    def make(props):
+        opts = shape_props(mi, props)
+        shape = native_exact_shape(mi, props, opts)
+        if shape is not None:
+            return shape
+        if shape_cls is None:
+            if opts.mode == "exact":
+                from .shape import SceneError
+
+                raise SceneError(f"{opts.where}: {fallback_reason(opts, variant=mi.variant())}"
+                                 f", and the variant {mi.variant()!r} is scalar: call "
+                                 "mi.set_variant('llvm_ad_rgb') before loading the scene")
+            refuse(props)
+        return shape_cls(props, opts)
+
+    return make
 
 
 #: The integrators' typed properties (the constructor reads them; see properties.check)

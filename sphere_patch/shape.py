@@ -332,6 +332,87 @@ def tessellated_arrays(patch_mesh, max_error, max_error_rel, where):
             faces.astype(np.uint32), info)
 
 
+@dataclasses.dataclass
+class ShapeProps:
+    """A ``spherepatch`` shape's properties, read and checked (:func:`shape_props`)."""
+
+    where: str            # "spherepatch 'id'", for messages
+    filename: str         # resolved
+    mode: str             # "exact" or "tessellated"
+    error: tuple | None   # (max_error, max_error_rel) in tessellated mode
+    bsdf: object
+    emitter: object
+    media: dict           # "interior" / "exterior" -> mi.Medium
+    method: str
+    flip_normals: bool
+    prepare: dict         # normals, crease_angle, sharp_boundaries (mesh.prepare)
+    to_world: np.ndarray  # (4, 4)
+    shading: str          # "true" or "vertex"
+
+
+def shape_props(mi, props) -> ShapeProps:
+    """Read and check the properties of a ``spherepatch`` shape (the table in the module
+    docstring); child objects are marked queried, anything else is left for Mitsuba to
+    report as unreferenced."""
+    where = f"spherepatch{' ' + repr(props.id()) if props.id() else ''}"
+    get = functools.partial(properties.get, props, where=where)
+    filename = get("filename", "string", "")
+    if not filename:
+        raise SceneError(f"{where}: the 'filename' property is required")
+    if not os.path.isabs(filename):
+        filename = str(mi.file_resolver().resolve(filename))
+    normals = get("normals", "string", "file")
+    if normals not in ("file", "gouraud"):
+        raise SceneError(f"{where}: normals must be 'file' or 'gouraud', got {normals!r}")
+    method = get("method", "string", "paper")
+    from .surface import CONSTRUCTIONS
+    if method not in CONSTRUCTIONS:
+        raise SceneError(f"{where}: unknown method {method!r}; choose from "
+                         f"{sorted(CONSTRUCTIONS)}")
+    crease_angle = get("crease_angle", "float", None)
+    if crease_angle is not None and not 0.0 <= crease_angle <= 180.0:
+        raise SceneError(f"{where}: crease_angle must be a number of degrees in "
+                         f"[0, 180], got {crease_angle!r}")
+    mode, error = tessellation_options(props, where)
+    bsdf = emitter = None
+    media = {}
+    for name, obj in props.objects():
+        if isinstance(obj, mi.Medium):
+            if name not in ("interior", "exterior"):
+                raise SceneError(f"{where}: a medium must be named 'interior' or "
+                                 f"'exterior', got {name!r}")
+            media[name] = obj
+        elif isinstance(obj, mi.Emitter):
+            emitter = obj
+        elif isinstance(obj, mi.BSDF):
+            bsdf = obj
+        elif isinstance(obj, mi.Sensor):
+            # Mitsuba would give it to the scene, sampling rays from the shape's
+            # (here: the stand-in's flat) surface; ours is never handed over
+            raise SceneError(f"{where}: a sensor nested in a spherepatch shape "
+                             f"({name!r}) is not supported; nest it in a mesh, "
+                             "rectangle or sphere of the same placement")
+        else:
+            continue   # left unqueried: Mitsuba reports it as unreferenced
+        props.mark_queried(name)
+    if bsdf is None:
+        # as every Mitsuba shape: a diffuse BSDF of reflectance 0.5, or 0 (black)
+        # on an emitter (src/render/shape.cpp)
+        bsdf = mi.load_dict({"type": "diffuse", "reflectance": 0.0}
+                            if emitter is not None
+                            else {"type": "diffuse"})
+    shading = get("shading", "string", "true")
+    if shading not in ("true", "vertex"):
+        raise SceneError(f"{where}: shading must be 'true' (the smooth surface's own normal) "
+                         f"or 'vertex' (the corner normals blended), got {shading!r}")
+    return ShapeProps(
+        where=where, filename=filename, mode=mode, error=error, bsdf=bsdf, emitter=emitter,
+        media=media, method=method, flip_normals=get("flip_normals", "boolean", False),
+        prepare=dict(normals=normals, crease_angle=crease_angle,
+                     sharp_boundaries=get("sharp_boundaries", "boolean", False)),
+        to_world=_transform_matrix(get("to_world", "transform", None)), shading=shading)
+
+
 def make_classes(mi):
     """The shape class for the current Mitsuba variant (Python subclasses bind to one
     variant's base classes)."""
@@ -342,64 +423,19 @@ def make_classes(mi):
     class SpherePatchShape(mi.Mesh):
         """See the module docstring."""
 
-        def __init__(self, props):
-            where = f"spherepatch{' ' + repr(props.id()) if props.id() else ''}"
-            get = functools.partial(properties.get, props, where=where)
-            filename = get("filename", "string", "")
-            if not filename:
-                raise SceneError(f"{where}: the 'filename' property is required")
-            if not os.path.isabs(filename):
-                filename = str(mi.file_resolver().resolve(filename))
-            normals = get("normals", "string", "file")
-            if normals not in ("file", "gouraud"):
-                raise SceneError(f"{where}: normals must be 'file' or 'gouraud', got {normals!r}")
-            method = get("method", "string", "paper")
-            from .surface import CONSTRUCTIONS
-            if method not in CONSTRUCTIONS:
-                raise SceneError(f"{where}: unknown method {method!r}; choose from "
-                                 f"{sorted(CONSTRUCTIONS)}")
-            crease_angle = get("crease_angle", "float", None)
-            if crease_angle is not None and not 0.0 <= crease_angle <= 180.0:
-                raise SceneError(f"{where}: crease_angle must be a number of degrees in "
-                                 f"[0, 180], got {crease_angle!r}")
-            self.mode, error = tessellation_options(props, where)
-            bsdf = emitter = None
-            media = {}
-            for name, obj in props.objects():
-                if isinstance(obj, mi.Medium):
-                    if name not in ("interior", "exterior"):
-                        raise SceneError(f"{where}: a medium must be named 'interior' or "
-                                         f"'exterior', got {name!r}")
-                    media[name] = obj
-                elif isinstance(obj, mi.Emitter):
-                    emitter = obj
-                elif isinstance(obj, mi.BSDF):
-                    bsdf = obj
-                elif isinstance(obj, mi.Sensor):
-                    # Mitsuba would give it to the scene, sampling rays from the shape's
-                    # (here: the stand-in's flat) surface; ours is never handed over
-                    raise SceneError(f"{where}: a sensor nested in a spherepatch shape "
-                                     f"({name!r}) is not supported; nest it in a mesh, "
-                                     "rectangle or sphere of the same placement")
-                else:
-                    continue   # left unqueried: Mitsuba reports it as unreferenced
-                props.mark_queried(name)
-            if bsdf is None:
-                # as every Mitsuba shape: a diffuse BSDF of reflectance 0.5, or 0 (black)
-                # on an emitter (src/render/shape.cpp)
-                bsdf = mi.load_dict({"type": "diffuse", "reflectance": 0.0}
-                                    if emitter is not None
-                                    else {"type": "diffuse"})
-            self.user_bsdf = bsdf
+        def __init__(self, props, opts=None):
+            opts = opts or shape_props(mi, props)
+            where, filename, self.mode, error = opts.where, opts.filename, opts.mode, opts.error
+            emitter, media = opts.emitter, opts.media
+            self.user_bsdf = opts.bsdf
             self.filename = filename
             self.where = where
             # What a rebuild needs (parameters_changed): the file's arrays as read, before
             # welding, in the file's space (the control mesh mi.traverse exposes), and how
             # they were prepared and placed.
-            self._prepare = dict(normals=normals, crease_angle=crease_angle,
-                                 sharp_boundaries=get("sharp_boundaries", "boolean", False))
-            self._flip = get("flip_normals", "boolean", False)
-            self._method = method
+            self._prepare = opts.prepare
+            self._flip = opts.flip_normals
+            self._method = opts.method
             v, f, n, uv = _mesh.read_mesh_file(filename)
             # the control mesh in float64 as read (traverse shows it in float32): a rebuild
             # takes from the parameters only what was changed, so that a change of to_world
@@ -412,8 +448,7 @@ def make_classes(mi):
                 "vertex_positions": mi.Float(np.asarray(v, np.float32).ravel()),
                 "vertex_normals": mi.Float(np.asarray(n, np.float32).ravel()
                                            if n is not None else np.zeros(0, np.float32)),
-                "to_world": mi.Transform4f(_transform_matrix(get("to_world", "transform",
-                                                                  None)).tolist()),
+                "to_world": mi.Transform4f(opts.to_world.tolist()),
                 "faces": mi.UInt32(np.asarray(f, np.uint32).ravel())})
             #: bumped whenever the smooth surface is rebuilt, so that the integrator's cache
             #: of the scene's patches (keyed on it) is rebuilt too

@@ -1,0 +1,77 @@
+"""The ``spherepatch`` shape in exact mode on the CPU variants: the mesh prepared in Python
+(normals, repairs, the bounding prisms), the surface traced by the native plugin.
+
+:func:`native_exact_shape` is what the ``spherepatch`` plugin returns there: a
+``spherepatch_native`` shape (``src/shape.h``), an ordinary Mitsuba shape that Embree traces
+inside Mitsuba's own traversal, so every integrator, instancing and scene optimisation treat
+it as they treat Mitsuba's own shapes. Where the native shape cannot yet serve a shape it
+returns None and says why in :func:`fallback_reason`; the plugin then builds the shape of
+the Dr.Jit route (:mod:`sphere_patch.shape`), which only ``spherepatch_*`` integrators trace.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import available, load
+from .records import patch_rows, prism_rows
+
+
+def fallback_reason(opts, patch_mesh=None, variant=None):
+    """Why the shape with properties ``opts`` (and, once prepared, ``patch_mesh``) is not a
+    native shape in ``variant``, or None where it is."""
+    if not available(variant):
+        return f"the variant {variant!r} has no native shape (CUDA variants: OptiX cannot trace it)"
+    if opts.mode != "exact":
+        return "tessellated mode is an ordinary mesh"
+    if opts.method != "paper":
+        return f"method={opts.method!r} is traced by the Dr.Jit kernel only"
+    if opts.emitter is not None:
+        return "an area emitter on the exact surface is sampled by the spherepatch_* integrators"
+    if patch_mesh is not None and patch_mesh.sharp is not None:
+        return "sharp edges (crease_angle, sharp_boundaries) are traced by the Dr.Jit kernel only"
+    return None
+
+
+def native_exact_shape(mi, props, opts):
+    """The ``spherepatch_native`` shape for ``props`` (read into ``opts`` by
+    :func:`sphere_patch.shape.shape_props`), or None where :func:`fallback_reason` gives one."""
+    from .. import mesh as _mesh
+    from ..hulls import build_hulls
+    from ..patchset import local_frame_origin
+    from ..shape import placed_patch_mesh
+
+    if fallback_reason(opts, variant=mi.variant()) is not None:
+        return None
+    v, f, n, uv = _mesh.read_mesh_file(opts.filename)
+    if opts.prepare["normals"] == "gouraud":
+        n = None
+    prep = _mesh.prepare(v, f, n, uv, source=opts.filename,
+                         normal_source="file" if n is not None else None,
+                         crease_angle=opts.prepare["crease_angle"],
+                         sharp_boundaries=opts.prepare["sharp_boundaries"])
+    pm = placed_patch_mesh(prep, opts.to_world, opts.flip_normals, opts.method)
+    if fallback_reason(opts, pm, mi.variant()) is not None:
+        return None
+    load()
+    origin = local_frame_origin(pm.vertices)
+    hulls = build_hulls(pm.translated(-origin) if origin.any() else pm)
+    patches = patch_rows(pm.table)
+    prisms = prism_rows(hulls, origin, patches[:, :3])
+    d = {"type": "spherepatch_native", "patches": mi.TensorXf64(patches),
+         "prisms": mi.TensorXf64(prisms), "shading": opts.shading, "bsdf": opts.bsdf,
+         "surface_area": float(_areas(pm))}
+    corner_uv = pm.prepared.corner_uv
+    if corner_uv is not None:
+        d["corner_uv"] = mi.TensorXf64(np.asarray(corner_uv, np.float64).reshape(-1, 6))
+    d.update(opts.media)
+    shape = mi.load_dict(d, parallel=False)
+    if props.id():
+        shape.set_id(props.id())
+    return shape
+
+
+def _areas(pm):
+    from ..emission import patch_areas
+
+    return patch_areas(pm)[0].sum()

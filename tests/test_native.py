@@ -1,0 +1,228 @@
+"""The native exact-mode shape (sphere_patch/native): Mitsuba's own ray tracer, integrators,
+instancing and loaders against references we did not make (the analytic sphere, a fine
+tessellation, the Dr.Jit kernel in float64)."""
+
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+import sphere_patch as sp
+from sphere_patch import native
+from sphere_patch.native.records import PATCH_WIDTH, PRISM_WIDTH
+
+from conftest import icosphere_ply, mesh_path
+from helpers import T_LIMIT, block_t, passes, studio_scene
+
+CORPUS = __import__("os").path.join(__import__("os").path.dirname(__file__), "..", "data",
+                                    "corpus")
+
+
+@pytest.fixture(autouse=True)
+def _variant():
+    mi.set_variant("llvm_ad_rgb")
+
+
+def _rays(o, d):
+    return mi.Ray3f(mi.Point3f(np.asarray(o, np.float32).T),
+                    mi.Vector3f(np.asarray(d, np.float32).T))
+
+
+def _sphere_rays(n, seed, radius=3.0, spread=0.9):
+    rng = np.random.default_rng(seed)
+    o = rng.normal(size=(n, 3))
+    o = radius * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = rng.uniform(-spread, spread, size=(n, 3)) - o
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _hits(scene, o, d):
+    si = scene.ray_intersect(_rays(o, d))
+    t = np.array(si.t)
+    return t, np.array(si.p).T, np.array(si.n).T, np.array(si.sh_frame.n).T, si
+
+
+def test_the_exact_shape_is_native_and_mitsubas_path_sees_it(ico_file):
+    scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": ico_file}})
+    shape = scene.shapes()[0]
+    assert "SpherePatchNative" in str(shape)
+    assert not shape.is_mesh()
+
+
+def test_icosphere_with_radial_normals_traces_as_the_analytic_sphere(ico_file):
+    """Every ray that meets the unit sphere meets the surface (no pinhole in 2^17), on the
+    sphere to float32 rounding, with the sphere's normal; no ray that misses it hits."""
+    scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": ico_file}})
+    o, d = _sphere_rays(1 << 17, seed=1)
+    t, p, n, _, _ = _hits(scene, o, d)
+    b = (o * d).sum(1)
+    disc = b * b - ((o * o).sum(1) - 1.0)
+    # rays within float32 rounding of tangency may go either way
+    sure_hit, sure_miss = disc > 1e-5, disc < -1e-5
+    hit = np.isfinite(t)
+    assert hit[sure_hit].all() and not hit[sure_miss].any()
+    m = hit & sure_hit
+    eps = np.finfo(np.float32).eps
+    assert np.abs(np.linalg.norm(p[m], axis=1) - 1.0).max() < 4 * eps
+    assert (1.0 - (n[m] * p[m]).sum(1)).max() < 1e-5
+    t_true = -b - np.sqrt(np.maximum(disc, 0.0))
+    assert np.median(np.abs(t[m] - t_true[m])) < 8 * eps * 3.0
+
+
+@pytest.mark.parametrize("name", ["avocado.obj", "thingi68254.stl", "torus3.obj", "moebius.ply"])
+def test_native_hits_are_the_drjit_kernels_hits(name):
+    """The native shape and ``PatchMesh.intersect`` (the Dr.Jit kernel, float64) trace one
+    surface: on rays through the mesh's box, the same rays hit, at the same points to a
+    bound derived from float32 (the ray's own rounding, ~1e-6 of the scene's size, amplified
+    by grazing), except on rays that graze within that bound."""
+    path = f"{CORPUS}/{name}"
+    scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": path}})
+    pm = sp.PatchMesh.load(path)
+    lo, hi = pm.vertices.min(0), pm.vertices.max(0)
+    c, size = 0.5 * (lo + hi), np.linalg.norm(hi - lo)
+    rng = np.random.default_rng(7)
+    n = 20000
+    o = rng.normal(size=(n, 3))
+    o = c + size * o / np.linalg.norm(o, axis=1, keepdims=True)
+    d = c + rng.uniform(-0.5, 0.5, size=(n, 3)) * (hi - lo) - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    # the reference traces the float32 rays the native shape saw
+    o32, d32 = o.astype(np.float32).astype(np.float64), d.astype(np.float32).astype(np.float64)
+    ref = pm.intersect(o32, d32)
+    t, p, ng, _, _ = _hits(scene, o, d)
+    hit, ref_hit = np.isfinite(t), np.isfinite(ref.t)
+    both = hit & ref_hit
+    cos = np.abs((ref.normal * d32).sum(1))
+    close = np.linalg.norm(p[both] - ref.point[both], axis=1)
+    bound = 1e-5 * size / np.maximum(cos[both], 1e-3)
+    assert np.mean(close <= bound) > 0.999, np.sort(close / bound)[-10:]
+    differ = hit != ref_hit
+    # where they disagree the ray grazes the surface the other one found
+    graze = np.where(ref_hit, cos, 0.0)
+    assert differ.sum() <= max(3, 2e-4 * n), (differ.sum(), graze[differ & ref_hit])
+
+
+def _compare(native_obj, tess_obj, integrator, spp=16, **kw):
+    a = passes(studio_scene(native_obj, integrator, **kw), spp)
+    b = passes(studio_scene(tess_obj, integrator, **kw), spp, seed0=100)
+    tt = block_t(a, b)
+    assert np.isfinite(a).all()
+    assert np.abs(tt).max() < T_LIMIT, np.abs(tt).max()
+    return a, b
+
+
+@pytest.mark.parametrize("integrator", [
+    {"type": "path", "max_depth": 5}, {"type": "direct"}, {"type": "volpath", "max_depth": 5},
+    {"type": "volpathmis", "max_depth": 5}, {"type": "prb", "max_depth": 5},
+    {"type": "ptracer", "max_depth": 5}])
+def test_mitsubas_integrators_render_it_as_its_fine_tessellation(integrator, ico_file):
+    exact = {"type": "spherepatch", "filename": ico_file, "bsdf": {"type": "roughplastic"}}
+    tess = dict(exact, mode="tessellated", max_error_rel=1e-4)
+    _compare(exact, tess, integrator)
+
+
+def test_aov_depth_and_normals_match_the_analytic_sphere(ico_file):
+    aov = {"type": "aov", "aovs": "dd:depth,nn:geo_normal,sh:sh_normal"}
+    exact = {"type": "spherepatch", "filename": ico_file}
+    a = np.array(mi.render(studio_scene(exact, aov, floor=False), spp=4))
+    b = np.array(mi.render(studio_scene({"type": "sphere"}, aov, floor=False), spp=4))
+    # depth, geometric and shading normal equal away from the silhouette (box filter)
+    inner = (a[..., 3] > 0) & (b[..., 3] > 0)
+    inner &= np.abs(a[..., 3] - b[..., 3]) < 0.05
+    assert inner.sum() > 0.2 * inner.size
+    assert np.abs(a[inner] - b[inner]).max() < 2e-3
+
+
+def test_a_users_own_python_integrator_sees_it(ico_file):
+    """An integrator written in Python with scene.ray_intersect and scene.ray_test."""
+
+    class Coverage(mi.SamplingIntegrator):
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            si = scene.ray_intersect(mi.Ray3f(ray))
+            shadow = scene.ray_test(si.spawn_ray(mi.Vector3f(0, 0, 1)), si.is_valid())
+            value = dr.select(si.is_valid(), dr.select(shadow, 0.5, 1.0), 0.0)
+            return mi.Spectrum(value), si.is_valid(), []
+
+    mi.register_integrator("sp_coverage", lambda props: Coverage(props))
+    a = np.array(mi.render(studio_scene({"type": "spherepatch", "filename": ico_file},
+                                        {"type": "sp_coverage"}, floor=False), spp=16))
+    b = np.array(mi.render(studio_scene({"type": "sphere"}, {"type": "sp_coverage"},
+                                        floor=False), spp=16))
+    # the same coverage and self-shadowing, but for silhouette pixels
+    assert np.mean(np.abs(a - b) > 0.1) < 0.02
+    assert (a[..., 0] == 0.5).sum() > 100
+
+
+def test_instances_of_a_shapegroup(ico_file):
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({
+        "type": "scene",
+        "group": {"type": "shapegroup", "s": {"type": "spherepatch", "filename": ico_file}},
+        "a": {"type": "instance", "shapegroup": {"type": "ref", "id": "group"},
+              "to_world": T().translate([-3, 0, 0])},
+        "b": {"type": "instance", "shapegroup": {"type": "ref", "id": "group"},
+              "to_world": T().translate([3, 0, 0]).scale(0.5)}})
+    o = np.array([[-3, 0, 5], [3, 0, 5], [3.8, 0, 5]], float)
+    d = np.array([[0, 0, -1]] * 3, float)
+    t = np.array(scene.ray_intersect(_rays(o, d)).t)
+    assert np.allclose(t[:2], [4.0, 4.5], atol=1e-5) and np.isinf(t[2])
+
+
+@pytest.mark.parametrize("shared", ["nested", "referenced"])
+def test_scene_optimisation_keeps_every_shape(shared, ico_file):
+    """``mi.load_dict``'s default optimisation merges meshes that share a BSDF; the smooth
+    surfaces are shapes of their own and must all survive."""
+    T = mi.ScalarTransform4f
+    d = {"type": "scene", "mat": {"type": "diffuse", "id": "mat"}}
+    for k in range(3):
+        bsdf = {"type": "ref", "id": "mat"} if shared == "referenced" else {"type": "diffuse"}
+        d[f"s{k}"] = {"type": "spherepatch", "filename": ico_file, "bsdf": bsdf,
+                      "to_world": T().translate([3.0 * k, 0, 0])}
+    d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"}}
+    scene = mi.load_dict(d)
+    o = np.array([[3.0 * k, 0, 5] for k in range(3)], float)
+    t = np.array(scene.ray_intersect(_rays(o, [[0, 0, -1]] * 3)).t)
+    assert np.allclose(t, 4.0, atol=1e-5)
+    assert sum("SpherePatchNative" in str(s) for s in scene.shapes()) == 3
+
+
+def test_scalar_variant_traces_it(ico_file):
+    mi.set_variant("scalar_rgb")
+    try:
+        scene = mi.load_dict({"type": "scene",
+                              "s": {"type": "spherepatch", "filename": ico_file}})
+        si = scene.ray_intersect(mi.Ray3f([0.3, 0.2, 5.0], [0, 0, -1]))
+        assert si.is_valid()
+        assert abs(dr.norm(si.p) - 1.0) < 1e-6
+        assert abs(si.t - (5.0 - np.sqrt(1 - 0.13))) < 1e-5
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+
+
+def test_what_the_native_shape_cannot_serve_takes_the_drjit_route(ico_file):
+    """method="smooth" and area emitters stay on the Dr.Jit route, which Mitsuba's
+    integrators refuse by name (never a picture without them)."""
+    from sphere_patch.shape import SceneError
+
+    for extra in ({"method": "smooth"},
+                  {"emitter": {"type": "area", "radiance": 1.0}}):
+        with pytest.raises(SceneError, match="spherepatch_path"):
+            mi.render(studio_scene(dict({"type": "spherepatch", "filename": ico_file}, **extra),
+                                   {"type": "path"}), spp=1)
+
+
+def test_a_stale_library_is_refused_naming_both_builds(monkeypatch):
+    native.load.cache_clear()
+    monkeypatch.setattr(native, "expected_build_info", lambda: "mitsuba 0.0 | other")
+    try:
+        with pytest.raises(native.NativeError, match=r"built for \[mitsuba .*\].*has \[mitsuba 0\.0"):
+            native.load()
+    finally:
+        native.load.cache_clear()
+
+
+def test_record_widths_match_the_plugin():
+    text = (native.HERE / "src" / "surface.h").read_text()
+    assert f"PatchWidth = {PATCH_WIDTH}" in text
+    assert f"PrismWidth = {PRISM_WIDTH}" in (native.HERE / "src" / "intersect.h").read_text()
