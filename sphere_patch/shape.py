@@ -24,6 +24,12 @@ Properties (XML or ``mi.load_dict``):
 filename         string    mesh file (any format trimesh reads)
 to_world         transform placement in the scene (default: identity)
 flip_normals     boolean   flip the surface's orientation (default: false)
+flip_tex_coords  boolean   texture v -> 1 - v, both modes (default: per format as Mitsuba's
+                           loaders: true for .obj, as its obj; false for .ply, as its ply;
+                           true for .gltf/.glb, undoing trimesh's flip; false otherwise;
+                           sphere_patch.loaders)
+face_normals     boolean   tessellated: flat shading, the mesh has no vertex normals, as
+                           Mitsuba's obj/ply (default: false); refused in exact mode
 normals          string    "file" (use the file's normals, else Gouraud) or "gouraud"
 method           string    surface construction (default "paper")
 crease_angle     float     degrees: sharper edges stay sharp and crack-free (default: none)
@@ -40,6 +46,12 @@ interior,        medium    media inside/outside the surface (spherepatch_volpath
                            in tessellated mode)
 exterior
 ================ ========= =====================================================
+
+A PLY file's vertex and face attributes (``vertex_color``, ..., as Mitsuba's ``ply`` names
+and reads them, :func:`sphere_patch.loaders.ply_attributes`) become the tessellated mesh's
+attributes (``has_attribute``, ``mesh_attribute`` textures), vertex ones interpolated onto its
+vertices by their barycentrics in their patch; an exact-mode shape of such a file is refused
+by name (its interactions are on no mesh that could hold them).
 
 Properties are typed (:mod:`sphere_patch.properties`) and unread ones are reported by
 Mitsuba as unreferenced, as for its own plugins. ``mi.traverse`` sees an exact-mode shape as
@@ -58,7 +70,7 @@ import os
 
 import numpy as np
 
-from . import properties
+from . import loaders, properties
 from .errors import SpherePatchError
 
 #: Mitsuba's integrators by class (``class_name()`` of the C++ ones, the Python type's name of
@@ -286,6 +298,20 @@ def tessellation_options(props, where):
     return mode, (absolute, relative)
 
 
+FACE_NORMALS_EXACT = ("{where}: face_normals=true cannot apply to the smooth surface of mode "
+                      "'exact' (its normals are the surface's own, continuous by "
+                      "construction); give <string name=\"mode\" value=\"tessellated\"/> "
+                      "and a max_error (or max_error_rel) for a faceted mesh of it, as "
+                      "Mitsuba's obj and ply shapes do with face_normals")
+
+ATTRIBUTES_EXACT = ("{where}: the PLY file has mesh attributes ({names}), which Mitsuba's "
+                    "ply shape exposes (attribute textures, has_attribute) but mode 'exact' "
+                    "cannot carry: its interactions are not on a Mitsuba mesh that holds "
+                    "them. Give <string name=\"mode\" value=\"tessellated\"/> and a "
+                    "max_error (or max_error_rel), which carries them onto the tessellation, "
+                    "or remove those fields from the file")
+
+
 def float32_slack(vertices, diag):
     """How far rounding to float32 can move a vertex of a surface near the mesh
     ``vertices``: half a float32 spacing per coordinate, at the largest coordinate of the
@@ -294,17 +320,24 @@ def float32_slack(vertices, diag):
     return float(np.sqrt(3.0) * 2.0 ** -24 * extent)
 
 
-def tessellated_arrays(patch_mesh, max_error, max_error_rel, where):
+def tessellated_arrays(patch_mesh, max_error, max_error_rel, where, attributes=None):
     """The Mitsuba mesh of a tessellated shape: ``(positions, normals, uv or None, faces,
-    info)``, float32/uint32 arrays of shape (V, 3), (V, 3), (V, 2), (T, 3).
+    info, mesh attributes)``, float32/uint32 arrays of shape (V, 3), (V, 3), (V, 2), (T, 3).
 
     The surface is tessellated to ``max_error`` (or ``max_error_rel`` of the bounding-box
     diagonal) less the float32 rounding of the vertices (:func:`float32_slack`), so that the
     mesh Mitsuba stores keeps the bound; ``info`` records it: ``max_error``, ``error_bound``
     (the tessellation's bound plus the largest rounding actually made), ``triangles``,
-    ``levels`` (the fewest and most segments per patch edge)."""
+    ``levels`` (the fewest and most segments per patch edge).
+
+    ``attributes``: Mitsuba mesh attributes on the control mesh's patches
+    (:func:`sphere_patch.loaders.corner_attributes`): ``vertex_*`` as (F, 3, dim) values at
+    the patch corners, interpolated onto the tessellation's vertices by their barycentrics
+    in their patch as the uv are (:func:`sphere_patch.tessellate.split_by_corners`: vertices
+    split where patches see different values); ``face_*`` as (F, dim), each triangle its
+    patch's row. Returned as {name: float32 (V, dim) or (T, dim)}."""
     from .errors import MeshError
-    from .tessellate import split_by_uv, tessellate
+    from .tessellate import split_by_corners, tessellate
 
     pm = patch_mesh
     diag = float(np.linalg.norm(np.ptp(pm.vertices, axis=0)))
@@ -319,17 +352,25 @@ def tessellated_arrays(patch_mesh, max_error, max_error_rel, where):
         tess = tessellate(pm, max_error=bound - slack)
     except MeshError as exc:
         raise SceneError(f"{where}: {name}: {exc.problem}") from exc
-    if pm.prepared.corner_uv is not None:
-        v, n, uv, faces = split_by_uv(tess, pm.prepared.corner_uv)
-    else:
-        v, n, uv, faces = tess.vertices, tess.normals, None, tess.faces
+    attributes = attributes or {}
+    per_vertex = {k: a for k, a in attributes.items() if k.startswith("vertex_")}
+    corner_values = (np.concatenate(list(per_vertex.values()), axis=2) if per_vertex
+                     else None)
+    v, n, uv, values, faces = split_by_corners(tess, pm.prepared.corner_uv, corner_values)
+    out, column = {}, 0
+    for key, a in per_vertex.items():
+        out[key] = values[:, column:column + a.shape[2]].astype(np.float32)
+        column += a.shape[2]
+    for key, a in attributes.items():
+        if key.startswith("face_"):
+            out[key] = np.asarray(a, np.float32)[tess.plan.tri_face]
     v32 = v.astype(np.float32)
     rounding = float(np.linalg.norm(v32 - v, axis=1).max(initial=0.0))
     info = {"max_error": bound, "error_bound": tess.error_bound + rounding,
             "triangles": len(faces), "levels": (int(tess.plan.levels[pm.valid].min()),
                                                 int(tess.plan.levels.max()))}
     return (v32, n.astype(np.float32), None if uv is None else uv.astype(np.float32),
-            faces.astype(np.uint32), info)
+            faces.astype(np.uint32), info, out)
 
 
 def make_classes(mi):
@@ -363,6 +404,12 @@ def make_classes(mi):
                 raise SceneError(f"{where}: crease_angle must be a number of degrees in "
                                  f"[0, 180], got {crease_angle!r}")
             self.mode, error = tessellation_options(props, where)
+            # as Mitsuba's obj and ply shapes (sphere_patch.loaders)
+            face_normals = get("face_normals", "boolean", False)
+            if face_normals and self.mode == "exact":
+                raise SceneError(FACE_NORMALS_EXACT.format(where=where))
+            flip_tex_coords = get("flip_tex_coords", "boolean",
+                                  loaders.flip_tex_coords_default(filename))
             bsdf = emitter = None
             media = {}
             for name, obj in props.objects():
@@ -401,6 +448,12 @@ def make_classes(mi):
             self._flip = get("flip_normals", "boolean", False)
             self._method = method
             v, f, n, uv = _mesh.read_mesh_file(filename)
+            if flip_tex_coords:
+                uv = loaders.flip_v(uv)
+            attributes = loaders.ply_attributes(mi, filename, len(v), len(f), where)
+            if attributes and self.mode == "exact":
+                raise SceneError(ATTRIBUTES_EXACT.format(where=where,
+                                                         names=", ".join(attributes)))
             # the control mesh in float64 as read (traverse shows it in float32): a rebuild
             # takes from the parameters only what was changed, so that a change of to_world
             # alone places the file's own vertices, as a fresh load does
@@ -424,7 +477,8 @@ def make_classes(mi):
             self.patch_mesh = self._placed(v, n)
             name = f"spherepatch:{os.path.basename(filename)}"
             if self.mode == "tessellated":
-                self._init_tessellated(name, error, emitter, media, where)
+                self._init_tessellated(name, error, emitter, media, where, face_normals,
+                                       attributes)
             else:
                 self._init_exact(name, emitter, media)
             if props.id():   # the scene's name for it (mi.traverse keys, references)
@@ -490,24 +544,43 @@ def make_classes(mi):
             finally:
                 self._native = self.mode == "tessellated"
 
-        def _init_tessellated(self, name, error, emitter, media, where):
+        def _init_tessellated(self, name, error, emitter, media, where, face_normals=False,
+                              attributes=None):
             """The tessellated mode's world mesh: the surface itself, with the user's BSDF
-            (and emitter, and interior/exterior media)."""
+            (and emitter, and interior/exterior media). ``face_normals``: no vertex normals
+            (flat shading, as Mitsuba's loaders). ``attributes``: the file's mesh attributes
+            ({name: rows of the file's vertices or faces}, :func:`loaders.ply_attributes`),
+            carried onto the tessellation (:func:`tessellated_arrays`)."""
             self.hulls = self.hulls_origin = None
-            v, n, uv, faces, self.tessellation = tessellated_arrays(self.patch_mesh, *error,
-                                                                    where)
+            if attributes:
+                pm = self.patch_mesh
+                M = np.array(self._control["to_world"].matrix, np.float64).reshape(4, 4)
+                file_world = self._file_v @ M[:3, :3].T + M[:3, 3]
+                sources = loaders.corner_sources(pm.vertices[pm.faces],
+                                                 file_world[self._file_faces])
+                attributes = loaders.corner_attributes(attributes, self._file_faces, sources)
+            v, n, uv, faces, self.tessellation, extra = tessellated_arrays(
+                self.patch_mesh, *error, where, attributes=attributes)
             inner = mi.Properties()
+            if face_normals:
+                inner["face_normals"] = True
             inner["bsdf"] = self.user_bsdf
             if emitter is not None:
                 inner["emitter"] = emitter
             for key, medium in media.items():
                 inner[key] = medium
-            super().__init__(name, len(v), len(faces), inner, has_vertex_normals=True,
+            super().__init__(name, len(v), len(faces), inner,
+                             has_vertex_normals=not face_normals,
                              has_vertex_texcoords=uv is not None)
-            arrays = {"vertex_positions": v.ravel(), "vertex_normals": n.ravel(),
-                      "faces": faces.ravel()}
+            arrays = {"vertex_positions": v.ravel(), "faces": faces.ravel()}
+            if not face_normals:
+                arrays["vertex_normals"] = n.ravel()
             if uv is not None:
                 arrays["vertex_texcoords"] = uv.ravel()
+            for key, values in extra.items():
+                # (a list: nanobind takes one far faster than an array; the values follow)
+                self.add_attribute(key, values.shape[1], [0.0] * values.size)
+                arrays[key] = values.ravel()
             self._set_buffers(**arrays)
 
         # ---- mi.traverse: the shape as a Mitsuba user sees it --------------------------

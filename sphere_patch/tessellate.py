@@ -611,14 +611,39 @@ def split_by_uv(tess: Tessellation, corner_uv):
     Each triangle corner's coordinates are ``b0 uv0 + b1 uv1 + b2 uv2`` of its patch, summed in
     that order: at a point two patches share, their weights are the same quotients and the
     one zero term adds nothing, so equal corner coordinates give bit-equal results and the
-    vertex stays one."""
-    p = tess.plan
+    vertex stays one. (:func:`split_by_corners` with uv alone.)"""
+    v, n, uv, _, faces = split_by_corners(tess, corner_uv)
+    return v, n, uv, faces
+
+
+def _interpolate_corners(p: Plan, corner_values):
+    """(T, 3, k): every triangle corner's ``b0 x0 + b1 x1 + b2 x2`` of its patch's corner
+    values ``corner_values`` (F, 3, k), summed in that order (see :func:`split_by_uv`)."""
     b = p.tri_bary                                   # (T, 3 corners, 3 weights)
-    U = np.asarray(corner_uv, np.float64)[p.tri_face]   # (T, 3 weights, 2)
-    uv = (b[..., 0:1] * U[:, None, 0] + b[..., 1:2] * U[:, None, 1]) + b[..., 2:3] * U[:, None, 2]
-    uv += 0.0                                        # -0.0 -> 0.0, so equal values have equal bits
-    rows = np.column_stack([tess.faces.reshape(-1), uv.reshape(-1, 2).view(np.int64)])
+    X = np.asarray(corner_values, np.float64)[p.tri_face]   # (T, 3 weights, k)
+    x = (b[..., 0:1] * X[:, None, 0] + b[..., 1:2] * X[:, None, 1]) + b[..., 2:3] * X[:, None, 2]
+    return x + 0.0                                   # -0.0 -> 0.0, so equal values have equal bits
+
+
+def split_by_corners(tess: Tessellation, corner_uv=None, corner_values=None):
+    """The tessellation with per-corner data of the patches carried over, interpolated by
+    each tessellation vertex's barycentrics in its patch as :func:`split_by_uv` does:
+    ``corner_uv`` (F, 3, 2) texture coordinates and ``corner_values`` (F, 3, k) any other
+    vertex data (mesh attributes), each None or given. Returns ``(vertices, normals, uv,
+    values, faces)`` (``uv``, ``values`` None where not given), a vertex split in copies
+    where the triangles around it see different uv or values; the triangles keep their
+    order (row t is the plan's triangle t, in patch ``tess.plan.tri_face[t]``)."""
+    p = tess.plan
+    parts = [x for x in (corner_uv, corner_values) if x is not None]
+    if not parts:
+        return tess.vertices, tess.normals, None, None, tess.faces
+    x = _interpolate_corners(p, np.concatenate([np.asarray(a, np.float64) for a in parts],
+                                               axis=2))
+    k = x.shape[2]
+    rows = np.column_stack([tess.faces.reshape(-1), x.reshape(-1, k).view(np.int64)])
     _, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
     vertex = tess.faces.reshape(-1)[first]
-    return (tess.vertices[vertex], tess.normals[vertex], uv.reshape(-1, 2)[first],
-            inverse.reshape(-1, 3))
+    x = x.reshape(-1, k)[first]
+    uv = x[:, :2] if corner_uv is not None else None
+    values = x[:, 2 if corner_uv is not None else 0:] if corner_values is not None else None
+    return tess.vertices[vertex], tess.normals[vertex], uv, values, inverse.reshape(-1, 3)
