@@ -6,7 +6,7 @@ The column layouts are defined once, here and in the C++ headers' ``PatchColumn`
 the two agree by tracing through the plugin.
 
 ======================  ======  ======================================================
-``patches`` (F, 34)     column  value
+``patches`` (F, 37)     column  value
 ======================  ======  ======================================================
 origin                  0       corner 0 in world space (3)
 p1, p2                  3, 6    corners 1, 2 minus corner 0 (3 each)
@@ -14,6 +14,8 @@ n                       9       unit corner normals (3 x 3)
 k_ij, k_ik              18, 21  support curvatures (3 each)
 twice_area              24
 ac, aa, alpha           25..33  per corner (3 each), as :func:`sphere_patch.surface.patch_table`
+sharp                   34      1 where edge e (corners e, e+1) is straight
+                                (:mod:`sphere_patch.creases`), else 0 (3)
 ======================  ======  ======================================================
 
 ======================  ======  ======================================================
@@ -33,17 +35,19 @@ import numpy as np
 
 from ..records import guess_maps
 
-PATCH_WIDTH = 34
+PATCH_WIDTH = 37
 PRISM_WIDTH = 40
 
 
 def patch_rows(table):
-    """(F, 34) float64 rows of a "paper" table (:func:`sphere_patch.surface.patch_table`)."""
+    """(F, 37) float64 rows of a "paper" table (:func:`sphere_patch.surface.patch_table`),
+    with sharp edges where it has them (:func:`sphere_patch.creases.sharp_table`)."""
     p = table["p"]
+    sharp = table.get("_sharp", np.zeros((len(p), 3)))
     return np.concatenate([
         p[:, 0], p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], table["n"].reshape(-1, 9),
         table["k_ij"], table["k_ik"], table["twice_area"][:, None], table["ac"], table["aa"],
-        table["alpha"]], axis=1).astype(np.float64)
+        table["alpha"], sharp], axis=1).astype(np.float64)
 
 
 def pack_faces(prism_faces):

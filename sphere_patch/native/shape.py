@@ -17,9 +17,9 @@ from . import available, load
 from .records import patch_rows, prism_rows
 
 
-def fallback_reason(opts, patch_mesh=None, variant=None):
-    """Why the shape with properties ``opts`` (and, once prepared, ``patch_mesh``) is not a
-    native shape in ``variant``, or None where it is."""
+def fallback_reason(opts, variant=None):
+    """Why the shape with properties ``opts`` is not a native shape in ``variant``, or None
+    where it is."""
     if not available(variant):
         return f"the variant {variant!r} has no native shape (CUDA variants: OptiX cannot trace it)"
     if opts.mode != "exact":
@@ -28,8 +28,6 @@ def fallback_reason(opts, patch_mesh=None, variant=None):
         return f"method={opts.method!r} is traced by the Dr.Jit kernel only"
     if opts.emitter is not None:
         return "an area emitter on the exact surface is sampled by the spherepatch_* integrators"
-    if patch_mesh is not None and patch_mesh.sharp is not None:
-        return "sharp edges (crease_angle, sharp_boundaries) are traced by the Dr.Jit kernel only"
     return None
 
 
@@ -39,11 +37,11 @@ def native_exact_shape(mi, props, opts):
     from .. import mesh as _mesh
     from ..hulls import build_hulls
     from ..patchset import local_frame_origin
-    from ..shape import placed_patch_mesh
+    from ..shape import placed_patch_mesh, read_control_mesh
 
     if fallback_reason(opts, variant=mi.variant()) is not None:
         return None
-    v, f, n, uv = _mesh.read_mesh_file(opts.filename)
+    v, f, n, uv, _ = read_control_mesh(mi, opts)
     if opts.prepare["normals"] == "gouraud":
         n = None
     prep = _mesh.prepare(v, f, n, uv, source=opts.filename,
@@ -51,8 +49,6 @@ def native_exact_shape(mi, props, opts):
                          crease_angle=opts.prepare["crease_angle"],
                          sharp_boundaries=opts.prepare["sharp_boundaries"])
     pm = placed_patch_mesh(prep, opts.to_world, opts.flip_normals, opts.method)
-    if fallback_reason(opts, pm, mi.variant()) is not None:
-        return None
     load()
     origin = local_frame_origin(pm.vertices)
     hulls = build_hulls(pm.translated(-origin) if origin.any() else pm)

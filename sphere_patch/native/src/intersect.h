@@ -60,84 +60,92 @@ constexpr double ClipTolerance = 1e-4;
 /// ... and that interval widened by this fraction of the prism's diameter on both sides.
 constexpr double ClipPad = 1e-3;
 
-/// The unpacked constant of a prism row (scalars: Embree tests one prism per call).
-struct PrismGeometry {
-    double bary[3][2];
-    double corner[6][3];
-    double plane[4], map1[4], map2[4];
-    int faces[8][3];
-    double diameter, sub_size;
-    double local[2][3];   ///< (b1, b2) -> the sub-triangle's own barycentrics of corners 1, 2
-    double slab[2];       ///< the corners' least and greatest distance from ``plane``
-    double lo[3], hi[3];  ///< the corners' box
+/**
+ * The constants of one prism, unpacked from its row at load, in float32 relative to the
+ * patch's corner 0: they only steer the solve (which prism a ray crosses, where Newton
+ * starts, when it gives up), with margins far above float32 rounding; the surface itself is
+ * the patch row's, in float64. Compact (four cache lines, the ones every call reads first),
+ * because the random walk of Embree over 10^5 prisms makes their loads its largest cost.
+ */
+struct alignas(64) PrismGeometry {
+    // read by every call (the slab test)
+    float plane[4];       ///< unit normal and offset of the plane through the surface corners
+    float slab[2];        ///< the corners' least and greatest distance from ``plane``
+    float lo[3], hi[3];   ///< the corners' box
+    float diameter;       ///< of the corners
+    float sub_size;       ///< the sub-triangle's extent in patch barycentrics
     uint32_t patch;
+    // read where the ray crosses the slab (the clip)
+    float corner[6][3];   ///< bottom B_0..2, then top T_0..2
+    uint8_t faces[8][3];  ///< the 8 triangles of the closed prism, as corner indices
+    // read by Newton
+    float map1[4], map2[4];  ///< x -> (b1, b2): coefficients, constant
+    float local[2][3];    ///< (b1, b2) -> the sub-triangle's own barycentrics of corners 1, 2
 
     static PrismGeometry from(const double *row) {
         PrismGeometry g;
+        double bary[3][2], corner[6][3];
         for (int a = 0; a < 3; ++a)
             for (int c = 0; c < 2; ++c)
-                g.bary[a][c] = row[PrismBary + 2 * a + c];
+                bary[a][c] = row[PrismBary + 2 * a + c];
         for (int a = 0; a < 6; ++a)
             for (int c = 0; c < 3; ++c)
-                g.corner[a][c] = row[PrismCorners + 3 * a + c];
+                g.corner[a][c] = (float) (corner[a][c] = row[PrismCorners + 3 * a + c]);
         for (int c = 0; c < 4; ++c) {
-            g.plane[c] = row[PrismPlane + c];
-            g.map1[c] = row[PrismMap1 + c];
-            g.map2[c] = row[PrismMap2 + c];
+            g.plane[c] = (float) row[PrismPlane + c];
+            g.map1[c] = (float) row[PrismMap1 + c];
+            g.map2[c] = (float) row[PrismMap2 + c];
         }
         // 24 indices of 3 bits, 8 indices (24 bits) to a value
         for (int idx = 0; idx < 24; ++idx) {
             uint32_t word = (uint32_t) row[PrismFaces + idx / 8];
-            g.faces[idx / 3][idx % 3] = (int) ((word >> (3 * (idx % 8))) & 7u);
+            g.faces[idx / 3][idx % 3] = (uint8_t) ((word >> (3 * (idx % 8))) & 7u);
         }
         double dmax = 0.0;
         for (int a = 0; a < 6; ++a)
             for (int b = a + 1; b < 6; ++b) {
                 double s = 0.0;
                 for (int c = 0; c < 3; ++c)
-                    s += (g.corner[a][c] - g.corner[b][c]) * (g.corner[a][c] - g.corner[b][c]);
+                    s += (corner[a][c] - corner[b][c]) * (corner[a][c] - corner[b][c]);
                 dmax = std::max(dmax, s);
             }
-        g.diameter = std::sqrt(dmax);
+        g.diameter = (float) std::sqrt(dmax);
         double s = 0.0;
         for (int a = 0; a < 3; ++a) {
             int b = (a + 1) % 3;
-            s = std::max(s, std::max(std::abs(g.bary[a][0] - g.bary[b][0]),
-                                     std::abs(g.bary[a][1] - g.bary[b][1])));
+            s = std::max(s, std::max(std::abs(bary[a][0] - bary[b][0]),
+                                     std::abs(bary[a][1] - bary[b][1])));
         }
-        g.sub_size = s;
+        g.sub_size = (float) s;
         g.patch = (uint32_t) row[PrismPatch];
-        g.slab[0] = dr::Infinity<double>; g.slab[1] = -dr::Infinity<double>;
-        for (int c = 0; c < 3; ++c) { g.lo[c] = dr::Infinity<double>; g.hi[c] = -dr::Infinity<double>; }
+        double slab[2] = { dr::Infinity<double>, -dr::Infinity<double> }, lo[3], hi[3];
+        for (int c = 0; c < 3; ++c) { lo[c] = dr::Infinity<double>; hi[c] = -dr::Infinity<double>; }
         for (int a = 0; a < 6; ++a) {
-            double dist = g.plane[0] * g.corner[a][0] + g.plane[1] * g.corner[a][1] +
-                          g.plane[2] * g.corner[a][2] - g.plane[3];
-            g.slab[0] = std::min(g.slab[0], dist);
-            g.slab[1] = std::max(g.slab[1], dist);
+            double dist = row[PrismPlane] * corner[a][0] + row[PrismPlane + 1] * corner[a][1] +
+                          row[PrismPlane + 2] * corner[a][2] - row[PrismPlane + 3];
+            slab[0] = std::min(slab[0], dist);
+            slab[1] = std::max(slab[1], dist);
             for (int c = 0; c < 3; ++c) {
-                g.lo[c] = std::min(g.lo[c], g.corner[a][c]);
-                g.hi[c] = std::max(g.hi[c], g.corner[a][c]);
+                lo[c] = std::min(lo[c], corner[a][c]);
+                hi[c] = std::max(hi[c], corner[a][c]);
             }
         }
+        // rounded outwards (the slab and the box are padded far more in the tests)
+        g.slab[0] = (float) slab[0]; g.slab[1] = (float) slab[1];
+        for (int c = 0; c < 3; ++c) { g.lo[c] = (float) lo[c]; g.hi[c] = (float) hi[c]; }
         // lambda = A^-1 (b - bary[0]), A = [bary[1] - bary[0], bary[2] - bary[0]]
-        double a11 = g.bary[1][0] - g.bary[0][0], a12 = g.bary[2][0] - g.bary[0][0],
-               a21 = g.bary[1][1] - g.bary[0][1], a22 = g.bary[2][1] - g.bary[0][1];
+        double a11 = bary[1][0] - bary[0][0], a12 = bary[2][0] - bary[0][0],
+               a21 = bary[1][1] - bary[0][1], a22 = bary[2][1] - bary[0][1];
         double det = a11 * a22 - a12 * a21, inv = det != 0.0 ? 1.0 / det : 0.0;
-        g.local[0][0] = a22 * inv;  g.local[0][1] = -a12 * inv;
-        g.local[1][0] = -a21 * inv; g.local[1][1] = a11 * inv;
-        for (int r = 0; r < 2; ++r)
-            g.local[r][2] = -(g.local[r][0] * g.bary[0][0] + g.local[r][1] * g.bary[0][1]);
+        double L[2][2] = { { a22 * inv, -a12 * inv }, { -a21 * inv, a11 * inv } };
+        for (int r = 0; r < 2; ++r) {
+            g.local[r][0] = (float) L[r][0];
+            g.local[r][1] = (float) L[r][1];
+            g.local[r][2] = (float) -(L[r][0] * bary[0][0] + L[r][1] * bary[0][1]);
+        }
         return g;
     }
 };
-
-/// Whether any lane of ``m`` is set; always true for JIT arrays, which run every branch.
-template <typename Mask> bool any_lane(const Mask &m) {
-    if constexpr (dr::is_jit_v<Mask>)
-        return true;
-    else
-        return dr::any_nested(m);
-}
 
 template <typename Value> struct PrismHit {
     dr::mask_t<Value> valid;
@@ -154,21 +162,23 @@ clip_prism(const PrismGeometry &g, const dr::Array<Value, 3> &o, const dr::Array
     Value t_lo(dr::Infinity<double>), t_hi(-dr::Infinity<double>);
     Mask any(false);
     for (int f = 0; f < 8; ++f) {
-        const double *c0 = g.corner[g.faces[f][0]], *c1 = g.corner[g.faces[f][1]],
-                     *c2 = g.corner[g.faces[f][2]];
-        Vector3 p0(c0[0], c0[1], c0[2]);
-        Vector3 e1(c1[0] - c0[0], c1[1] - c0[1], c1[2] - c0[2]);
-        Vector3 e2(c2[0] - c0[0], c2[1] - c0[1], c2[2] - c0[2]);
+        const float *c0 = g.corner[g.faces[f][0]], *c1 = g.corner[g.faces[f][1]],
+                    *c2 = g.corner[g.faces[f][2]];
+        Vector3 p0((double) c0[0], (double) c0[1], (double) c0[2]);
+        Vector3 e1((double) c1[0] - c0[0], (double) c1[1] - c0[1], (double) c1[2] - c0[2]);
+        Vector3 e2((double) c2[0] - c0[0], (double) c2[1] - c0[1], (double) c2[2] - c0[2]);
         Vector3 pv = dr::cross(d, e2);
         Value det = dr::dot(e1, pv);
-        Value inv = safe_div(Value(1.0), det);
         Vector3 tv = o - p0;
-        Value u = dr::dot(tv, pv) * inv;
         Vector3 qv = dr::cross(tv, e1);
-        Value v = dr::dot(d, qv) * inv;
-        Value t = dr::dot(e2, qv) * inv;
-        Mask hit = (det != 0.0) && (u >= -ClipTolerance) && (v >= -ClipTolerance) &&
-                   (u + v <= 1.0 + ClipTolerance);
+        // u, v and t times det: the tests scaled by |det|, one division for the hits only
+        Value sd = dr::select(det < 0.0, Value(-1.0), Value(1.0)), ad = dr::abs(det);
+        Value u = dr::dot(tv, pv) * sd, v = dr::dot(d, qv) * sd;
+        Value tol = ClipTolerance * ad;
+        Mask hit = (ad > 0.0) && (u >= -tol) && (v >= -tol) && (u + v <= ad + tol);
+        if (!maybe(hit))
+            continue;
+        Value t = dr::dot(e2, qv) / dr::select(hit, det, Value(1.0));
         t_lo = dr::select(hit, dr::minimum(t_lo, t), t_lo);
         t_hi = dr::select(hit, dr::maximum(t_hi, t), t_hi);
         any |= hit;
@@ -184,7 +194,7 @@ dr::mask_t<Value> newton(const Patch<Value> &P, const PrismGeometry &g,
                          Value &b1, Value &b2, Value &t, const Value &tol2,
                          const Value &t_lo, const Value &t_hi, dr::mask_t<Value> active,
                          dr::Array<Value, 3> *normal = nullptr, int steps = NewtonSteps) {
-    double max_db = TrustStep * dr::maximum(g.sub_size, 1e-6);
+    double max_db = TrustStep * std::max((double) g.sub_size, 1e-6);
     using Vector3 = dr::Array<Value, 3>;
     using Mask = dr::mask_t<Value>;
     Mask done(false);
@@ -215,8 +225,8 @@ dr::mask_t<Value> newton(const Patch<Value> &P, const PrismGeometry &g,
         b1 = dr::select(active, b1 + scale * x1, b1);
         b2 = dr::select(active, b2 + scale * x2, b2);
         t = dr::select(active, t + scale * x3, t);
-        Value l1 = g.local[0][0] * b1 + g.local[0][1] * b2 + g.local[0][2];
-        Value l2 = g.local[1][0] * b1 + g.local[1][1] * b2 + g.local[1][2];
+        Value l1 = (double) g.local[0][0] * b1 + (double) g.local[0][1] * b2 + (double) g.local[0][2];
+        Value l2 = (double) g.local[1][0] * b1 + (double) g.local[1][1] * b2 + (double) g.local[1][2];
         active &= (l1 >= -GiveUp) && (l2 >= -GiveUp) && (1.0 - l1 - l2 >= -GiveUp) &&
                   (t >= t_lo) && (t <= t_hi);
     }
@@ -239,19 +249,22 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
     // A cheap test first: the ray's stretch inside the slab between the planes parallel to
     // the guess plane through the corners, and inside the corners' box. Most candidates that
     // Embree's float32 boxes pass miss the prism there.
-    Vector3 pn(g.plane[0], g.plane[1], g.plane[2]);
-    Value dn = dr::dot(pn, d), on = dr::dot(pn, o) - g.plane[3];
-    Value pad0 = ClipPad * g.diameter;
+    Vector3 pn((double) g.plane[0], (double) g.plane[1], (double) g.plane[2]);
+    Value dn = dr::dot(pn, d), on = dr::dot(pn, o) - (double) g.plane[3];
+    Value pad0 = ClipPad * (double) g.diameter;
     Value inv_dn = safe_div(Value(1.0), dn);
-    Value s0 = (g.slab[0] - pad0 - on) * inv_dn, s1 = (g.slab[1] + pad0 - on) * inv_dn;
+    Value s0 = ((double) g.slab[0] - pad0 - on) * inv_dn,
+          s1 = ((double) g.slab[1] + pad0 - on) * inv_dn;
     Value lo_t = dr::select(dn != 0.0, dr::minimum(s0, s1), Value(-dr::Infinity<double>));
     Value hi_t = dr::select(dn != 0.0, dr::maximum(s0, s1), Value(dr::Infinity<double>));
-    Mask inside_slab = (dn != 0.0) || ((on >= g.slab[0] - pad0) && (on <= g.slab[1] + pad0));
+    Mask inside_slab = (dn != 0.0) ||
+                       ((on >= (double) g.slab[0] - pad0) && (on <= (double) g.slab[1] + pad0));
     for (int c = 0; c < 3; ++c) {
         Value inv = safe_div(Value(1.0), d[c]);
-        Value a0 = (g.lo[c] - pad0 - o[c]) * inv, a1 = (g.hi[c] + pad0 - o[c]) * inv;
+        Value lo = (double) g.lo[c] - pad0, hi = (double) g.hi[c] + pad0;
+        Value a0 = (lo - o[c]) * inv, a1 = (hi - o[c]) * inv;
         Mask par = d[c] == 0.0;
-        inside_slab &= !par || ((o[c] >= g.lo[c] - pad0) && (o[c] <= g.hi[c] + pad0));
+        inside_slab &= !par || ((o[c] >= lo) && (o[c] <= hi));
         lo_t = dr::select(par, lo_t, dr::maximum(lo_t, dr::minimum(a0, a1)));
         hi_t = dr::select(par, hi_t, dr::minimum(hi_t, dr::maximum(a0, a1)));
     }
@@ -263,7 +276,7 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
 
     auto [crosses, t_in, t_out] = clip_prism(g, o, d);
     Value inv_len = dr::rsqrt(dr::squared_norm(d));
-    Value pad = ClipPad * g.diameter * inv_len;
+    Value pad = ClipPad * (double) g.diameter * inv_len;
     t_in = dr::maximum(t_in - pad, Value(0.0));
     t_out = dr::minimum(t_out + pad, maxt);
     active &= crosses && (t_in <= t_out);
@@ -275,16 +288,18 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
     Value t_plane = -on * inv_dn;
     t_plane = dr::select(dn != 0.0, dr::clip(t_plane, t_in, t_out), 0.5 * (t_in + t_out));
 
-    double size = dr::maximum(g.diameter, 1e-300);
+    double size = std::max((double) g.diameter, 1e-300);
     Value tol2(Converged * Converged * size * size);
-    Value reach = GiveUp * g.diameter * inv_len;
+    Value reach = GiveUp * (double) g.diameter * inv_len;
     Value t_lo = t_in - reach, t_hi = t_out + reach;
     Vector3 normal(0.0);
     auto attempt = [&](const Value &t_start, Mask lanes, int steps) {
         Value t = t_start;
         Vector3 x = dr::fmadd(d, Vector3(t), o);
-        Value b1 = dr::dot(Vector3(g.map1[0], g.map1[1], g.map1[2]), x) + g.map1[3];
-        Value b2 = dr::dot(Vector3(g.map2[0], g.map2[1], g.map2[2]), x) + g.map2[3];
+        Value b1 = dr::dot(Vector3((double) g.map1[0], (double) g.map1[1], (double) g.map1[2]), x) +
+                   (double) g.map1[3];
+        Value b2 = dr::dot(Vector3((double) g.map2[0], (double) g.map2[1], (double) g.map2[2]), x) +
+                   (double) g.map2[3];
         Mask found = newton(P, g, o, d, b1, b2, t, tol2, t_lo, t_hi, lanes, &normal, steps);
         Value b3 = 1.0 - b1 - b2;
         found &= (b1 >= -EdgeTolerance) && (b2 >= -EdgeTolerance) && (b3 >= -EdgeTolerance) &&
@@ -301,10 +316,10 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
     Mask found = attempt(t_plane, active, NewtonSteps);
     Value c = dr::dot(normal, d) * dr::rsqrt(dr::squared_norm(normal)) * inv_len;
     Mask again = (active && !found) || (found && (dr::abs(c) < GrazingCos) && (hit.t > t_in));
-    if (any_lane(again))
+    if (maybe(again))
         attempt(t_in, again, EdgeSteps);
     Mask last = active && !hit.valid;
-    if (any_lane(last))
+    if (maybe(last))
         attempt(t_out, last, EdgeSteps);
     return hit;
 }

@@ -258,13 +258,13 @@ private:
             lo[c] = dr::Infinity<double>;
             hi[c] = -dr::Infinity<double>;
             for (int a = 0; a < 6; ++a) {
-                lo[c] = std::min(lo[c], origin[c] + g.corner[a][c]);
-                hi[c] = std::max(hi[c], origin[c] + g.corner[a][c]);
+                lo[c] = std::min(lo[c], origin[c] + (double) g.corner[a][c]);
+                hi[c] = std::max(hi[c], origin[c] + (double) g.corner[a][c]);
             }
         }
         // Grown by what the Newton solve accepts past the prism (ClipPad), and by float32
         // rounding of the box itself.
-        double pad = 2.0 * spherepatch::ClipPad * g.diameter;
+        double pad = 2.0 * spherepatch::ClipPad * (double) g.diameter;
         ScalarBoundingBox3f box;
         for (int c = 0; c < 3; ++c) {
             double m = std::max(std::abs(lo[c]), std::abs(hi[c]));

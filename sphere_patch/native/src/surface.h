@@ -30,14 +30,15 @@ enum PatchColumn : int {
     PatchAc = 25,        ///< (p_k - p_i).(p_j - p_i) at corner i (3)
     PatchAa = 28,        ///< |p_k - p_i|^2 at corner i (3)
     PatchAlpha = 31,     ///< interior angle at corner i (3)
-    PatchWidth = 34
+    PatchSharp = 34,     ///< 1 where edge e (corners e, e+1) is sharp, else 0 (3)
+    PatchWidth = 37
 };
 
 /// The constants of one patch per lane, positions relative to corner 0.
 template <typename Value> struct Patch {
     using Vector3 = dr::Array<Value, 3>;
     Vector3 p[3], n[3];
-    Value k_ij[3], k_ik[3], twice_area, ac[3], aa[3], alpha[3];
+    Value k_ij[3], k_ik[3], twice_area, ac[3], aa[3], alpha[3], sharp[3];
 
     /// From the values of a row, ``get(c)`` giving column c (a load or a gather).
     template <typename Get> static Patch from(Get &&get) {
@@ -53,6 +54,7 @@ template <typename Value> struct Patch {
             P.ac[i] = get(PatchAc + i);
             P.aa[i] = get(PatchAa + i);
             P.alpha[i] = get(PatchAlpha + i);
+            P.sharp[i] = get(PatchSharp + i);
         }
         P.twice_area = get(PatchTwiceArea);
         return P;
@@ -69,20 +71,25 @@ template <typename Value> Value safe_div(const Value &a, const Value &b) {
     return dr::select(ok, a / dr::select(ok, b, Value(1.0)), Value(0.0));
 }
 
+/// The offset h(b) of the paper's surface along the guide and its derivatives along the
+/// two parameter directions (d/db1 moves weight from corner 3 to corner 1, d/db2 from 3 to 2).
+template <typename Value> struct Offset {
+    Value h, h1, h2;
+};
+
 /**
- * r_s(b) = p(b) + h(b) vg(b) with h = sum b_i t_i (eqs 16-22), and where ``derivatives`` its
- * two tangents, by the chain rule through eqs 12-22 (as sphere_patch/surface.py).
+ * h(b) = sum b_i t_i (eqs 16-22), and where ``derivatives`` its derivatives, by the chain rule
+ * through eqs 12-22 (as sphere_patch/surface.py).
  *
  * t_i is where the guide line p + t vg meets interpolating sphere i, the root of
  * A t^2 + B t + C = 0 nearest the triangle; where the guide misses the sphere (the clamp) it
  * is the point nearest it, and its derivative is that of t = C / q, q = -B/2 there.
  */
 template <typename Value>
-Jet<Value> surface_jet(const Patch<Value> &P, const Value &b1, const Value &b2,
-                       bool derivatives = true) {
+Offset<Value> paper_offset(const Patch<Value> &P, const Value &b1, const Value &b2,
+                           bool derivatives) {
     using Vector3 = dr::Array<Value, 3>;
     const Value b[3] = { b1, b2, Value(1.0) - b1 - b2 };
-    // d/db1 moves weight from corner 3 to corner 1, d/db2 from 3 to 2.
     const double dirs[2][3] = { { 1.0, 0.0, -1.0 }, { 0.0, 1.0, -1.0 } };
     const Vector3 *N = P.n;
 
@@ -102,8 +109,8 @@ Jet<Value> surface_jet(const Patch<Value> &P, const Value &b1, const Value &b2,
         Value x = b[j] * P.ac[i] + b[k] * P.aa[i];
         Value y = b[j] * P.twice_area;
         Value theta = dr::atan2(y, x);
-        Value alpha = P.alpha[i];
-        Value u = safe_div(theta, alpha);
+        Value inv_alpha = safe_div(Value(1.0), P.alpha[i]);
+        Value u = theta * inv_alpha;
         Value dk_du = P.k_ij[i] - P.k_ik[i];
         Value kap = P.k_ik[i] + dk_du * u;                  // interpolating sphere (13-15)
 
@@ -115,18 +122,18 @@ Jet<Value> surface_jet(const Patch<Value> &P, const Value &b1, const Value &b2,
         Value raw_disc = B * B - 4.0 * A * C;
         Value disc = dr::maximum(raw_disc, Value(0.0));
         Value q = -0.5 * (B + dr::select(B >= 0.0, Value(1.0), Value(-1.0)) * dr::sqrt(disc));
-        Value t = safe_div(C, q);                           // root nearest the triangle
+        Value inv_q = safe_div(Value(1.0), q);
+        Value t = C * inv_q;                                // root nearest the triangle
         h += b[i] * t;
 
         if (derivatives) {
             Value inv_den = safe_div(Value(1.0), 2.0 * A * t + B);
             Value inv_dd2 = safe_div(Value(1.0), dd2);
-            Value inv_q = safe_div(Value(1.0), q);
             for (int m = 0; m < 2; ++m) {
                 const double *db = dirs[m];
                 Vector3 ddm = db[j] * c + db[k] * a;
                 Value dtheta = P.twice_area * (b[k] * db[j] - b[j] * db[k]) * inv_dd2;
-                Value dkap = dk_du * safe_div(dtheta, alpha);
+                Value dkap = dk_du * dtheta * inv_alpha;
                 Value dA = dkap * gg + 2.0 * kap * dr::dot(g, dg[m]);
                 Value dB = 2.0 * (dkap * dg_ + kap * (dr::dot(ddm, g) + dr::dot(d, dg[m]))
                                   - dr::dot(N[i], dg[m]));
@@ -138,16 +145,77 @@ Jet<Value> surface_jet(const Patch<Value> &P, const Value &b1, const Value &b2,
             }
         }
     }
+    return { h, dh[0], dh[1] };
+}
 
-    Jet<Value> J;
-    Vector3 p = P.p[0] + b[1] * (P.p[1] - P.p[0]) + b[2] * (P.p[2] - P.p[0]);
-    J.r = p + h * g;
-    if (derivatives) {
-        Vector3 *out[2] = { &J.r1, &J.r2 };
-        for (int m = 0; m < 2; ++m) {
-            Vector3 dp = dirs[m][0] * P.p[0] + dirs[m][1] * P.p[1] + dirs[m][2] * P.p[2];
-            *out[m] = dp + dh[m] * g + h * dg[m];
+/// Whether ``m`` may have a set lane (always for JIT arrays, which evaluate every branch).
+template <typename Mask> bool maybe(const Mask &m) {
+    if constexpr (dr::is_jit_v<Mask>)
+        return true;
+    else if constexpr (!dr::is_array_v<Mask>)
+        return (bool) m;
+    else
+        return dr::any(m);
+}
+
+/**
+ * The offset with sharp edges straight (sphere_patch/creases.py): for each sharp edge e with
+ * corners i, j, rho = b_i + b_j and b* the point of the edge below b seen from the opposite
+ * corner, h' = h(b) - rho^2 h(b*). On a sharp edge h' = 0 (the straight edge); on the other
+ * two edges b* is a corner, where h = 0, so the neighbours' curves are untouched.
+ */
+template <typename Value>
+Offset<Value> offset(const Patch<Value> &P, const Value &b1, const Value &b2,
+                     bool derivatives) {
+    using Mask = dr::mask_t<Value>;
+    Offset<Value> o = paper_offset(P, b1, b2, derivatives);
+    const Value b[3] = { b1, b2, Value(1.0) - b1 - b2 };
+    const double dirs[2][3] = { { 1.0, 0.0, -1.0 }, { 0.0, 1.0, -1.0 } };
+    for (int e = 0; e < 3; ++e) {
+        Mask on = P.sharp[e] > 0.0;
+        if (!maybe(on))
+            continue;
+        int i = e, j = (e + 1) % 3;
+        Value rho = b[i] + b[j];
+        Value s = dr::clip(dr::select(rho > 1e-6, b[j] / dr::select(rho > 1e-6, rho, Value(1.0)),
+                                      Value(0.5)),
+                           -0.25, 1.25);
+        Value bs[3] = { Value(0.0), Value(0.0), Value(0.0) };
+        bs[i] = 1.0 - s;
+        bs[j] = s;
+        Offset<Value> H = paper_offset(P, bs[0], bs[1], derivatives);
+        o.h -= dr::select(on, rho * rho * H.h, Value(0.0));
+        if (derivatives) {
+            Value *out[2] = { &o.h1, &o.h2 };
+            for (int m = 0; m < 2; ++m) {
+                const double *db = dirs[m];
+                double drho = db[i] + db[j];
+                // rho^2 d(b*_c) = db_c rho - b_c drho for c in {i, j}, 0 for the third
+                Value q[3] = { Value(0.0), Value(0.0), Value(0.0) };
+                q[i] = db[i] * rho - b[i] * drho;
+                q[j] = db[j] * rho - b[j] * drho;
+                Value dC = 2.0 * rho * drho * H.h + q[0] * H.h1 + q[1] * H.h2;
+                *out[m] -= dr::select(on, dC, Value(0.0));
+            }
         }
+    }
+    return o;
+}
+
+/// r_s(b) = p(b) + h(b) vg(b) and where ``derivatives`` its two tangents.
+template <typename Value>
+Jet<Value> surface_jet(const Patch<Value> &P, const Value &b1, const Value &b2,
+                       bool derivatives = true) {
+    using Vector3 = dr::Array<Value, 3>;
+    const Value b[3] = { b1, b2, Value(1.0) - b1 - b2 };
+    const Vector3 *N = P.n;
+    Offset<Value> o = offset(P, b1, b2, derivatives);
+    Vector3 g = b[0] * N[0] + b[1] * N[1] + b[2] * N[2];
+    Jet<Value> J;
+    J.r = P.p[0] + b[1] * (P.p[1] - P.p[0]) + b[2] * (P.p[2] - P.p[0]) + o.h * g;
+    if (derivatives) {
+        J.r1 = (P.p[0] - P.p[2]) + o.h1 * g + o.h * (N[0] - N[2]);
+        J.r2 = (P.p[1] - P.p[2]) + o.h2 * g + o.h * (N[1] - N[2]);
     }
     return J;
 }
