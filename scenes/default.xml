@@ -6,9 +6,8 @@
     <default name="shading" value="true"/>
     <default name="method" value="paper"/>
 
-    <integrator type="spherepatch_path">
+    <integrator type="path">
         <integer name="max_depth" value="8"/>
-        <string name="shading" value="$shading"/>
     </integrator>
 
     <sensor type="perspective">
@@ -27,6 +26,7 @@
     </sensor>
 
     <shape type="spherepatch">
+        <string name="shading" value="$shading"/>
         <string name="filename" value="meshes/spot.obj"/>
         <string name="normals" value="file"/>
         <string name="method" value="$method"/>

@@ -62,13 +62,7 @@ def shape_factory(mi, shape_cls, refuse=None):
         if shape is not None:
             return shape
         if shape_cls is None:
-            if opts.mode == "exact":
-                from .shape import SceneError
-
-                raise SceneError(f"{opts.where}: {fallback_reason(opts, variant=mi.variant())}"
-                                 f", and the variant {mi.variant()!r} is scalar: call "
-                                 "mi.set_variant('llvm_ad_rgb') before loading the scene")
-            refuse(props)
+            refuse(props, fallback_reason(opts, variant=mi.variant()))
         return shape_cls(props, opts)
 
     return make

@@ -498,6 +498,11 @@ def make_classes(mi):
             # What a rebuild needs (parameters_changed): the file's arrays as read, before
             # welding, in the file's space (the control mesh mi.traverse exposes), and how
             # they were prepared and placed.
+            if self.mode == "exact" and opts.shading != "true":
+                raise SceneError(f"{where}: shading={opts.shading!r} on the shape applies to the "
+                                 "native exact shape; this one takes the Dr.Jit route (the "
+                                 "spherepatch_* integrators), whose shading is the "
+                                 "integrator's own 'shading' property")
             self._prepare = opts.prepare
             self._flip = opts.flip_normals
             self._method = opts.method
@@ -695,10 +700,12 @@ def make_classes(mi):
 
 def make_scalar_refusal(mi, plugin):
     """For scalar variants: a ``plugin`` (shape or integrator) that explains which variants
-    work."""
+    work; ``reason``, where given, says what of the shape needs one."""
 
-    def refuse(props):
+    def refuse(props, reason=None):
+        why = (f" ({reason}; the native exact-mode shape alone runs on the scalar variants)"
+               if reason else "")
         raise SceneError(f"{plugin}: the Mitsuba variant {mi.variant()!r} is scalar; "
-                         "sphere_patch needs a vectorized variant (llvm_ad_rgb, cuda_ad_rgb, ...):"
-                         " call mi.set_variant('llvm_ad_rgb') before loading the scene")
+                         f"sphere_patch needs a vectorized variant (llvm_ad_rgb, cuda_ad_rgb, ...)"
+                         f"{why}: call mi.set_variant('llvm_ad_rgb') before loading the scene")
     return refuse

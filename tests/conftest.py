@@ -61,3 +61,14 @@ def icosphere_ply(folder, subdivisions):
 def ico_file(tmp_path_factory):
     """A PLY of the 320-face icosphere with exact (radial) normals."""
     return icosphere_ply(tmp_path_factory.mktemp("ico"), 2)
+
+
+@pytest.fixture(scope="module")
+def drjit_route():
+    """Exact-mode shapes on the Dr.Jit route (the spherepatch_* integrators' own walk), which
+    CUDA variants, method="smooth" and area emitters take: SPHERE_PATCH_NATIVE=0 makes CPU
+    variants take it too, so that its tests run here. Module-scoped, so that a module's own
+    module-scoped scenes can ask for it first."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SPHERE_PATCH_NATIVE", "0")
+        yield

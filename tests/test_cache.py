@@ -10,6 +10,10 @@ import pytest
 from sphere_patch import cache
 
 
+#: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
+#: the native shape has its own tests (test_native.py).
+pytestmark = pytest.mark.usefixtures("drjit_route")
+
 @pytest.fixture
 def store(tmp_path, monkeypatch):
     monkeypatch.setenv("SPHERE_PATCH_CACHE", str(tmp_path / "c"))
@@ -181,6 +185,7 @@ SECOND_PROCESS = r"""
 import json, os, sys, time
 import drjit as dr
 import sphere_patch, mitsuba as mi
+
 mi.set_variant("llvm_ad_rgb")
 dr.set_flag(dr.JitFlag.KernelHistory, True)
 T = mi.ScalarTransform4f

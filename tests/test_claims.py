@@ -17,6 +17,10 @@ from sphere_patch.mesh import gouraud_normals
 from conftest import icosphere, mesh_path
 from helpers import random_bary
 
+#: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
+#: the native shape has its own tests (test_native.py).
+pytestmark = pytest.mark.usefixtures("drjit_route")
+
 mi = pytest.importorskip("mitsuba")
 
 

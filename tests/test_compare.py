@@ -15,6 +15,7 @@ from conftest import ROOT
 mi = pytest.importorskip("mitsuba")
 from sphere_patch.study import compare as cmp  # noqa: E402
 
+
 SCENE = os.path.join(ROOT, "scenes", "icosphere.xml")
 FIGURES = ("side_by_side.png", "crop_silhouette.png", "crop_shadow.png", "difference.png",
            "summary.json")

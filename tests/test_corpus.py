@@ -20,6 +20,10 @@ from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hit
 from conftest import ROOT
 from helpers import random_bary
 
+#: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
+#: the native shape has its own tests (test_native.py).
+pytestmark = pytest.mark.usefixtures("drjit_route")
+
 CORPUS = sorted(f for f in glob.glob(os.path.join(ROOT, "data", "corpus", "*"))
                 if not f.endswith(".md"))
 NAMES = [os.path.basename(f) for f in CORPUS]

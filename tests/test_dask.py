@@ -26,6 +26,7 @@ from conftest import ROOT
 from distributed import get_task_stream
 from distributed.diagnostics.plugin import WorkerPlugin
 
+
 SCENE = os.path.join(ROOT, "scenes", "icosphere.xml")
 RES = (48, 32)
 SPP, PASSES = 16, 4

@@ -12,7 +12,6 @@ import sphere_patch as sp
 from sphere_patch import native
 from sphere_patch.native.records import PATCH_WIDTH, PRISM_WIDTH
 
-from conftest import icosphere_ply, mesh_path
 from helpers import T_LIMIT, block_t, passes, studio_scene
 
 CORPUS = __import__("os").path.join(__import__("os").path.dirname(__file__), "..", "data",
@@ -132,6 +131,40 @@ def test_aov_depth_and_normals_match_the_analytic_sphere(ico_file):
     inner &= np.abs(a[..., 3] - b[..., 3]) < 0.05
     assert inner.sum() > 0.2 * inner.size
     assert np.abs(a[inner] - b[inner]).max() < 2e-3
+
+
+def test_vertex_shading_is_the_blended_corner_normal(tmp_path):
+    """shading="vertex": the shading normal at a hit is the corner normals blended by its
+    barycentrics (read back from Mitsuba's mesh convention u, v = b2, b3), the geometric
+    normal the surface's own; on an icosphere with tilted normals the two differ."""
+    import trimesh
+
+    from conftest import icosphere
+
+    v, f, n = icosphere(2)
+    rng = np.random.default_rng(5)
+    n = n + 0.15 * rng.normal(size=n.shape)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    path = str(tmp_path / "tilted.ply")
+    trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    pm = sp.PatchMesh.load(path)
+    for shading in ("vertex", "true"):
+        scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": path,
+                                                     "shading": shading}})
+        o, d = _sphere_rays(4000, seed=2, spread=0.5)
+        t, _, ng, ns, si = _hits(scene, o, d)
+        hit = np.isfinite(t)
+        face = np.array(si.prim_index)[hit]
+        u, w = np.array(si.uv)[:, hit]
+        b = np.stack([1.0 - u - w, u, w], axis=1)
+        blend = np.einsum("hc,hck->hk", b, pm.normals[pm.faces[face]])
+        blend /= np.linalg.norm(blend, axis=1, keepdims=True)
+        err = np.linalg.norm(ns[hit] - blend, axis=1)
+        if shading == "vertex":
+            assert err.max() < 1e-4
+            assert np.median(np.linalg.norm(ng[hit] - ns[hit], axis=1)) > 0.02
+        else:
+            assert np.median(err) > 0.02 and np.abs(ng[hit] - ns[hit]).max() < 1e-6
 
 
 def test_a_users_own_python_integrator_sees_it(ico_file):

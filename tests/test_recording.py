@@ -24,6 +24,10 @@ import sphere_patch as sp
 
 from helpers import studio_scene
 
+#: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
+#: the native shape has its own tests (test_native.py).
+pytestmark = pytest.mark.usefixtures("drjit_route")
+
 mi = pytest.importorskip("mitsuba")
 
 

@@ -161,9 +161,9 @@ def test_shallow_max_depth_as_in_mitsuba(ours, theirs, depth, ico_file):
 
 def as_tessellated_under_path(scene_file, folder):
     """The same scene with its spherepatch shape in tessellated mode (within 1e-3 of the
-    diagonal) and Mitsuba's path in place of spherepatch_path: a file in ``folder``."""
+    diagonal), under the same integrator (Mitsuba's path): a file in ``folder``."""
     text = open(scene_file, encoding="utf-8").read()
-    for old, new in (('<integrator type="spherepatch_path">', '<integrator type="path">'),
+    for old, new in (('<integrator type="path">', '<integrator type="path">'),
                      ('<string name="shading" value="$shading"/>', ''),
                      ('<shape type="spherepatch">', '<shape type="spherepatch">\n<string '
                       'name="mode" value="tessellated"/><float name="max_error_rel" value="1e-3"/>')):
@@ -187,13 +187,13 @@ def test_every_scene_loads_and_renders_finite(scene_file):
     img = np.array(mi.render(scene))
     assert img.shape[:2] == (30, 40) and np.all(np.isfinite(img))
     assert img.mean() > 0.01                       # lit, not black
-    shapes = [s for s in scene.shapes() if type(s).__name__ == "SpherePatchShape"]
+    shapes = [s for s in scene.shapes() if s.class_name() == "SpherePatchNative"]
     assert len(shapes) == 1
 
 
 @pytest.mark.parametrize("name", ["torus.xml"])
 def test_scene_renders_as_its_tessellation_under_path(name, tmp_path):
-    """A shipped scene, per block within noise of the same scene with the shape tessellated
+    """A shipped scene (the native exact shape under Mitsuba's path), per block within noise of the same scene with the shape tessellated
     within 1e-3 of its diagonal under Mitsuba's path (16 passes of 2 spp at 40x30): the
     torus (96 large, strongly curved patches; the other scenes would cost 10-50 s each, and
     the teapot's surface is torn at 3 faces, so its tessellation is refused). Power: the reference
@@ -226,6 +226,7 @@ def test_two_spherepatch_shapes_with_different_bsdfs(ico_file):
     assert left[0] > 3 * left[2] and right[2] > 3 * right[0]
 
 
+@pytest.mark.usefixtures("drjit_route")
 @pytest.mark.parametrize("integrator, ours", [
     ({"type": "path"}, "spherepatch_path"),
     ({"type": "volpath"}, "spherepatch_volpath"),
@@ -260,6 +261,7 @@ def test_other_integrators_are_refused_every_time(integrator, ours, ico_file):
         mi.render(own, spp=1)
 
 
+@pytest.mark.usefixtures("drjit_route")
 def test_refusal_survives_a_variant_change(ico_file):
     """Mitsuba re-imports its Python integrators (prb, ...) as new classes when the variant
     changes; their render() called directly still refuses afterwards."""
@@ -270,6 +272,7 @@ def test_refusal_survives_a_variant_change(ico_file):
         mi.load_dict({"type": "prb"}).render(scene, seed=0, spp=1)
 
 
+@pytest.mark.usefixtures("drjit_route")
 def test_media_on_a_patch_are_refused_by_spherepatch_path(ico_file):
     """spherepatch_path renders no media (as Mitsuba's path): on a spherepatch shape it would
     show clear glass, so the render is refused, naming spherepatch_volpath."""
@@ -295,10 +298,13 @@ def test_broken_shapes_fail_at_load_with_a_clear_message(props, match, ico_file)
 
 
 def test_scalar_variant_is_refused_clearly(ico_file):
+    """The scalar variants trace the native exact shape (test_native.py); what only the
+    vectorized ones do (tessellated mode, the Dr.Jit route) is refused naming them."""
     mi.set_variant("scalar_rgb")
     try:
-        with pytest.raises(Exception, match="vectorized variant"):
+        with pytest.raises(Exception, match="vectorized variant.*tessellated mode"):
             mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": ico_file,
+                                                  "mode": "tessellated", "max_error_rel": 1e-3,
                                                   "bsdf": {"type": "diffuse"}}})
     finally:
         mi.set_variant("llvm_ad_rgb")
@@ -428,6 +434,7 @@ def test_textures_follow_the_mesh_uvs(mesh, uv_torus):
     assert np.all(np.percentile(ratio, 90, axis=0) - np.percentile(ratio, 10, axis=0) > 0.5)
 
 
+@pytest.mark.usefixtures("drjit_route")
 def test_vertex_shading_is_the_blended_vertex_normal(tmp_path):
     """``shading="vertex"`` shades with the normalised barycentric blend of the patch's vertex
     normals. On the coarse torus (96 faces, exact vertex normals) that blend differs from the

@@ -18,6 +18,10 @@ from sphere_patch.probes import across_ray_ulps, kernel_slips, rays_at_surface
 from conftest import icosphere, mesh_path
 from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vertex_samples
 
+#: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
+#: the native shape has its own tests (test_native.py).
+pytestmark = pytest.mark.usefixtures("drjit_route")
+
 
 # ---- helpers ---------------------------------------------------------------------------
 

@@ -19,6 +19,10 @@ from sphere_patch.shape import SceneError
 from conftest import icosphere, icosphere_ply, mesh_path
 from helpers import studio_scene
 
+#: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
+#: the native shape has its own tests (test_native.py).
+pytestmark = pytest.mark.usefixtures("drjit_route")
+
 mi = pytest.importorskip("mitsuba")
 
 

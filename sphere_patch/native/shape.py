@@ -11,15 +11,36 @@ the Dr.Jit route (:mod:`sphere_patch.shape`), which only ``spherepatch_*`` integ
 
 from __future__ import annotations
 
+import contextlib
+import os
+
 import numpy as np
 
 from . import available, load
 from .records import patch_rows, prism_rows
 
 
+@contextlib.contextmanager
+def drjit_route():
+    """Within it, ``spherepatch`` shapes in exact mode take the Dr.Jit route (as with
+    ``SPHERE_PATCH_NATIVE=0``): for tools that need the shapes' Python side, their
+    :class:`~sphere_patch.PatchMesh` (``sphere-patch compare``)."""
+    old = os.environ.get("SPHERE_PATCH_NATIVE")
+    os.environ["SPHERE_PATCH_NATIVE"] = "0"
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop("SPHERE_PATCH_NATIVE", None)
+        else:
+            os.environ["SPHERE_PATCH_NATIVE"] = old
+
+
 def fallback_reason(opts, variant=None):
     """Why the shape with properties ``opts`` is not a native shape in ``variant``, or None
     where it is."""
+    if os.environ.get("SPHERE_PATCH_NATIVE", "1") == "0":
+        return "SPHERE_PATCH_NATIVE=0 asks for the Dr.Jit route"
     if not available(variant):
         return f"the variant {variant!r} has no native shape (CUDA variants: OptiX cannot trace it)"
     if opts.mode != "exact":

@@ -87,10 +87,12 @@ def _mi():
 
 def scene_case(path, resolution=None, spp=None):
     """The case of an XML scene: its spherepatch shapes become the compared objects."""
+    from ..native.shape import drjit_route
     from ..render import load_scene
 
     mi = _mi()
-    scene = load_scene(path, mi.variant(), spp, resolution)
+    with drjit_route():    # the shapes' patch meshes, which the native shapes do not carry
+        scene = load_scene(path, mi.variant(), spp, resolution)
     objects, background = [], {}
     for k, s in enumerate(scene.shapes()):
         if type(s).__name__ == "SpherePatchShape":
