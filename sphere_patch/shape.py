@@ -1,17 +1,23 @@
 """The ``spherepatch`` Mitsuba shape: a mesh file turned into smooth patches.
 
-Mitsuba 3.9.1 cannot take a shape whose intersection is defined in Python, but it can take a
-Python subclass of ``mi.Mesh``. So the shape *is* a mesh, of no area: the eight corners of the
-box around its bounding prisms (:mod:`sphere_patch.hulls`), which give Mitsuba the shape's
-bounds, and one degenerate triangle. The prisms themselves go to a Mitsuba scene of their own
-(:func:`sphere_patch.patchset.hull_scene`, in a frame centred on the shapes when they lie far
-from the origin), where Embree finds which patches a ray may meet, and the
-``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the smooth
-surface itself with the Newton kernel (:mod:`sphere_patch.intersect`).
+On the CPU variants, exact mode is a native Mitsuba shape (:mod:`sphere_patch.native`): the
+``spherepatch`` plugin prepares the mesh here and returns a ``spherepatch_native`` shape
+(C++), which every Mitsuba integrator traces. This module reads and checks the properties
+(:func:`shape_props`, :func:`read_control_mesh`) for both routes and holds the Python shape
+of the other two:
 
-Mitsuba's integrators see nothing of the shape (no surface, no shadow), so a render through
-one is refused when it starts (:func:`check_integrator`). The stand-in mesh carries the
-user's BSDF and media, which the query layer's interactions reach through ``si.shape``.
+*The Dr.Jit route* (CUDA variants, ``method="smooth"``, an area emitter on the surface,
+``SPHERE_PATCH_NATIVE=0``). Mitsuba 3.9.1 cannot take a shape whose intersection is defined
+in Python, but it can take a Python subclass of ``mi.Mesh``. So the shape *is* a mesh, of no
+area: the eight corners of the box around its bounding prisms (:mod:`sphere_patch.hulls`),
+which give Mitsuba the shape's bounds, and one degenerate triangle. The prisms themselves go
+to a Mitsuba scene of their own (:func:`sphere_patch.patchset.hull_scene`, in a frame centred
+on the shapes when they lie far from the origin), where Embree finds which patches a ray may
+meet, and the ``spherepatch_path`` integrator (:mod:`sphere_patch.integrator`) intersects the
+smooth surface itself with the Newton kernel (:mod:`sphere_patch.intersect`). Mitsuba's
+integrators see nothing of such a shape (no surface, no shadow), so a render through one is
+refused when it starts (:func:`check_integrator`). The stand-in mesh carries the user's BSDF
+and media, which the query layer's interactions reach through ``si.shape``.
 
 With ``mode="tessellated"`` the shape is instead an ordinary Mitsuba mesh of the smooth
 surface (:func:`sphere_patch.tessellate.adaptive_levels`): within ``max_error`` of it
@@ -34,16 +40,18 @@ normals          string    "file" (use the file's normals, else Gouraud) or "gou
 method           string    surface construction (default "paper")
 crease_angle     float     degrees: sharper edges stay sharp and crack-free (default: none)
 sharp_boundaries boolean   straight boundary curves, so touching meshes meet (default: false)
-mode             string    "exact" (traced by spherepatch_path, default) or "tessellated"
+mode             string    "exact" (the surface itself, default) or "tessellated"
+shading          string    exact mode, native: "true" (the surface's own normal, default)
+                           or "vertex" (the corner normals blended)
 max_error        float     tessellated: largest distance mesh - surface, scene units
 max_error_rel    float     tessellated: the same as a fraction of the bounding-box diagonal
                            (one of the two, not both)
 bsdf             BSDF      nested or referenced (default: Mitsuba's diffuse, 0.5; black
                            on an emitter, as Mitsuba's)
-emitter          emitter   an area light on the surface (exact mode: sampled on the smooth
-                           surface by area, sphere_patch.emission)
-interior,        medium    media inside/outside the surface (spherepatch_volpath; volpath
-                           in tessellated mode)
+emitter          emitter   an area light on the surface (exact mode: the Dr.Jit route,
+                           sampled on the smooth surface by area, sphere_patch.emission)
+interior,        medium    media inside/outside the surface (volpath on the native shape
+                           and in tessellated mode; spherepatch_volpath on the Dr.Jit route)
 exterior
 ================ ========= =====================================================
 
@@ -54,12 +62,13 @@ vertices by their barycentrics in their patch; an exact-mode shape of such a fil
 by name (its interactions are on no mesh that could hold them).
 
 Properties are typed (:mod:`sphere_patch.properties`) and unread ones are reported by
-Mitsuba as unreferenced, as for its own plugins. ``mi.traverse`` sees an exact-mode shape as
-a native mesh: ``bsdf``, ``to_world`` and the control mesh's ``vertex_positions``,
+Mitsuba as unreferenced, as for its own plugins. ``mi.traverse`` sees a native exact shape's
+BSDF and media only (its geometry is baked in at load: docs/native.md), and a Dr.Jit-route
+shape as a native mesh: ``bsdf``, ``to_world`` and the control mesh's ``vertex_positions``,
 ``vertex_normals`` and ``faces``; ``params.update()`` rebuilds the surface and bumps
 ``version``, which the integrator's cache checks. A tessellated shape is traversed as the
-mesh it holds. Exact-mode shapes in a ``shapegroup`` are refused at load
-(:func:`check_instancing`).
+mesh it holds. Dr.Jit-route shapes in a ``shapegroup`` are refused at load
+(:func:`check_instancing`); native ones are instanced as Mitsuba's own shapes.
 """
 
 from __future__ import annotations

@@ -63,12 +63,18 @@ def ico_file(tmp_path_factory):
     return icosphere_ply(tmp_path_factory.mktemp("ico"), 2)
 
 
-@pytest.fixture(scope="module")
-def drjit_route():
+@pytest.fixture
+def drjit_route(monkeypatch):
     """Exact-mode shapes on the Dr.Jit route (the spherepatch_* integrators' own walk), which
     CUDA variants, method="smooth" and area emitters take: SPHERE_PATCH_NATIVE=0 makes CPU
-    variants take it too, so that its tests run here. Module-scoped, so that a module's own
-    module-scoped scenes can ask for it first."""
+    variants take it too, so that its tests run here."""
+    monkeypatch.setenv("SPHERE_PATCH_NATIVE", "0")
+
+
+@pytest.fixture(scope="module")
+def drjit_module():
+    """:func:`drjit_route` for a whole module (its ``pytestmark``), set up before the
+    module's own module-scoped scenes that ask for it."""
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SPHERE_PATCH_NATIVE", "0")
         yield

@@ -28,7 +28,7 @@ from helpers import studio_scene
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
-pytestmark = pytest.mark.usefixtures("drjit_route")
+pytestmark = pytest.mark.usefixtures("drjit_module")
 
 mi = pytest.importorskip("mitsuba")
 
@@ -41,7 +41,7 @@ BSDF = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.8, 0.3, 0.
 
 
 @pytest.fixture(autouse=True, scope="module")
-def variant(drjit_route):
+def variant(drjit_module):
     mi.set_variant("llvm_ad_rgb")
     sp.register()
 
@@ -101,7 +101,7 @@ def inner_pixels(ref, ref_scene):
 
 
 @pytest.fixture(scope="module")
-def pair(drjit_route, ico_file):
+def pair(drjit_module, ico_file):
     return render_pair(ico_file)
 
 

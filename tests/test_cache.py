@@ -12,7 +12,7 @@ from sphere_patch import cache
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
-pytestmark = pytest.mark.usefixtures("drjit_route")
+pytestmark = pytest.mark.usefixtures("drjit_module")
 
 @pytest.fixture
 def store(tmp_path, monkeypatch):

@@ -22,7 +22,7 @@ from helpers import random_bary
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
-pytestmark = pytest.mark.usefixtures("drjit_route")
+pytestmark = pytest.mark.usefixtures("drjit_module")
 
 CORPUS = sorted(f for f in glob.glob(os.path.join(ROOT, "data", "corpus", "*"))
                 if not f.endswith(".md"))

@@ -12,6 +12,7 @@ import sphere_patch as sp
 from sphere_patch import native
 from sphere_patch.native.records import PATCH_WIDTH, PRISM_WIDTH
 
+from conftest import mesh_path
 from helpers import T_LIMIT, block_t, passes, studio_scene
 
 CORPUS = __import__("os").path.join(__import__("os").path.dirname(__file__), "..", "data",
@@ -119,6 +120,23 @@ def test_mitsubas_integrators_render_it_as_its_fine_tessellation(integrator, ico
     exact = {"type": "spherepatch", "filename": ico_file, "bsdf": {"type": "roughplastic"}}
     tess = dict(exact, mode="tessellated", max_error_rel=1e-4)
     _compare(exact, tess, integrator)
+
+
+def test_volpath_renders_its_media_as_the_analytic_spheres(ico_file):
+    """A glass icosphere filled with a scattering medium (its ``interior``) under Mitsuba's
+    volpath, against the analytic sphere with the same BSDF and medium; the same sphere with
+    a medium 40% thinner is told apart."""
+    def obj(kind, sigma_t):
+        medium = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": 0.6}
+        d = {"type": kind, "bsdf": {"type": "dielectric"}, "interior": medium}
+        if kind == "spherepatch":
+            d["filename"] = ico_file
+        return d
+
+    integrator = {"type": "volpath", "max_depth": 12}
+    a, b = _compare(obj("spherepatch", 1.5), obj("sphere", 1.5), integrator)
+    thin = passes(studio_scene(obj("sphere", 0.9), integrator), 16, seed0=200)
+    assert np.abs(block_t(a, thin)).max() > T_LIMIT
 
 
 def test_aov_depth_and_normals_match_the_analytic_sphere(ico_file):
@@ -259,3 +277,90 @@ def test_record_widths_match_the_plugin():
     text = (native.HERE / "src" / "surface.h").read_text()
     assert f"PatchWidth = {PATCH_WIDTH}" in text
     assert f"PrismWidth = {PRISM_WIDTH}" in (native.HERE / "src" / "intersect.h").read_text()
+
+
+def _corpus_files():
+    import glob
+    import os
+
+    return sorted(os.path.basename(f) for f in glob.glob(f"{CORPUS}/*") if not f.endswith(".md"))
+
+
+@pytest.mark.parametrize("name", _corpus_files())
+def test_no_transversal_pinholes_on_the_corpus(name):
+    """scripts/pinholes_native.py's probe, 4000 rays a mesh at the defaults (vertices, edge
+    points, interior points, points just inside): no transversal pinhole of the native shape's
+    own (a miss or a hit past the target that the exact float64 trace of the same float32 ray
+    does not also have), and no false hit among 1000 rays aimed just off the surface. Before
+    the edge tolerance was the Dr.Jit kernel's (1e-7 instead of 1e-5), avocado.obj had 38 of
+    20,000 at its convex creases."""
+    import sys
+
+    sys.path.insert(0, __import__("os").path.join(__import__("os").path.dirname(__file__),
+                                                 "..", "scripts"))
+    from pinholes_native import probe
+
+    r = probe(f"{CORPUS}/{name}", 4000)
+    assert r["own"][0] == 0, r
+    assert r["false"] == 0, r
+
+
+@pytest.mark.parametrize("offset", [0.0, 1e3, 1e5])
+def test_far_from_the_origin_nothing_slips(offset, tmp_path):
+    """The icosphere moved ``offset`` away: every float32 ray that the exact float64 trace of
+    the same ray sees meeting the unit sphere clearly is a hit, on the sphere within what
+    float32 positions there hold, and none that clearly misses is. "Clearly": the file's
+    vertices are float32 (PLY), rounded by up to delta = sqrt(3)/2 float32 spacings at the
+    offset, which moves the surface by about that much: a ray passing the centre at r meets
+    it for sure where 1 - r^2 > 8 delta (and 1e-3 at the origin)."""
+    from conftest import icosphere
+
+    import trimesh
+
+    v, f, n = icosphere(3)
+    path = str(tmp_path / "far.ply")
+    trimesh.Trimesh(v + offset, f, vertex_normals=n, process=False).export(path, vertex_normal=True)
+    scene = mi.load_dict({"type": "scene", "s": {"type": "spherepatch", "filename": path}})
+    o, d = _sphere_rays(1 << 15, seed=4)
+    o32 = (o + offset).astype(np.float32)
+    d32 = d.astype(np.float32)
+    d32 /= np.linalg.norm(d32, axis=1, keepdims=True)
+    t = np.array(scene.ray_intersect(_rays(o32, d32)).t)
+    oc = o32.astype(np.float64) - offset
+    dd = d32.astype(np.float64)
+    b = (oc * dd).sum(1)
+    disc = b * b - ((oc * oc).sum(1) - 1.0)
+    delta = 0.5 * np.sqrt(3.0) * float(np.spacing(np.float32(offset + 1.0)))
+    margin = max(1e-3, 8.0 * delta)
+    hit = np.isfinite(t)
+    assert hit[disc > margin].all(), (offset, np.count_nonzero(~hit[disc > margin]))
+    assert not hit[disc < -margin].any()
+    m = hit & (disc > margin)
+    t_exact = -b[m] - np.sqrt(disc[m])
+    # the surface moved by delta, seen along a ray at |cos| >= sqrt(margin) / 1
+    assert np.abs(t[m] - t_exact).max() < 2.0 * delta / np.sqrt(margin) + 1e-5
+
+
+def test_white_furnace_is_one(ico_file):
+    """A white diffuse closed surface under a uniform unit sky reflects exactly 1 wherever it
+    is seen; a ray that slipped into the inside, or met its own surface again where it left,
+    would lose energy (Mitsuba's diffuse BSDF is one-sided). spot (non-convex: light bounces
+    between its parts) and the icosphere."""
+    T = mi.ScalarTransform4f
+    for path, at in ((ico_file, [0, -4, 1.5]), (mesh_path("spot.obj"), [2.5, -3.0, 2.0])):
+        scene = mi.load_dict({
+            "type": "scene", "integrator": {"type": "path", "max_depth": 64, "rr_depth": 64},
+            "sensor": {"type": "perspective", "fov": 40,
+                       "to_world": T().look_at(at, [0, 0, 0.3], [0, 0, 1]),
+                       "film": {"type": "hdrfilm", "width": 48, "height": 36,
+                                "rfilter": {"type": "box"}},
+                       "sampler": {"type": "independent", "sample_count": 64}},
+            "s": {"type": "spherepatch", "filename": path,
+                  "bsdf": {"type": "diffuse", "reflectance": 1.0}},
+            "sky": {"type": "constant", "radiance": 1.0}})
+        img = np.array(mi.render(scene))
+        assert np.isfinite(img).all()
+        # (not 1 in every pixel: path's emitter sampling is not a zero-variance estimator
+        # here; Mitsuba's own mesh of the same surface gives a mean of 1.0003 and a minimum
+        # of 0.92 in this scene, the native shape 1.0004 and 0.92)
+        assert abs(img.mean() - 1.0) < 2e-3, (path, img.mean(), img.min())

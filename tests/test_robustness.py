@@ -20,7 +20,7 @@ from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vert
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
-pytestmark = pytest.mark.usefixtures("drjit_route")
+pytestmark = pytest.mark.usefixtures("drjit_module")
 
 
 # ---- helpers ---------------------------------------------------------------------------

@@ -21,7 +21,7 @@ from helpers import studio_scene
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
-pytestmark = pytest.mark.usefixtures("drjit_route")
+pytestmark = pytest.mark.usefixtures("drjit_module")
 
 mi = pytest.importorskip("mitsuba")
 

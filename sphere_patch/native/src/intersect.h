@@ -43,9 +43,12 @@ constexpr int NewtonSteps = 12;
 constexpr int EdgeSteps = 8;
 /// A root is accepted when |r_s(b) - (o + t d)| is below this fraction of the prism's size.
 constexpr double Converged = 1e-9;
-/// ... and b lies in the patch grown by this (so that roots on shared edges are closed from
-/// both sides).
-constexpr double EdgeTolerance = 1e-7;
+/// ... and b lies in the patch grown by this, as the Dr.Jit kernel's EDGE_TOLERANCE: a float32
+/// ray aimed at a shared edge meets both patches' surfaces about 1e-7 (its rounding) past
+/// the edge, where a convex crease puts it outside both (avocado.obj: 38 of 20,000 probes
+/// with 1e-7); the extension past the edge by 1e-5 lies within 1e-5 of the patch's size of
+/// the surface.
+constexpr double EdgeTolerance = 1e-5;
 /// Largest Newton step in b (patch barycentrics), relative to the sub-triangle's size.
 constexpr double TrustStep = 0.5;
 /// A start is given up once its iterate leaves the sub-triangle by this many of its own
