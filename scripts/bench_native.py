@@ -95,9 +95,13 @@ def bench_mesh(args, path, work):
         os.environ["SPHERE_PATCH_NATIVE"] = "0" if method == "drjit" else "1"
         integrator = "spherepatch_path" if method == "drjit" else "path"
         t0 = time.perf_counter()
-        scenes = {s: mi.load_dict(scene_dict(mi, objs[method], integrator, pm.vertices, s,
-                                             width, height, args.max_depth))
-                  for s in args.setups.split(",")}
+        try:
+            scenes = {s: mi.load_dict(scene_dict(mi, objs[method], integrator, pm.vertices, s,
+                                                 width, height, args.max_depth))
+                      for s in args.setups.split(",")}
+        except Exception as exc:    # the tessellated mode refuses some meshes: say which
+            row[f"{method} error"] = f"{type(exc).__name__}: {exc}"[-300:]
+            continue
         row[f"{method} load"] = time.perf_counter() - t0
         for setup, scene in scenes.items():
             row[f"{method} {setup}"] = hot(lambda: mi.render(scene, spp=args.spp), args.repeat)
@@ -109,6 +113,8 @@ def bench_mesh(args, path, work):
     os.environ.pop("SPHERE_PATCH_NATIVE", None)
     if args.children:
         for method in ("native", "tess 1e-4"):
+            if f"{method} error" in row:
+                continue
             for k in range(2):      # the first fills the preprocessing cache; report the second
                 out = subprocess.run([sys.executable, __file__, "--child", method, "--child-mesh",
                                       path, "--spp", str(args.spp), "--resolution",
@@ -144,15 +150,23 @@ def report(rows, args, log):
     setups = args.setups.split(",")
     log(f"{'mesh':<22}{'faces':>7}" + "".join(f"{s + ' /1e-4':>14}{s + ' /tess8':>14}" for s in setups)
         + f"{'rays /1e-4':>12}{'native Mr/s':>12}")
+    def q(r, a, b):
+        return r[a] / r[b] if a in r and b in r else float("nan")
+
     for r in rows:
-        cells = "".join(f"{r[f'native {s}'] / r[f'tess 1e-4 {s}']:>14.2f}"
-                        f"{r[f'native {s}'] / r[f'tess 8 {s}']:>14.2f}" for s in setups)
+        cells = "".join(f"{q(r, f'native {s}', f'tess 1e-4 {s}'):>14.2f}"
+                        f"{q(r, f'native {s}', f'tess 8 {s}'):>14.2f}" for s in setups)
         log(f"{r['mesh']:<22}{r['faces']:>7}{cells}"
-            f"{r['tess 1e-4 Mrays/s'] / r['native Mrays/s']:>12.2f}{r['native Mrays/s']:>12.3f}")
+            f"{q(r, 'tess 1e-4 Mrays/s', 'native Mrays/s'):>12.2f}{r['native Mrays/s']:>12.3f}")
+    for r in rows:
+        if "tess 1e-4 error" in r:
+            log(f"{r['mesh']}: tess 1e-4 refused ({r['tess 1e-4 error'][-160:]})")
     log("")
     for label, key in (("render native / tess 1e-4", "tess 1e-4"), ("render native / tess 8", "tess 8")):
-        ratios = [r[f"native {s}"] / r[f"{key} {s}"] for r in rows for s in setups]
-        log(f"{label}: median {np.median(ratios):.2f}, worst {max(ratios):.2f}")
+        ratios = [q(r, f"native {s}", f"{key} {s}") for r in rows for s in setups]
+        ratios = [x for x in ratios if np.isfinite(x)]
+        log(f"{label}: median {np.median(ratios):.2f}, worst {max(ratios):.2f} "
+            f"({len(ratios)} mesh-setups)")
     per_ray = [1 / r["native Mrays/s"] for r in rows]
     log(f"native per-ray cost, slowest / fastest mesh: {max(per_ray) / min(per_ray):.2f}; "
         f"Mrays/s min {min(1 / x for x in per_ray):.3f}, median {np.median([1 / x for x in per_ray]):.3f}")
@@ -161,8 +175,9 @@ def report(rows, args, log):
         log(f"render drjit route / tess 1e-4: median {np.median(ratios):.2f}, worst {max(ratios):.2f}")
     if args.children:
         for key in ("first image", "peak MB"):
-            log(f"{key}: " + ", ".join(f"{r['mesh']} {r[f'native {key}']:.2f} vs {r[f'tess 1e-4 {key}']:.2f}"
-                                       for r in rows))
+            log(f"{key} (native vs tess 1e-4): " + ", ".join(
+                f"{r['mesh']} {r.get(f'native {key}', float('nan')):.2f} vs "
+                f"{r.get(f'tess 1e-4 {key}', float('nan')):.2f}" for r in rows))
 
 
 def main():

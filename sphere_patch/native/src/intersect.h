@@ -41,6 +41,8 @@ enum PrismColumn : int {
 /// Newton steps from the plane start, and from the entry and exit starts.
 constexpr int NewtonSteps = 12;
 constexpr int EdgeSteps = 8;
+/// Where those find nothing, starts at the j / SweepStarts points of the crossing (j > 0).
+constexpr int SweepStarts = 4;
 /// A root is accepted when |r_s(b) - (o + t d)| is below this fraction of the prism's size.
 constexpr double Converged = 1e-9;
 /// ... and b lies in the patch grown by this, as the Dr.Jit kernel's EDGE_TOLERANCE: a float32
@@ -54,7 +56,13 @@ constexpr double TrustStep = 0.5;
 /// A start is given up once its iterate leaves the sub-triangle by this many of its own
 /// sizes, or the ray's crossing of the prism by one prism diameter: the root it heads for,
 /// if any, lies in another prism, which Embree tests too.
-constexpr double GiveUp = 1.0;
+constexpr double GiveUp = 1.5;
+/// ... checked from this step on (the first steps of a start far from the root may wander).
+constexpr int GiveUpAfter = 2;
+/// Newton's start in b is the guess map's, held to the sub-triangle grown by this (in its
+/// own barycentrics): on leaning patches (CAD corners, thingi68254.stl) the orthogonal
+/// projection onto the corners' plane lands far off the sub-triangle that holds the root.
+constexpr double StartMargin = 0.25;
 /// Below this |cos| between the ray and the surface at the root found from the plane start,
 /// the ray may meet the piece twice: the start from the entry looks for a nearer root.
 constexpr double GrazingCos = 0.25;
@@ -84,13 +92,14 @@ struct alignas(64) PrismGeometry {
     // read by Newton
     float map1[4], map2[4];  ///< x -> (b1, b2): coefficients, constant
     float local[2][3];    ///< (b1, b2) -> the sub-triangle's own barycentrics of corners 1, 2
+    float bary[3][2];     ///< (b1, b2) of the sub-triangle's corners
 
     static PrismGeometry from(const double *row) {
         PrismGeometry g;
         double bary[3][2], corner[6][3];
         for (int a = 0; a < 3; ++a)
             for (int c = 0; c < 2; ++c)
-                bary[a][c] = row[PrismBary + 2 * a + c];
+                g.bary[a][c] = (float) (bary[a][c] = row[PrismBary + 2 * a + c]);
         for (int a = 0; a < 6; ++a)
             for (int c = 0; c < 3; ++c)
                 g.corner[a][c] = (float) (corner[a][c] = row[PrismCorners + 3 * a + c]);
@@ -189,6 +198,25 @@ clip_prism(const PrismGeometry &g, const dr::Array<Value, 3> &o, const dr::Array
     return { any, t_lo, t_hi };
 }
 
+/// (b1, b2) moved into the sub-triangle of ``g`` grown by StartMargin, where it lies outside.
+template <typename Value> void hold_to_sub_triangle(const PrismGeometry &g, Value &b1, Value &b2) {
+    Value l1 = (double) g.local[0][0] * b1 + (double) g.local[0][1] * b2 + (double) g.local[0][2];
+    Value l2 = (double) g.local[1][0] * b1 + (double) g.local[1][1] * b2 + (double) g.local[1][2];
+    const double lo = -StartMargin, hi = 1.0 + 2.0 * StartMargin;
+    l1 = dr::maximum(l1, lo);
+    l2 = dr::maximum(l2, lo);
+    Value over = l1 + l2 - (1.0 + StartMargin);
+    Value excess = dr::maximum(over, 0.0);
+    l1 -= 0.5 * excess;
+    l2 -= 0.5 * excess;
+    l1 = dr::clip(l1, lo, hi);
+    l2 = dr::clip(l2, lo, hi);
+    Value e1 = (double) g.bary[1][0] - (double) g.bary[0][0], e2 = (double) g.bary[2][0] - (double) g.bary[0][0];
+    Value f1 = (double) g.bary[1][1] - (double) g.bary[0][1], f2 = (double) g.bary[2][1] - (double) g.bary[0][1];
+    b1 = (double) g.bary[0][0] + l1 * e1 + l2 * e2;
+    b2 = (double) g.bary[0][1] + l1 * f1 + l2 * f2;
+}
+
 /// Newton iteration on F(b1, b2, t) = r_s(b) - (o + t d) from (b1, b2, t); ``done`` marks the
 /// lanes that converged, with the root in (b1, b2, t).
 template <typename Value>
@@ -230,8 +258,9 @@ dr::mask_t<Value> newton(const Patch<Value> &P, const PrismGeometry &g,
         t = dr::select(active, t + scale * x3, t);
         Value l1 = (double) g.local[0][0] * b1 + (double) g.local[0][1] * b2 + (double) g.local[0][2];
         Value l2 = (double) g.local[1][0] * b1 + (double) g.local[1][1] * b2 + (double) g.local[1][2];
-        active &= (l1 >= -GiveUp) && (l2 >= -GiveUp) && (1.0 - l1 - l2 >= -GiveUp) &&
-                  (t >= t_lo) && (t <= t_hi);
+        if (it + 1 >= GiveUpAfter)
+            active &= (l1 >= -GiveUp) && (l2 >= -GiveUp) && (1.0 - l1 - l2 >= -GiveUp) &&
+                      (t >= t_lo) && (t <= t_hi);
     }
     return done;
 }
@@ -296,6 +325,7 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
     Value reach = GiveUp * (double) g.diameter * inv_len;
     Value t_lo = t_in - reach, t_hi = t_out + reach;
     Vector3 normal(0.0);
+    Mask off_patch(false);   // a start converged to a root of the extension past an edge
     auto attempt = [&](const Value &t_start, Mask lanes, int steps) {
         Value t = t_start;
         Vector3 x = dr::fmadd(d, Vector3(t), o);
@@ -303,10 +333,12 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
                    (double) g.map1[3];
         Value b2 = dr::dot(Vector3((double) g.map2[0], (double) g.map2[1], (double) g.map2[2]), x) +
                    (double) g.map2[3];
+        hold_to_sub_triangle(g, b1, b2);
         Mask found = newton(P, g, o, d, b1, b2, t, tol2, t_lo, t_hi, lanes, &normal, steps);
         Value b3 = 1.0 - b1 - b2;
-        found &= (b1 >= -EdgeTolerance) && (b2 >= -EdgeTolerance) && (b3 >= -EdgeTolerance) &&
-                 (t >= 0.0) && (t <= maxt) && (t < hit.t);
+        Mask inside = (b1 >= -EdgeTolerance) && (b2 >= -EdgeTolerance) && (b3 >= -EdgeTolerance);
+        off_patch |= found && !inside && (t >= t_lo) && (t <= t_hi);
+        found &= inside && (t >= 0.0) && (t <= maxt) && (t < hit.t);
         hit.valid |= found;
         hit.t = dr::select(found, t, hit.t);
         hit.b1 = dr::select(found, b1, hit.b1);
@@ -324,6 +356,15 @@ PrismHit<Value> intersect_prism(const Patch<Value> &P, const PrismGeometry &g,
     Mask last = active && !hit.valid;
     if (maybe(last))
         attempt(t_out, last, EdgeSteps);
+    // Where a start converged to a root off the patch and none found one on it (a grazing
+    // ray meets the surface's extension past an edge, and the piece itself behind it:
+    // blub.obj): starts spread over the crossing.
+    for (int j = 1; j < SweepStarts; ++j) {
+        last = active && !hit.valid && off_patch;
+        if (!maybe(last))
+            break;
+        attempt(t_in + (t_out - t_in) * (double) j / SweepStarts, last, EdgeSteps);
+    }
     return hit;
 }
 
