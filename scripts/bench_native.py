@@ -80,7 +80,6 @@ def rays(mi, vertices, n, seed=0):
 def bench_mesh(args, path, work):
     import drjit as dr
     import mitsuba as mi
-    import numpy as np
 
     import sphere_patch as sp
 

@@ -145,14 +145,19 @@ def _wrap_render_methods(mi):
 
 def _checked_load(load):
     def load_checked(*args, **kwargs):
-        from .shape import check_instancing
+        from .shape import begin_load, check_instancing, check_merged, end_load
 
         # Serial unless asked otherwise: Mitsuba's parallel loading constructs Python shapes
         # on its worker threads, and a spherepatch shape's construction evaluates Dr.Jit
         # kernels there, which crashed (a segfault in Dr.Jit, seen twice under load on the
         # corpus meshes). The scene is the same either way.
         kwargs.setdefault("parallel", False)
-        return check_instancing(load(*args, **kwargs))
+        built = begin_load()
+        try:
+            scene = load(*args, **kwargs)
+        finally:
+            end_load()
+        return check_merged(check_instancing(scene), built)
 
     load_checked.__doc__ = load.__doc__
     load_checked.__wrapped__ = load

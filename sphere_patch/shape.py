@@ -76,6 +76,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import threading
 
 import numpy as np
 
@@ -200,6 +201,55 @@ def check_instancing(scene):
         if is_exact(node) and parent is not None and parent.class_name().startswith("ShapeGroup"):
             raise SceneError(INSTANCED.format(where=repr(node.id() or node.filename),
                                               group=parent.id()))
+    return scene
+
+
+#: The Dr.Jit-route shapes built by the loads under way, innermost last (see
+#: :func:`check_merged`); per thread, as Mitsuba's loaders are.
+_LOADING = threading.local()
+
+
+def begin_load():
+    """Start recording the Dr.Jit-route exact shapes that a load builds; returns its list."""
+    stack = getattr(_LOADING, "stack", None)
+    if stack is None:
+        stack = _LOADING.stack = []
+    stack.append([])
+    return stack[-1]
+
+
+def end_load():
+    _LOADING.stack.pop()
+
+
+def _record_built(shape):
+    for built in getattr(_LOADING, "stack", ()):
+        built.append(shape)
+
+
+MERGED = ("sphere_patch: Mitsuba's scene optimisation merged the exact-mode 'spherepatch' "
+          "shape{s} {names} into a plain mesh (they share a BSDF), which would render without "
+          "{them}: load the scene with optimize=False (mi.load_file(..., optimize=False)), "
+          "give {them} different BSDFs, or render on a CPU variant, where exact mode is a "
+          "native shape that is never merged")
+
+
+def check_merged(scene, built):
+    """Refuse (:class:`SceneError`) a loaded ``scene`` that lost Dr.Jit-route exact shapes
+    (``built`` during its load) to the loaders' optimisation, which merges meshes sharing a
+    BSDF, and the stand-in of such a shape is an ``mi.Mesh``."""
+    import mitsuba as mi
+
+    if not isinstance(scene, mi.Scene) or not built:
+        return scene
+    present = {id(s) for s in scene.shapes()}
+    for node in mi.traverse(scene).hierarchy:
+        present.add(id(node))
+    lost = [s for s in built if id(s) not in present]
+    if lost:
+        names = ", ".join(repr(s.id() or s.filename) for s in lost)
+        raise SceneError(MERGED.format(s="s" if len(lost) > 1 else "", names=names,
+                                       them="them" if len(lost) > 1 else "it"))
     return scene
 
 
@@ -580,6 +630,7 @@ def make_classes(mi):
             own sampling of it would draw points of the degenerate triangle (NaN), which no
             integrator of ours calls and Mitsuba's are refused (:func:`check_integrator`)."""
             self._build_hulls()
+            _record_built(self)
             inner = mi.Properties()
             inner["bsdf"] = self.user_bsdf
             if emitter is not None:

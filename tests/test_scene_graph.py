@@ -318,3 +318,25 @@ def test_loaders_are_serial_unless_asked():
     checked({"type": "scene"}, parallel=True)
     assert seen == [False, True]
     assert hasattr(mi.load_dict, "__wrapped__") and hasattr(mi.load_file, "__wrapped__")
+
+
+@pytest.mark.parametrize("shared", ["nested", "referenced"])
+def test_a_shape_merged_away_by_scene_optimisation_is_refused(shared, ico80):
+    """On the Dr.Jit route the exact shape's stand-in is an ``mi.Mesh``, and the loaders'
+    default optimisation merges meshes that share a BSDF: the scene would render without
+    the smooth surfaces. The load is refused, naming the shapes and optimize=False; with it
+    every shape is there (the native shape is never merged: test_native.py)."""
+    T = mi.ScalarTransform4f
+
+    def scene(**kw):
+        d = {"type": "scene", "mat": {"type": "diffuse", "id": "mat"}}
+        for k in range(2):
+            bsdf = {"type": "ref", "id": "mat"} if shared == "referenced" else {"type": "diffuse"}
+            d[f"s{k}"] = {"type": "spherepatch", "filename": ico80, "bsdf": bsdf,
+                          "to_world": T().translate([3.0 * k, 0, 0])}
+        return mi.load_dict(d, **kw)
+
+    with pytest.raises(sp.SpherePatchError, match=r"merged.*'s0', 's1'.*optimize=False"):
+        scene()
+    kept = scene(optimize=False)
+    assert sum(sp.shape.is_exact(s) for s in kept.shapes()) == 2
