@@ -364,3 +364,62 @@ def test_white_furnace_is_one(ico_file):
         # here; Mitsuba's own mesh of the same surface gives a mean of 1.0003 and a minimum
         # of 0.92 in this scene, the native shape 1.0004 and 0.92)
         assert abs(img.mean() - 1.0) < 2e-3, (path, img.mean(), img.min())
+
+
+@pytest.mark.parametrize("integrator", [
+    {"type": "depth"}, {"type": "moment", "nested": {"type": "path", "max_depth": 4}}])
+def test_wrapping_integrators_see_it_as_the_analytic_sphere(integrator, ico_file):
+    """depth (first-hit distance) and moment (a nested path's first two moments) on the
+    icosphere, against the analytic sphere, per pixel away from the silhouette (depth) and
+    per block within noise (moment)."""
+    native = {"type": "spherepatch", "filename": ico_file}
+    if integrator["type"] == "depth":
+        a = np.array(mi.render(studio_scene(native, integrator, floor=False), spp=4))
+        b = np.array(mi.render(studio_scene({"type": "sphere"}, integrator, floor=False), spp=4))
+        inner = (a[..., 0] > 0) & (np.abs(a[..., 0] - b[..., 0]) < 0.05)
+        assert inner.sum() > 0.2 * inner[..., None].size // 1
+        assert np.abs(a[inner] - b[inner]).max() < 2e-3
+    else:
+        _compare(native, {"type": "sphere"}, integrator, spp=8)
+
+
+def test_stokes_in_a_polarized_variant(ico_file):
+    """stokes (the Stokes vector of a nested path) in llvm_ad_mono_polarized, glass icosphere
+    against the analytic glass sphere, per block within noise for every channel."""
+    mi.set_variant("llvm_ad_mono_polarized")
+    try:
+        integ = {"type": "stokes", "nested": {"type": "path", "max_depth": 6}}
+        bsdf = {"type": "dielectric"}
+        _compare({"type": "spherepatch", "filename": ico_file, "bsdf": bsdf},
+                 {"type": "sphere", "bsdf": bsdf}, integ, spp=8)
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+
+
+def test_prb_gradients_of_the_bsdf_match_finite_differences(ico_file):
+    """prb's reverse-mode gradient of the mean image with respect to the icosphere's diffuse
+    reflectance, against a central finite difference of renders with the same seed (the
+    image is linear-ish in it, so the difference is exact up to noise); a 20 % scale error
+    or a wrong sign fails."""
+    scene = studio_scene({"type": "spherepatch", "filename": ico_file,
+                          "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb",
+                                                                      "value": [0.5, 0.5, 0.5]}}},
+                         {"type": "prb", "max_depth": 4})
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("bsdf.reflectance.value")
+               and k.startswith("obj"))
+    x = mi.Color3f(params[key])
+    dr.enable_grad(x)
+    params[key] = x
+    params.update()
+    img = mi.render(scene, params, spp=64, seed=3)
+    dr.backward(dr.mean(img, axis=None))
+    grad = float(np.sum(np.array(dr.grad(x))))      # all three channels moved together below
+    h = 0.05
+    vals = []
+    for s in (+h, -h):
+        params[key] = mi.Color3f(0.5 + s)
+        params.update()
+        vals.append(float(np.mean(np.array(mi.render(scene, params, spp=64, seed=3)))))
+    fd = (vals[0] - vals[1]) / (2 * h)
+    assert fd > 0 and abs(grad - fd) < 0.1 * fd, (grad, fd)
