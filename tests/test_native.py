@@ -70,7 +70,14 @@ def test_icosphere_with_radial_normals_traces_as_the_analytic_sphere(ico_file):
     assert np.median(np.abs(t[m] - t_true[m])) < 8 * eps * 3.0
 
 
-@pytest.mark.parametrize("name", ["avocado.obj", "thingi68254.stl", "torus3.obj", "moebius.ply"])
+def _corpus_files():
+    import glob
+    import os
+
+    return sorted(os.path.basename(f) for f in glob.glob(f"{CORPUS}/*") if not f.endswith(".md"))
+
+
+@pytest.mark.parametrize("name", _corpus_files())
 def test_native_hits_are_the_drjit_kernels_hits(name):
     """The native shape and ``PatchMesh.intersect`` (the Dr.Jit kernel, float64) trace one
     surface: on rays through the mesh's box, the same rays hit, at the same points to a
@@ -277,13 +284,6 @@ def test_record_widths_match_the_plugin():
     text = (native.HERE / "src" / "surface.h").read_text()
     assert f"PatchWidth = {PATCH_WIDTH}" in text
     assert f"PrismWidth = {PRISM_WIDTH}" in (native.HERE / "src" / "intersect.h").read_text()
-
-
-def _corpus_files():
-    import glob
-    import os
-
-    return sorted(os.path.basename(f) for f in glob.glob(f"{CORPUS}/*") if not f.endswith(".md"))
 
 
 @pytest.mark.parametrize("name", _corpus_files())
