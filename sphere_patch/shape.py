@@ -695,6 +695,23 @@ def make_classes(mi):
                 arrays[key] = values.ravel()
             self._set_buffers(**arrays)
 
+        def write_ply(self, filename):
+            """Tessellated mode: the mesh, as Mitsuba writes any mesh. Exact mode: the control
+            mesh as prepared and placed (welded, repaired, its normals), not the stand-in's
+            placeholder buffers."""
+            if self._native:
+                return super().write_ply(filename)
+            pm = self.patch_mesh
+            faces = pm.faces[pm.valid]
+            control = mi.Mesh(f"{self.id() or 'spherepatch'}:control", len(pm.vertices),
+                              len(faces), has_vertex_normals=True)
+            params = mi.traverse(control)
+            params["vertex_positions"] = mi.Float(pm.vertices.astype(np.float32).ravel())
+            params["vertex_normals"] = mi.Float(pm.normals.astype(np.float32).ravel())
+            params["faces"] = mi.UInt32(faces.astype(np.uint32).ravel())
+            params.update()
+            control.write_ply(filename)
+
         # ---- mi.traverse: the shape as a Mitsuba user sees it --------------------------
         def traverse(self, callback):
             """Exact mode, like a native mesh: ``bsdf`` and ``emitter`` (their parameters),

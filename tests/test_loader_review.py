@@ -178,14 +178,10 @@ def test_traverse_keys_of_a_native_shape_hold_its_bsdf(ico_file):
     assert np.allclose(value, 0.1 / np.pi, rtol=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: a native exact shape renames the referenced BSDF it is given: its id() becomes "
-    "'bsdf' (also as seen from other shapes sharing it), so the keys are "
-    "'bsdf.reflectance.value' and 'bsdf_1.reflectance.value' instead of Mitsuba's "
-    "'m0.reflectance.value' and 'm1.reflectance.value' (as the ply shape and the Dr.Jit "
-    "route give); apparently where native_exact_shape (sphere_patch/native/shape.py) "
-    "passes the BSDF on through mi.load_dict({..., 'bsdf': opts.bsdf})"))
 def test_traverse_keys_of_a_referenced_bsdf_on_native_shapes_as_on_mitsubas(ico_file):
+    """A referenced BSDF keeps its id on a native shape, so mi.traverse keys it as Mitsuba's
+    ply shape does (before: the inner mi.load_dict renamed it 'bsdf', keys 'bsdf.*' and
+    'bsdf_1.*', also for a rectangle sharing it)."""
     def keys(kind):
         scene = mi.load_dict({
             "type": "scene",
@@ -222,11 +218,9 @@ def test_write_ply_in_tessellated_mode_writes_the_tessellation(ico_file, tmp_pat
     assert native.class_name() == "SpherePatchNative" and not hasattr(native, "write_ply")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bug/limitation: on the Dr.Jit route Mesh.write_ply of the stand-in writes its "
-    "placeholder buffers (its 8 bounding-box corners, 1 degenerate face), neither the control mesh (320 faces) nor "
-    "the surface, silently"))
 def test_write_ply_on_the_drjit_route_writes_the_control_mesh(ico_file, tmp_path, drjit_route):
+    """write_ply of a Dr.Jit-route shape writes its control mesh (before: the stand-in's 8
+    box corners and one degenerate triangle, silently)."""
     shape = mi.load_dict({"type": "scene",
                           "s": {"type": "spherepatch", "filename": ico_file}}).shapes()[0]
     out = str(tmp_path / "drjit.ply")

@@ -82,7 +82,12 @@ def native_exact_shape(mi, props, opts):
     if corner_uv is not None:
         d["corner_uv"] = mi.TensorXf64(np.asarray(corner_uv, np.float64).reshape(-1, 6))
     d.update(opts.media)
+    # (the loader names the objects it is handed after their keys: keep a referenced BSDF's
+    # or medium's own id, which other shapes share and mi.traverse keys by)
+    ids = {key: d[key].id() for key in ("bsdf", *opts.media)}
     shape = mi.load_dict(d, parallel=False)
+    for key, old_id in ids.items():
+        d[key].set_id(old_id)
     if props.id():
         shape.set_id(props.id())
     return shape
