@@ -28,10 +28,13 @@ HERE = Path(__file__).resolve().parent
 #: Where the library is built (override with SPHERE_PATCH_NATIVE_DIR).
 BUILD_DIR = Path(os.environ.get("SPHERE_PATCH_NATIVE_DIR", HERE / "_build"))
 PLUGIN = "spherepatch_native"
-#: The CPU variants compiled (each about 8 s on one core; they build in parallel).
-VARIANTS = tuple(os.environ.get("SPHERE_PATCH_NATIVE_VARIANTS", "").split(",")) if os.environ.get("SPHERE_PATCH_NATIVE_VARIANTS") else ("llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral", "llvm_ad_mono_polarized",
-            "llvm_ad_spectral_polarized", "scalar_rgb", "scalar_spectral",
-            "scalar_spectral_polarized")
+#: The CPU variants compiled (each about 8 s on one core; they build in parallel);
+#: SPHERE_PATCH_NATIVE_VARIANTS=llvm_ad_rgb,... builds fewer (a developer's quick rebuild).
+_ALL_VARIANTS = ("llvm_ad_rgb", "llvm_ad_mono", "llvm_ad_spectral", "llvm_ad_mono_polarized",
+                 "llvm_ad_spectral_polarized", "scalar_rgb", "scalar_spectral",
+                 "scalar_spectral_polarized")
+VARIANTS = tuple(v for v in os.environ.get("SPHERE_PATCH_NATIVE_VARIANTS", "").split(",") if v) \
+    or _ALL_VARIANTS
 #: What the wheel was compiled for (-march=haswell): a CPU without these cannot run the
 #: library (Linux /proc/cpuinfo flag names).
 CPU_FLAGS = ("avx2", "fma", "f16c", "bmi2")

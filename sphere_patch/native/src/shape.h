@@ -8,7 +8,8 @@
 
      * - patches
        - |tensor| (float64)
-       - (F, 34): the constants of every patch (``sphere_patch/native/records.py``)
+       - (F, 37): the constants of every patch, sharp-edge flags included
+         (``sphere_patch/native/records.py``)
      * - prisms
        - |tensor| (float64)
        - (Q, 40): the bounding prisms, one Embree primitive each
