@@ -115,6 +115,12 @@ NO_MEDIA = ("sphere_patch: the 'spherepatch' shape{s} {shapes} carr{ies} a mediu
             "<integrator type=\"spherepatch_volpath\"/>.")
 
 
+NATIVE_SHADING = ("sphere_patch: the {name!r} integrator's shading={shading!r} applies to "
+                  "Dr.Jit-route shapes only; this scene's exact-mode 'spherepatch' shapes are "
+                  "native and shade as their own property says: give them <string "
+                  "name=\"shading\" value=\"{shading}\"/> (and render with any integrator)")
+
+
 def is_exact(shape):
     """True for a ``spherepatch`` shape in exact mode (its surface traced by our integrators);
     tessellated ones are ordinary meshes."""
@@ -150,6 +156,12 @@ def check_integrator(scene, integrator=None):
     integrator = integrator or scene.integrator()
     if integrator is None:
         return
+    shading = getattr(integrator, "shading", "true")
+    native = [s for s in scene.shapes() if s.class_name() == "SpherePatchNative"]
+    if shading != "true" and getattr(integrator, "sees_spherepatch", False) and native:
+        # the native shape fills its own shading frame: the integrator's would be ignored
+        raise SceneError(NATIVE_SHADING.format(name=integrator_name(integrator),
+                                               shading=shading))
     exact = [s for s in scene.shapes() if is_exact(s)]
     if not exact:
         return

@@ -423,3 +423,14 @@ def test_prb_gradients_of_the_bsdf_match_finite_differences(ico_file):
         vals.append(float(np.mean(np.array(mi.render(scene, params, spp=64, seed=3)))))
     fd = (vals[0] - vals[1]) / (2 * h)
     assert fd > 0 and abs(grad - fd) < 0.1 * fd, (grad, fd)
+
+
+def test_an_integrators_shading_that_native_shapes_would_ignore_is_refused(ico_file):
+    """spherepatch_path's shading="vertex" acts on Dr.Jit-route shapes only; with native ones
+    it would be ignored (a true-normal picture): refused, naming the shape's property."""
+    from sphere_patch.shape import SceneError
+
+    scene = studio_scene({"type": "spherepatch", "filename": ico_file},
+                         {"type": "spherepatch_path", "shading": "vertex"})
+    with pytest.raises(SceneError, match='shading.*<string name="shading" value="vertex"/>'):
+        mi.render(scene, spp=1)

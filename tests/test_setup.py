@@ -55,21 +55,28 @@ echo "sudo $*" >> "$FAKE/log"
 UNAME = "#!/bin/bash\necho Linux\n"
 
 
-def run_setup(tmp_path, offered, *, after_update=None, uid=0, sudo=False, sudo_denies=False,
-              install_fails_once=False, force=True, extra_env=None):
-    fake = tmp_path / "fake"
-    bin_ = tmp_path / "bin"
+def fake_system(tmp_path, scripts, tools):
+    """``(fake, bin)`` folders under ``tmp_path``: ``bin`` holds the fake commands
+    ``scripts`` (name -> text) and links to the real ``tools`` (used as ``sudo env ...`` and by
+    the fakes), and nothing else, for PATH; ``fake`` is where the fakes keep their state."""
+    fake, bin_ = tmp_path / "fake", tmp_path / "bin"
     fake.mkdir()
     bin_.mkdir()
-    scripts = {"apt-cache": APT_CACHE, "apt-get": APT_GET, "id": ID, "uname": UNAME}
-    if sudo:
-        scripts["sudo"] = SUDO
     for name, text in scripts.items():
         (bin_ / name).write_text(text)
         (bin_ / name).chmod(0o755)
-    for tool in ("env", "seq", "mv"):   # used as `sudo env ...` / by the fakes
+    for tool in tools:
         os.symlink(subprocess.check_output(["bash", "-c", f"command -v {tool}"], text=True).strip(),
                    bin_ / tool)
+    return fake, bin_
+
+
+def run_setup(tmp_path, offered, *, after_update=None, uid=0, sudo=False, sudo_denies=False,
+              install_fails_once=False, force=True, extra_env=None):
+    scripts = {"apt-cache": APT_CACHE, "apt-get": APT_GET, "id": ID, "uname": UNAME}
+    if sudo:
+        scripts["sudo"] = SUDO
+    fake, bin_ = fake_system(tmp_path, scripts, ("env", "seq", "mv"))
     (fake / "offered").write_text(" ".join(map(str, offered)))
     if after_update is not None:
         (fake / "offered_after_update").write_text(" ".join(map(str, after_update)))

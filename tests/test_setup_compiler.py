@@ -2,13 +2,12 @@
 apt-get, id and sudo commands on PATH, as tests/test_setup.py drives setup_llvm.sh; and the
 native build's own refusal when its tools are missing."""
 
-import os
 import subprocess
 from pathlib import Path
 
 import pytest
 
-from test_setup import APT_GET, ID, SUDO, UNAME
+from test_setup import APT_GET, ID, SUDO, UNAME, fake_system
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "setup_compiler.sh"
 GXX = "#!/bin/bash\necho 'g++ (fake) 12.2.0'\n"
@@ -16,20 +15,12 @@ GXX = "#!/bin/bash\necho 'g++ (fake) 12.2.0'\n"
 
 def run(tmp_path, *, uid=0, sudo=False, sudo_denies=False, have_gxx=False, force=False,
         install_fails_once=False):
-    fake, bin_ = tmp_path / "fake", tmp_path / "bin"
-    fake.mkdir()
-    bin_.mkdir()
     scripts = {"apt-get": APT_GET, "id": ID, "uname": UNAME}
     if sudo:
         scripts["sudo"] = SUDO
     if have_gxx:
         scripts["g++"] = GXX
-    for name, text in scripts.items():
-        (bin_ / name).write_text(text)
-        (bin_ / name).chmod(0o755)
-    for tool in ("env", "mv"):
-        os.symlink(subprocess.check_output(["bash", "-c", f"command -v {tool}"], text=True).strip(),
-                   bin_ / tool)
+    fake, bin_ = fake_system(tmp_path, scripts, ("env", "mv"))
     (fake / "uid").write_text(str(uid))
     (fake / "log").write_text("")
     if sudo_denies:
