@@ -318,6 +318,17 @@ def _reference_object(mi, spec, bsdf):
     return native_mesh(mi, "reference", p["vertices"], p["faces"], p["normals"], bsdf)
 
 
+def _native_panel(mi, method):
+    """Whether a patch panel of ``method`` is a native shape here (then its shading is the
+    shape's property; on the Dr.Jit route it is the integrator's)."""
+    import types
+
+    from ..native.shape import fallback_reason
+
+    opts = types.SimpleNamespace(mode="exact", method=method, emitter=None)
+    return fallback_reason(opts, variant=mi.variant()) is None
+
+
 def panel_objects(mi, case, panel, tmpdir, segments=None):
     """``(scene objects {name: obj}, integrator dict, info)`` of one panel."""
     label, kind = PANELS[panel]
@@ -344,13 +355,16 @@ def panel_objects(mi, case, panel, tmpdir, segments=None):
                 write_ply(ply, prep.vertices, F, prep.normals)
             objs[name] = {"type": "spherepatch", "filename": ply, "normals": "file",
                           "method": method, "bsdf": bsdf}
+            if _native_panel(mi, method):
+                objs[name]["shading"] = shading     # the native shape shades by its own
             info.update(patches=int(len(F)), method=method, shading=shading)
         elif kind == "ref":
             objs[name] = _reference_object(mi, case.reference, bsdf)
             info["reference"] = case.reference.label
     if kind == "patch":
-        integrator = {"type": "spherepatch_path", "max_depth": case.max_depth,
-                      "shading": panel.split("_")[1]}
+        integrator = {"type": "spherepatch_path", "max_depth": case.max_depth}
+        if not _native_panel(mi, panel.split("_")[0]):
+            integrator["shading"] = panel.split("_")[1]   # the Dr.Jit route's shading
     else:
         integrator = {"type": "path", "max_depth": case.max_depth}
     return objs, integrator, info
