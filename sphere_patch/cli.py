@@ -30,6 +30,7 @@ def _info(args):
 
     from . import mesh as _mesh
     from . import topology as _topology
+    from .patchmesh import PatchMesh
 
     # The input as the file has it, by position (UV seams and split normals are no
     # boundaries), before anything is repaired; then what the repairs made of it.
@@ -37,7 +38,8 @@ def _info(args):
     given = _topology.position_topology(v, f)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", _mesh.MeshWarning)   # listed below, once each
-        prep = _mesh.load(args.mesh, normals=args.normals)
+        prep = PatchMesh.load(args.mesh, normals=args.normals,
+                              mend_tears=not args.keep_tears).prepared
     built = _topology.position_topology(prep.vertices, prep.faces, prep.valid)
     lo, hi = prep.vertices.min(axis=0), prep.vertices.max(axis=0)
     rows = [
@@ -63,7 +65,8 @@ def _tessellate(args):
     from .patchmesh import PatchMesh
 
     t0 = time.perf_counter()
-    m = PatchMesh.load(args.mesh, normals=args.normals, crease_angle=args.crease_angle)
+    m = PatchMesh.load(args.mesh, normals=args.normals, crease_angle=args.crease_angle,
+                       mend_tears=not args.keep_tears)
     max_error = args.max_error
     if args.max_error_rel is not None:
         max_error = args.max_error_rel * float(np.linalg.norm(np.ptp(m.vertices, axis=0)))
@@ -94,10 +97,15 @@ def _positive(text):
     return x
 
 
+KEEP_TEARS = ("the paper's surface unchanged: do not mend the patches where it folds over "
+              "itself or jumps (sphere_patch.tears)")
+
+
 def register(sub):
     p = sub.add_parser("info", help="summarise a mesh: counts, welding, edges, normal source")
     p.add_argument("mesh", help="mesh file (any format trimesh reads)")
     p.add_argument("--normals", choices=("file", "gouraud"), default="file")
+    p.add_argument("--keep-tears", action="store_true", help=KEEP_TEARS)
     p.set_defaults(func=_info)
 
     p = sub.add_parser("tessellate", help="write the smooth surface as a fine triangle mesh")
@@ -118,6 +126,7 @@ def register(sub):
     p.add_argument("--split-sharp", action="store_true",
                    help="keep the two sides of sharp edges as separate vertices with their own "
                         "normals (sharp shading; the file is then closed only by position)")
+    p.add_argument("--keep-tears", action="store_true", help=KEEP_TEARS)
     p.set_defaults(func=_tessellate)
 
 

@@ -79,15 +79,21 @@ def sharp_edges(vertices, faces, valid=None, boundaries=False):
 
 
 
-def split_creases(vertices, faces, normals, valid, crease_angle):
+def split_creases(vertices, faces, normals, valid, crease_angle, at=None, renormal=None):
     """Split the corners of every vertex into the fans that crease edges separate.
 
     An interior edge (two faces, matched by position) is a crease when the angle between its
     faces' normals exceeds ``crease_angle`` (degrees); non-manifold edges separate fans too.
     Each vertex gets one copy per fan; at vertices with more than one fan the copies' normals
     are the angle-weighted mean of their own fan's face normals (Gouraud per side), elsewhere
-    ``normals`` are kept. Returns ``(vertices, faces, normals, creases)``, creases the number
-    of crease edges."""
+    ``normals`` are kept. With ``at`` ((V,) bool), only the vertices it marks are split (a
+    crease edge still joins its two faces at an end not marked), and with ``renormal`` ((F,)
+    bool) only the fans with a face it marks get their own normal (the others keep the
+    vertex's, which they were built with: the crease between is sharp either way), so a
+    repair can crease the corners of a few patches and leave the rest of the mesh as it
+    was. Returns ``(vertices,
+    faces, normals, creases)``, creases the number of crease edges (at a marked end, with
+    ``at``)."""
     import scipy.sparse as sps
     from scipy.sparse.csgraph import connected_components
 
@@ -96,12 +102,12 @@ def split_creases(vertices, faces, normals, valid, crease_angle):
     pf, pl, _ = position_interior_edges(vertices, faces, valid)
     cos = np.einsum("ek,ek->e", fn[pf[:, 0]], fn[pf[:, 1]])
     crease = cos < np.cos(np.radians(float(crease_angle)))
-    smooth = ~crease
-    # Corners joined across a smooth edge: each end of the edge, as seen by both faces.
-    # Face s sees the edge from its corner l to l+1; match ends by position.
+    # Corners joined across an edge: each end of the edge, as seen by both faces, unless the
+    # edge is a crease (and, with ``at``, that end is marked). Face s sees the edge from its
+    # corner l to l+1; match ends by position.
     pos = position_ids(vertices)
-    f0, f1 = pf[smooth, 0], pf[smooth, 1]
-    l0, l1 = pl[smooth, 0], pl[smooth, 1]
+    f0, f1 = pf[:, 0], pf[:, 1]
+    l0, l1 = pl[:, 0], pl[:, 1]
     a0, b0 = faces[f0, l0], faces[f0, (l0 + 1) % 3]
     a1 = faces[f1, l1]
     same = pos[a0] == pos[a1]
@@ -110,6 +116,11 @@ def split_creases(vertices, faces, normals, valid, crease_angle):
     ca1, cb1 = 3 * f1 + l1, 3 * f1 + (l1 + 1) % 3
     u = np.concatenate([ca0, cb0])
     w = np.concatenate([np.where(same, ca1, cb1), np.where(same, cb1, ca1)])
+    cut = np.concatenate([crease, crease])
+    if at is not None:
+        cut &= np.asarray(at, bool)[np.concatenate([a0, b0])]
+        crease = cut.reshape(2, -1).any(axis=0)
+    u, w = u[~cut], w[~cut]
     # Corners must also share the vertex id (given split normals stay split).
     ok = faces.reshape(-1)[u] == faces.reshape(-1)[w]
     u, w = u[ok], w[ok]
@@ -131,6 +142,10 @@ def split_creases(vertices, faces, normals, valid, crease_angle):
         np.add.at(acc, new_of_corner, ang[:, None] * np.repeat(fn, 3, axis=0))
         length = np.linalg.norm(acc, axis=1)
         use = multi & (length > 1e-12)
+        if renormal is not None:
+            marked = np.zeros(len(old), bool)
+            np.logical_or.at(marked, new_of_corner, np.repeat(np.asarray(renormal, bool), 3))
+            use &= marked
         new_normals[use] = acc[use] / length[use, None]
     return vertices[old], new_of_corner.reshape(F, 3), new_normals, int(crease.sum())
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from . import mesh as _mesh
 from . import surface as _surface
+from . import tears as _tears
 from .errors import MeshError
 
 
@@ -27,18 +28,26 @@ class PatchMesh:
         Degrees; edges whose faces' normals differ by more are sharp creases (straight and
         crack-free, corners on either side with their own normals). See
         :func:`sphere_patch.mesh.prepare`, which also takes ``sharp_boundaries`` and ``repair``.
+    mend_tears : bool
+        Mend the patches where the construction folds over itself or jumps (default True; a
+        MeshWarning and :attr:`prepared`'s ``repairs`` say what changed,
+        :mod:`sphere_patch.tears`). False keeps the paper's surface unchanged.
 
     Corners that share a position are welded when their normals agree (or are computed);
     see :mod:`sphere_patch.mesh`. The per-face constants of the construction are computed
     once, here, and kept in :attr:`table`.
     """
 
-    def __init__(self, vertices, faces, normals=None, *, method="paper", _prepared=None,
-                 **prepare_kwargs):
+    def __init__(self, vertices, faces, normals=None, *, method="paper", mend_tears=True,
+                 _prepared=None, **prepare_kwargs):
         if method not in _surface.CONSTRUCTIONS:
             raise ValueError(f"unknown method {method!r}; choose from "
                              f"{sorted(_surface.CONSTRUCTIONS)}")
         prep = _prepared or _mesh.prepare(vertices, faces, normals, **prepare_kwargs)
+        if mend_tears:
+            prep = _tears.mended(prep, lambda p: PatchMesh(None, None, method=method,
+                                                           mend_tears=False, _prepared=p),
+                                 method)
         self.prepared: _mesh.PreparedMesh = prep
         self.method = method
         build, self._table_class = _surface.CONSTRUCTIONS[method]
@@ -59,11 +68,12 @@ class PatchMesh:
         self._dr_tables = {}
 
     @classmethod
-    def load(cls, path, normals="file", method="paper", **prepare_kwargs) -> "PatchMesh":
+    def load(cls, path, normals="file", method="paper", mend_tears=True,
+             **prepare_kwargs) -> "PatchMesh":
         """Read any mesh format trimesh reads. ``normals="file"`` takes the file's normals when
         it has them and computes Gouraud normals otherwise; ``"gouraud"`` always computes."""
         prep = _mesh.load(path, normals=normals, **prepare_kwargs)
-        return cls(None, None, method=method, _prepared=prep)
+        return cls(None, None, method=method, mend_tears=mend_tears, _prepared=prep)
 
     # -- properties ----------------------------------------------------------------------
     vertices = property(lambda self: self.prepared.vertices, doc="(V, 3) welded vertices")
@@ -94,7 +104,7 @@ class PatchMesh:
 
         prep = dataclasses.replace(self.prepared,
                                    vertices=self.prepared.vertices + np.asarray(offset, np.float64))
-        return PatchMesh(None, None, method=self.method, _prepared=prep)
+        return PatchMesh(None, None, method=self.method, mend_tears=False, _prepared=prep)
 
     # -- Dr.Jit tables -------------------------------------------------------------------
     def dr_table(self, Float):

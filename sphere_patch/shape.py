@@ -40,6 +40,9 @@ normals          string    "file" (use the file's normals, else Gouraud) or "gou
 method           string    surface construction (default "paper")
 crease_angle     float     degrees: sharper edges stay sharp and crack-free (default: none)
 sharp_boundaries boolean   straight boundary curves, so touching meshes meet (default: false)
+mend_tears       boolean   mend the patches where the paper's surface folds over itself or
+                           jumps: their corners creased, edges sharp, with a warning (default:
+                           true; false: the paper's surface unchanged; sphere_patch.tears)
 mode             string    "exact" (the surface itself, default) or "tessellated"
 shading          string    exact mode, native: "true" (the surface's own normal, default)
                            or "vertex" (the corner normals blended)
@@ -277,7 +280,7 @@ def _transform_matrix(to_world):
 
 
 def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file", method="paper",
-                     crease_angle=None, sharp_boundaries=False):
+                     crease_angle=None, sharp_boundaries=False, mend_tears=True):
     """Load ``filename`` and place it in world space: a :class:`~sphere_patch.PatchMesh` whose
     vertices and normals are transformed by ``to_world`` (so the patches are built on the
     placed mesh; the construction commutes with rigid motions and uniform scaling)."""
@@ -285,12 +288,13 @@ def world_patch_mesh(filename, to_world=None, flip_normals=False, normals="file"
 
     prep = _mesh.load(filename, normals=normals, crease_angle=crease_angle,
                       sharp_boundaries=sharp_boundaries)
-    return placed_patch_mesh(prep, to_world, flip_normals, method)
+    return placed_patch_mesh(prep, to_world, flip_normals, method, mend_tears)
 
 
-def placed_patch_mesh(prep, to_world=None, flip_normals=False, method="paper"):
+def placed_patch_mesh(prep, to_world=None, flip_normals=False, method="paper", mend_tears=True):
     """The :class:`~sphere_patch.PatchMesh` of the prepared mesh ``prep`` (object space)
-    placed by ``to_world`` (a Mitsuba transform, a (4, 4) matrix or None)."""
+    placed by ``to_world`` (a Mitsuba transform, a (4, 4) matrix or None), its tears mended
+    unless ``mend_tears`` is False (after placing: a non-uniform scale changes them)."""
     from .patchmesh import PatchMesh
 
     M = to_world if isinstance(to_world, np.ndarray) else _transform_matrix(to_world)
@@ -307,7 +311,7 @@ def placed_patch_mesh(prep, to_world=None, flip_normals=False, method="paper"):
         faces = faces[:, [0, 2, 1]]
         corner_uv = None if corner_uv is None else corner_uv[:, [0, 2, 1]]
     prep2 = dataclasses.replace(prep, vertices=v, faces=faces, normals=n, corner_uv=corner_uv)
-    return PatchMesh(None, None, method=method, _prepared=prep2)
+    return PatchMesh(None, None, method=method, mend_tears=mend_tears, _prepared=prep2)
 
 
 class _Held:
@@ -456,6 +460,7 @@ class ShapeProps:
     emitter: object
     media: dict           # "interior" / "exterior" -> mi.Medium
     method: str
+    mend_tears: bool      # mend torn patches (sphere_patch.tears)
     flip_normals: bool
     prepare: dict         # normals, crease_angle, sharp_boundaries (mesh.prepare)
     to_world: np.ndarray  # (4, 4)
@@ -542,7 +547,8 @@ def shape_props(mi, props) -> ShapeProps:
                          f"or 'vertex' (the corner normals blended), got {shading!r}")
     return ShapeProps(
         where=where, filename=filename, mode=mode, error=error, bsdf=bsdf, emitter=emitter,
-        media=media, method=method, flip_normals=get("flip_normals", "boolean", False),
+        media=media, method=method, mend_tears=get("mend_tears", "boolean", True),
+        flip_normals=get("flip_normals", "boolean", False),
         prepare=dict(normals=normals, crease_angle=crease_angle,
                      sharp_boundaries=get("sharp_boundaries", "boolean", False)),
         to_world=_transform_matrix(get("to_world", "transform", None)), shading=shading,
@@ -577,6 +583,7 @@ def make_classes(mi):
             self._prepare = opts.prepare
             self._flip = opts.flip_normals
             self._method = opts.method
+            self._mend_tears = opts.mend_tears
             v, f, n, uv, attributes = read_control_mesh(mi, opts)
             # the control mesh in float64 as read (traverse shows it in float32): a rebuild
             # takes from the parameters only what was changed, so that a change of to_world
@@ -618,7 +625,7 @@ def make_classes(mi):
                                  crease_angle=self._prepare["crease_angle"],
                                  sharp_boundaries=self._prepare["sharp_boundaries"])
             M = np.array(self._control["to_world"].matrix, np.float64).reshape(4, 4)
-            return placed_patch_mesh(prep, M, self._flip, self._method)
+            return placed_patch_mesh(prep, M, self._flip, self._method, self._mend_tears)
 
         def _corners(self):
             """The corners of the box around the prisms, as float32 that still bound them."""

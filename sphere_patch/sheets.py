@@ -118,10 +118,10 @@ FOLD_STEPS = 12
 FOLD_BATCH = 20_000
 
 
-def folding_patches(patch_mesh, steps=FOLD_STEPS):
+def folding_patches(patch_mesh, steps=FOLD_STEPS, only=None):
     """(F,) bool: patches on which the tangent pair's orientation, cross(dr1, dr2), turns
     against the face normal somewhere (sampled on a grid of ``steps`` per edge; dropped
-    faces False).
+    faces False). ``only`` ((F,) bool): check those patches alone (the others False).
 
     On such a patch the parameterization folds, or its surface turns past the face's plane:
     a line can meet it three times (a pleat: down through the sheet, up through the sheet
@@ -132,7 +132,7 @@ def folding_patches(patch_mesh, steps=FOLD_STEPS):
     lam = grid_bary(steps)
     G = len(lam)
     out = np.zeros(patch_mesh.face_count, dtype=bool)
-    ok = np.flatnonzero(patch_mesh.valid)
+    ok = np.flatnonzero(patch_mesh.valid if only is None else patch_mesh.valid & only)
     P = patch_mesh.vertices[patch_mesh.faces]
     face_normal = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
     for a in range(0, len(ok), FOLD_BATCH):   # batches of patches, not a loop over patches

@@ -41,6 +41,7 @@ import numpy as np
 
 from .geometry import barycentric_grid, grid_weights
 from .topology import position_ids
+from .tears import torn_patches
 
 #: Patch levels (segments per edge) the error-bounded mode chooses from: every integer to 8,
 #: then about four per octave, so a level overshoots what is needed by at most 25 %.
@@ -480,9 +481,10 @@ def adaptive_levels(patch_mesh, max_error, max_triangles=MAX_TRIANGLES):
     their regular grid (up to 1.5x on spot), so a few rounds follow; patches whose pattern
     did not change are not verified again.
 
-    A patch whose error falls by less than 4x while its level grows 4x (second order gives
-    16x) does not converge: its surface is torn or folded inside (vertex normals far apart
-    across a crease); that, and a need of more than :data:`MAX_LEVEL` segments or
+    A patch whose error falls by less than 2x while its level grows 4x (second order gives
+    16x; a kink inside the patch, where a sharp edge meets its corner, first order, 4x) does
+    not converge: its surface is torn or folded inside (:mod:`sphere_patch.tears`); that, and
+    a need of more than :data:`MAX_LEVEL` segments or
     ``max_triangles`` triangles, raises a :class:`~sphere_patch.MeshError` that says which
     patches. Returns ``(plan, positions (P, 3), largest sampled error)``."""
     max_error = float(max_error)
@@ -514,7 +516,7 @@ def adaptive_levels(patch_mesh, max_error, max_triangles=MAX_TRIANGLES):
             p = plan(pm.faces, pm.valid, levels, pm.sharp, pm.vertices)
             positions = _evaluate(pm.evaluate, p.point_face, p.point_bary)
             return p, positions, float(err.max(initial=0.0))
-        stalled = bad & (levels >= 4 * first[:, 0]) & (err > first[:, 1] / 4)
+        stalled = bad & (levels >= 4 * first[:, 0]) & (err > first[:, 1] / 2)
         if stalled.any():
             raise _refusal(pm, stalled, levels, err, first, max_error,
                            "the error does not fall as the level grows: the surface is torn or "
@@ -532,6 +534,10 @@ def _refusal(pm, which, levels, err, first, max_error, why, remedy):
     from .errors import MeshError
 
     ids = np.flatnonzero(which)
+    torn = np.flatnonzero(torn_patches(pm, only=which))
+    if len(torn):   # the cause, and its remedy, whatever limit the refinement ran into
+        remedy = (f"{len(torn)} of them are torn (the paper's surface folds over itself or "
+                  f"jumps there, sphere_patch.tears): mend_tears=True, the default, mends them")
     diag = float(np.linalg.norm(np.ptp(pm.vertices, axis=0)))
     f = ids[np.argmax(err[ids])]
     history = (f"from {int(first[f, 0])} to {int(levels[f])} segments per edge its error went "

@@ -13,7 +13,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .intersect import NEWTON_ITERATIONS, surface_at, trace
+from .intersect import MAX_STEPS, NEWTON_ITERATIONS, surface_at, trace
 from .patchset import PatchSet, build_patch_set, hull_scene, local_frame_origin, patch_arrays
 from .records import INVALID
 
@@ -43,6 +43,8 @@ class Hit:
     normal: np.ndarray   # (n, 3) true surface normal at the hit
     crossings: np.ndarray    # (n,) prism crossings the walk saw
     newton_iterations: np.ndarray   # (n,) Newton iterations over all candidates
+    capped: np.ndarray = None   # (n,) bool: the walk reached its step budget
+                                # (sphere_patch.intersect.MAX_STEPS) before it ended
 
     @property
     def mask(self) -> np.ndarray:
@@ -100,14 +102,15 @@ class Tracer:
             empty = np.zeros((0, 3))
             return Hit(t=np.zeros(0), face=np.zeros(0, np.int64), bary=empty, point=empty,
                        normal=empty, crossings=np.zeros(0, np.uint32),
-                       newton_iterations=np.zeros(0, np.uint32))
+                       newton_iterations=np.zeros(0, np.uint32), capped=np.zeros(0, bool))
         F, A3 = self.Float, self.Array3
         res = trace(None, self.patchset, A3(o.T), A3(du.T), F(tmin_a), F(tmax_a),
                     mi.Bool(ok), iterations)
         hit = res.patch != INVALID
         _, nrm, _, _ = surface_at(self.patchset, res.patch, res.b1, res.b2, hit)
         r = res.point      # the root, on the ray (in the traced frame)
-        dr.eval(res.t, res.patch, res.b1, res.b2, r, nrm, res.crossings, res.newton_iterations)
+        dr.eval(res.t, res.patch, res.b1, res.b2, r, nrm, res.crossings, res.newton_iterations,
+                res.steps)
         mask = hit.numpy()
         face = np.where(mask, res.patch.numpy().astype(np.int64), -1)
         b1, b2 = res.b1.numpy().astype(np.float64), res.b2.numpy().astype(np.float64)
@@ -116,4 +119,5 @@ class Tracer:
         point = np.where(mask[:, None], r.numpy().T.astype(np.float64) + self.frame_origin, np.nan)
         normal = np.where(mask[:, None], nrm.numpy().T.astype(np.float64), np.nan)
         return Hit(t=t, face=face, bary=bary, point=point, normal=normal,
-                   crossings=res.crossings.numpy(), newton_iterations=res.newton_iterations.numpy())
+                   crossings=res.crossings.numpy(), newton_iterations=res.newton_iterations.numpy(),
+                   capped=res.steps.numpy() >= MAX_STEPS)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sphere_patch.topology import interior_edges
+from sphere_patch.topology import interior_edges, position_ids, position_interior_edges
 
 #: The float64 API may miss only rays that are tangent to the surface at their target. A ray
 #: meeting a surface of curvature radius R at |cos| = c dips c^2 R / 2 below it, and Newton
@@ -143,3 +143,25 @@ def studio_scene(obj, integrator, floor=True, pixel_format="rgb"):
         d["floor"] = {"type": "rectangle", "bsdf": {"type": "diffuse"},
                       "to_world": T().translate([0, 0, -1]).scale(5)}
     return mi.load_dict(d)
+
+
+def position_edge_pairs(m, steps=9):
+    """Points along every edge shared by two faces *by position* (so the two sides of a split,
+    sharp edge pair up too), seen from both faces: (f0, b0, f1, b1)."""
+    pf, pl, start = position_interior_edges(m.vertices, m.faces, m.valid)
+    pos = position_ids(m.vertices)
+    t = np.tile(np.linspace(0.0, 1.0, steps), len(pf))
+    out = []
+    for s in range(2):
+        f, l = np.repeat(pf[:, s], steps), np.repeat(pl[:, s], steps)
+        tt = np.where(pos[m.faces[f, l]] == pos[np.repeat(start[:, s], steps)], t, 1.0 - t)
+        b = np.zeros((len(f), 3))
+        rows = np.arange(len(f))
+        b[rows, l], b[rows, (l + 1) % 3] = 1.0 - tt, tt
+        out += [f, b]
+    return tuple(out)
+
+
+def crack(m):
+    f0, b0, f1, b1 = position_edge_pairs(m)
+    return np.linalg.norm(m.evaluate(f0, b0) - m.evaluate(f1, b1), axis=1).max()

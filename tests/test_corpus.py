@@ -271,15 +271,16 @@ def test_folding_patches_are_those_whose_tangents_turn_over():
     steep ray, API_FIXED_22D), exactly the patches a grid of 40 steps a patch edge sees turn
     (28 of 114; a mutant sampling 8 steps misses 3), and no patch of drop.obj (6000, the
     needle fan included: cross(dr1, dr2) stays on the face normal's side), so the extra
-    Newton runs of the fold rule cost nothing there."""
+    Newton runs of the fold rule cost nothing there. On the paper's surface
+    (``mend_tears=False``: the defaults mend those folds, test_tears.py)."""
     from sphere_patch.sheets import folding_patches
 
-    m = quiet_load(corpus("thingi68254.stl"))
+    m = quiet_load(corpus("thingi68254.stl"), mend_tears=False)
     flagged = folding_patches(m)
     assert flagged[56]
     fine = folding_patches(m, steps=40)
     assert np.array_equal(flagged, fine)
-    assert not folding_patches(quiet_load(corpus("drop.obj"))).any()
+    assert not folding_patches(quiet_load(corpus("drop.obj"), mend_tears=False)).any()
 
 
 @pytest.fixture(scope="module")

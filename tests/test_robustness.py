@@ -16,7 +16,8 @@ from sphere_patch.topology import position_ids, position_interior_edges
 from sphere_patch.probes import across_ray_ulps, kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path
-from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vertex_samples
+from helpers import (central_difference_tolerance, TANGENT_COS, crack, position_edge_pairs,
+                     random_bary, vertex_samples)
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
@@ -24,28 +25,6 @@ pytestmark = pytest.mark.usefixtures("drjit_module")
 
 
 # ---- helpers ---------------------------------------------------------------------------
-
-def position_edge_pairs(m, steps=9):
-    """Points along every edge shared by two faces *by position* (so the two sides of a split,
-    sharp edge pair up too), seen from both faces: (f0, b0, f1, b1)."""
-    pf, pl, start = position_interior_edges(m.vertices, m.faces, m.valid)
-    pos = position_ids(m.vertices)
-    t = np.tile(np.linspace(0.0, 1.0, steps), len(pf))
-    out = []
-    for s in range(2):
-        f, l = np.repeat(pf[:, s], steps), np.repeat(pl[:, s], steps)
-        tt = np.where(pos[m.faces[f, l]] == pos[np.repeat(start[:, s], steps)], t, 1.0 - t)
-        b = np.zeros((len(f), 3))
-        rows = np.arange(len(f))
-        b[rows, l], b[rows, (l + 1) % 3] = 1.0 - tt, tt
-        out += [f, b]
-    return tuple(out)
-
-
-def crack(m):
-    f0, b0, f1, b1 = position_edge_pairs(m)
-    return np.linalg.norm(m.evaluate(f0, b0) - m.evaluate(f1, b1), axis=1).max()
-
 
 def finite_everywhere(m, rays=4000, seed=0):
     """evaluate, normal and intersect give no NaN/Inf (rays from all around at the mesh)."""

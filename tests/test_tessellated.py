@@ -15,6 +15,8 @@ Distances measured:
 * surface -> mesh: exact point-triangle distance from r_s(b) to the output triangle over b.
 """
 
+import warnings
+
 import numpy as np
 import pytest
 import trimesh
@@ -274,12 +276,17 @@ def test_exact_normals_and_uniform_mode():
 
 
 def test_torn_surface_is_refused_with_the_patches_named():
-    """The teapot with Gouraud normals and no crease angle has patches whose surface tears
-    (the error stays at 0.7% of the diagonal at any level): refused, naming them and the
-    remedy; crease_angle mends it."""
-    m = sp.PatchMesh.load(mesh_path("teapot.obj"), normals="gouraud")
-    with pytest.raises(sp.MeshError, match=r"3 patches.*\[2981, 3198, 3199\].*crease_angle"):
-        m.tessellate(max_error=1e-4 * diagonal(m))
+    """The teapot with Gouraud normals, as the paper builds it (``mend_tears=False``), has
+    patches whose surface tears (the error stays at 0.7% of the diagonal at any level):
+    refused, naming them and the remedy; at the defaults the tear repair mends them, and the
+    same bound is met."""
+    paper = sp.PatchMesh.load(mesh_path("teapot.obj"), normals="gouraud", mend_tears=False)
+    with pytest.raises(sp.MeshError, match=r"3 patches.*\[2981, 3198, 3199\].*mend_tears=True"):
+        paper.tessellate(max_error=1e-4 * diagonal(paper))
+    with pytest.warns(sp.MeshWarning, match="mended"):
+        m = sp.PatchMesh.load(mesh_path("teapot.obj"), normals="gouraud")
+    t = m.tessellate(max_error=1e-4 * diagonal(m))
+    assert t.metadata["error_bound"] <= 1e-4 * diagonal(m)
     with pytest.raises(sp.MeshError, match="more than 1024 segments"):
         m.tessellate(max_error=1e-10 * diagonal(m))
 
@@ -498,13 +505,18 @@ def test_bad_tessellation_properties_fail_at_load(props, match, ico_file):
 
 
 def test_torn_surface_refused_at_load():
+    """The teapot with Gouraud normals in tessellated mode at 1e-4: the paper's surface
+    (``mend_tears`` false) is refused at load, naming the tear and the remedy; the defaults
+    (tears mended) and a crease angle load within the bound."""
     d = {"type": "spherepatch", "filename": mesh_path("teapot.obj"), "normals": "gouraud",
          "mode": "tessellated", "max_error_rel": 1e-4, "bsdf": {"type": "diffuse"}}
-    with pytest.raises(Exception, match="max_error_rel: .*cannot be met.*crease_angle"):
-        mi.load_dict({"type": "scene", "s": d})
-    d["crease_angle"] = 30
-    scene = mi.load_dict({"type": "scene", "s": d})
-    assert scene.shapes()[0].tessellation["error_bound"] <= scene.shapes()[0].tessellation["max_error"]
+    with pytest.raises(Exception, match="max_error_rel: .*cannot be met.*mend_tears=True"):
+        mi.load_dict({"type": "scene", "s": dict(d, mend_tears=False)})
+    for extra in ({}, {"crease_angle": 30}):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", sp.MeshWarning)
+            shape = mi.load_dict({"type": "scene", "s": dict(d, **extra)}).shapes()[0]
+        assert shape.tessellation["error_bound"] <= shape.tessellation["max_error"]
 
 
 def test_xml_and_flip_normals(ico_file):

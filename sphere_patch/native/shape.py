@@ -69,7 +69,8 @@ def native_exact_shape(mi, props, opts):
                          normal_source="file" if n is not None else None,
                          crease_angle=opts.prepare["crease_angle"],
                          sharp_boundaries=opts.prepare["sharp_boundaries"])
-    pm = placed_patch_mesh(prep, opts.to_world, opts.flip_normals, opts.method)
+    pm = placed_patch_mesh(prep, opts.to_world, opts.flip_normals, opts.method,
+                           opts.mend_tears)
     load()
     origin = local_frame_origin(pm.vertices)
     hulls = build_hulls(pm.translated(-origin) if origin.any() else pm)

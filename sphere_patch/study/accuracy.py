@@ -178,7 +178,7 @@ def study(steps=40, levels=4, methods=None, surfaces=None, keep_torus=False, pro
         tri_counts = []
         for level in range(levels):
             v, f, nrm = ref.mesh(level)
-            mesh = PatchMesh(v, f, nrm)
+            mesh = PatchMesh(v, f, nrm, mend_tears=False)   # the paper's construction as it is
             tri_counts.append(int(len(mesh.prepared.faces)))
             for name in names:
                 t0 = time.perf_counter()

@@ -195,7 +195,8 @@ class Smooth(Method):
         from ..smooth import METHOD_NAME
 
         self.smooth = (mesh if getattr(mesh, "method", None) == METHOD_NAME else
-                       PatchMesh(None, None, method=METHOD_NAME, _prepared=mesh.prepared))
+                       PatchMesh(None, None, method=METHOD_NAME, mend_tears=False,
+                                 _prepared=mesh.prepared))
 
     def evaluate(self, face_ids, bary):
         return self.smooth.evaluate(np.asarray(face_ids), np.asarray(bary, np.float64))
