@@ -1,21 +1,7 @@
 """The ``spherepatch_aov`` integrator: Mitsuba's ``aov`` (``src/integrators/aov.cpp``) of the
 smooth surfaces, its interactions from the query layer (:mod:`sphere_patch.query`).
 
-.. pluginparameters::
-
- * - aovs
-   - |string|
-   - Comma-separated ``name:type`` pairs, as in ``aov``. Types: ``albedo``, ``depth``,
-     ``position``, ``uv``, ``geo_normal``, ``sh_normal``, ``dp_du``, ``dp_dv``,
-     ``duv_dx``, ``duv_dy``, ``prim_index``, ``shape_index``.
- * - (nested)
-   - |integrator|
-   - Integrators (ours, or Mitsuba's in scenes without exact-mode spherepatch shapes)
-     whose images become channels ``name.R``, ``name.G``, ``name.B``, ``name.A`` and
-     ``name.<their aovs>``; the first gives the film's own RGB(A).
- * - shading
-   - |string|
-   - Shading normal on spherepatch surfaces, as in ``spherepatch_path``. (Default: "true")
+Parameters: :data:`sphere_patch.parameters.AOV` (listed in ``docs/plugins.md``).
 
 The channels are named and ordered as ``aov`` names them (nested integrators first, then
 the types), and the image ``mi.render`` returns is laid out as ``aov``'s: each nested
@@ -36,6 +22,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from . import properties
+from .parameters import AOV
 from .query import smooth_scene
 
 #: AOV type -> channel suffixes, as aov.cpp names them.
@@ -93,8 +81,9 @@ def make_aov_class():
 
         def __init__(self, props):
             super().__init__(props)
-            self.types = parse_aovs(props.get("aovs", ""))
-            self.shading = str(props.get("shading", "true"))
+            read = properties.reader(props, AOV, "spherepatch_aov")
+            self.types = parse_aovs(read("aovs"))
+            self.shading = read("shading")
             if self.shading not in ("true", "vertex"):
                 from .shape import SceneError
                 raise SceneError(f"spherepatch_aov: shading must be 'true' or 'vertex', got "

@@ -3,24 +3,7 @@
 ``spherepatch`` shapes (through the query layer, :mod:`sphere_patch.query`) instead of the
 stand-in mesh that Mitsuba holds of them.
 
-.. pluginparameters::
-
- * - max_depth
-   - |int|
-   - Longest path depth (-1: unbounded, Russian roulette ends paths). (Default: -1)
- * - rr_depth
-   - |int|
-   - Depth from which Russian roulette starts. (Default: 5)
- * - hide_emitters
-   - |bool|
-   - Hide directly visible emitters (camera rays see through area emitters, as in Mitsuba
-     3.9's ``path`` and ``volpath``). (Default: false)
- * - shading
-   - |string|
-   - Shading normal on spherepatch surfaces: ``"true"``, the normal of the smooth surface
-     itself (default), or ``"vertex"``, the barycentric blend of the vertex normals (the
-     paper's surface is not tangent-continuous across edges, so on coarse meshes the true
-     normal shows the edges as creases).
+Parameters: :data:`sphere_patch.parameters.PATH` (listed in ``docs/plugins.md``).
 
 Like Mitsuba's ``path``: emitter sampling and BSDF sampling combined by multiple importance
 sampling (power heuristic), Russian roulette on the throughput, any BSDF, emitter, sensor,
@@ -36,6 +19,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from . import properties
+from .parameters import PATH
 from .query import smooth_scene
 
 
@@ -50,16 +35,18 @@ def make_integrator_class(shape_class):
     class SpherePatchPathIntegrator(mi.SamplingIntegrator):
         __doc__ = __doc__
         plugin_name = "spherepatch_path"
+        parameters = PATH   # what the constructor reads (sphere_patch.parameters)
         sees_spherepatch = True       # sphere_patch.shape.check_integrator
         renders_media = False
 
         def __init__(self, props):
             super().__init__(props)
-            self.max_depth = int(props.get("max_depth", -1))
-            self.rr_depth = int(props.get("rr_depth", 5))
+            read = properties.reader(props, self.parameters, self.plugin_name)
+            self.max_depth = read("max_depth")
+            self.rr_depth = read("rr_depth")
             # (not self.hide_emitters: that is the C++ base class's property)
-            self.hide = bool(props.get("hide_emitters", False))
-            self.shading = str(props.get("shading", "true"))
+            self.hide = read("hide_emitters")
+            self.shading = read("shading")
             if self.max_depth < -1:
                 raise ValueError(f"{self.plugin_name}: max_depth must be -1 or >= 0")
             if self.rr_depth <= 0:

@@ -43,8 +43,7 @@ def register(variant=None):
     mi.register_integrator("spherepatch_volpath",
                            lambda props: volpath_cls(checked(props, "spherepatch_volpath")))
     mi.register_integrator("spherepatch_aov",
-                           lambda props: aov_cls(checked(props, "spherepatch_aov",
-                                                         AOV_PROPERTIES)))
+                           lambda props: aov_cls(checked(props, "spherepatch_aov")))
     _REGISTERED[variant] = (shape_cls, integrator_cls, volpath_cls, aov_cls)
     return _REGISTERED[variant]
 
@@ -68,18 +67,14 @@ def shape_factory(mi, shape_cls, refuse=None):
     return make
 
 
-#: The integrators' typed properties (the constructor reads them; see properties.check)
-INTEGRATOR_PROPERTIES = {"max_depth": "integer", "rr_depth": "integer",
-                         "hide_emitters": "boolean", "shading": "string"}
-AOV_PROPERTIES = {"aovs": "string", "shading": "string"}
+def checked(props, plugin="spherepatch_path"):
+    """The integrator's ``props``, once the types of the properties it declares
+    (:data:`sphere_patch.parameters.PLUGINS`) are checked as Mitsuba's ``path`` checks its
+    own (``max_depth="six"``: the property, the expected type and what was given)."""
+    from .parameters import PLUGINS
+    from .properties import check, kinds
 
-
-def checked(props, plugin="spherepatch_path", types=INTEGRATOR_PROPERTIES):
-    """The integrator's ``props``, once their types are checked as Mitsuba's ``path`` checks
-    its own (``max_depth="six"``: the property, the expected type and what was given)."""
-    from .properties import check
-
-    check(props, types, plugin)
+    check(props, kinds(PLUGINS[plugin][-1]), plugin)
     return props
 
 

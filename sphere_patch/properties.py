@@ -16,9 +16,16 @@ kind        accepted Mitsuba property    Python value
 "string"    ``<string>``                 str
 "transform" ``<transform>``              the Mitsuba transform
 =========== ============================ =============================================
+
+Each plugin declares its properties once, as a tuple of :class:`Property` records
+(:mod:`sphere_patch.parameters`); its constructor reads them through :func:`reader`, which
+takes the kind and the default from that declaration, and ``scripts/plugin_reference.py``
+writes the same records as the plugin reference, ``docs/plugins.md``.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from .errors import SpherePatchError
 
@@ -38,6 +45,52 @@ _NAMES = {"Bool": "boolean", "Integer": "integer", "Float": "float", "String": "
           "Object": "object", "Any": "object"}
 
 _REQUIRED = object()
+
+#: the kinds of child objects (nested or referenced), which Mitsuba hands over as objects
+OBJECT_KINDS = ("bsdf", "emitter", "medium", "integrator")
+
+
+@dataclasses.dataclass(frozen=True)
+class Property:
+    """One property of a plugin, as its reference documents it: the ``name`` written in the
+    scene, the ``kind`` (a key of :data:`ACCEPTS`, or one of :data:`OBJECT_KINDS` for a child
+    object), the ``default`` the plugin takes when the property is absent, and what it
+    means (``doc``). ``default_doc`` says the default in words where it is not a fixed
+    value (computed, or none)."""
+
+    name: str
+    kind: str
+    default: object
+    doc: str
+    default_doc: str | None = None
+
+    def __post_init__(self):
+        if self.kind not in ACCEPTS and self.kind not in OBJECT_KINDS:
+            raise ValueError(f"property {self.name!r}: unknown kind {self.kind!r}")
+
+
+def kinds(declared):
+    """``{name: kind}`` of the declared value properties (child objects left out), for
+    :func:`check`."""
+    return {p.name: p.kind for p in declared if p.kind in ACCEPTS}
+
+
+def reader(props, declared, where="plugin"):
+    """``read(name[, default])``: :func:`get` of the property ``name`` of ``props`` with the
+    kind and default that ``declared`` (a tuple of :class:`Property`) gives it; ``default``
+    overrides a default computed from other properties. A name ``declared`` lacks is a
+    ``KeyError``: every property a plugin reads is in its reference."""
+    table = {p.name: p for p in declared}
+
+    def read(name, default=_REQUIRED):
+        try:
+            p = table[name]
+        except KeyError:
+            raise KeyError(f"{where} reads the property {name!r}, which its declaration "
+                           "(sphere_patch.parameters) lacks") from None
+        return get(props, name, p.kind, p.default if default is _REQUIRED else default, where)
+
+    return read
 
 
 def type_name(props, name):

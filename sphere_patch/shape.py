@@ -24,36 +24,8 @@ surface (:func:`sphere_patch.tessellate.adaptive_levels`): within ``max_error`` 
 everywhere, exact surface normals as vertex normals, the file's UVs, the user's BSDF. Every
 integrator, instancing and ``mi.traverse`` see it as any mesh, and ``spherepatch_path`` too.
 
-Properties (XML or ``mi.load_dict``):
-
-================ ========= =====================================================
-filename         string    mesh file (any format trimesh reads)
-to_world         transform placement in the scene (default: identity)
-flip_normals     boolean   flip the surface's orientation (default: false)
-flip_tex_coords  boolean   texture v -> 1 - v, both modes (default: per format as Mitsuba's
-                           loaders: true for .obj, as its obj; false for .ply, as its ply;
-                           true for .gltf/.glb, undoing trimesh's flip; false otherwise;
-                           sphere_patch.loaders)
-face_normals     boolean   tessellated: flat shading, the mesh has no vertex normals, as
-                           Mitsuba's obj/ply (default: false); refused in exact mode
-normals          string    "file" (use the file's normals, else Gouraud) or "gouraud"
-method           string    surface construction (default "paper")
-crease_angle     float     degrees: sharper edges stay sharp and crack-free (default: none)
-sharp_boundaries boolean   straight boundary curves, so touching meshes meet (default: false)
-mode             string    "exact" (the surface itself, default) or "tessellated"
-shading          string    exact mode, native: "true" (the surface's own normal, default)
-                           or "vertex" (the corner normals blended)
-max_error        float     tessellated: largest distance mesh - surface, scene units
-max_error_rel    float     tessellated: the same as a fraction of the bounding-box diagonal
-                           (one of the two, not both)
-bsdf             BSDF      nested or referenced (default: Mitsuba's diffuse, 0.5; black
-                           on an emitter, as Mitsuba's)
-emitter          emitter   an area light on the surface (exact mode: the Dr.Jit route,
-                           sampled on the smooth surface by area, sphere_patch.emission)
-interior,        medium    media inside/outside the surface (volpath on the native shape
-                           and in tessellated mode; spherepatch_volpath on the Dr.Jit route)
-exterior
-================ ========= =====================================================
+Properties (XML or ``mi.load_dict``): :data:`sphere_patch.parameters.SHAPE`, whose records
+:func:`shape_props` reads and ``docs/plugins.md`` lists (generated from them).
 
 A PLY file's vertex and face attributes (``vertex_color``, ..., as Mitsuba's ``ply`` names
 and reads them, :func:`sphere_patch.loaders.ply_attributes`) become the tessellated mesh's
@@ -74,13 +46,12 @@ mesh it holds. Dr.Jit-route shapes in a ``shapegroup`` are refused at load
 from __future__ import annotations
 
 import dataclasses
-import functools
 import os
 import threading
 
 import numpy as np
 
-from . import loaders, properties
+from . import loaders, parameters, properties
 from .errors import SpherePatchError
 
 #: Mitsuba's integrators by class (``class_name()`` of the C++ ones, the Python type's name of
@@ -176,8 +147,8 @@ def check_integrator(scene, integrator=None):
             ours = MITSUBA_INTEGRATORS[key][1] if key else None
             instead = (f"Use <integrator type=\"{ours}\"/>, which does what {name!r} does on "
                        "the smooth surface. " if ours else
-                       f"sphere_patch has no equivalent of {name!r} (see the README's "
-                       "integrator table); spherepatch_path, spherepatch_volpath and "
+                       f"sphere_patch has no equivalent of {name!r} (see docs/mitsuba.md, "
+                       "'Which integrator sees what'); spherepatch_path, spherepatch_volpath and "
                        "spherepatch_aov see the surface. ")
             raise SceneError(WRONG_INTEGRATOR.format(shapes=names, name=name, instead=instead))
         if not getattr(it, "renders_media", False):
@@ -332,10 +303,10 @@ def _float32_out(x, towards):
 MODES = ("exact", "tessellated")
 
 
-def _positive(props, name, where):
-    """The float property ``name``, or None where it is not given; a clear error unless it
-    is a positive finite number."""
-    x = properties.get(props, name, "float", None, where)
+def _positive(read, name, where):
+    """The float property ``name`` (``read`` by :func:`sphere_patch.properties.reader`), or
+    None where it is not given; a clear error unless it is a positive finite number."""
+    x = read(name)
     if x is None:
         return None
     if not np.isfinite(x) or x <= 0:
@@ -347,11 +318,12 @@ def tessellation_options(props, where):
     """``(mode, (max_error, max_error_rel))`` of a shape's properties (the pair only for
     ``mode="tessellated"``, exactly one of them given), with a clear error for a bad mode,
     a missing, bad or conflicting bound, or a bound given in exact mode."""
-    mode = properties.get(props, "mode", "string", "exact", where)
+    read = properties.reader(props, parameters.SHAPE, where)
+    mode = read("mode")
     if mode not in MODES:
         raise SceneError(f"{where}: mode must be 'exact' or 'tessellated', got {mode!r}")
-    absolute = _positive(props, "max_error", where)
-    relative = _positive(props, "max_error_rel", where)
+    absolute = _positive(read, "max_error", where)
+    relative = _positive(read, "max_error_rel", where)
     if mode == "exact":
         if absolute is not None or relative is not None:
             raise SceneError(f"{where}: max_error and max_error_rel apply only with "
@@ -481,34 +453,34 @@ def read_control_mesh(mi, opts):
 
 
 def shape_props(mi, props) -> ShapeProps:
-    """Read and check the properties of a ``spherepatch`` shape (the table in the module
-    docstring); child objects are marked queried, anything else is left for Mitsuba to
-    report as unreferenced."""
+    """Read and check the properties of a ``spherepatch`` shape (declared in
+    :data:`sphere_patch.parameters.SHAPE`); child objects are marked queried, anything else
+    is left for Mitsuba to report as unreferenced."""
     where = f"spherepatch{' ' + repr(props.id()) if props.id() else ''}"
-    get = functools.partial(properties.get, props, where=where)
-    filename = get("filename", "string", "")
+    get = properties.reader(props, parameters.SHAPE, where)
+    filename = get("filename")
     if not filename:
         raise SceneError(f"{where}: the 'filename' property is required")
     if not os.path.isabs(filename):
         filename = str(mi.file_resolver().resolve(filename))
-    normals = get("normals", "string", "file")
+    normals = get("normals")
     if normals not in ("file", "gouraud"):
         raise SceneError(f"{where}: normals must be 'file' or 'gouraud', got {normals!r}")
-    method = get("method", "string", "paper")
+    method = get("method")
     from .surface import CONSTRUCTIONS
     if method not in CONSTRUCTIONS:
         raise SceneError(f"{where}: unknown method {method!r}; choose from "
                          f"{sorted(CONSTRUCTIONS)}")
-    crease_angle = get("crease_angle", "float", None)
+    crease_angle = get("crease_angle")
     if crease_angle is not None and not 0.0 <= crease_angle <= 180.0:
         raise SceneError(f"{where}: crease_angle must be a number of degrees in "
                          f"[0, 180], got {crease_angle!r}")
     mode, error = tessellation_options(props, where)
     # as Mitsuba's obj and ply shapes (sphere_patch.loaders)
-    face_normals = get("face_normals", "boolean", False)
+    face_normals = get("face_normals")
     if face_normals and mode == "exact":
         raise SceneError(FACE_NORMALS_EXACT.format(where=where))
-    flip_tex_coords = get("flip_tex_coords", "boolean", loaders.flip_tex_coords_default(filename))
+    flip_tex_coords = get("flip_tex_coords", loaders.flip_tex_coords_default(filename))
     bsdf = emitter = None
     media = {}
     for name, obj in props.objects():
@@ -536,16 +508,16 @@ def shape_props(mi, props) -> ShapeProps:
         bsdf = mi.load_dict({"type": "diffuse", "reflectance": 0.0}
                             if emitter is not None
                             else {"type": "diffuse"})
-    shading = get("shading", "string", "true")
+    shading = get("shading")
     if shading not in ("true", "vertex"):
         raise SceneError(f"{where}: shading must be 'true' (the smooth surface's own normal) "
                          f"or 'vertex' (the corner normals blended), got {shading!r}")
     return ShapeProps(
         where=where, filename=filename, mode=mode, error=error, bsdf=bsdf, emitter=emitter,
-        media=media, method=method, flip_normals=get("flip_normals", "boolean", False),
+        media=media, method=method, flip_normals=get("flip_normals"),
         prepare=dict(normals=normals, crease_angle=crease_angle,
-                     sharp_boundaries=get("sharp_boundaries", "boolean", False)),
-        to_world=_transform_matrix(get("to_world", "transform", None)), shading=shading,
+                     sharp_boundaries=get("sharp_boundaries")),
+        to_world=_transform_matrix(get("to_world")), shading=shading,
         face_normals=face_normals, flip_tex_coords=flip_tex_coords)
 
 

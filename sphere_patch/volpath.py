@@ -3,21 +3,8 @@
 (:mod:`sphere_patch.query`), so that exact-mode ``spherepatch`` shapes are surfaces of the
 scene and may bound media.
 
-.. pluginparameters::
-
- * - max_depth
-   - |int|
-   - Longest path depth (-1: unbounded, Russian roulette ends paths). (Default: -1)
- * - rr_depth
-   - |int|
-   - Depth from which Russian roulette starts. (Default: 5)
- * - hide_emitters
-   - |bool|
-   - Hide directly visible emitters (camera rays see through area emitters, as in Mitsuba
-     3.9's ``path`` and ``volpath``). (Default: false)
- * - shading
-   - |string|
-   - Shading normal on spherepatch surfaces, as in ``spherepatch_path``. (Default: "true")
+Parameters: :data:`sphere_patch.parameters.VOLPATH`, those of ``spherepatch_path`` (listed in
+``docs/plugins.md``).
 
 As ``volpath``: free-flight sampling of one colour channel (RGB variants) or of the hero
 wavelength (spectral variants) by delta tracking, with null scattering in heterogeneous
@@ -40,6 +27,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .integrator import mis_weight
+from .parameters import VOLPATH
 from .query import smooth_scene
 
 
@@ -67,6 +55,7 @@ def make_volpath_class(base):
     class SpherePatchVolpathIntegrator(base):
         __doc__ = __doc__
         plugin_name = "spherepatch_volpath"
+        parameters = VOLPATH   # what the (base class's) constructor reads
         sees_spherepatch = True       # sphere_patch.shape.check_integrator
         renders_media = True
 
