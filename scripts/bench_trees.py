@@ -15,7 +15,7 @@ Not a test: run by hand.
 
     .venv/bin/python scripts/bench_trees.py REV_A REV_B [...] [--meshes cubes29,drop]
         [--setups alone,floor] [--rounds 2] [--repeat 5]
-    (docs/bench/bench_trees.txt holds the runs of issue 19f)
+    (docs/bench/bench_trees.txt holds its latest run)
 """
 
 from __future__ import annotations

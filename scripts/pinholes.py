@@ -49,8 +49,7 @@ slip through.
 
     .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [--list] [mesh names]
     .venv/bin/python scripts/pinholes.py --native SEGMENTS [--rays N] [mesh names]
-    (output: docs/bench/pinholes.txt and docs/bench/pinholes_grazing.txt, with the command
-    at the top)
+    (output: docs/bench/pinholes.txt, with the command at the top)
 """
 
 from __future__ import annotations

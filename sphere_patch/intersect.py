@@ -644,7 +644,7 @@ def _split_tear(patch, o, d, t_l, s_l, c_l, t_r, f_l, f_r, c_r, active):
     step = mi.UInt32(0)
     # A loop, not TEAR_STEPS copies of the guide residual: unrolled, the three splits of
     # bracket_root put 24 of them into every walk kernel, which slowed every render, torn
-    # or not (README, Performance, issue 19g).
+    # or not (docs/performance.md).
     while dr.hint(active & (step < TEAR_STEPS), exclude=[active, c_l, d, o, patch]):
         tm = 0.5 * (u + w)
         fm, bm1, bm2, sm, cm = guide_residual(patch, o + tm * d, su, (bu1, bu2))
@@ -662,7 +662,7 @@ def ray_point(o, d, t):
     the ray from (:func:`_solve`). Rounding t d first moves the point off the ray by up to
     an ulp of |t d|, the distance from the origin, where one rounding moves it by half an
     ulp of the point's own coordinates; a grazing ray turns that across-ray error into one
-    along it, over |cos| (README, *Grazing pinholes*: the float32 kernel against Mitsuba's
+    along it, over |cos| (docs/robustness.md, *Grazing rays*: the float32 kernel against Mitsuba's
     own sphere). The walk's Embree queries keep o + t d, whose two roundings :func:`_step`
     allows for: fused there too, the walk's steps through drop.obj's tip fan (a hundred
     needle prisms narrower than a step) changed, and one ray of 10^6 stepped over its
@@ -693,7 +693,7 @@ def _polish(patch, o, d, e1, e2, b1, b2, r, t1, t2, scale, active):
     the acceptance distance, which reaches 16 eps of the coordinates and more: where the ray
     grazes, J is near singular, the last step's remainder is large, and the distance left
     across the ray, over |cos|, is one along it (thingi68254.stl: 18 ulps off the ray at
-    |cos| 1e-3, the hit 0.013 beyond the exact one; README, robustness (23)).
+    |cos| 1e-3, the hit 0.013 beyond the exact one; docs/robustness.md).
     Only grazing rays, since the error along the ray is the one across it over |cos|: at
     steeper incidence a few ulps across stay far below any slack, and a third of all hits
     lie more than 4 ulps off (polishing them all cost hot renders several percent). A loop

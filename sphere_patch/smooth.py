@@ -43,8 +43,7 @@ values; then ``dt/db = -(dF/db) / (dF/dt)`` at fixed t (implicit function theore
 over Dr.Jit float32/float64 and every backend, and needs no AD inside symbolic loops.
 
 The variants tried before this one (a quadric vertex function, no rank-1 term, a smoothstep
-edge blend) and how they measured are in the README (*Smooth variant*); the script
-``scripts/smooth_variants.py`` reproduces that table.
+edge blend) are described in docs/method.md (*The tangent-continuous variant*).
 """
 
 from __future__ import annotations
@@ -194,7 +193,8 @@ def smooth_constants(vertices, faces, normals, valid=None):
 def smooth_table(vertices, faces, normals, valid=None):
     """The per-face table of the ``smooth`` construction (:data:`TABLE_FIELDS`): its
     constants. (Expanding more of the evaluation per face made the row that every candidate
-    patch gathers wider and the render slower: ``docs/bench/bench_smooth_19d.txt``.)"""
+    patch gathers wider and the render slower, measured with ``scripts/bench_render.py
+    --smooth-method``.)"""
     return smooth_constants(vertices, faces, normals, valid)
 
 

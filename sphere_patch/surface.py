@@ -113,8 +113,7 @@ def pooled(x):
     memory pool. Arrays built from NumPy are copied into ordinary heap memory; on the LLVM
     backend the pool gives large blocks 2 MB aligned and backed by huge pages
     (``AnonHugePages`` in ``/proc/self/smaps``), and the kernel's random gathers into its
-    tables are faster there and do not depend on where the heap put them (README,
-    *Performance*; ``scripts/bench_intersect.py --heap`` measures it). The scatter copies the
+    tables are faster there and do not depend on where the heap put them (docs/performance.md; ``scripts/bench_intersect.py --heap`` measures it). The scatter copies the
     bits exactly."""
     UInt32 = sys.modules[type(x).__module__].UInt32
     out = dr.zeros(type(x), dr.width(x))
@@ -130,8 +129,7 @@ class PackedRows:
 
     A kernel reads every constant of the patch (or prism) it tests, so one row each (padded
     to a multiple of four values) lets Dr.Jit fetch it with packet gathers of four consecutive
-    values, faster than one gather per value from a separate array per field (README,
-    *Performance*), and a row shares a few cache lines instead of touching one line in each
+    values, faster than one gather per value from a separate array per field (docs/performance.md), and a row shares a few cache lines instead of touching one line in each
     of many arrays.
 
     Build with :meth:`from_blocks` from NumPy arrays with one row each (any trailing shape,

@@ -222,7 +222,7 @@ def add_options(parser):
                    help="run the tasks on a Dask cluster of K worker processes on this machine")
     g.add_argument("--scheduler", metavar="ADDRESS",
                    help="run the tasks on the running Dask cluster at ADDRESS "
-                        "(e.g. tcp://10.0.0.5:8786); see the README for Slurm")
+                        "(e.g. tcp://10.0.0.5:8786); see docs/clusters.md for Slurm")
     g.add_argument("--ship", action="store_true",
                    help="send the scene (or mesh) file and the files it names to the workers "
                         "with the tasks, for workers that cannot read them by path")

@@ -148,10 +148,10 @@ CI_RAYS = 20_000
 #: thingi68254.stl was one (19 per million through the NumPy API after issue 22's fourth
 #: round, 8 after 22j and 22k; a pass at CI_RAYS was the seed's luck, exp(-20000 r): 85 % at
 #: 8 per million). Since 22l it leaks 1 per million through the NumPy API and 0 through the
-#: kernel, and moebius.ply 1 through each (README, robustness (21): roots closer together
+#: kernel, and moebius.ply 1 through each (docs/robustness.md: roots closer together
 #: than the bracket's samples): at that rate a strict test at CI_RAYS passes with
-#: probability 98 %, so both are strict, like every other corpus mesh, and the README table
-#: is the record of the rate. Every other mesh has had no transversal pinhole in 10^6
+#: probability 98 %, so both are strict, like every other corpus mesh, and the table of
+#: docs/robustness.md is the record of the rate. Every other mesh has had no transversal pinhole in 10^6
 #: through either API since: blub, bunny_simple and torus3 the edge fix of KERNEL_EDGE_FIXED
 #: and Newton measuring the ray from its prism entry; drop.obj, rounded_cube.obj and
 #: avocado.obj issue 22f (KERNEL_FIXED_22F); mixed_faring, prout and stanford_bunny had none
@@ -163,8 +163,8 @@ KERNEL_LEAKS = API_LEAKS
 
 
 #: Rays that leaked through the float64 API before issue 22's second round of fixes, as
-#: indices into ``pinhole_rays(m, 100_000, seed=22, closed)`` (the run of
-#: docs/bench/pinholes.txt at 10^5 rays; found with scripts/pinholes.py), and what fixed them:
+#: indices into ``pinhole_rays(m, 100_000, seed=22, closed)`` (a run of
+#: scripts/pinholes.py at 10^5 rays, in the git history of docs/bench/pinholes.txt; found with scripts/pinholes.py), and what fixed them:
 #:
 #: - drop.obj: rays aimed within 0.1 of the tip of its fan of ~100 needle patches (a tip
 #:   angle of 2 degrees, the tip's normal at n . N = 0.45). The 64x mitre at the tip
@@ -843,7 +843,7 @@ def _chunk_rays(m, name, seed):
 
 
 #: Rays that leaked through the float64 API in the 10^6-ray run of issue 22's fourth round
-#: (main at 817f7a2, docs/bench/pinholes.txt: drop.obj 8 transversal / 2 grazing,
+#: (main at 817f7a2, in the git history of docs/bench/pinholes.txt: drop.obj 8 transversal / 2 grazing,
 #: rounded_cube.obj 1 / 0), as (chunk seed, index into that chunk's 250,000 rays), by the fix
 #: that closed them (each fix removed alone reopens its list; the cap fix's rays also leak
 #: through the float32 kernel):
