@@ -7,7 +7,7 @@ max_depth 6). One pass is: ``mi.render(scene, params, ...)`` with the BSDF's dif
 reflectance gradient-enabled, then ``dr.backward`` of the image's sum, until the gradient is
 evaluated. ``prb`` differentiates with its own adjoint pass (path replay); for
 ``spherepatch_path`` Mitsuba's default ``render_backward`` of a sampling integrator renders
-again with naive AD (the AD graph of every path vertex kept; the README's Gradients section).
+again with naive AD (the AD graph of every path vertex kept; docs/mitsuba.md, Gradients).
 Each is run once (JIT compilation) and then ``--repeat`` times; the best is reported, with
 the ratio. Not a test: run it by hand.
 

@@ -1,4 +1,4 @@
-"""Regenerate every comparison figure of the README's Gallery from scratch.
+"""Regenerate every comparison figure of the gallery (docs/gallery.md) from scratch.
 
     .venv/bin/python scripts/figures.py                 # all cases (several minutes on 2 cores)
     .venv/bin/python scripts/figures.py --cases torus,spot --resolution 160x120 --spp 16
@@ -8,7 +8,7 @@ For each case it runs the pipeline of ``sphere-patch compare`` (sphere_patch/stu
 ``out/compare/<case>/`` (EXRs, full-size PNGs, summary.json), then copies its figures into
 ``docs/gallery/`` as palette PNGs (small enough to commit, under ~300 KB each) and writes
 ``docs/gallery/summary.json`` (every number) and ``docs/gallery/summary.md`` (the per-case
-lines that the README quotes). With ``--workers K`` or ``--scheduler ADDRESS`` the panels of
+lines that docs/gallery.md quotes). With ``--workers K`` or ``--scheduler ADDRESS`` the panels of
 each case run as tasks on a Dask cluster (one cluster for the whole run); the cases follow one
 another."""
 
@@ -55,7 +55,7 @@ def pct(x):
 
 
 def case_line(s):
-    """One line per case with its measured numbers, for the README."""
+    """One line per case with its measured numbers, for docs/gallery.md."""
     p = s["panels"]
     if s["reference"]:
         parts = [f"{k} {p[k]['silhouette_px']:.2f} px / {pct(p[k]['mean_abs_diff'])}"

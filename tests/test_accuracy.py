@@ -134,10 +134,14 @@ def test_icosphere_paper_exact_and_peers_not():
         assert res["normal_max"] > 1.0 and res["jump_max"] > 1.0, name
 
 
+#: the page of the accuracy study, which prints its tables
+ACCURACY_PAGE = os.path.join(ROOT, "docs", "accuracy.md")
+
+
 def readme_convergence():
-    """The README's convergence table: {surface: {method: order or "exact"}}."""
-    text = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
-    table = text[text.index("### Convergence"):].split("\n\n")[2].splitlines()
+    """The convergence table of docs/accuracy.md: {surface: {method: order or "exact"}}."""
+    text = open(ACCURACY_PAGE, encoding="utf-8").read()
+    table = text[text.index("## Convergence"):].split("\n\n")[2].splitlines()
     methods = [c.strip() for c in table[0].strip("|").split("|")][2:]
     out = {}
     for line in table[2:]:
@@ -147,8 +151,8 @@ def readme_convergence():
 
 
 def test_convergence_on_torus_at_the_readme_orders():
-    """Every method converges on the torus (4 levels, halving the edge length) at the order the
-    README states (paper 2.03, smooth 3.05, pn 3.80, ...). Margin 0.05: the README's orders
+    """Every method converges on the torus (4 levels, halving the edge length) at the order
+    docs/accuracy.md states (paper 2.03, smooth 3.05, pn 3.80, ...). Margin 0.05: its orders
     come from 40 sampling steps per edge, this run from 8, which changes the largest distance
     per level by under 1% and so a 4-level least-squares slope by under 0.02 (measured: at
     most 0.01); printing adds 0.005. A method one order lower, or an error that stops falling,
@@ -164,7 +168,8 @@ def test_convergence_on_torus_at_the_readme_orders():
 
 
 def test_readme_convergence_table_is_the_json():
-    """The README's convergence orders are the committed JSON's (printed to 2 decimals)."""
+    """The convergence orders of docs/accuracy.md are the committed JSON's (printed to 2
+    decimals)."""
     data = json.load(open(os.path.join(ROOT, "docs", "accuracy", "accuracy.json")))
     stated = readme_convergence()
     for c in data["convergence"]:
@@ -174,8 +179,8 @@ def test_readme_convergence_table_is_the_json():
 
 
 def test_cli_json_has_every_pair_and_the_readme_rows(tmp_path, capsys):
-    """The command at the README's sampling (40 steps, level 0) writes every (surface, method)
-    pair, and its rows are the README's Table 1 as printed (3 significant digits). Cells at
+    """The command at the study's sampling (40 steps, level 0) writes every (surface, method)
+    pair, and its rows are docs/accuracy.md's Table 1 as printed (3 significant digits). Cells at
     rounding level (below 1e-10: cracks, normal jumps and errors of exact methods, ~1e-16 to
     1e-13, which FMA contraction changes between CPUs) need only be below 1e-10 in both."""
     from sphere_patch.cli import main
@@ -193,9 +198,9 @@ def test_cli_json_has_every_pair_and_the_readme_rows(tmp_path, capsys):
     assert "| surface | triangles | method |" in out
     for published in acc.PAPER_TABLE1.values():       # the paper's figures in their columns
         assert f"| {published['delta_max']:g} | {published['delta_mean']:g} |" in out
-    readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
-    # Table 1 as the README prints it: its section only (other tables may have 13 columns)
-    readme = readme.split("## Accuracy (paper's Table 1)", 1)[1].split("\n## ", 1)[0]
+    readme = open(ACCURACY_PAGE, encoding="utf-8").read()
+    # Table 1 as docs/accuracy.md prints it: its section only (other tables may have 13 columns)
+    readme = readme.split("## Table 1, at the coarse meshes", 1)[1].split("\n## ", 1)[0]
     def rows(text):
         return {tuple(c.strip() for c in line.strip("|").split("|"))[:3]:
                 [c.strip() for c in line.strip("|").split("|")][3:]

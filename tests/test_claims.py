@@ -1,4 +1,4 @@
-"""README claims that had no test of their own: Gouraud weights, ``repair=False``, zero-area
+"""Claims of the docs (docs/robustness.md, docs/python.md) that had no test of their own: Gouraud weights, ``repair=False``, zero-area
 faces never hit, the walk stopping at non-manifold edges, the non-orientable warning's count,
 the shape's ``normals="gouraud"`` and ``to_world`` (rotation and non-uniform scale, against
 Mitsuba's own mesh), and the shape's stand-in mesh that no ray meets. Each test says what
@@ -38,7 +38,7 @@ def caught_warnings(fn, *args, **kwargs):
 
 
 def test_gouraud_normals_are_the_angle_weighted_mean():
-    """README: Gouraud = the angle-weighted mean of the incident faces' unit normals. Computed
+    """docs/robustness.md: Gouraud = the angle-weighted mean of the incident faces' unit normals. Computed
     here independently (corner angles by arccos, np.add.at) on spot, whose corner angles
     differ a lot. Both are unit vectors from the same float64 sums in another order: they
     agree to rounding (1e-12 allowed, ~4500 eps). An area-weighted or unweighted mean
@@ -68,7 +68,7 @@ def test_gouraud_normals_are_the_angle_weighted_mean():
 
 
 def test_repair_false_skips_duplicate_winding_and_normal_repairs():
-    """README: ``repair=False`` skips the duplicate, winding and normal repairs; degenerate
+    """docs/robustness.md: ``repair=False`` skips the duplicate, winding and normal repairs; degenerate
     faces are always dropped. With repairs on, the same input is repaired (the test can fail
     both ways)."""
     v, f, n = icosphere(2)
@@ -93,7 +93,7 @@ def test_repair_false_skips_duplicate_winding_and_normal_repairs():
 
 
 def test_zero_area_faces_are_never_hit():
-    """README: zero-area faces are dropped: no patch, never hit. Rays aimed at points of the
+    """docs/robustness.md: zero-area faces are dropped: no patch, never hit. Rays aimed at points of the
     edges that two degenerate faces lie on (and at their vertices) hit only the real faces
     around them, never a degenerate face's index."""
     v, f, n = icosphere(2)
@@ -116,7 +116,7 @@ def test_zero_area_faces_are_never_hit():
 
 
 def test_walk_does_not_cross_non_manifold_edges():
-    """README: at a non-manifold edge (3+ faces) each patch uses its own corners and the ray
+    """docs/robustness.md: at a non-manifold edge (3+ faces) each patch uses its own corners and the ray
     walk does not cross it: the kernel's neighbour table has no patch across such an edge
     (INVALID), while every manifold interior edge has its neighbour. Rays at the fin face
     still hit it where it is nearest."""
@@ -150,7 +150,7 @@ def test_walk_does_not_cross_non_manifold_edges():
 
 
 def test_non_orientable_warning_counts_the_edges_left_inconsistent():
-    """README: a non-orientable surface gets a warning with the count of edges no
+    """docs/robustness.md: a non-orientable surface gets a warning with the count of edges no
     reorientation fixes. On a Moebius strip the count reported is the number of interior
     edges whose two faces still run along them the same way after the repair (at least one:
     no orientation is consistent)."""
@@ -250,9 +250,9 @@ def test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets(ico_
 
 
 def test_gallery_lines_in_the_readme_are_the_summary_s():
-    """README's gallery figures are scripts/figures.py's lines for the committed
+    """The gallery's figures (docs/gallery.md) are scripts/figures.py's lines for the committed
     docs/gallery/summary.json (its own formatter, case_line), verbatim, one per case, and
-    every picture the README shows from docs/ exists."""
+    every picture it and the README show exists."""
     import importlib.util
     import json
     import os
@@ -263,11 +263,16 @@ def test_gallery_lines_in_the_readme_are_the_summary_s():
     figures = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(figures)
     cases = json.load(open(os.path.join(ROOT, "docs", "gallery", "summary.json")))["cases"]
-    readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    gallery = open(os.path.join(ROOT, "docs", "gallery.md"), encoding="utf-8").read()
     assert set(cases) == set(figures.CASES)
     for s in cases.values():
-        assert f"- {figures.case_line(s)}\n" in readme, s["case"]
-    shown = re.findall(r"\]\((docs/[^)]+\.png)\)", readme)
+        assert f"- {figures.case_line(s)}\n" in gallery, s["case"]
+    shown = re.findall(r"\]\(([^)]+\.png)\)", gallery)
     assert len(shown) >= 4 * len(cases)
     for rel in shown:
+        assert os.path.isfile(os.path.join(ROOT, "docs", rel)), rel
+    readme = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+    pictures = re.findall(r"\]\((docs/[^)]+\.png)\)", readme)
+    assert pictures
+    for rel in pictures:
         assert os.path.isfile(os.path.join(ROOT, rel)), rel

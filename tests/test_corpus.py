@@ -461,7 +461,7 @@ def test_native_reference_probe_is_watertight_under_robust_embree(mitsuba_varian
     a convex crease as grazing (with the aimed face's |cos| alone, 477 of these were
     transversal pinholes). Mitsuba's default scene (robust off) lets rays aimed at vertices
     and edge points through where the float64 trace of the same float32 rays hits: the
-    README's claim that its traversal is not watertight."""
+    claim of docs/robustness.md that its traversal is not watertight."""
     from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
                                      mitsuba_mesh_scene, mitsuba_pinholes)
 

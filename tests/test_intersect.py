@@ -38,7 +38,7 @@ def ico():
 
 def test_sphere_million_rays(ico):
     """General rays (random origins 3 R away, random targets in a cube): the same hits and
-    misses as the analytic sphere, and the README's claim that the float64 hits agree with it
+    misses as the analytic sphere, and docs/python.md's claim that the float64 hits agree with it
     to 1e-9. A hit lies within the acceptance distance a (~5e-11 here) of its ray and on the
     surface, which is the sphere to SPHERE_REL (helpers), so its t is off by at most
     (a + SPHERE_REL R) / |cos| (|cos| at the hit): below 1e-9 for |cos| > 0.06, which is

@@ -3,8 +3,8 @@
 shapes, ``transform_merge_meshes`` hands the scene's top-level children to the ``merge``
 shape; src/shapes/merge.cpp merges the meshes of equal BSDF, media, emitter and sensor that
 have no mesh attributes; src/render/shape.cpp and mesh.cpp: ``traverse`` and ``write_ply``),
-checked item by item on ``spherepatch`` shapes. The README's table "Mitsuba's loaders, item
-by item" lists each item with the test here that checks it."""
+checked item by item on ``spherepatch`` shapes. The table "Mitsuba's loaders, item by item" of
+docs/mitsuba.md lists each item with the test here that checks it."""
 
 import numpy as np
 import pytest

@@ -149,7 +149,7 @@ def test_fandisk_has_no_pinholes(fandisk):
 def test_fandisk_creases_are_crack_free_and_flat_faces_flat(fandisk):
     m = fandisk
     # Sharp slots: both sides of every edge whose faces' normals differ by more than 30 deg,
-    # counted independently by trimesh on the welded file (722 edges, the README's 1444
+    # counted independently by trimesh on the welded file (722 edges, docs/robustness.md's 1444
     # slots; the dihedral angles keep clear of 30 deg: 29.4 below, 30.4 above).
     import trimesh
 
@@ -452,7 +452,7 @@ def test_grazing_hits_of_the_render_kernel_are_as_precise_as_mitsubas_own_sphere
     grazing hits (grazing_across_ulps) lie within twice Mitsuba's own sphere's distance
     from the exact hit, at the median and at the 99th percentile. Computing the ray's
     point as o + t d with t d rounded first (intersect.ray_point) made them 3 to 5 times
-    Mitsuba's (README, *Grazing pinholes*): Newton measures the ray from its prism entry,
+    Mitsuba's (docs/robustness.md, *Grazing rays*): Newton measures the ray from its prism entry,
     and that point was off the ray by an ulp of its distance to the origin."""
     ours, mitsuba = grazing_across_ulps(tmp_path)
     assert len(ours) > 3000 and len(mitsuba) > 3000       # 5 % of the rays graze
