@@ -72,20 +72,22 @@ def grid_points(n):
     return points, weights
 
 
-def patch_areas(patch_mesh, grid=AREA_GRID):
+def patch_areas(patch_mesh, grid=AREA_GRID, with_error=True):
     """``(areas, errors)``, (F,) float64: the area of every patch of ``patch_mesh`` (zero for
     dropped faces), integrated by the rule on a grid of ``grid`` sub-triangles per edge, and
     |that - the same on a grid of grid/2| (an upper estimate of its error, see
-    :data:`AREA_GRID`)."""
+    :data:`AREA_GRID`; None without ``with_error``, which skips that second grid)."""
     F = patch_mesh.face_count
     result = []
-    for n in (grid, max(grid // 2, 1)):
+    for n in (grid, max(grid // 2, 1))[:2 if with_error else 1]:
         points, weights = grid_points(n)
         face = np.repeat(np.arange(F), len(points))
         t1, t2 = patch_mesh.tangents(face, np.tile(points, (F, 1)))
         J = np.linalg.norm(np.cross(t1, t2), axis=1).reshape(F, len(points))
         result.append(J @ weights)
     areas = np.where(patch_mesh.valid, result[0], 0.0)
+    if not with_error:
+        return areas, None
     return areas, np.where(patch_mesh.valid, np.abs(result[0] - result[1]), 0.0)
 
 

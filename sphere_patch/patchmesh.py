@@ -194,6 +194,12 @@ class PatchMesh:
         return trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False,
                                metadata=meta)
 
+    def torn_patches(self, only=None) -> np.ndarray:
+        """(F,) bool: the patches whose surface folds over itself or jumps
+        (:func:`sphere_patch.tears.torn_patches`; none at the defaults, which mend them);
+        ``only`` ((F,) bool): check those alone."""
+        return _tears.torn_patches(self, only=only)
+
     # -- ray intersection ----------------------------------------------------------------
     def intersect(self, origins, directions, tmin=0.0, tmax=np.inf):
         """Nearest hits of rays with the smooth surface, traced directly (no tessellation).

@@ -41,7 +41,6 @@ import numpy as np
 
 from .geometry import barycentric_grid, grid_weights
 from .topology import position_ids
-from .tears import torn_patches
 
 #: Patch levels (segments per edge) the error-bounded mode chooses from: every integer to 8,
 #: then about four per octave, so a level overshoots what is needed by at most 25 %.
@@ -534,7 +533,7 @@ def _refusal(pm, which, levels, err, first, max_error, why, remedy):
     from .errors import MeshError
 
     ids = np.flatnonzero(which)
-    torn = np.flatnonzero(torn_patches(pm, only=which))
+    torn = np.flatnonzero(pm.torn_patches(only=which))
     if len(torn):   # the cause, and its remedy, whatever limit the refinement ran into
         remedy = (f"{len(torn)} of them are torn (the paper's surface folds over itself or "
                   f"jumps there, sphere_patch.tears): mend_tears=True, the default, mends them")

@@ -75,8 +75,9 @@ def test_topology_by_position_agrees_with_trimesh(name):
 
 
 def test_info_reports_input_topology_and_repairs_apart(capsys):
-    """blub is closed by position (UV seams split its corners in the file) and the fold
-    repair splits two corners: info says closed, 0 boundary edges, and lists the repair;
+    """blub is closed by position (UV seams split its corners in the file), the fold repair
+    splits two corners and the tear repair creases two more: info says closed, 0 boundary
+    edges, and lists both repairs;
     prout has non-manifold edges and duplicate faces. No count is negative."""
     import re
 
@@ -86,8 +87,9 @@ def test_info_reports_input_topology_and_repairs_apart(capsys):
     out = capsys.readouterr().out
     assert re.search(r"input closed\s+yes", out)
     assert "0 boundary, 0 non-manifold); 1 component" in out
-    assert "split 2 corners" in out and re.search(r"repairs\s+1\n", out)
-    assert "211 welded" in out and "2 split off by repairs: 7108" in out
+    assert "split 2 corners" in out and "mended 2 torn patches" in out
+    assert re.search(r"repairs\s+2\n", out)
+    assert "211 welded" in out and "4 split off by repairs: 7110" in out
     counts = "\n".join(l for l in out.splitlines() if not l.startswith(("file", "bounding box")))
     assert not re.search(r"-\d", counts), counts
     assert main(["info", corpus("prout.obj")]) == 0

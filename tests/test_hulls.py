@@ -206,9 +206,10 @@ def test_folding_patches_of_a_real_mesh_lie_inside_their_prisms():
     hulls._enclosing_prisms) leave samples of folding patches outside, so the test has
     power; before the shells' chord-sag margin (hulls._deviations) a band of patch 41 lay
     outside too (at the 24-step grid: 401 of 37,050 samples outside on 7 patches, then 4
-    on patch 41, now none)."""
+    on patch 41, now none). On the paper's surface (``mend_tears=False``: the defaults mend
+    those folds, and then the guide-field prisms hold every sample)."""
     from test_corpus import corpus, quiet_load
 
-    m = quiet_load(corpus("thingi68254.stl"))
+    m = quiet_load(corpus("thingi68254.stl"), mend_tears=False)
     assert np.all(containment(m, None, steps=30) > 1.0 - 1e-6)
     assert np.count_nonzero(containment(m, None, steps=30, enclose=False) < 1.0 - 1e-6) > 100

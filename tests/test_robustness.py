@@ -281,8 +281,10 @@ def _hostile(case):
         return (v, np.vstack([f, [[0, 0, 1]], [[1, 2, 1]]]), n), "dropped 2 degenerate"
     if case == "needle":
         q = np.vstack([v, 0.5 * (v[f[0, 0]] + v[f[0, 1]]) + 1e-9])
+        # valid, kept; the sliver's plane is nearly perpendicular to its Gouraud normals, so
+        # the paper's patch on it tears, and the tear repair mends it
         return (q, np.vstack([f[1:], [[f[0, 0], len(v), f[0, 2]], [len(v), f[0, 1], f[0, 2]],
-                                      [f[0, 0], f[0, 1], len(v)]]]), None), None   # valid, kept
+                                      [f[0, 0], f[0, 1], len(v)]]]), None), "mended \\d+ torn"
     if case == "duplicate":
         return (v, np.vstack([f, f[:10], f[10:20, ::-1]]), None), "dropped 20 duplicate faces"
     if case == "non_manifold":

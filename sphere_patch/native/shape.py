@@ -56,8 +56,6 @@ def native_exact_shape(mi, props, opts):
     """The ``spherepatch_native`` shape for ``props`` (read into ``opts`` by
     :func:`sphere_patch.shape.shape_props`), or None where :func:`fallback_reason` gives one."""
     from .. import mesh as _mesh
-    from ..hulls import build_hulls
-    from ..patchset import local_frame_origin
     from ..shape import placed_patch_mesh, read_control_mesh
 
     if fallback_reason(opts, variant=mi.variant()) is not None:
@@ -72,13 +70,10 @@ def native_exact_shape(mi, props, opts):
     pm = placed_patch_mesh(prep, opts.to_world, opts.flip_normals, opts.method,
                            opts.mend_tears)
     load()
-    origin = local_frame_origin(pm.vertices)
-    hulls = build_hulls(pm.translated(-origin) if origin.any() else pm)
-    patches = patch_rows(pm.table)
-    prisms = prism_rows(hulls, origin, patches[:, :3])
-    d = {"type": "spherepatch_native", "patches": mi.TensorXf64(patches),
-         "prisms": mi.TensorXf64(prisms), "shading": opts.shading, "bsdf": opts.bsdf,
-         "surface_area": float(_areas(pm))}
+    rows = records(pm)
+    d = {"type": "spherepatch_native", "patches": mi.TensorXf64(rows["patches"]),
+         "prisms": mi.TensorXf64(rows["prisms"]), "shading": opts.shading, "bsdf": opts.bsdf,
+         "surface_area": float(rows["area"])}
     corner_uv = pm.prepared.corner_uv
     if corner_uv is not None:
         d["corner_uv"] = mi.TensorXf64(np.asarray(corner_uv, np.float64).reshape(-1, 6))
@@ -94,7 +89,23 @@ def native_exact_shape(mi, props, opts):
     return shape
 
 
-def _areas(pm):
+def records(pm):
+    """The plugin's inputs for the placed surface ``pm``: ``patches`` and ``prisms`` rows
+    (:mod:`sphere_patch.native.records`) and the surface's ``area``, kept in
+    :mod:`sphere_patch.cache` with the prepared mesh and its prisms, so that a second process
+    loading the shape packs nothing again (homer.obj's 277,000 prisms took 3 s to pack and its
+    area 5 s to integrate)."""
+    from ..cache import cached
     from ..emission import patch_areas
+    from ..hulls import build_hulls
+    from ..patchset import local_frame_origin
 
-    return patch_areas(pm)[0].sum()
+    origin = local_frame_origin(pm.vertices)
+
+    def build():
+        hulls = build_hulls(pm.translated(-origin) if origin.any() else pm)
+        patches = patch_rows(pm.table)
+        return {"patches": patches, "prisms": prism_rows(hulls, origin, patches[:, :3]),
+                "area": np.array(patch_areas(pm, with_error=False)[0].sum())}
+
+    return cached("native-records", [pm.cache_key(), origin], build)
