@@ -29,7 +29,7 @@ import warnings
 import numpy as np
 
 import sphere_patch as sp
-from sphere_patch.probes import kernel_slips, rays_at_surface
+from sphere_patch.tools.probes import kernel_slips, rays_at_surface
 
 CASES = [(1.0, 0.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (1e-4, 0.0), (1e-4, 1e5)]
 
@@ -110,7 +110,7 @@ def main(argv=None):
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     warnings.simplefilter("ignore", sp.MeshWarning)
     print(f"{args.rays} rays per case; slips transversal / grazing")
     print("| icosphere | at | NumPy API (float64) | render kernel (float32) | rays meeting it (float32) |")

@@ -9,7 +9,7 @@ ratios. Not a test: run it by hand.
                                                 [--heap] [--method smooth] [--no-build]
 
 ``--heap`` copies the kernel's packed tables back into arrays built from NumPy (ordinary heap
-memory instead of Dr.Jit's pool, see ``sphere_patch.surface.pooled``), to see what the pool
+memory instead of Dr.Jit's pool, see ``sphere_patch.surface.paper.pooled``), to see what the pool
 is worth; where the heap puts them varies, so it prints the prism records' address.
 """
 
@@ -45,7 +45,7 @@ def torus_mesh(major=2.0, minor=1.0, n_ring=12, n_tube=8):
 
 
 def native_scene(mi, vertices, faces):
-    from sphere_patch.geometry import mitsuba_mesh
+    from sphere_patch.surface.geometry import mitsuba_mesh
 
     return mi.load_dict({"type": "scene", "m": mitsuba_mesh("m", vertices, faces)})
 
@@ -85,9 +85,9 @@ def on_heap(tracer):
 
 
 def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
-    from sphere_patch.intersect import trace
-    from sphere_patch.records import INVALID
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.intersect import trace
+    from sphere_patch.trace.records import INVALID
+    from sphere_patch.trace.tracer import Tracer
 
     lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
     o, d = random_rays(rng, lo, hi, n)
@@ -161,8 +161,8 @@ def bench_build(mi, m):
     import drjit as dr
     import trimesh
 
-    from sphere_patch.hulls import build_hulls
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.hulls import build_hulls
+    from sphere_patch.trace.tracer import Tracer
 
     big = trimesh.Trimesh(m.vertices, m.faces, process=False)
     while len(big.faces) < 90000:   # spot x 16 = 93696 patches

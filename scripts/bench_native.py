@@ -134,7 +134,7 @@ def child(args):
 
     mi.set_variant("llvm_ad_rgb")
     width, height = map(int, args.resolution.split("x"))
-    from sphere_patch import mesh as _mesh
+    from sphere_patch.mesh import prepare as _mesh
 
     v = _mesh.read_mesh_file(args.child_mesh)[0]
     obj = objects(mi, args.child_mesh, None)[args.child]

@@ -159,7 +159,7 @@ def freeze_run(dr, mi, scene, spp, calls=6):
 
 
 class _Opaque:
-    """The integrator's geometry cache as :func:`sphere_patch.query.smooth_scene` uses it
+    """The integrator's geometry cache as :func:`sphere_patch.mitsuba.query.smooth_scene` uses it
     (``get``, item assignment), hidden from Dr.Jit's traversal: a plain object, which it
     does not look into, unlike a dict."""
 

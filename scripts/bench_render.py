@@ -65,7 +65,7 @@ def native_mesh(mi, vertices, faces, normals, to_world):
     v = vertices @ M[:3, :3].T + M[:3, 3]
     n = normals @ np.linalg.inv(M[:3, :3])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    from sphere_patch.geometry import mitsuba_mesh
+    from sphere_patch.surface.geometry import mitsuba_mesh
 
     mesh = mitsuba_mesh("spot", v, faces, n)
     mesh.set_bsdf(mi.load_dict(BSDF))

@@ -2,7 +2,7 @@
 
 ``--subdivisions K`` makes every ``spherepatch`` shape built in this process use
 ``build_hulls(m, subdivisions=K)`` instead of the per-patch choice of
-:func:`sphere_patch.hulls.choose_subdivisions` (the shape itself has no such property), then
+:func:`sphere_patch.trace.hulls.choose_subdivisions` (the shape itself has no such property), then
 runs ``bench_render.py`` with the other arguments: its hot renders measure what the shell's
 coarseness costs a render. Its second process is started afresh and uses the per-patch
 choice (its figures are not of the K shell).
@@ -23,7 +23,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--subdivisions", type=int, required=True)
     args, rest = ap.parse_known_args()
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     hulls.build_hulls = functools.partial(hulls.build_hulls, subdivisions=args.subdivisions)
     print(f"(k = {args.subdivisions} on every patch of the smooth shape's shell; the second "

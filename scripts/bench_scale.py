@@ -46,7 +46,7 @@ else:
     m = sp.PatchMesh.load(path)
     out["build_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
-    from sphere_patch.hulls import build_hulls
+    from sphere_patch.trace.hulls import build_hulls
     build_hulls(m)
     out["hulls_s"] = time.perf_counter() - t1
     out["faces"] = m.face_count

@@ -2,7 +2,7 @@
 different subdivision, against Mitsuba's Embree on the 8-segment tessellation.
 
 For each mesh and each shell (``auto``: the per-patch choice of
-:func:`sphere_patch.hulls.choose_subdivisions`; an integer k: ``build_hulls(m,
+:func:`sphere_patch.trace.hulls.choose_subdivisions`; an integer k: ``build_hulls(m,
 subdivisions=k)``, k x k prisms on every patch; ``tT`` or ``tT:K``: the per-patch choice
 with THICKNESS = T, and the levels up to K only), the same rays, in one process:
 
@@ -11,7 +11,7 @@ with THICKNESS = T, and the levels up to K only), the same rays, in one process:
 - ``bounce``: from the camera rays' hits, cosine-distributed directions about the true
   normal on the side the camera ray came from, spawned as Mitsuba's ``spawn_ray`` spawns them
   (the origin moved off along the normal by (1 + max|p|) RayEpsilon) and told their
-  departure (:class:`sphere_patch.intersect.Origin`), as the integrators do;
+  departure (:class:`sphere_patch.trace.intersect.Origin`), as the integrators do;
 - ``shadow``: from the same hits towards a point light above the mesh (``any_hit``), spawned
   on the light's side likewise.
 
@@ -74,11 +74,11 @@ def spawn(p, n, d):
 
 
 def set_shell_setting(spec):
-    """Set the per-patch choice of the prisms (:func:`sphere_patch.hulls.choose_subdivisions`)
+    """Set the per-patch choice of the prisms (:func:`sphere_patch.trace.hulls.choose_subdivisions`)
     to ``spec``: ``"T"`` (THICKNESS = T) or ``"T:K"`` (and LEVELS up to K only); ``None``
     changes nothing. Returns the previous ``(LEVELS, THICKNESS)``. ``build_hulls`` keys its
     cache entry by these settings, so an entry of another setting is never reused."""
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     saved = hulls.LEVELS, hulls.THICKNESS
     if spec:
@@ -92,7 +92,7 @@ def set_shell_setting(spec):
 @contextlib.contextmanager
 def shell_setting(spec):
     """:func:`set_shell_setting` for the ``with`` block only."""
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     saved = set_shell_setting(spec)
     try:
@@ -105,7 +105,7 @@ def shell_of(m, shell):
     """The prisms of a --shells token: ``auto`` (the per-patch choice with the module's
     settings), ``tT`` or ``tT:K`` (the per-patch choice under :func:`shell_setting` ``T[:K]``),
     or an integer k (k x k prisms on every patch)."""
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     if shell == "auto":
         return hulls.build_hulls(m)
@@ -155,7 +155,7 @@ def by_curvature(m, h, shell, kind, patch, steps, its):
     """Rows of the --groups table: the rays grouped by the single prism's relative
     thickness ``ptp(h) / longest edge`` of ``patch`` (what ``choose_subdivisions`` reads),
     in the quantile bands of :data:`GROUPS` over the patches; rays without a patch left out."""
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     hs, fids = hulls.offset_samples(m, hulls.MIN_STEPS)
     P = m.vertices[m.faces[fids]]
@@ -225,13 +225,13 @@ def main():
 
     mi.set_variant(args.variant)
     import bench_intersect as bi
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     if args.levels:
         hulls.LEVELS = tuple(int(x) for x in args.levels.split(","))
-    from sphere_patch.intersect import Origin, trace
-    from sphere_patch.records import INVALID
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.intersect import Origin, trace
+    from sphere_patch.trace.records import INVALID
+    from sphere_patch.trace.tracer import Tracer
 
     lines = [f"$ .venv/bin/python scripts/bench_shells.py {' '.join(sys.argv[1:])}".rstrip(),
              f"variant {args.variant}, {os.cpu_count()} cores, load average "

@@ -28,7 +28,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def bench(table, face, bary, derivatives, repeat, Float, clock=time.perf_counter):
     import drjit as dr
 
-    from sphere_patch.surface import array_types
+    from sphere_patch.surface.paper import array_types
 
     _, _, UInt32, _ = array_types(Float)
     f = UInt32(face.astype(np.uint32))
@@ -54,7 +54,7 @@ class _Padded:
     row costs, apart from the arithmetic."""
 
     def __init__(self, table, count, packets, Float):
-        from sphere_patch.surface import PackedRows
+        from sphere_patch.surface.paper import PackedRows
 
         import drjit as dr
 
@@ -99,7 +99,7 @@ def main():
     tables = {m: sp.PatchMesh(None, None, method=m, _prepared=prep).dr_table(Float)
               for m in ("paper", "smooth")}
     tables["smooth-before"] = ReferenceTable(
-        sp.smooth.smooth_constants(prep.vertices, prep.faces, prep.normals, prep.valid), Float)
+        sp.surface.smooth.smooth_constants(prep.vertices, prep.faces, prep.normals, prep.valid), Float)
     if args.pad_before:
         tables[f"smooth-before+{args.pad_before}"] = _Padded(
             tables["smooth-before"], len(prep.faces), args.pad_before, Float)

@@ -70,7 +70,7 @@ def object_bytes(mi, scene, shape):
         return 4 * sum(dr.width(p[k]) for k in ("vertex_positions", "vertex_normals",
                                                  "vertex_texcoords", "faces")
                        if k in set(p.keys()))
-    from sphere_patch.query import scene_geometry
+    from sphere_patch.mitsuba.query import scene_geometry
 
     from bench_corpus import nbytes
 

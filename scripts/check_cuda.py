@@ -58,7 +58,7 @@ def main(argv=None):
 
     mi.set_variant(a.variant)
     sp.register()
-    from sphere_patch.probes import kernel_slips, rays_at_surface
+    from sphere_patch.tools.probes import kernel_slips, rays_at_surface
     from tests.helpers import PASSES, T_LIMIT, block_t, passes, studio_scene
 
     lines, failed = [f"# scripts/check_cuda.py --variant {a.variant} --rays {a.rays}",

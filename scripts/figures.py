@@ -21,7 +21,7 @@ import time
 import sphere_patch  # noqa: F401  (before mitsuba)
 from sphere_patch.study.compare import compare, summary_lines
 from sphere_patch.errors import SpherePatchError
-from sphere_patch.tasks import add_options, runner_from_args
+from sphere_patch.tools.tasks import add_options, runner_from_args
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CASES = {            # name -> (source, extra arguments)

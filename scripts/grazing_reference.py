@@ -41,7 +41,7 @@ import time
 
 import numpy as np
 
-from sphere_patch.probes import across_ray_ulps
+from sphere_patch.tools.probes import across_ray_ulps
 
 CHUNK = 250_000             # rays per trace call (as scripts/pinholes.py)
 DIAGONAL = 2.0 * np.sqrt(3.0)
@@ -111,9 +111,9 @@ def main(argv=None):
 
     mi.set_variant("llvm_ad_rgb")
     import sphere_patch as sp
-    from sphere_patch.probes import float32_and_exact_hits, rounded_rays
+    from sphere_patch.tools.probes import float32_and_exact_hits, rounded_rays
 
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     native = mi.load_dict({"type": "scene", "s": {"type": "sphere", "radius": 1.0}})
     with tempfile.TemporaryDirectory() as tmp:
         ours, faces = icosphere_scene(args.subdivisions, tmp)

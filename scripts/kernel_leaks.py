@@ -1,6 +1,6 @@
 """The float32 kernel's pinholes on corpus meshes, split by cause (issue 22).
 
-The rays of :func:`sphere_patch.probes.pinhole_rays` (seeds as in scripts/pinholes.py,
+The rays of :func:`sphere_patch.tools.probes.pinhole_rays` (seeds as in scripts/pinholes.py,
 chunks of 250,000), kernel pinholes not aimed at an open rim, counted by
 
 - transversal (|cos| >= 0.05 at the target) / grazing;
@@ -13,7 +13,7 @@ With ``--list`` each kernel-only pinhole is printed: its global index (chunk sta
 in the chunk), kind, |cos|, target face and barycentrics, what the kernel returned (patch,
 t) and what the exact trace did, and for a kernel hit how far it lies off the exact hit
 *across* the ray, in float32 spacings of the hit's coordinates in the frame the kernel
-traces in (:func:`sphere_patch.probes.across_ray_ulps`).
+traces in (:func:`sphere_patch.tools.probes.across_ray_ulps`).
 
     .venv/bin/python scripts/kernel_leaks.py [--rays N] [--list] mesh [mesh ...]
 """
@@ -34,12 +34,12 @@ from pinholes import CHUNK, corpus_files, shape_scene  # noqa: E402
 
 def classify(path, rays, listing=False, seed=22):
     import sphere_patch as sp
-    from sphere_patch.mesh import read_mesh_file
-    from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, _probe_targets, _traced,
-                                     across_ray_ulps, kernel_pinholes, pinhole_rays)
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
-    from sphere_patch.topology import position_topology
+    from sphere_patch.mesh.prepare import read_mesh_file
+    from sphere_patch.tools.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, _probe_targets, _traced,
+                                           across_ray_ulps, kernel_pinholes, pinhole_rays)
+    from sphere_patch.mitsuba.query import scene_geometry
+    from sphere_patch.trace.records import INVALID
+    from sphere_patch.mesh.topology import position_topology
 
     v, f, _, _ = read_mesh_file(path)
     closed = position_topology(v, f)["closed"]
@@ -47,7 +47,7 @@ def classify(path, rays, listing=False, seed=22):
         warnings.simplefilter("ignore", sp.MeshWarning)
         scene = shape_scene(path)
     m = scene.shapes()[0].patch_mesh
-    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
+    ps = scene_geometry(scene, sp.mitsuba.registry.shape_class()).ps
     frame = ps.frame_origin
     D = m.prepared.bbox_diagonal
     counts = {}
@@ -95,7 +95,7 @@ def main(argv=None):
     import sphere_patch as sp
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     print(f"{args.rays} rays per mesh; kernel pinholes off the open rim, by cause")
     print("| mesh | transversal kernel-only (vertex, edge, interior) | grazing kernel-only "
           "(vertex, edge, interior) | transversal shared | grazing shared |")

@@ -33,9 +33,9 @@ def trace_all(path, n=200_000):
     import sphere_patch as sp
 
     mi.set_variant("llvm_ad_rgb")
-    from sphere_patch.hulls import build_hulls
-    from sphere_patch.intersect import Origin, trace
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.hulls import build_hulls
+    from sphere_patch.trace.intersect import Origin, trace
+    from sphere_patch.trace.tracer import Tracer
 
     out = {}
     for name in MESHES:

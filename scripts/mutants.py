@@ -47,10 +47,15 @@ class Mutant:
     what: str          # the bug, in words
 
 
-INTEGRATOR = "sphere_patch/integrator.py"
+INTEGRATOR = "sphere_patch/mitsuba/integrator.py"
 #: where the integrator's surface interaction lives from issue 16 on (the query layer)
-INTERACTION = (INTEGRATOR, "sphere_patch/query.py")
-INTERSECT = "sphere_patch/intersect.py"
+INTERACTION = (INTEGRATOR, "sphere_patch/mitsuba/query.py")
+#: the intersection kernel, split by idea (docs/layout.md)
+INTERSECT = ("sphere_patch/trace/intersect.py", "sphere_patch/trace/newton.py",
+             "sphere_patch/trace/starts.py", "sphere_patch/trace/guide.py")
+#: the Dr.Jit-route shape, its properties and the scene checks
+SHAPE = ("sphere_patch/mitsuba/shape.py", "sphere_patch/mitsuba/shape_props.py",
+         "sphere_patch/mitsuba/checks.py")
 RENDER = "tests/test_render.py"
 CLAIMS = "tests/test_claims.py"
 EMITTERS = "tests/test_emitters.py"
@@ -118,28 +123,28 @@ MUTANTS = [
            ("tests/test_polarized.py",),
            "polarized variants: the sampled BSDF's Mueller matrix left in its local frames"),
     # ---- shape -------------------------------------------------------------------------
-    Mutant("standin_default_bsdf", "sphere_patch/shape.py",
+    Mutant("standin_default_bsdf", SHAPE,
            'self._build_hulls()\n            inner = mi.Properties()\n            inner["bsdf"] = self.user_bsdf',
            'self._build_hulls()\n            inner = mi.Properties()\n            inner["bsdf"] = mi.load_dict({"type": "diffuse"})',
            (f"{CLAIMS}::test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets",),
            "the exact shape's stand-in mesh carries Mitsuba's default BSDF, not the user's"),
     # ---- volpath and aov ---------------------------------------------------------------
-    Mutant("volpath_albedo_ignored", "sphere_patch/volpath.py",
+    Mutant("volpath_albedo_ignored", "sphere_patch/mitsuba/volpath.py",
            "throughput[not_spectral & act_medium_scatter] *= mueller(mei.sigma_s / mei.sigma_t)",
            "throughput[not_spectral & act_medium_scatter] *= 1.0",
            ("tests/test_volpath.py", "-k", "analytic_sphere"),
            "a scattering event not weighted by the medium's albedo"),
-    Mutant("aov_depth_is_distance_squared", "sphere_patch/aov.py",
+    Mutant("aov_depth_is_distance_squared", "sphere_patch/mitsuba/aov.py",
            "aovs.append(dr.select(hit, si.t, 0.0))",
            "aovs.append(dr.select(hit, si.t * si.t, 0.0))",
            ("tests/test_aov.py", "-k", "analytic_sphere"),
            "the depth AOV computed wrongly"),
-    Mutant("aov_mono_channels_from_base_count", "sphere_patch/aov.py",
+    Mutant("aov_mono_channels_from_base_count", "sphere_patch/mitsuba/aov.py",
            "first = c - len(self.names)",
            "first = base + 1",
            ("tests/test_aov.py", "-k", "mono"),
            "our channels read from base_channels_count() (mono: the weight and alpha as depth)"),
-    Mutant("to_world_normals_untransposed", "sphere_patch/shape.py",
+    Mutant("to_world_normals_untransposed", SHAPE,
            "n = prep.normals @ np.linalg.inv(M[:3, :3])",
            "n = prep.normals @ M[:3, :3].T",
            (f"{CLAIMS}::test_to_world_with_rotation_and_non_uniform_scale_places_it_as_mitsuba_does",),
@@ -150,7 +155,7 @@ MUTANTS = [
            "ps.neighbor, candidate * 3 + (res.exit_edge + 1) % 3, go_across)",
            ("tests/test_intersect.py::test_watertight_no_pinholes",),
            "the walk jumps to the patch across the wrong edge"),
-    Mutant("walk_skips_neighbour", (INTERSECT, "sphere_patch/patchset.py"),
+    Mutant("walk_skips_neighbour", (*INTERSECT, "sphere_patch/trace/patchset.py"),
            "    neighbor[faces[:, 1], local[:, 1]] = faces[:, 0]\n",
            "",
            ("tests/test_intersect.py::test_watertight_no_pinholes",),
@@ -166,48 +171,48 @@ MUTANTS = [
            ("tests/test_intersect.py::test_sphere_million_rays",),
            "Newton stops once its step is below 3e5 sqrt(eps) (4.5e-3 of the patch)"),
     # ---- area emitters on the smooth surface --------------------------------------------
-    Mutant("area_element_flat", "sphere_patch/emission.py",
+    Mutant("area_element_flat", "sphere_patch/mitsuba/emission.py",
            "return r, t1, t2, dr.norm(dr.cross(t1, t2))",
            "return r, t1, t2, dr.norm(dr.cross(patch.p[0] - patch.p[2], patch.p[1] - patch.p[2]))",
            (EMITTERS, "-k", "density or lights"),
            "emitter sampling's pdf with the flat triangle's area element, not the patch's"),
-    Mutant("emitter_choice_pmf_dropped", "sphere_patch/query.py",
+    Mutant("emitter_choice_pmf_dropped", "sphere_patch/mitsuba/query.py",
            "per_shape[em.shape] = choice[em.index] if count > 1 else 1.0",
            "per_shape[em.shape] = 1.0",
            (EMITTERS, "-k", "density or lights"),
            "a smooth emitter's pdf without Mitsuba's probability of choosing it"),
-    Mutant("shadow_margin_dropped", "sphere_patch/query.py",
+    Mutant("shadow_margin_dropped", "sphere_patch/mitsuba/query.py",
            "margin = self._shadow_margin(ray.o, ds, diameter)",
            "margin = mi.Float(0.0)",
            (EMITTERS, "-k", "blocked"),
            "shadow rays to a smooth emitter stop only ShadowEpsilon short of the sample"),
     # ---- construction and mesh preparation ----------------------------------------------
-    Mutant("support_curvature_half", "sphere_patch/surface.py",
+    Mutant("support_curvature_half", "sphere_patch/surface/paper.py",
            'return 2.0 * np.einsum("...k,...k->...", n_i, e)',
            'return 1.0 * np.einsum("...k,...k->...", n_i, e)',
            ("tests/test_surface.py", "-k", "exact_on_spheres"),
            "support sphere of half the curvature"),
-    Mutant("flipped_normal_api", "sphere_patch/surface.py",
+    Mutant("flipped_normal_api", "sphere_patch/surface/paper.py",
            "nrm = dr.cross(dr1, dr2)",
            "nrm = dr.cross(dr2, dr1)",
            ("tests/test_surface.py", "-k", "exact_on_spheres"),
            "the surface normal (NumPy API and tables) points inwards"),
-    Mutant("gouraud_unweighted", "sphere_patch/mesh.py",
+    Mutant("gouraud_unweighted", "sphere_patch/mesh/prepare.py",
            "face_normals=fn, face_angles=angles)",
            "face_normals=fn, face_angles=np.ones_like(angles))",
            (f"{CLAIMS}::test_gouraud_normals_are_the_angle_weighted_mean",),
            "Gouraud normals without the angle weights"),
-    Mutant("degenerate_kept", "sphere_patch/mesh.py",
+    Mutant("degenerate_kept", "sphere_patch/mesh/prepare.py",
            "valid = twice_area > DEGENERATE_REL_AREA * max(scale2, 1e-300)",
            "valid = twice_area >= 0",
            (f"{CLAIMS}::test_zero_area_faces_are_never_hit",),
            "zero-area faces kept as patches"),
-    Mutant("winding_repair_skipped", "sphere_patch/mesh.py",
+    Mutant("winding_repair_skipped", "sphere_patch/mesh/prepare.py",
            "        if flip.any():\n            faces = faces.copy()",
            "        if False:\n            faces = faces.copy()",
            (f"{CLAIMS}::test_repair_false_skips_duplicate_winding_and_normal_repairs",),
            "inconsistent winding never repaired"),
-    Mutant("crease_angle_halved", "sphere_patch/creases.py",
+    Mutant("crease_angle_halved", "sphere_patch/mesh/creases.py",
            "crease = cos < np.cos(np.radians(float(crease_angle)))",
            "crease = cos < np.cos(np.radians(float(crease_angle) / 2))",
            ("tests/test_robustness.py", "-k", "creases_are_crack_free"),

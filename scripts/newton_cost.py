@@ -37,10 +37,10 @@ def main(argv=None):
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
-    from sphere_patch.probes import _traced
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
+    sp.mitsuba.plugins.register()
+    from sphere_patch.tools.probes import _traced
+    from sphere_patch.mitsuba.query import scene_geometry
+    from sphere_patch.trace.records import INVALID
 
     print(f"{args.rays} rays per mesh aimed at random points of its bounding box; "
           f"method={args.method}")
@@ -51,7 +51,7 @@ def main(argv=None):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", sp.MeshWarning)
             scene = shape_scene(path, method=args.method)
-        geo = scene_geometry(scene, sp.plugins.shape_class())
+        geo = scene_geometry(scene, sp.mitsuba.registry.shape_class())
         m = geo.shapes[0].patch_mesh
         lo, hi = m.vertices.min(axis=0), m.vertices.max(axis=0)
         D = m.prepared.bbox_diagonal

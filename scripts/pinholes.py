@@ -2,7 +2,7 @@
 
 Per mesh, rays from a sphere of twice the diagonal aimed at vertices, edge points, interior
 points and (closed meshes) points 1e-3 of the diagonal just inside
-(:func:`sphere_patch.probes.pinhole_rays`), traced two ways on the surface the
+(:func:`sphere_patch.tools.probes.pinhole_rays`), traced two ways on the surface the
 ``spherepatch`` shape builds from the file (file normals, the automatic repairs):
 
 - the NumPy API, ``PatchMesh.intersect`` (float64);
@@ -15,22 +15,22 @@ On open meshes the probes aimed at a vertex or edge point of the open boundary (
 are counted apart too: a ray aimed exactly at the rim of an open surface passes on the side
 its float32 rounding picks, on a native Mitsuba mesh as on ours, so a miss there says
 nothing. The same probes are traced once more aimed a float32-derived distance inside the
-rim (:func:`sphere_patch.probes.rim_inset_of`: the ray's rounding displacement over
+rim (:func:`sphere_patch.tools.probes.rim_inset_of`: the ray's rounding displacement over
 |cos| >= 0.05 and the face's smallest height, plus twice the float32 root's barycentric
 uncertainty), where they must hit: column "moved inside the rim" (transversal / grazing
 pinholes, API then kernel, of the rim probes). No probe is dropped.
 Then the other way round, N/4 rays aimed 1e-4 of the diagonal off the surface
-(:func:`sphere_patch.probes.near_miss_rays`): false hits of the kernel, where the exact
+(:func:`sphere_patch.tools.probes.near_miss_rays`): false hits of the kernel, where the exact
 float64 trace of the same float32 rays sees no surface or sees it farther by more than 1e-4
 of the diagonal (a leak must not be closed by seeing surface that is not there).
 
 The kernel's pinholes are split by what the exact (float64) trace of the *same float32
-ray* does (:func:`sphere_patch.probes.rounded_ray_pinholes`): "the float32 ray holes in
+ray* does (:func:`sphere_patch.tools.probes.rounded_ray_pinholes`): "the float32 ray holes in
 float64 too" (the rounding moved the ray ~3e-7 of the diagonal, and a line that close to
 tangent truly passes the surface, or meets it only farther on: no tracer of that ray can
 do better) and "kernel-only" (the kernel's fault); the two add up to the kernel's count.
 Of the kernel-only ones, those whose hit lies off the exact hit of the same float32 ray by
-more than float32 rounding allows (:func:`sphere_patch.probes.kernel_slips`: 4 float32
+more than float32 rounding allows (:func:`sphere_patch.tools.probes.kernel_slips`: 4 float32
 spacings of 3 diagonals across the ray) are counted once more: the rest are depth errors
 at the float32 resolution of a grazing crossing (~1e-7 across the ray over |cos|).
 
@@ -38,10 +38,10 @@ at the float32 resolution of a grazing crossing (~1e-7 across the ray over |cos|
 the table above. Mitsuba's own trace (``scene.ray_intersect_preliminary``, float32,
 Embree) of a native mesh, the file's triangles (0) or the smooth surface tessellated
 (``PatchMesh.tessellate(SEGMENTS)``), under the same probe aimed at points of those
-triangles (:func:`sphere_patch.probes.flat_pinhole_rays`; at a vertex or edge point
+triangles (:func:`sphere_patch.tools.probes.flat_pinhole_rays`; at a vertex or edge point
 |cos| is taken against all the faces meeting there, 0 where the ray enters through one
 and leaves through another), its pinholes split likewise by a float64 Moller-Trumbore
-trace of the same float32 rays (:func:`sphere_patch.probes.flat_rounded_ray_pinholes`).
+trace of the same float32 rays (:func:`sphere_patch.tools.probes.flat_rounded_ray_pinholes`).
 By default Mitsuba 3.9.1 builds its Embree scene without ``RTC_SCENE_FLAG_ROBUST`` (the
 scene property ``embree_use_robust_intersections``, false unless set; ``--robust`` sets
 it), a traversal that is not watertight: rays aimed exactly at vertices and edge points
@@ -65,14 +65,13 @@ import warnings
 import numpy as np
 
 import sphere_patch as sp
-from sphere_patch.mesh import read_mesh_file
-from sphere_patch.topology import position_topology
-from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, api_pinholes,
-                                 flat_pinhole_rays, flat_rounded_ray_pinholes,
-                                 kernel_false_hits, kernel_pinholes, kernel_slips,
-                                 mitsuba_mesh_scene,
-                                 mitsuba_pinholes, near_miss_rays, pinhole_rays,
-                                 rounded_ray_pinholes)
+from sphere_patch.mesh.prepare import read_mesh_file
+from sphere_patch.mesh.topology import position_topology
+from sphere_patch.tools.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, api_pinholes,
+                                       flat_pinhole_rays, flat_rounded_ray_pinholes,
+                                       kernel_false_hits, kernel_pinholes, kernel_slips,
+                                       mitsuba_mesh_scene, mitsuba_pinholes, near_miss_rays,
+                                       pinhole_rays, rounded_ray_pinholes)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CORPUS = os.path.join(ROOT, "data", "corpus")
@@ -156,7 +155,7 @@ def list_api_pinholes(path, rays, seed=22, crease_angle=None):
     |cos| at the target, whether it aims at the open boundary, and what the API found
     instead: the patch hit and how far beyond the target (in diagonals), and whether that
     patch is hard (hulls.hard_patches) or folds (sheets.folding_patches); -1 for a miss."""
-    from sphere_patch import hulls, sheets
+    from sphere_patch.trace import hulls, sheets
 
     _, m, _, closed = _loaded(path, crease_angle)
     folds = sheets.folding_patches(m)
@@ -182,7 +181,7 @@ def native_probe(path, rays, segments, seed=22, robust=False):
     """The reference: Mitsuba's own float32 trace of a native mesh under the same probe,
     the mesh the file's triangles (``segments`` 0) or the smooth surface tessellated
     (``PatchMesh.tessellate(segments)``), the rays aimed at points of those triangles
-    (:func:`sphere_patch.probes.flat_pinhole_rays`). Embree's traversal is watertight:
+    (:func:`sphere_patch.tools.probes.flat_pinhole_rays`). Embree's traversal is watertight:
     a miss there is the ray's float32 rounding or Embree's float32 arithmetic, which the
     float64 trace of the same float32 rays (probes.flat_rounded_ray_pinholes) tells apart."""
     v, f, _, _ = read_mesh_file(path)
@@ -245,7 +244,7 @@ def main(argv=None):
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     if args.native is not None:
         return native_table(args)
     if args.list:

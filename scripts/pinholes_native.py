@@ -2,7 +2,7 @@
 Mitsuba's own ``scene.ray_intersect_preliminary`` (float32 rays, Embree, the native Newton
 solve).
 
-The probe of ``scripts/pinholes.py`` (:func:`sphere_patch.probes.pinhole_rays`): rays from a
+The probe of ``scripts/pinholes.py`` (:func:`sphere_patch.tools.probes.pinhole_rays`): rays from a
 sphere of twice the diagonal aimed at vertices, edge points, interior points and (closed
 meshes) points 1e-3 of the diagonal just inside, on the surface the ``spherepatch`` shape
 builds from the file at the defaults. A pinhole is a miss, or a hit beyond the target by more
@@ -30,11 +30,11 @@ import warnings
 import numpy as np
 
 import sphere_patch as sp
-from sphere_patch.mesh import read_mesh_file
-from sphere_patch.native.shape import drjit_route
-from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, near_miss_rays, pinhole_rays,
-                                 rounded_ray_pinholes, rounded_rays)
-from sphere_patch.topology import position_topology
+from sphere_patch.mesh.prepare import read_mesh_file
+from sphere_patch.mitsuba.native_shape import drjit_route
+from sphere_patch.tools.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, near_miss_rays, pinhole_rays,
+                                       rounded_ray_pinholes, rounded_rays)
+from sphere_patch.mesh.topology import position_topology
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))

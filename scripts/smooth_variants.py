@@ -1,7 +1,7 @@
 """The variants of ``method="smooth"`` tried before the chosen one, measured as in the README
 table (*Smooth variant*, "What was tried"): dist_max / M at level 0 on the cylinder and torus.
 
-``sphere_patch/smooth.py`` holds the chosen construction only (Dupin vertex functions, the
+``sphere_patch/surface/smooth.py`` holds the chosen construction only (Dupin vertex functions, the
 rank-1 edge term, a linear edge blend). The variants lived in it as switches up to commit
 e58c2dd (``VERTEX_MODEL``, ``EDGE_BLEND``, ``RANK1_CORRECTION``); this script loads that
 version of the module from the repository's own history (``git show``), registers it under
@@ -21,7 +21,7 @@ import sys
 import types
 
 import sphere_patch as sp
-from sphere_patch import surface as _surface
+from sphere_patch.surface import paper as _surface
 from sphere_patch.study import accuracy as acc
 from sphere_patch.study import references as refs
 
@@ -40,15 +40,17 @@ VARIANTS = (
 
 
 def load_variant_module():
-    """smooth.py at :data:`COMMIT`, as module ``sphere_patch.smooth_variants``, registered
+    """smooth.py at :data:`COMMIT`, as module ``sphere_patch.surface.smooth_variants``, registered
     as construction :data:`NAME` (its own study evaluator, which that version registered at
     import, is cut off: the study lives in sphere_patch.study now)."""
     source = subprocess.run(["git", "-C", ROOT, "show", f"{COMMIT}:sphere_patch/smooth.py"],
                             check=True, capture_output=True, text=True).stdout
     source = source.split("# Accuracy-study evaluator")[0]
     source = source.replace('METHOD_NAME = "smooth"', f'METHOD_NAME = "{NAME}"')
-    module = types.ModuleType(f"sphere_patch.{NAME}")
-    module.__package__ = "sphere_patch"
+    # that version lived in the flat package, beside surface.py (now surface/paper.py)
+    source = source.replace("from . import surface as _surface", "from . import paper as _surface")
+    module = types.ModuleType(f"sphere_patch.surface.{NAME}")
+    module.__package__ = "sphere_patch.surface"
     sys.modules[module.__name__] = module
     exec(compile(source, f"{COMMIT}:sphere_patch/smooth.py", "exec"), module.__dict__)
     assert NAME in _surface.CONSTRUCTIONS
@@ -81,7 +83,7 @@ def main():
     print(f"| variant | {' | '.join(surfaces)} |")
     print("|---|" + "---:|" * len(surfaces))
     rows = [(label, NAME, (model, rank1, blend)) for label, model, rank1, blend in VARIANTS]
-    rows.append(("current sphere_patch/smooth.py", "smooth", None))
+    rows.append(("current sphere_patch/surface/smooth.py", "smooth", None))
     for label, method, switches in rows:
         if switches is not None:
             old.VERTEX_MODEL, old.RANK1_CORRECTION, old.EDGE_BLEND = switches

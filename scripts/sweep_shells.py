@@ -1,9 +1,9 @@
 """Shell size against the per-patch choice's settings, over the corpus: counts only (issue 19).
 
-For each mesh and each setting of :func:`sphere_patch.hulls.choose_subdivisions` (a
+For each mesh and each setting of :func:`sphere_patch.trace.hulls.choose_subdivisions` (a
 THICKNESS, optionally with the levels capped at some k), the k it picks per patch and what
 that shell gives Embree: triangles per patch (``2k^2 + 6k`` for a shared shell, ``8k^2`` for
-the independent prisms of twisted patches, :data:`~sphere_patch.hulls.MIN_GUIDE_COS`) and
+the independent prisms of twisted patches, :data:`~sphere_patch.trace.prisms.MIN_GUIDE_COS`) and
 prisms per patch. Only the offsets h on the coarse grid are evaluated (what the choice reads),
 not the prisms, so the whole corpus takes about a minute; ``--check`` builds the prisms of
 the first mesh at the first setting and compares the count with ``len(h.faces)``.
@@ -38,8 +38,8 @@ def label(spec):
 def shell_counts(pm, h, fids, ks):
     """(triangles, prisms) of the shell that the k per patch ``ks`` gives (the count rule of
     ``hulls._build_hulls``: shared shells unless the patch is twisted)."""
-    from sphere_patch import hulls
-    from sphere_patch.geometry import triangle_normals, unit
+    from sphere_patch.trace import hulls
+    from sphere_patch.surface.geometry import triangle_normals, unit
 
     P = pm.vertices[pm.faces[fids]]
     N = pm.normals[pm.faces[fids]]
@@ -53,7 +53,7 @@ def choose(h, edge, spec):
     """k per patch under the setting ``spec`` (``T[:K]``, :func:`bench_shells.shell_setting`),
     by the library's own rule and build_hulls' fallback for dense meshes."""
     from bench_shells import shell_setting
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     with shell_setting(spec):
         ks = hulls.choose_subdivisions(h, edge)
@@ -74,7 +74,7 @@ def main():
     mi.set_variant("llvm_ad_rgb")
     import sphere_patch as sp
     from bench_corpus import corpus_meshes
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     settings = args.settings.split(",")
     paths = corpus_meshes()

@@ -10,10 +10,10 @@ from . import _llvm
 
 LLVM_PATH = _llvm.configure()
 
-from .mesh import MeshWarning, PreparedMesh  # noqa: E402
-from .patchmesh import PatchMesh  # noqa: E402
-from . import smooth  # noqa: E402,F401  (registers method="smooth")
-from . import plugins as _plugins  # noqa: E402
+from .mesh.prepare import MeshWarning, PreparedMesh  # noqa: E402
+from .trace.patchmesh import PatchMesh  # noqa: E402
+from .surface import smooth  # noqa: E402,F401  (registers method="smooth")
+from .mitsuba import plugins as _plugins  # noqa: E402
 
 _plugins.install()   # the Mitsuba plugins, for the variant set now and every one set later
 

@@ -14,8 +14,12 @@ import time
 
 import numpy as np
 
+from .errors import SpherePatchError
+from .mesh import prepare as _mesh, topology as _topology
+from .trace.patchmesh import PatchMesh
+
 #: Modules that contribute subcommands, in the order they appear in ``--help``.
-COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.render",
+COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.tools.render",
             "sphere_patch.study.compare")
 
 
@@ -27,9 +31,6 @@ def _topology_text(topo):
 
 def _info(args):
     import warnings
-
-    from . import mesh as _mesh
-    from . import topology as _topology
 
     # The input as the file has it, by position (UV seams and split normals are no
     # boundaries), before anything is repaired; then what the repairs made of it.
@@ -60,8 +61,6 @@ def _info(args):
 
 
 def _tessellate(args):
-    from .patchmesh import PatchMesh
-
     t0 = time.perf_counter()
     m = PatchMesh.load(args.mesh, normals=args.normals, crease_angle=args.crease_angle)
     max_error = args.max_error
@@ -139,8 +138,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .errors import SpherePatchError
-
     args = build_parser().parse_args(argv)
     try:
         args.func(args)

@@ -20,3 +20,7 @@ class MeshError(SpherePatchError, ValueError):
         self.source = source
         self.problem = problem
         super().__init__(f"{source}: {problem}")
+
+
+class SceneError(SpherePatchError, ValueError):
+    """A ``spherepatch`` shape or the scene around it is misconfigured."""

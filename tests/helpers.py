@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sphere_patch.topology import interior_edges
+from sphere_patch.mesh.topology import interior_edges
 
 #: The float64 API may miss only rays that are tangent to the surface at their target. A ray
 #: meeting a surface of curvature radius R at |cos| = c dips c^2 R / 2 below it, and Newton

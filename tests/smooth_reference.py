@@ -1,5 +1,5 @@
 """The ``smooth`` evaluation as first written (issue 8), from the 3D constants (vertex forms
-II, edge vectors, rank-1 directions) of :func:`sphere_patch.smooth.smooth_constants`. The package evaluates the
+II, edge vectors, rank-1 directions) of :func:`sphere_patch.surface.smooth.smooth_constants`. The package evaluates the
 same surface with the corner's part of Q and |x|^2 / |x_t|^2 shared by the two edge ends
 at a corner (one reciprocal per corner instead of three divisions per end); this copy exists only so that ``tests/test_smooth_evaluation.py`` can check that both give
 the same points, tangents and normals, and ``scripts/bench_smooth.py`` can time it
@@ -7,13 +7,13 @@ the same points, tangents and normals, and ``scripts/bench_smooth.py`` can time 
 
 import drjit as dr
 
-import sphere_patch.smooth as _smooth
-from sphere_patch.smooth import CONSTANT_FIELDS, _J, _dot, _poly, _symv_j
-from sphere_patch.surface import PackedRows, array_types, split_values
+import sphere_patch.surface.smooth as _smooth
+from sphere_patch.surface.smooth import CONSTANT_FIELDS, _J, _dot, _poly, _symv_j
+from sphere_patch.surface.paper import PackedRows, array_types, split_values
 
 
 class ReferenceTable:
-    """The 3D constants (:data:`sphere_patch.smooth.CONSTANT_FIELDS`) packed one row per face,
+    """The 3D constants (:data:`sphere_patch.surface.smooth.CONSTANT_FIELDS`) packed one row per face,
     as the package's table does; :meth:`fetch` gathers them."""
 
     def __init__(self, constants, Float):
@@ -49,7 +49,7 @@ def _jdiv(a, b):
 def reference_jet(patch, b1, b2, derivatives=True, newton_steps=None):
     """The surface point r(b) and its tangents dr/db1, dr/db2 (b3 = 1 - b1 - b2; d/db1 moves
     weight from corner 3 to corner 1): same conventions as
-    :func:`sphere_patch.surface.surface_jet`. Returns ``(r, dr1, dr2)`` (None, None without
+    :func:`sphere_patch.surface.paper.surface_jet`. Returns ``(r, dr1, dr2)`` (None, None without
     ``derivatives``).
 
     Along the guide line x = p - p_i + t vg every ingredient of the corner functions is a

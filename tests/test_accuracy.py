@@ -11,7 +11,7 @@ import sphere_patch as sp  # noqa: F401  (configures Dr.Jit before anything else
 from sphere_patch.study import accuracy as acc
 from sphere_patch.study import methods as me
 from sphere_patch.study import references as refs
-from sphere_patch.geometry import unit
+from sphere_patch.surface.geometry import unit
 
 from conftest import ROOT
 

@@ -84,7 +84,7 @@ def camera(scene):
 def tolerances(ours_scene):
     """(D, RESIDUAL, the depth bound) of the module docstring for the exact shape of
     ``ours_scene``."""
-    shape = next(s for s in ours_scene.shapes() if sp.shape.is_exact(s))
+    shape = next(s for s in ours_scene.shapes() if sp.mitsuba.checks.is_exact(s))
     D = float(shape.hulls.diameter.max())
     residual = 0.01 * np.sqrt(EPS) * D + 16 * EPS * SCALE
     ref_err = 8 * EPS * SCALE
@@ -147,7 +147,7 @@ def test_surface_coordinates_follow_the_patches(pair):
     v swapped, or uv of the wrong corners put the point a patch away (~0.3)."""
     ours, _, ours_scene, _ = pair
     a = channels(ours_scene, ours)
-    shape = next(s for s in ours_scene.shapes() if sp.shape.is_exact(s))
+    shape = next(s for s in ours_scene.shapes() if sp.mitsuba.checks.is_exact(s))
     pm, D = shape.patch_mesh, float(shape.hulls.diameter.max())
     hit = a["dd"][..., 0] > 0
     face = a["pi"][..., 0][hit].astype(np.int64)

@@ -131,7 +131,7 @@ def test_prepared_mesh_hit_is_the_miss_and_warns_the_same(store, monkeypatch):
     from it (``PatchMesh.cache_key``) is the same, so a hit upstream never turns into a miss
     downstream. A mesh with a duplicate and a degenerate face (two repairs, two warnings)."""
     import sphere_patch as sp
-    from sphere_patch import mesh
+    from sphere_patch.mesh import prepare as mesh
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.2], [2, 0, 0]], float)
     f = np.array([[0, 1, 2], [1, 3, 2], [2, 1, 0], [1, 4, 1]])
@@ -323,7 +323,7 @@ def test_prepared_mesh_hit_warns_of_split_corners_as_the_miss(store):
     position, which crack the paper's patches) is issued on a hit as on the miss. Two faces
     over one edge whose corners are split, each side with its own normal."""
     import sphere_patch as sp
-    from sphere_patch import mesh
+    from sphere_patch.mesh import prepare as mesh
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0.3]], float)
     n = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 1], [0, 0.6, 0.8], [0, 0.6, 0.8], [0, 0, 1]])

@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 import sphere_patch as sp
-from sphere_patch.mesh import gouraud_normals
+from sphere_patch.mesh.prepare import gouraud_normals
 
 from conftest import icosphere, mesh_path
 from helpers import random_bary
@@ -120,8 +120,8 @@ def test_walk_does_not_cross_non_manifold_edges():
     walk does not cross it: the kernel's neighbour table has no patch across such an edge
     (INVALID), while every manifold interior edge has its neighbour. Rays at the fin face
     still hit it where it is nearest."""
-    from sphere_patch.patchset import patch_arrays
-    from sphere_patch.records import INVALID
+    from sphere_patch.trace.patchset import patch_arrays
+    from sphere_patch.trace.records import INVALID
 
     v, f, _ = icosphere(2)
     q = np.vstack([v, [[0.0, 0.0, 3.0]]])

@@ -14,6 +14,7 @@ from conftest import ROOT
 
 mi = pytest.importorskip("mitsuba")
 from sphere_patch.study import compare as cmp  # noqa: E402
+from sphere_patch.study.figures import T_LIMIT  # noqa: E402
 
 
 SCENE = os.path.join(ROOT, "scenes", "icosphere.xml")
@@ -61,18 +62,18 @@ def test_smooth_surface_is_the_sphere_within_noise_and_flat_is_not(ico_run):
     p = s["panels"]
     for panel in ("paper_true", "paper_vertex", "smooth_true"):
         r = p[panel]
-        assert r["max_abs_t"] < cmp.T_LIMIT, (panel, r)
+        assert r["max_abs_t"] < T_LIMIT, (panel, r)
         assert r["mean_abs_diff"] < 1.1 * r["noise_floor"], (panel, r)
         assert r["silhouette_px"] < 0.01, (panel, r)            # exact geometry
     flat = p["flat"]
-    assert flat["max_abs_t"] > cmp.T_LIMIT, flat
+    assert flat["max_abs_t"] > T_LIMIT, flat
     assert flat["mean_abs_diff"] > 1.2 * flat["noise_floor"], flat
     assert flat["silhouette_px"] > 0.2, flat                    # a polygon's outline
 
 
 def test_references_are_recognised():
     from sphere_patch.study import references as refs
-    from sphere_patch.patchmesh import PatchMesh
+    from sphere_patch.trace.patchmesh import PatchMesh
 
     def ref_of(v, f, n):
         return cmp.find_reference([(PatchMesh(v, f, n), None)])
@@ -92,7 +93,7 @@ def test_tessellation_is_watertight_and_on_the_method_surface():
     import trimesh
     from sphere_patch.study import methods
     from sphere_patch.study import references as refs
-    from sphere_patch.patchmesh import PatchMesh
+    from sphere_patch.trace.patchmesh import PatchMesh
 
     pm = PatchMesh(*refs.Torus().mesh(0))
     V, F, N = cmp.tessellation(pm, "pn", 4)

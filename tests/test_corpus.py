@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch.mesh import read_mesh_file
-from sphere_patch.topology import position_topology
-from sphere_patch.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hits,
-                                 kernel_pinholes, near_miss_rays, pinhole_rays)
+from sphere_patch.mesh.prepare import read_mesh_file
+from sphere_patch.mesh.topology import position_topology
+from sphere_patch.tools.probes import (TRANSVERSAL_COS, api_pinholes, kernel_false_hits,
+                                       kernel_pinholes, near_miss_rays, pinhole_rays)
 
 from conftest import ROOT
 from helpers import random_bary
@@ -207,8 +207,8 @@ def test_acute_patch_corner_keeps_the_shell_on_the_patch():
     outside (10 of the 12 needle pinholes; mutant: MAX_CORNER_MITRE = 64). The last 0.01
     (46 of 47 samples there lay outside their own shell) is held since
     hulls._keep_caps_outside: test_drop_tip_surface_lies_inside_its_own_shell."""
-    from sphere_patch.hulls import build_hulls
-    from sphere_patch.geometry import winding_numbers
+    from sphere_patch.trace.hulls import build_hulls
+    from sphere_patch.surface.geometry import winding_numbers
     from test_hulls import shells
 
     m = quiet_load(corpus("drop.obj"))
@@ -272,7 +272,7 @@ def test_folding_patches_are_those_whose_tangents_turn_over():
     (28 of 114; a mutant sampling 8 steps misses 3), and no patch of drop.obj (6000, the
     needle fan included: cross(dr1, dr2) stays on the face normal's side), so the extra
     Newton runs of the fold rule cost nothing there."""
-    from sphere_patch.sheets import folding_patches
+    from sphere_patch.trace.sheets import folding_patches
 
     m = quiet_load(corpus("thingi68254.stl"))
     flagged = folding_patches(m)
@@ -287,7 +287,7 @@ def mitsuba_variant():
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     return mi
 
 
@@ -414,7 +414,7 @@ def test_fixed_grazing_depth_errors_stay_fixed(name, mitsuba_variant):
     meets the surface within half the pinhole slack of the target (so the ray itself is no
     pinhole, whatever traces it: the test's premise), and the float32 kernel is no pinhole
     on any of them (before the fixes every one was, by 1.0 to 9 slacks)."""
-    from sphere_patch.probes import PINHOLE_SLACK, rounded_ray_pinholes
+    from sphere_patch.tools.probes import PINHOLE_SLACK, rounded_ray_pinholes
 
     scene, m = _scene(mitsuba_variant, name)
     seed, closed, idx = GRAZING_FIXED[name]
@@ -462,8 +462,9 @@ def test_native_reference_probe_is_watertight_under_robust_embree(mitsuba_varian
     transversal pinholes). Mitsuba's default scene (robust off) lets rays aimed at vertices
     and edge points through where the float64 trace of the same float32 rays hits: the
     README's claim that its traversal is not watertight."""
-    from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
-                                     mitsuba_mesh_scene, mitsuba_pinholes)
+    from sphere_patch.tools.probes import (PINHOLE_SLACK, flat_pinhole_rays,
+                                           flat_rounded_ray_pinholes, mitsuba_mesh_scene,
+                                           mitsuba_pinholes)
 
     V, F = _native("cuboid.obj")
     D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
@@ -484,8 +485,8 @@ def test_flat_float64_trace_finds_what_brute_force_finds():
     them told their target lies 0.005 of the diagonal short of where they were aimed (so
     that both verdicts occur): the same verdict as brute force counting the crossings
     within the search reach (0.01 of the diagonal) of the target, for every ray."""
-    from sphere_patch.probes import (PINHOLE_SLACK, flat_pinhole_rays, flat_rounded_ray_pinholes,
-                                     rounded_rays)
+    from sphere_patch.tools.probes import (PINHOLE_SLACK, flat_pinhole_rays,
+                                           flat_rounded_ray_pinholes, rounded_rays)
 
     V, F = _native("torus3.obj")
     D = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
@@ -600,11 +601,11 @@ def _kernel_hits_on_surface_and_ray(scene, m, o, d):
     from its float32 ray, and the bound both must keep: 16 float32 spacings of the largest
     coordinate on the way, origins within 2 diagonals, 3 D; Newton accepts 16 eps of it
     plus 1e-2 sqrt(eps) of the patch)."""
-    from sphere_patch.probes import _traced, rounded_rays
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
+    from sphere_patch.tools.probes import _traced, rounded_rays
+    from sphere_patch.mitsuba.query import scene_geometry
+    from sphere_patch.trace.records import INVALID
 
-    ps = scene_geometry(scene, sp.plugins.shape_class()).ps
+    ps = scene_geometry(scene, sp.mitsuba.registry.shape_class()).ps
     o32, d32 = rounded_rays(o, d)
     res = _traced(scene, ps, o32, d32)
     hit = (res.patch != INVALID).numpy()
@@ -638,7 +639,7 @@ def _rim_points(m, rays, seed):
     face uses; not non-manifold ones, which have surface across): (faces, edges e (corners
     e, e+1), positions along the edge in [0.1, 0.9], away from the corners, where the next
     rim patch begins)."""
-    from sphere_patch.topology import _position_edges, face_edges
+    from sphere_patch.mesh.topology import _position_edges, face_edges
 
     face, local, _, _ = face_edges(m.faces, m.valid)
     _, edge, count = _position_edges(m.vertices, m.faces, m.valid)
@@ -675,7 +676,7 @@ def test_numpy_api_surface_ends_at_the_rim(name, mitsuba_variant):
     1e-6 of the face's height the ray passes the rim at >= 5e-8 of that height (|cos| >=
     0.05), 10^4 times Newton's float64 acceptance distance (1e-2 sqrt(eps) of the patch plus
     16 eps of the coordinates, ~1e-12 of the diagonal here)."""
-    from sphere_patch.probes import PINHOLE_SLACK, _rays_from_sphere
+    from sphere_patch.tools.probes import PINHOLE_SLACK, _rays_from_sphere
 
     scene, m = _scene(mitsuba_variant, name)
     D = m.prepared.bbox_diagonal
@@ -707,9 +708,9 @@ def test_render_kernel_rim_is_no_thicker_than_its_acceptance(name, mitsuba_varia
     exactly at the rim (whether the float32 ray meets the rim is its rounding's: ~5e-7 D,
     about delta; most of them are hit, there the rim point along the root's loose direction,
     on the ray within delta)."""
-    from sphere_patch.probes import PINHOLE_SLACK, _rays_from_sphere, _traced, rounded_rays
-    from sphere_patch.query import scene_geometry
-    from sphere_patch.records import INVALID
+    from sphere_patch.tools.probes import PINHOLE_SLACK, _rays_from_sphere, _traced, rounded_rays
+    from sphere_patch.mitsuba.query import scene_geometry
+    from sphere_patch.trace.records import INVALID
 
     scene, m = _scene(mitsuba_variant, name)
     D = m.prepared.bbox_diagonal
@@ -732,7 +733,7 @@ def test_render_kernel_rim_is_no_thicker_than_its_acceptance(name, mitsuba_varia
             continue
         o32, d32 = rounded_rays(o, d)
         exact = m.intersect(o32.astype(np.float64), d32.astype(np.float64))
-        res = _traced(scene, scene_geometry(scene, sp.plugins.shape_class()).ps, o32, d32)
+        res = _traced(scene, scene_geometry(scene, sp.mitsuba.registry.shape_class()).ps, o32, d32)
         t_k = res.t.numpy().astype(np.float64)
         with np.errstate(invalid="ignore"):
             unconfirmed = (res.patch != INVALID).numpy() & (
@@ -927,8 +928,8 @@ def test_drop_tip_surface_lies_inside_its_own_shell():
     18,509 of 20,000 samples of the last 0.01 lay outside (the flat caps through grid
     points moved sideways at fixed s cut into a surface rising 10 per barycentric unit);
     the mutant skipping that correction fails here."""
-    from sphere_patch.hulls import build_hulls
-    from sphere_patch.geometry import winding_numbers
+    from sphere_patch.trace.hulls import build_hulls
+    from sphere_patch.surface.geometry import winding_numbers
     from test_hulls import shells
 
     m = quiet_load(corpus("drop.obj"))
@@ -980,7 +981,7 @@ def test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches(name, mitsub
     corner normals at n . N = 0.577; drop.obj's tip, 0.45): the corner-normal rule is what
     keeps them, and the gate's other members alone would reopen them; on the meshes without
     such corners the gate leaves no patch hard."""
-    from sphere_patch import hulls, sheets
+    from sphere_patch.trace import hulls, sheets
 
     scene, m = _scene(mitsuba_variant, name)
     o, d, L, cos = _fixed_rays(m, name, _SEEDED_OR_BRACKETED[name])

@@ -1,10 +1,10 @@
-"""Render passes and comparison panels as tasks on a Dask cluster (sphere_patch.tasks,
-sphere_patch.cluster): the merged image is the single-process render bit for bit, on a local
+"""Render passes and comparison panels as tasks on a Dask cluster (sphere_patch.tools.tasks,
+sphere_patch.tools.cluster): the merged image is the single-process render bit for bit, on a local
 cluster, through a scheduler address and after a worker is killed mid-render; an interrupted
 run resumes from its saved passes without rendering them again; bad options are refused.
 
 Every process renders with one Dr.Jit thread here: with more, Mitsuba's film adds the
-samples in an order that varies from run to run (sphere_patch.tasks), so no two renders,
+samples in an order that varies from run to run (sphere_patch.tools.tasks), so no two renders,
 in one process or not, need agree in the last bit."""
 
 import os
@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch import cluster, render
-from sphere_patch.render import PassSum, render_file
-from sphere_patch.tasks import open_runner
+from sphere_patch.tools import cluster, render
+from sphere_patch.tools.render import PassSum, render_file
+from sphere_patch.tools.tasks import open_runner
 
 from conftest import ROOT
 
@@ -212,8 +212,8 @@ def test_a_shipped_scene_renders_where_its_files_are_gone(runner, tmp_path):
     their own copies, bit for bit as the original files render here."""
     import shutil
 
-    from sphere_patch.render import SceneSpec, pass_task
-    from sphere_patch.tasks import ship
+    from sphere_patch.tools.render import SceneSpec, pass_task
+    from sphere_patch.tools.tasks import ship
 
     folder = tmp_path / "scene"
     (folder / "meshes").mkdir(parents=True)
@@ -230,7 +230,7 @@ def test_a_shipped_scene_renders_where_its_files_are_gone(runner, tmp_path):
 
 
 def test_ship_refuses_file_names_it_cannot_follow(tmp_path):
-    from sphere_patch.tasks import ship
+    from sphere_patch.tools.tasks import ship
 
     xml = tmp_path / "s.xml"
     xml.write_text('<scene version="3.0.0"><default name="m" value="a.obj"/><shape type="obj">'

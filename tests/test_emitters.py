@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch import emission
+from sphere_patch.mitsuba import emission
 
 from conftest import icosphere_ply
 from helpers import T_LIMIT, block_t, passes

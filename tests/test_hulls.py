@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch.hulls import build_hulls
-from sphere_patch.geometry import barycentric_grid, winding_numbers
+from sphere_patch.trace.hulls import build_hulls
+from sphere_patch.surface.geometry import barycentric_grid, winding_numbers
 
 from conftest import icosphere
 
@@ -108,7 +108,7 @@ def test_the_cache_sees_the_choice_s_settings(tmp_path, monkeypatch):
     """The prisms' cache entry is keyed by the settings of the per-patch choice of k too
     (benchmarks set them at run time, which the hash of the source does not see): built
     again with LEVELS = (1,), every patch gets one prism, not the entry of the default."""
-    from sphere_patch import hulls
+    from sphere_patch.trace import hulls
 
     monkeypatch.setenv("SPHERE_PATCH_CACHE", str(tmp_path))
     v, f, n = icosphere(1)
@@ -128,8 +128,9 @@ def test_loose_start_is_the_centroid_of_its_sub_triangle():
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    from sphere_patch.geometry import barycentric_grid
-    from sphere_patch.intersect import _loose_start, sub_triangle
+    from sphere_patch.surface.geometry import barycentric_grid
+    from sphere_patch.trace.starts import _loose_start
+    from sphere_patch.trace.intersect import sub_triangle
 
     for k in range(1, 17):
         ij, tris = barycentric_grid(k)
@@ -157,8 +158,8 @@ def test_guide_coordinates_invert_the_guide_field_on_host_and_in_the_kernel():
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch.hulls import guide_coordinates as host
-    from sphere_patch.intersect import guide_coordinates as kernel
+    from sphere_patch.trace.prisms import guide_coordinates as host
+    from sphere_patch.trace.guide import guide_coordinates as kernel
 
     mi.set_variant("llvm_ad_rgb")
     rng = np.random.default_rng(5)

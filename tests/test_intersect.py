@@ -84,7 +84,7 @@ def test_hits_lie_on_their_patch_and_on_the_ray(spot):
     # (margin 10% for the tangents' change over that step; measured 0.3 of the bound).
     # Strictly inside, nothing is clamped: the two agree to the acceptance distance ("inside":
     # every barycentric above 1e-12, since a clamped b3 = 1 - b1 - b2 rounds to 0 +- 2 eps).
-    from sphere_patch.intersect import EDGE_TOLERANCE
+    from sphere_patch.trace.newton import EDGE_TOLERANCE
 
     t1, t2 = spot.tangents(hit.face[m], hit.bary[m])
     gap = np.linalg.norm(spot.evaluate(hit.face[m], hit.bary[m]) - hit.point[m], axis=1)
@@ -103,8 +103,8 @@ def test_first_hit_matches_dense_tessellation(spot):
     tessellation's own error, and no hit of ours lies behind a nearer surface."""
     import mitsuba as mi
 
-    from sphere_patch.tracer import ensure_variant
-    from sphere_patch.geometry import barycentric_grid, mitsuba_mesh
+    from sphere_patch.trace.tracer import ensure_variant
+    from sphere_patch.surface.geometry import barycentric_grid, mitsuba_mesh
 
     ensure_variant()
     seg = 64
@@ -257,7 +257,7 @@ def test_bad_rays_are_misses_not_nan(ico):
 
 def test_float32_render_path_is_accurate(ico):
     """The float32 kernel that the renderer uses: hits agree with the sphere at float32 level."""
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.tracer import Tracer
 
     tracer = Tracer(ico, double=False)
     rng = np.random.default_rng(7)
@@ -286,9 +286,9 @@ def test_rays_that_say_where_they_leave_from_find_the_same_hits(name, request):
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch.intersect import Origin, trace
-    from sphere_patch.records import INVALID
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.intersect import Origin, trace
+    from sphere_patch.trace.records import INVALID
+    from sphere_patch.trace.tracer import Tracer
 
     m = request.getfixturevalue(name)
     tracer = Tracer(m, double=False)
@@ -356,8 +356,10 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch import intersect as I
-    from sphere_patch.geometry import grid_bary
+    from sphere_patch.trace.guide import bracket_root, guide_coordinates, guide_residual, guide_start
+    from sphere_patch.trace.newton import newton_patch
+    from sphere_patch.trace.starts import _frame
+    from sphere_patch.surface.geometry import grid_bary
     from test_corpus import corpus, quiet_load
 
     m = quiet_load(corpus("thingi68254.stl"))
@@ -409,10 +411,10 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     patch = ps.table.fetch(pt)
     O, Dd = A3(o[lanes].T), A3(d[lanes].T)
     x = O + F(t.ravel()) * Dd
-    s0 = I.guide_start(patch, x, (F(np.full(len(lanes), 1 / 3)), F(np.full(len(lanes), 1 / 3))))
+    s0 = guide_start(patch, x, (F(np.full(len(lanes), 1 / 3)), F(np.full(len(lanes), 1 / 3))))
     for _ in range(3):
-        s0 = I.guide_coordinates(patch, x, s0)[2]
-    f, b1, b2, s, code = I.guide_residual(patch, x, s0)
+        s0 = guide_coordinates(patch, x, s0)[2]
+    f, b1, b2, s, code = guide_residual(patch, x, s0)
     moved = np.abs((s - s0).numpy()).reshape(n, S + 1).max(axis=1)   # converged: 0
     f, code = f.numpy().reshape(n, S + 1), code.numpy().reshape(n, S + 1)
     b1, b2 = b1.numpy().reshape(n, S + 1), b2.numpy().reshape(n, S + 1)
@@ -438,9 +440,9 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     O, Dd = A3(o[idx].T), A3(d[idx].T)
     t_hi = F(span[idx])
     b_lo = (F(b1[idx, 0]), F(b2[idx, 0]))              # (the walk's: the prism map's)
-    found, b = I.bracket_root(patch, O, Dd, F(0.0), t_hi, b_lo, mi.Bool(True), mi.Bool(True))
-    e1, e2 = I._frame(Dd)
-    res = I.newton_patch(patch, O, Dd, e1, e2, b[0], b[1], dr.gather(F, ps.diameter, pt),
+    found, b = bracket_root(patch, O, Dd, F(0.0), t_hi, b_lo, mi.Bool(True), mi.Bool(True))
+    e1, e2 = _frame(Dd)
+    res = newton_patch(patch, O, Dd, e1, e2, b[0], b[1], dr.gather(F, ps.diameter, pt),
                          found)
     hit, t_got = res.hit.numpy(), res.t.numpy()
     wrong = ~hit | (np.abs(t_got - t_ref[idx]) > 2.0 * span[idx] / S)
@@ -458,7 +460,7 @@ def test_cubic_pieces_and_their_roots_find_every_real_root_in_range():
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch import intersect as I
+    from sphere_patch.trace.guide import _cubic_pieces, _piece_root
 
     mi.set_variant("llvm_ad_rgb")
     F = dr.float64_array_t(mi.Float)
@@ -472,8 +474,8 @@ def test_cubic_pieces_and_their_roots_find_every_real_root_in_range():
     coeffs[flat, 0] += -roots[flat, 0]
     coeffs[flat, 1] += 1.0
     c = tuple(F(coeffs[:, k]) for k in range(4))
-    ends = I._cubic_pieces(c, F(-4.0), F(4.0))
-    out = [I._piece_root(c, ends[j], ends[j + 1]) for j in range(3)]
+    ends = _cubic_pieces(c, F(-4.0), F(4.0))
+    out = [_piece_root(c, ends[j], ends[j + 1]) for j in range(3)]
     got = np.stack([t.numpy() for t, _ in out], axis=1)
     valid = np.stack([v.numpy() for _, v in out], axis=1)
     for i in range(n):
@@ -498,7 +500,7 @@ def test_guide_start_takes_the_guide_line_nearest_the_prism_map():
     import drjit as dr
     import mitsuba as mi
 
-    from sphere_patch import intersect as I
+    from sphere_patch.trace.guide import guide_coordinates, guide_start
     from test_corpus import corpus, quiet_load
 
     m = quiet_load(corpus("thingi68254.stl"))
@@ -523,7 +525,7 @@ def test_guide_start_takes_the_guide_line_nearest_the_prism_map():
         return (b1 - given[:, 0]) ** 2 + (b2 - given[:, 1]) ** 2 + \
             (b1 + b2 - given.sum(axis=1)) ** 2
 
-    b1, b2, _ = I.guide_coordinates(patch, X, I.guide_start(patch, X, B))
+    b1, b2, _ = guide_coordinates(patch, X, guide_start(patch, X, B))
     b1, b2 = b1.numpy(), b2.numpy()
     wrong = np.abs(b1 - b[:, 0]) + np.abs(b2 - b[:, 1]) > 1e-6
     assert (dist(b1, b2)[wrong] <= dist(b[:, 0], b[:, 1])[wrong]).all()
@@ -533,5 +535,5 @@ def test_guide_start_takes_the_guide_line_nearest_the_prism_map():
     g = sum(w[:, None] * N[k] for k, w in enumerate((given[:, 0], given[:, 1], b3)))
     p = sum(w[:, None] * P[k] for k, w in enumerate((given[:, 0], given[:, 1], b3)))
     offset = np.einsum("ij,ij->i", x - p, g) / np.einsum("ij,ij->i", g, g)
-    o1, o2, _ = I.guide_coordinates(patch, X, F(offset))
+    o1, o2, _ = guide_coordinates(patch, X, F(offset))
     assert (np.abs(o1.numpy() - b[:, 0]) + np.abs(o2.numpy() - b[:, 1]) > 1e-6).mean() > 0.05

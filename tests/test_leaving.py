@@ -1,6 +1,6 @@
 """Rays leaving a patch: the walk does not test that patch again where the ray is steeper than
-the patch's normal cone and has met it behind its start (:func:`sphere_patch.sheets.patch_cones`,
-``finished`` in :func:`sphere_patch.intersect.trace`)."""
+the patch's normal cone and has met it behind its start (:func:`sphere_patch.trace.sheets.patch_cones`,
+``finished`` in :func:`sphere_patch.trace.intersect.trace`)."""
 
 import numpy as np
 import pytest
@@ -13,9 +13,9 @@ def test_patch_cones_hold_every_normal_of_their_patch(spot):
     steps, finer than the cones' own sampling of 3 steps per sub-triangle): a cone that
     forgot the prisms' half-angles, or whose axis were not their mean, would leave some out
     on curved patches."""
-    from sphere_patch.geometry import grid_bary
-    from sphere_patch.hulls import build_hulls
-    from sphere_patch.patchset import patch_arrays
+    from sphere_patch.surface.geometry import grid_bary
+    from sphere_patch.trace.hulls import build_hulls
+    from sphere_patch.trace.patchset import patch_arrays
 
     h = build_hulls(spot)
     cone = patch_arrays(spot, h)["patch_cone"]
@@ -41,9 +41,9 @@ def test_rays_leaving_the_inside_of_a_sphere_meet_it_where_the_sphere_does(subdi
     import mitsuba as mi
 
     import sphere_patch as sp
-    from sphere_patch.intersect import Origin, trace
-    from sphere_patch.records import INVALID
-    from sphere_patch.tracer import Tracer
+    from sphere_patch.trace.intersect import Origin, trace
+    from sphere_patch.trace.records import INVALID
+    from sphere_patch.trace.tracer import Tracer
 
     v, f, normals = icosphere(subdivisions)
     m = sp.PatchMesh(v, f, normals)

@@ -68,7 +68,7 @@ def test_identical_interior_media_and_a_shared_bsdf_keep_both_native_shapes(ico_
 
 def test_identical_media_on_the_drjit_route_are_refused_not_lost(ico_file, drjit_route):
     """The same scene on the Dr.Jit route: the stand-ins are meshes, Mitsuba merges them
-    away, and the load is refused by name (sphere_patch.shape.check_merged)."""
+    away, and the load is refused by name (sphere_patch.mitsuba.checks.check_merged)."""
     d = {"type": "scene", "mat": {"type": "diffuse", "id": "mat"}}
     for k in range(2):
         d[f"s{k}"] = {"type": "spherepatch", "filename": ico_file,
@@ -77,7 +77,7 @@ def test_identical_media_on_the_drjit_route_are_refused_not_lost(ico_file, drjit
     with pytest.raises(sp.SpherePatchError, match=r"merged.*'s0', 's1'.*optimize=False"):
         mi.load_dict(d)
     kept = mi.load_dict(d, optimize=False)
-    assert sum(sp.shape.is_exact(s) for s in kept.shapes()) == 2
+    assert sum(sp.mitsuba.checks.is_exact(s) for s in kept.shapes()) == 2
 
 
 def test_native_shape_in_a_shapegroup_beside_a_rectangle_of_the_same_bsdf(ico_file):

@@ -1,5 +1,5 @@
 """The mesh loaders' properties (issue 37), each against Mitsuba's own ``obj`` / ``ply`` shape
-of the same file (sphere_patch.loaders): flip_tex_coords, face_normals, flip_normals and
+of the same file (sphere_patch.mitsuba.loaders): flip_tex_coords, face_normals, flip_normals and
 to_world (orientation), PLY vertex and face attributes, unreferenced properties.
 
 Compared where both meshes have the file's own vertices: a tessellation's patch corners are
@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 import sphere_patch as sp
-from sphere_patch import mesh as _mesh
+from sphere_patch.mesh import prepare as _mesh
 
 from conftest import icosphere, mesh_path
 
@@ -123,7 +123,7 @@ def test_flip_tex_coords_as_mitsubas_loader(fmt, flip, spot_files):
     assert same_pairs_at(p_ref, uv_ref, p, np.column_stack([uv[:, 0], 1 - uv[:, 1]]),
                          scale)[0] > 0.1
     if flip is None:
-        assert flipped == sp.loaders.flip_tex_coords_default(filename)
+        assert flipped == sp.mitsuba.loaders.flip_tex_coords_default(filename)
         # the exact (native) shape's interactions carry the same uv: rays through the box
         # meet both shapes at nearly the same point, with nearly the same uv (off seams)
         exact = mi.load_dict({"type": "scene",
@@ -144,7 +144,7 @@ def test_flip_tex_coords_as_mitsubas_loader(fmt, flip, spot_files):
 
 
 def test_flip_tex_coords_defaults_by_format():
-    d = sp.loaders.flip_tex_coords_default
+    d = sp.mitsuba.loaders.flip_tex_coords_default
     assert d("a.obj") and d("B.OBJ") and d("c.glb") and d("c.gltf")
     assert not d("a.ply") and not d("a.stl") and not d("a.off")
 
@@ -238,7 +238,7 @@ def test_orientation_as_mitsubas_loader(flip, placement, ico_file):
     the vertex normals) and, for a to_world that keeps handedness, the geometric one (the
     face's winding). A mirroring to_world is where they part: Mitsuba keeps the winding, so
     its faces turn inwards while its (transformed) vertex normals stay outwards; ours keeps
-    the two together (the winding is reversed with the mirror, sphere_patch.shape.
+    the two together (the winding is reversed with the mirror, sphere_patch.mitsuba.shape.
     placed_patch_mesh), on the shading normal's side."""
     M = {"none": T(), "affine": T().translate([0.5, 0, 0]).rotate([1, 1, 0], 30).scale([1, 2, 1]),
          "mirror": T().translate([0.5, 0, 0]).scale([-1, 1, 1])}[placement]
@@ -282,7 +282,7 @@ def test_ply_attributes_carried_into_tessellated_mode(flip, colored_ply):
     native = mi.load_dict({"type": "ply", **props})
     shape = ours(colored_ply, flip_normals=flip, to_world=M)
     names = {k for k in mi.traverse(native).keys()
-             if k.startswith(("vertex_", "face_")) and k not in sp.loaders.MESH_BUFFERS}
+             if k.startswith(("vertex_", "face_")) and k not in sp.mitsuba.loaders.MESH_BUFFERS}
     assert names == {"vertex_color", "vertex_temperature", "face_heat"}
     assert names <= set(mi.traverse(shape).keys())
     for name in names:
@@ -346,7 +346,7 @@ def test_ply_attributes_refused_in_exact_mode(colored_ply, ico_file):
     with pytest.raises(Exception, match="PLY file has mesh attributes .*vertex_color.*"
                                         "mode 'exact' cannot carry"):
         mi.load_dict({"type": "spherepatch", "filename": colored_ply})
-    assert sp.loaders.ply_extra_fields(ico_file) == []    # a plain PLY loads as before
+    assert sp.mitsuba.loaders.ply_extra_fields(ico_file) == []    # a plain PLY loads as before
     mi.load_dict({"type": "spherepatch", "filename": ico_file})
 
 

@@ -9,8 +9,8 @@ import trimesh
 
 import sphere_patch as sp
 from sphere_patch import _llvm
-from sphere_patch.mesh import gouraud_normals
-from sphere_patch.topology import edge_topology
+from sphere_patch.mesh.prepare import gouraud_normals
+from sphere_patch.mesh.topology import edge_topology
 
 from conftest import icosphere, mesh_path
 

@@ -10,7 +10,7 @@ import mitsuba as mi
 
 import sphere_patch as sp
 from sphere_patch import native
-from sphere_patch.native.records import PATCH_WIDTH, PRISM_WIDTH
+from sphere_patch.mitsuba.native_records import PATCH_WIDTH, PRISM_WIDTH
 
 from conftest import mesh_path
 from helpers import T_LIMIT, block_t, passes, studio_scene
@@ -261,7 +261,7 @@ def test_scalar_variant_traces_it(ico_file):
 def test_what_the_native_shape_cannot_serve_takes_the_drjit_route(ico_file):
     """method="smooth" and area emitters stay on the Dr.Jit route, which Mitsuba's
     integrators refuse by name (never a picture without them)."""
-    from sphere_patch.shape import SceneError
+    from sphere_patch.errors import SceneError
 
     for extra in ({"method": "smooth"},
                   {"emitter": {"type": "area", "radiance": 1.0}}):
@@ -428,7 +428,7 @@ def test_prb_gradients_of_the_bsdf_match_finite_differences(ico_file):
 def test_an_integrators_shading_that_native_shapes_would_ignore_is_refused(ico_file):
     """spherepatch_path's shading="vertex" acts on Dr.Jit-route shapes only; with native ones
     it would be ignored (a true-normal picture): refused, naming the shape's property."""
-    from sphere_patch.shape import SceneError
+    from sphere_patch.errors import SceneError
 
     scene = studio_scene({"type": "spherepatch", "filename": ico_file},
                          {"type": "spherepatch_path", "shading": "vertex"})

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch.render import load_scene
+from sphere_patch.tools.render import load_scene
 
 from conftest import ROOT
 from helpers import T_LIMIT, block_t, passes, studio_scene
@@ -446,7 +446,7 @@ def test_vertex_shading_is_the_blended_vertex_normal(tmp_path):
     noise; the true-normal render (the option ignored) must be told apart from it."""
     import trimesh
 
-    from sphere_patch.tessellate import barycentric_grid
+    from sphere_patch.mesh.tessellate import barycentric_grid
 
     v, f, n = refs.Torus().mesh(0)
     v = v / 3.0                                        # a unit sphere's size for studio_scene

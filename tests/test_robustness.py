@@ -11,9 +11,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import sphere_patch as sp
-from sphere_patch.geometry import unit_face_normals
-from sphere_patch.topology import position_ids, position_interior_edges
-from sphere_patch.probes import across_ray_ulps, kernel_slips, rays_at_surface
+from sphere_patch.surface.geometry import unit_face_normals
+from sphere_patch.mesh.topology import position_ids, position_interior_edges
+from sphere_patch.tools.probes import across_ray_ulps, kernel_slips, rays_at_surface
 
 from conftest import icosphere, mesh_path
 from helpers import central_difference_tolerance, TANGENT_COS, random_bary, vertex_samples
@@ -244,7 +244,7 @@ def test_bad_crease_angle():
 # ---- item 3: boundaries ---------------------------------------------------------------
 
 def test_open_boundaries_are_well_defined(teapot):
-    topo = sp.mesh.edge_topology(teapot.faces)
+    topo = sp.mesh.prepare.edge_topology(teapot.faces)
     assert topo["boundary"] > 0
     finite_everywhere(teapot)
     m = sp.PatchMesh.load(mesh_path("teapot.obj"), sharp_boundaries=True)
@@ -398,7 +398,7 @@ def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_pat
     import trimesh
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     v, f, n = icosphere(2)
     path = str(tmp_path / "ico.ply")
     trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path)
@@ -406,7 +406,7 @@ def test_far_from_the_origin_the_render_kernel_lets_nothing_slip(offset, tmp_pat
         "type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
         "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
     o, d, _, _ = rays_at_surface(scene.shapes()[0].patch_mesh, 100000, seed=5)
-    slip, cos, meets = kernel_slips(scene, o, d)      # criterion: sphere_patch.probes
+    slip, cos, meets = kernel_slips(scene, o, d)      # criterion: sphere_patch.tools.probes
     assert meets.sum() > 0.95 * len(o)
     assert np.count_nonzero(slip & (cos >= 0.05)) == 0
     assert np.all(cos[slip] < 0.01), np.sort(cos[slip])[-5:]
@@ -422,10 +422,10 @@ def grazing_across_ulps(tmp_path, rays=100000):
     import mitsuba as mi
     import trimesh
 
-    from sphere_patch.probes import float32_and_exact_hits, rounded_rays
+    from sphere_patch.tools.probes import float32_and_exact_hits, rounded_rays
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.mitsuba.plugins.register()
     v, f, n = icosphere(2)
     path = str(tmp_path / "ico.ply")
     trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path)
@@ -479,7 +479,7 @@ def test_fold_corners_are_split_and_sharp():
     with pytest.warns(sp.MeshWarning):
         m = sp.PatchMesh(v, f)
     fn, _ = unit_face_normals(m.vertices, m.faces)
-    assert np.all(np.einsum("fk,fik->fi", fn, m.normals[m.faces])[m.valid] > sp.mesh.GUIDE_MIN_COS)
+    assert np.all(np.einsum("fk,fik->fi", fn, m.normals[m.faces])[m.valid] > sp.mesh.prepare.GUIDE_MIN_COS)
     assert crack(m) <= 1e-14
     finite_everywhere(m)
 

@@ -12,9 +12,9 @@ import pytest
 import trimesh
 
 import sphere_patch as sp
-from sphere_patch.properties import PropertyError
-from sphere_patch.render import load_scene, render_pass
-from sphere_patch.shape import SceneError
+from sphere_patch.mitsuba.properties import PropertyError
+from sphere_patch.tools.render import load_scene, render_pass
+from sphere_patch.errors import SceneError
 
 from conftest import icosphere, icosphere_ply, mesh_path
 from helpers import studio_scene
@@ -142,7 +142,7 @@ def image(scene):
 def test_traverse_exposes_the_shape_like_a_native_mesh(ico80):
     scene = ico_scene(ico80)
     shape = [s for s in scene.shapes() if s.id() == "obj"]
-    assert len(shape) == 1 and isinstance(shape[0], sp.plugins.shape_class())
+    assert len(shape) == 1 and isinstance(shape[0], sp.mitsuba.registry.shape_class())
     params = mi.traverse(scene)
     for key in ("obj.bsdf.reflectance.value", "obj.to_world", "obj.vertex_positions",
                 "obj.vertex_normals", "obj.faces"):
@@ -307,7 +307,7 @@ def test_render_overrides_a_sensor_without_defaults(ico80, tmp_path):
 def test_loaders_are_serial_unless_asked():
     """mi.load_* after import sphere_patch pass parallel=False unless the caller says
     otherwise (a spherepatch built on Mitsuba's loader threads crashed inside Dr.Jit)."""
-    from sphere_patch import plugins
+    from sphere_patch.mitsuba import plugins
 
     seen = []
     def load(d, **kwargs):
@@ -339,4 +339,4 @@ def test_a_shape_merged_away_by_scene_optimisation_is_refused(shared, ico80):
     with pytest.raises(sp.SpherePatchError, match=r"merged.*'s0', 's1'.*optimize=False"):
         scene()
     kept = scene(optimize=False)
-    assert sum(sp.shape.is_exact(s) for s in kept.shapes()) == 2
+    assert sum(sp.mitsuba.checks.is_exact(s) for s in kept.shapes()) == 2

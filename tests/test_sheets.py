@@ -1,4 +1,4 @@
-"""The walk stops early on what sphere_patch.sheets claims; check its claims on dense samples.
+"""The walk stops early on what sphere_patch.trace.sheets claims; check its claims on dense samples.
 
 Where the analysis lets a prism q end the walk on a hit of its own piece of surface (its
 ``stop`` spread is below pi/2), every surface point inside q, grown by the separation margin,
@@ -15,15 +15,15 @@ import pytest
 from scipy.spatial import cKDTree
 
 import sphere_patch as sp
-from sphere_patch import sheets
-from sphere_patch.patchset import patch_arrays
-from sphere_patch.geometry import barycentric_grid
+from sphere_patch.trace import sheets
+from sphere_patch.trace.patchset import patch_arrays
+from sphere_patch.surface.geometry import barycentric_grid
 
 from test_hulls import torus
 
 
 def analysed(m):
-    from sphere_patch.hulls import build_hulls
+    from sphere_patch.trace.hulls import build_hulls
 
     h = build_hulls(m)
     a = patch_arrays(m, h)

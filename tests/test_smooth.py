@@ -1,4 +1,4 @@
-"""method="smooth": the tangent-continuous variant (sphere_patch/smooth.py).
+"""method="smooth": the tangent-continuous variant (sphere_patch/surface/smooth.py).
 
 Exactness on spheres, interpolation, no cracks, tangent continuity, analytic tangents, ray
 intersection through the unchanged kernel, and the accuracy requirements of issue 8 that it
@@ -27,9 +27,9 @@ def angle_deg(a, b):
 
 
 def test_registered():
-    assert "smooth" in sp.surface.CONSTRUCTIONS
+    assert "smooth" in sp.surface.paper.CONSTRUCTIONS
     assert "smooth" in _methods.METHODS
-    assert "paper" in sp.surface.CONSTRUCTIONS and sp.PatchMesh(
+    assert "paper" in sp.surface.paper.CONSTRUCTIONS and sp.PatchMesh(
         *icosphere(1)).method == "paper"
 
 
@@ -139,7 +139,7 @@ def test_tangent_continuous_on_every_reference_with_shared_normals(study_level0)
 
 
 def test_cone_axis_jump_is_newton_residual(monkeypatch):
-    import sphere_patch.smooth as smooth
+    import sphere_patch.surface.smooth as smooth
 
     monkeypatch.setattr(smooth, "NEWTON_STEPS", 5)
     ref = [r for r in refs.REFERENCES() if r.name == "cone-axis"][0]
@@ -187,7 +187,7 @@ def test_intersect_hits_lie_on_the_surface():
     # as in test_intersect.test_hits_lie_on_their_patch_and_on_the_ray: the point within
     # newton_patch's acceptance distance of its ray, and the surface at the (clamped)
     # barycentrics within the clamp's move of it (to the acceptance distance strictly inside)
-    from sphere_patch.intersect import EDGE_TOLERANCE
+    from sphere_patch.trace.newton import EDGE_TOLERANCE
 
     on_ray = o[mask] + hit.t[mask, None] * d[mask]
     assert np.all(np.linalg.norm(on_ray - hit.point[mask], axis=1) <=

@@ -1,4 +1,4 @@
-"""The ``smooth`` evaluation (sphere_patch.smooth.smooth_jet) gives the surface of the formula
+"""The ``smooth`` evaluation (sphere_patch.surface.smooth.smooth_jet) gives the surface of the formula
 as first written (tests/smooth_reference.py; the evaluation was reorganised for speed): same
 points, tangents and normals to float64 rounding, on random points, edges and corners, with
 and without creases."""
@@ -8,8 +8,9 @@ import pytest
 import drjit as dr
 
 import sphere_patch as sp
-from sphere_patch import creases, smooth
-from sphere_patch.surface import array_types
+from sphere_patch.mesh import creases
+from sphere_patch.surface import smooth
+from sphere_patch.surface.paper import array_types
 
 from conftest import mesh_path
 from smooth_reference import ReferenceTable

@@ -7,9 +7,9 @@ import sys
 # Every module the renderer runs through: the package (plugins installed), the kernel, the
 # integrator and shape, the scene render and its task runner. Loading any of them must not
 # pull in the study; "sphere_patch.study" would then appear in sys.modules.
-RENDERER = ("sphere_patch", "sphere_patch.intersect", "sphere_patch.tracer",
-            "sphere_patch.integrator", "sphere_patch.shape", "sphere_patch.render",
-            "sphere_patch.tasks", "sphere_patch.cli")
+RENDERER = ("sphere_patch", "sphere_patch.trace.intersect", "sphere_patch.trace.tracer",
+            "sphere_patch.mitsuba.integrator", "sphere_patch.mitsuba.shape",
+            "sphere_patch.tools.render", "sphere_patch.tools.tasks", "sphere_patch.cli")
 PROBE = ("import importlib, sys\n"
          "for name in sys.argv[1:]: importlib.import_module(name)\n"
          "print(sorted(m for m in sys.modules if m.startswith('sphere_patch.study')))\n")

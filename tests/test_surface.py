@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings, strategies as st, HealthCheck
 
 import sphere_patch as sp
-from sphere_patch.surface import support_curvature
+from sphere_patch.surface.paper import support_curvature
 
 from conftest import icosphere
 from helpers import (central_difference_tolerance, SPHERE_COS, SPHERE_REL, sphere_errors,

@@ -1,4 +1,4 @@
-"""The error-bounded tessellation (sphere_patch.tessellate) and the shape's tessellated mode.
+"""The error-bounded tessellation (sphere_patch.mesh.tessellate) and the shape's tessellated mode.
 
 What the bound says: every output triangle's affine map A and the surface r_s at the same
 patch barycentrics are at most max_error apart, which bounds the distance of every mesh point
@@ -20,7 +20,7 @@ import pytest
 import trimesh
 
 import sphere_patch as sp
-from sphere_patch import tessellate as tz
+from sphere_patch.mesh import tessellate as tz
 
 from conftest import icosphere, mesh_path
 from helpers import T_LIMIT, block_t, passes, studio_scene

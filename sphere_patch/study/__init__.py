@@ -9,7 +9,9 @@ against other methods and exact references, apart from the renderer.
 :mod:`~sphere_patch.study.accuracy`
     ``sphere-patch accuracy``: deviations and observed orders of every method on them;
 :mod:`~sphere_patch.study.compare`
-    ``sphere-patch compare``: side-by-side renders of a scene or mesh.
+    ``sphere-patch compare``: side-by-side renders of a scene or mesh;
+:mod:`~sphere_patch.study.figures`
+    its numbers (differences against each panel's noise) and figures.
 
 ``import sphere_patch`` loads none of this (``tests/test_study.py`` checks it); the
 command-line tool and the scripts import what they use.

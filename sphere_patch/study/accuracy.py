@@ -36,6 +36,14 @@ import time
 
 import numpy as np
 
+from ..errors import SpherePatchError
+from ..mesh.topology import interior_edges, position_ids
+from ..surface.geometry import barycentric_grid, grid_bary
+from ..trace.patchmesh import PatchMesh
+from . import methods as _methods, references as _refs
+from .methods import Flat, guide_vector
+from .references import Torus
+
 #: The paper's published Table 1 (section 4 of the paper; docs/method.md section 5 for eq 23):
 #: patches, triangles, delta_max, delta_mean.
 #: The paper gives no radii, heights or sampling.
@@ -61,8 +69,6 @@ def angle_deg(a, b):
 def face_samples(face_count, steps):
     """``(face_ids, bary)`` of the barycentric grid with ``steps`` steps per edge on every face:
     (steps + 1)(steps + 2)/2 points per face."""
-    from ..geometry import grid_bary
-
     b = grid_bary(steps)
     face_ids = np.repeat(np.arange(face_count), len(b))
     return face_ids, np.tile(b, (face_count, 1))
@@ -72,8 +78,6 @@ def edge_samples(prepared, steps):
     """Points along every interior edge, seen from both faces: ``(face_a, bary_a, face_b,
     bary_b)``, each (E * (steps + 1), ...). Edges are matched by vertex position, so corners
     split on purpose (different normals at one position) still pair up."""
-    from ..topology import interior_edges, position_ids
-
     pos_faces = position_ids(prepared.vertices)[prepared.faces]
     key, owners, _ = interior_edges(pos_faces, prepared.valid)
     s = np.linspace(0.0, 1.0, steps + 1)
@@ -97,8 +101,6 @@ def measure(method, reference, mesh, steps=40, keep=False):
 
     Returns a dict of floats (plus ``samples``, ``edge_samples``, ``misses``; with ``keep``,
     also the per-point arrays ``points``, ``flat``, ``dist``, ``delta`` under ``arrays``)."""
-    from .methods import Flat, guide_vector
-
     prep = mesh.prepared
     M = reference.M
     fid, bary = face_samples(len(prep.faces), steps)
@@ -166,10 +168,6 @@ def study(steps=40, levels=4, methods=None, surfaces=None, keep_torus=False, pro
     """Run the whole study. Returns a JSON-ready dict: ``parameters``, ``rows`` (level 0, one per
     (surface, method)), ``convergence`` (per (surface, method): every level and the orders),
     and, with ``keep_torus``, ``_torus`` (per-point arrays at level 0 for the heat map)."""
-    from . import methods as _methods
-    from . import references as _refs
-    from ..patchmesh import PatchMesh
-
     names = list(methods or _methods.available())
     refs = [r for r in _refs.REFERENCES() if surfaces is None or r.name in surfaces]
     rows, conv, torus_arrays = [], [], {}
@@ -323,9 +321,6 @@ def write_figures(result, directory):
     from matplotlib.colors import LogNorm
     from matplotlib.tri import Triangulation
 
-    from .references import Torus
-    from ..geometry import barycentric_grid
-
     os.makedirs(directory, exist_ok=True)
     paths = []
     conv = result["convergence"]
@@ -411,9 +406,6 @@ def write_figures(result, directory):
 
 
 def _run(args):
-    from . import methods as _methods
-    from ..errors import SpherePatchError
-
     names = args.methods.split(",") if args.methods else None
     if names:
         unknown = [n for n in names if n not in _methods.METHODS]

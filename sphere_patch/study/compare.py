@@ -27,7 +27,7 @@ bar) and ``summary.json`` (the measured numbers, see :func:`measure`).
 Each panel is rendered in ``passes`` independent passes (disjoint seeds per panel), so every
 difference can be tested against its own noise (block t statistics, as in the render tests).
 A panel, its passes and its coverage, is one task (:func:`panel_task`), run in this process or
-on a Dask cluster (``--workers``, ``--scheduler``; :mod:`sphere_patch.tasks`).
+on a Dask cluster (``--workers``, ``--scheduler``; :mod:`sphere_patch.tools.tasks`).
 Silhouettes are measured without noise: object coverage from camera rays (``ss x ss`` per
 pixel) against each panel's geometry (Embree for meshes and Mitsuba's shapes, the Newton
 kernel for the smooth surfaces).
@@ -44,6 +44,18 @@ import time
 import numpy as np
 
 from ..errors import SpherePatchError
+from ..mesh import prepare as _mesh
+from ..mesh.tessellate import grid_points
+from ..mitsuba import plugins
+from ..mitsuba.native_shape import drjit_route, fallback_reason
+from ..mitsuba.shape_props import world_patch_mesh
+from ..surface.geometry import mitsuba_mesh
+from ..tools.render import load_scene, merge, parse_resolution, render_pass, srgb8, write_exr
+from ..tools.tasks import (Progress, add_options, cached, check_count, open_runner,
+                           runner_from_args, ship as ship_files, unpack)
+from ..trace.patchmesh import PatchMesh
+from . import methods, references as refs
+from .figures import difference_figure, labelled_grid, measure, pick_windows
 
 #: key -> (label, kind). Order is the order of the panels in every figure.
 PANELS = {
@@ -57,7 +69,6 @@ PANELS = {
     "reference": ("exact surface (reference)", "ref"),
 }
 DEFAULT_PANELS = tuple(PANELS)
-T_LIMIT = 6.0
 
 
 # ----------------------------------------------------------------------------------------
@@ -78,7 +89,6 @@ class Case:
 def _mi():
     import mitsuba as mi
 
-    from .. import plugins
     if mi.variant() is None or mi.variant().startswith("scalar"):
         mi.set_variant("llvm_ad_rgb")
     plugins.register()
@@ -87,9 +97,6 @@ def _mi():
 
 def scene_case(path, resolution=None, spp=None):
     """The case of an XML scene: its spherepatch shapes become the compared objects."""
-    from ..native.shape import drjit_route
-    from ..render import load_scene
-
     mi = _mi()
     with drjit_route():    # the shapes' patch meshes, which the native shapes do not carry
         scene = load_scene(path, mi.variant(), spp, resolution)
@@ -114,9 +121,6 @@ def mesh_case(path, resolution=(320, 240), up="y", normals="file"):
     """A default studio scene around a bare mesh file: the mesh is centred, scaled to a
     bounding sphere of radius 1 (``up`` axis turned to +z) and set on a floor; one area light
     and a dim sky; a neutral rough-plastic BSDF."""
-    from .. import mesh as _mesh
-    from ..shape import world_patch_mesh
-
     mi = _mi()
     prep = _mesh.load(path, normals=normals)
     v = prep.vertices[np.unique(prep.faces[prep.valid])]
@@ -192,7 +196,7 @@ def load_case(path, resolution=None, spp=None, up="y"):
 class CaseSpec:
     """How a case is loaded (:func:`load_case`, then :func:`add_shadow_light` if asked), so
     that every process builds the same one: picklable (it travels with each panel task) and
-    hashable (the key of the per-process cache, :func:`sphere_patch.tasks.cached`)."""
+    hashable (the key of the per-process cache, :func:`sphere_patch.tools.tasks.cached`)."""
 
     source: str                     # absolute, as the workers must read it
     resolution: tuple | None = None
@@ -202,9 +206,7 @@ class CaseSpec:
 
     def load(self, shipped=None):
         """The case, once per process; from this process's copy of ``shipped``
-        (:func:`sphere_patch.tasks.ship`) when given."""
-        from ..tasks import cached, unpack
-
+        (:func:`sphere_patch.tools.tasks.ship`) when given."""
         if shipped is not None:
             return dataclasses.replace(self, source=unpack(shipped)).load()
 
@@ -233,8 +235,6 @@ def find_reference(objects, tol=1e-6, level=5):
     cone's apex, normals within 1e-4 of the exact ones. Sphere and cylinder become Mitsuba's
     analytic shapes; the torus and the cone a tessellation of the exact surface at refinement
     ``level`` (edge length / 2**level) with exact vertex normals. None otherwise."""
-    from . import references as refs
-
     if len(objects) != 1:
         return None
     prep = objects[0][0].prepared
@@ -269,8 +269,6 @@ def find_reference(objects, tol=1e-6, level=5):
 def native_mesh(mi, name, V, F, N, bsdf):
     """An ``mi.Mesh`` from arrays with ``bsdf``; without ``N`` Mitsuba shades it with face
     normals."""
-    from ..geometry import mitsuba_mesh
-
     props = mi.Properties()
     if bsdf is not None:
         props["bsdf"] = bsdf
@@ -286,9 +284,6 @@ def tessellation(patch_mesh, method, segments):
     """``(V, F, N)``: the surface of ``method`` (a :mod:`sphere_patch.study.methods` evaluator) on
     a barycentric grid of ``segments`` per edge, points shared between faces evaluated once
     (crack-free grid keys), normals the surface's own."""
-    from . import methods
-    from ..tessellate import grid_points
-
     ev = methods.build(method, patch_mesh)
     prep = patch_mesh.prepared
     face_of, bary, triangles = grid_points(prep.faces, prep.valid, segments)
@@ -322,8 +317,6 @@ def _native_panel(mi, method):
     """Whether a patch panel of ``method`` is a native shape here (then its shading is the
     shape's property; on the Dr.Jit route it is the integrator's)."""
     import types
-
-    from ..native.shape import fallback_reason
 
     opts = types.SimpleNamespace(mode="exact", method=method, emitter=None)
     return fallback_reason(opts, variant=mi.variant()) is None
@@ -372,8 +365,6 @@ def panel_objects(mi, case, panel, tmpdir, segments=None):
 
 def render_panel(mi, case, panel, spp, passes, seed0, tmpdir, segments=None):
     """``(pass stack (P, H, W, 3) float32, info)``."""
-    from ..render import render_pass
-
     objs, integrator, info = panel_objects(mi, case, panel, tmpdir, segments)
     d = {"type": "scene", "integrator": integrator, "sensor": case.sensor}
     d.update(case.background)
@@ -435,7 +426,6 @@ def coverage(mi, case, panel, rays, tmpdir, segments=None):
     h, w, n, _ = o.shape
     kind = PANELS[panel][1]
     if kind == "patch":
-        from ..patchmesh import PatchMesh
         method = panel.split("_")[0]
         hit = np.zeros(h * w * n, bool)
         for pm, _ in case.objects:
@@ -498,176 +488,15 @@ def silhouette_displacement(cov, cov_base):
     return float(np.abs(cov - cov_base).sum() / max(length, 1e-9))
 
 
-# ----------------------------------------------------------------------------------------
-# Statistics and figures
-# ----------------------------------------------------------------------------------------
-
-def luminance(img):
-    return img[..., 0] * 0.2126 + img[..., 1] * 0.7152 + img[..., 2] * 0.0722
-
-
-def block_t(a, b, block=8):
-    """Per-block t statistics of mean(a) - mean(b) over luminance; a, b: (P, H, W, 3)
-    stacks of independent passes (the statistic of tests/test_render.py)."""
-    P, H, W, _ = a.shape
-    block = max(1, min(block, H, W))
-
-    def blocks(x):
-        x = luminance(x[:, :H - H % block, :W - W % block])
-        return x.reshape(x.shape[0], H // block, block, W // block, block).mean(axis=(2, 4))
-    ba, bb = blocks(a), blocks(b)
-    diff = ba.mean(0) - bb.mean(0)
-    se = np.sqrt(ba.var(0, ddof=1) / len(ba) + bb.var(0, ddof=1) / len(bb))
-    return diff / np.maximum(se, 1e-6 * np.abs(ba.mean(0)).max() + 1e-12)
-
-
-def measure(stack, base_stack):
-    """Image numbers of one panel against the base: ``mean_abs_diff`` (mean |luminance
-    difference| over the mean base luminance), ``noise_floor`` (what noise alone gives for
-    it: sqrt(2/pi) x the standard error of the difference, averaged the same way),
-    ``blocks_differ`` (fraction of 8x8 blocks with |t| > 6) and ``max_abs_t``."""
-    la, lb = luminance(stack), luminance(base_stack)
-    scale = float(lb.mean())
-    diff = la.mean(0) - lb.mean(0)
-    se = np.sqrt(la.var(0, ddof=1) / len(la) + lb.var(0, ddof=1) / len(lb))
-    t = block_t(stack, base_stack)
-    return {"mean_abs_diff": float(np.abs(diff).mean() / scale),
-            "noise_floor": float(np.sqrt(2 / np.pi) * se.mean() / scale),
-            "blocks_differ": float((np.abs(t) > T_LIMIT).mean()),
-            "max_abs_t": float(np.abs(t).max())}
-
-
-def _font(size):
-    from PIL import ImageFont
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:                      # old pillow: bitmap font only
-        return ImageFont.load_default()
-
-
-def labelled_grid(tiles, labels, columns, title=None, scale=1, min_width=180):
-    """PIL image: tiles (list of uint8 (h, w, 3)) in a grid with a label above each."""
-    from PIL import Image, ImageDraw
-
-    h, w = tiles[0].shape[:2]
-    scale = max(int(scale), -(-min_width // w))        # room for a readable label
-    h, w = h * scale, w * scale
-    fs = max(10, min(15, w // 17))
-    lab = fs + 6
-    top = (fs + 10) if title else 0
-    rows = -(-len(tiles) // columns)
-    out = Image.new("RGB", (columns * w, top + rows * (h + lab)), (255, 255, 255))
-    draw = ImageDraw.Draw(out)
-    font = _font(fs)
-    if title:
-        draw.text((4, 3), title, fill=(0, 0, 0), font=_font(fs + 2))
-    for k, (tile, label) in enumerate(zip(tiles, labels)):
-        r, c = divmod(k, columns)
-        im = Image.fromarray(tile)
-        if scale != 1:
-            im = im.resize((w, h), Image.NEAREST)
-        x, y = c * w, top + r * (h + lab)
-        out.paste(im, (x, y + lab))
-        f = font
-        for size in range(fs, 7, -1):                  # shrink a label that does not fit
-            f = _font(size)
-            if draw.textlength(label, font=f) <= w - 6:
-                break
-        draw.text((x + 3, y + 2), label, fill=(0, 0, 0), font=f)
-    return out
-
-
-def pick_windows(means, cov_union, cov_base, size, shadow=None):
-    """Top-left corners of a silhouette window and of a shadow-edge window (size x size).
-
-    Silhouette: centred on the base silhouette, where the panels disagree most (window sum of
-    the per-pixel standard deviation across panels of the 3x3-smoothed luminance). Shadow
-    edge: among windows that hold no object pixel (every panel's coverage, dilated by 2
-    pixels), the one with the strongest edges in the base's smoothed luminance plus the most
-    disagreement between panels (each term scaled by its maximum)."""
-    from scipy.ndimage import maximum_filter, uniform_filter
-
-    H, W = cov_base.shape
-    size = min(size, H, W)
-    lum = [uniform_filter(luminance(m), 3, mode="nearest") for m in means]
-    spread = np.stack(lum).std(axis=0)
-    base = lum[-1] if len(lum) else spread
-    gy, gx = np.gradient(base)
-    grad = np.hypot(gx, gy)
-    win = lambda x: uniform_filter(x, size, mode="constant")
-    s_spread, s_grad = win(spread), win(grad)
-    obj = win((maximum_filter(cov_union, 5) > 0).astype(float))
-    half = size // 2
-    valid = np.zeros((H, W), bool)
-    valid[half:H - (size - half) + 1, half:W - (size - half) + 1] = True
-    cy_, cx_ = np.gradient(cov_base)
-    edge = np.hypot(cx_, cy_) > 0
-    norm = lambda x: x / max(float(x[valid].max()) if valid.any() else 1.0, 1e-12)
-    if shadow is not None and shadow.any() and not shadow.all():
-        sy, sx = np.gradient(shadow.astype(float))
-        sedge = (np.hypot(sx, sy) > 0) & (maximum_filter(edge, 3) == 0)   # not the outline
-        cast = sedge & (maximum_filter(cov_union, 5) == 0)                  # on the floor
-        if (valid & cast).any():
-            sedge = cast
-        shadow_choice = (valid & sedge, s_spread)
-    else:
-        shadow_choice = (valid & (obj < 1e-6), norm(s_grad) + norm(s_spread))
-    out = []
-    for allowed, score in ((valid & edge, s_spread), shadow_choice):
-        if not allowed.any():
-            allowed = valid
-        sc = np.where(allowed, score, -np.inf)
-        cy, cx = np.unravel_index(int(np.argmax(sc)), sc.shape)
-        out.append((int(cy - half), int(cx - half), size))
-    return out
-
-
-def difference_figure(path, panels, means, base_key, labels, title):
-    """Signed luminance difference (panel - base) per panel, shared symmetric colour scale
-    (99.5th percentile of |difference|), with a colour bar."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    keys = [k for k in panels if k != base_key]
-    base = luminance(means[base_key])
-    diffs = [luminance(means[k]) - base for k in keys]
-    vmax = float(np.percentile(np.abs(np.stack(diffs)), 99.5)) or 1e-6
-    cols = min(4, len(keys))
-    rows = -(-len(keys) // cols)
-    H, W = base.shape
-    fig_w = 2.4 * cols + 0.8
-    fig, axes = plt.subplots(rows, cols, figsize=(fig_w, 2.4 * rows * H / W + 0.55 * rows + 0.3),
-                             squeeze=False, dpi=100)
-    im = None
-    for ax in axes.ravel():
-        ax.axis("off")
-    for ax, k, dimg in zip(axes.ravel(), keys, diffs):
-        im = ax.imshow(dimg, cmap="RdBu_r", vmin=-vmax, vmax=vmax, interpolation="nearest")
-        ax.set_title(labels[k], fontsize=7.5)
-    fig.suptitle(title, fontsize=9)
-    fig.subplots_adjust(left=0.01, right=0.9, top=0.86 if rows == 1 else 0.9, bottom=0.02,
-                        wspace=0.04, hspace=0.2)
-    cax = fig.add_axes([0.92, 0.1, 0.015, 0.75])
-    cb = fig.colorbar(im, cax=cax)
-    cb.set_label("luminance difference", fontsize=7)
-    cb.ax.tick_params(labelsize=6)
-    fig.savefig(path)
-    plt.close(fig)
-
-
 def compare(source, out_dir, panels=DEFAULT_PANELS, resolution=None, spp=32, passes=4,
             ss=3, segments=None, up="y", crop=None, zoom=3, shadow_light=False, progress=True,
             runner=None, ship=False):
     """Render every panel of ``source`` (XML scene or mesh file) into ``out_dir`` and write
     the figures and ``summary.json``. The panels are tasks (:func:`panel_task`) on
-    ``runner`` (:mod:`sphere_patch.tasks`; default: this process), followed by one progress
+    ``runner`` (:mod:`sphere_patch.tools.tasks`; default: this process), followed by one progress
     bar over all their passes and a line per finished panel (``progress=None``: neither);
-    ``ship``: send the source's files with the tasks (:func:`sphere_patch.tasks.ship`).
+    ``ship``: send the source's files with the tasks (:func:`sphere_patch.tools.tasks.ship`).
     Returns the summary dict."""
-    from ..render import merge, srgb8, write_exr
-    from ..tasks import Progress, check_count, open_runner, ship as ship_files
-
     check_count("--spp", spp)
     check_count("--passes", passes, 2)      # the noise estimates need two passes
 
@@ -778,9 +607,6 @@ def summary_lines(summary):
 
 
 def _cmd(args):
-    from ..render import parse_resolution
-    from ..tasks import runner_from_args
-
     res = parse_resolution(args.resolution)
     panels = tuple(args.panels.split(",")) if args.panels else DEFAULT_PANELS
     bad = sorted(set(panels) - set(PANELS))
@@ -796,8 +622,6 @@ def _cmd(args):
 
 
 def register(sub):
-    from ..tasks import add_options
-
     p = sub.add_parser("compare", help="render the smooth surface beside flat, vertex-normal, "
                                        "Phong, PN and the exact surface")
     p.add_argument("source", metavar="MESH_OR_SCENE",

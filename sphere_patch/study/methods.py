@@ -17,7 +17,7 @@ runs on identical input. Registered methods (:data:`METHODS`):
 ``phong``  Phong tessellation (Boubekeur & Alexa 2008), shape factor ``a = 3/4``.
 ``pn``     curved PN triangles (Vlachos et al. 2001), cubic geometry.
 ``paper``  the spherical interpolation of Gusyatin & Gusyatin (2013): the PatchMesh itself.
-``smooth`` its tangent-continuous variant (:mod:`sphere_patch.smooth`).
+``smooth`` its tangent-continuous variant (:mod:`sphere_patch.surface.smooth`).
 
 More can be added with :func:`register_method` (a class taking the PatchMesh).
 """
@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import unit
+from ..surface.geometry import unit
+from ..surface.smooth import METHOD_NAME
+from ..trace.patchmesh import PatchMesh
 
 __all__ = ["Method", "Flat", "Phong", "PN", "Paper", "Smooth", "METHODS", "register_method", "build",
            "available", "guide_vector"]
@@ -39,7 +41,7 @@ def _normalise_bary(bary):
 
 
 #: Parameter directions of the two tangents: d/db1 moves weight from corner 3 to corner 1,
-#: d/db2 from corner 3 to corner 2 (the convention of :func:`sphere_patch.surface.surface_jet`).
+#: d/db2 from corner 3 to corner 2 (the convention of :func:`sphere_patch.surface.paper.surface_jet`).
 PARAM_DIRS = np.array([[1.0, 0.0, -1.0], [0.0, 1.0, -1.0]])
 
 
@@ -183,7 +185,7 @@ class Paper(Method):
 
 
 class Smooth(Method):
-    """The tangent-continuous variant (:mod:`sphere_patch.smooth`), evaluated by a
+    """The tangent-continuous variant (:mod:`sphere_patch.surface.smooth`), evaluated by a
     PatchMesh with ``method="smooth"`` over the same prepared mesh."""
 
     name = "smooth"
@@ -191,8 +193,6 @@ class Smooth(Method):
 
     def __init__(self, mesh):
         super().__init__(mesh)
-        from ..patchmesh import PatchMesh
-        from ..smooth import METHOD_NAME
 
         self.smooth = (mesh if getattr(mesh, "method", None) == METHOD_NAME else
                        PatchMesh(None, None, method=METHOD_NAME, _prepared=mesh.prepared))

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import unit
+from ..surface.geometry import unit
 
 __all__ = ["Reference", "Cylinder", "Cone", "Torus", "Sphere", "Ellipsoid", "REFERENCES",
            "quadratic_roots_nearest"]

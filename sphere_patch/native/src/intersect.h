@@ -6,7 +6,7 @@
     calls it, in double packets, for every prism whose box a ray crosses (the native shape),
     and it is the per-primitive solve of sphere_patch/native/reference.py's NumPy twin.
 
-    Why it cannot leak: the prisms of a patch hold its surface (sphere_patch/hulls.py), so a
+    Why it cannot leak: the prisms of a patch hold its surface (sphere_patch/trace/hulls.py), so a
     ray that meets the surface crosses the prism that holds that point, and Embree tests that
     prism. Inside a thin prism the surface is nearly the plane of its corners and Newton,
     started where the ray enters, meets that plane, and leaves, converges to the crossing in a

@@ -9,7 +9,7 @@
      * - patches
        - |tensor| (float64)
        - (F, 37): the constants of every patch, sharp-edge flags included
-         (``sphere_patch/native/records.py``)
+         (``sphere_patch/mitsuba/native_records.py``)
      * - prisms
        - |tensor| (float64)
        - (Q, 40): the bounding prisms, one Embree primitive each

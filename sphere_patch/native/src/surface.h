@@ -3,7 +3,7 @@
     eqs 11-22), generic over the Dr.Jit value type: double packets inside Embree's traversal,
     JIT float64 arrays when Mitsuba fills a surface interaction.
 
-    The C++ twin of sphere_patch/surface.py (surface_jet): the same formulas in the same
+    The C++ twin of sphere_patch/surface/paper.py (surface_jet): the same formulas in the same
     order, so that the native shape and the Dr.Jit kernel trace one surface. Vertex i of a
     patch has j = i+1 and k = i+2 (mod 3) as its other two vertices; b = (b1, b2, 1-b1-b2)
     are the weights of corners 0, 1, 2.
@@ -18,7 +18,7 @@ namespace spherepatch {
 
 namespace dr = drjit;
 
-/// Values of one patch row (the ``patches`` tensor); see ``sphere_patch/native/records.py``.
+/// Values of one patch row (the ``patches`` tensor); see ``sphere_patch/mitsuba/native_records.py``.
 enum PatchColumn : int {
     PatchOrigin = 0,     ///< corner 0 in world space (3): every other position is relative to it
     PatchP1 = 3,         ///< corner 1 - corner 0 (3)
@@ -79,7 +79,7 @@ template <typename Value> struct Offset {
 
 /**
  * h(b) = sum b_i t_i (eqs 16-22), and where ``derivatives`` its derivatives, by the chain rule
- * through eqs 12-22 (as sphere_patch/surface.py).
+ * through eqs 12-22 (as sphere_patch/surface/paper.py).
  *
  * t_i is where the guide line p + t vg meets interpolating sphere i, the root of
  * A t^2 + B t + C = 0 nearest the triangle; where the guide misses the sphere (the clamp) it
@@ -159,7 +159,7 @@ template <typename Mask> bool maybe(const Mask &m) {
 }
 
 /**
- * The offset with sharp edges straight (sphere_patch/creases.py): for each sharp edge e with
+ * The offset with sharp edges straight (sphere_patch/mesh/creases.py): for each sharp edge e with
  * corners i, j, rho = b_i + b_j and b* the point of the edge below b seen from the opposite
  * corner, h' = h(b) - rho^2 h(b*). On a sharp edge h' = 0 (the straight edge); on the other
  * two edges b* is a corner, where h = 0, so the neighbours' curves are untouched.
