@@ -2,9 +2,9 @@
 
 On the CPU variants, exact mode is a native Mitsuba shape (:mod:`sphere_patch.native`): the
 ``spherepatch`` plugin prepares the mesh here and returns a ``spherepatch_native`` shape
-(C++), which every Mitsuba integrator traces. This module reads and checks the properties
-(:func:`shape_props`, :func:`read_control_mesh`) for both routes and holds the Python shape
-of the other two:
+(C++), which every Mitsuba integrator traces. The properties are read and checked for both
+routes in :mod:`sphere_patch.mitsuba.shape_props` (:func:`~.shape_props.shape_props`,
+:func:`~.shape_props.read_control_mesh`); this module holds the Python shape of the other two:
 
 *The Dr.Jit route* (CUDA variants, ``method="smooth"``, an area emitter on the surface,
 ``SPHERE_PATCH_NATIVE=0``). Mitsuba 3.9.1 cannot take a shape whose intersection is defined
@@ -16,7 +16,7 @@ on the shapes when they lie far from the origin), where Embree finds which patch
 meet, and the ``spherepatch_path`` integrator (:mod:`sphere_patch.mitsuba.integrator`) intersects the
 smooth surface itself with the Newton kernel (:mod:`sphere_patch.trace.intersect`). Mitsuba's
 integrators see nothing of such a shape (no surface, no shadow), so a render through one is
-refused when it starts (:func:`check_integrator`). The stand-in mesh carries the user's BSDF
+refused when it starts (:func:`~sphere_patch.mitsuba.checks.check_integrator`). The stand-in mesh carries the user's BSDF
 and media, which the query layer's interactions reach through ``si.shape``.
 
 With ``mode="tessellated"`` the shape is instead an ordinary Mitsuba mesh of the smooth
@@ -68,7 +68,7 @@ shape as a native mesh: ``bsdf``, ``to_world`` and the control mesh's ``vertex_p
 ``vertex_normals`` and ``faces``; ``params.update()`` rebuilds the surface and bumps
 ``version``, which the integrator's cache checks. A tessellated shape is traversed as the
 mesh it holds. Dr.Jit-route shapes in a ``shapegroup`` are refused at load
-(:func:`check_instancing`); native ones are instanced as Mitsuba's own shapes.
+(:func:`~sphere_patch.mitsuba.checks.check_instancing`); native ones are instanced as Mitsuba's own shapes.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Two pieces, both free of Python-level state so that they compile into the caller's kernel
 (and could move into an ``mi.Shape`` once a Mitsuba release lets Python define one):
 
-:func:`newton_patch`
+:func:`~sphere_patch.trace.newton.newton_patch`
     For one candidate patch per lane, solve ``r_s(b) = o + t d`` for (b1, b2) by Newton
     iteration on the two components of ``r_s(b) - o`` perpendicular to the ray (t follows by
     projection). The Jacobian is the analytic tangent pair of :func:`~sphere_patch.surface.paper.surface_jet`.
