@@ -1,5 +1,5 @@
 """Real meshes at the defaults: where the paper's surface tears, what that costs, and what the
-defaults (the tear repair, ``sphere_patch.tears``) make of it, per corpus mesh (``data/corpus``).
+defaults (the tear repair, ``sphere_patch.trace.tears``) make of it, per corpus mesh (``data/corpus``).
 
 Per mesh, loaded as a user would (file normals, else Gouraud; every option at its default):
 
@@ -15,7 +15,7 @@ Per mesh, loaded as a user would (file normals, else Gouraud; every option at it
                  through the mesh's box, hot (best of --repeat + 1 after a first call),
                  krays/s
 ``capped``       of those rays, the ones whose walk reached its step budget
-                 (``sphere_patch.intersect.MAX_STEPS``), reported, never silent misses
+                 (``sphere_patch.trace.intersect.MAX_STEPS``), reported, never silent misses
 ``native Mr/s``  ``scene.ray_intersect`` of the native shape, 2^16 such rays, hot, Mrays/s
 ``render/t8``    hot render of the native shape under ``path`` over the same scene with the
                  mesh's 8-segment tessellation (``floor`` setup of ``bench_corpus.py``)
@@ -64,7 +64,7 @@ def box_area(lo, hi):
 def expected_candidates(pm):
     """Mean number of prism boxes a uniformly random line through the mesh's box crosses:
     by Cauchy's formula, the sum of their surface areas over the box's (boxes inside it)."""
-    from sphere_patch.hulls import build_hulls
+    from sphere_patch.trace.hulls import build_hulls
 
     hulls = build_hulls(pm)
     areas = box_area(hulls.corners.min(axis=1), hulls.corners.max(axis=1))
@@ -89,7 +89,7 @@ def bench_mesh(args, path, work):
     import mitsuba as mi
 
     import sphere_patch as sp
-    from sphere_patch.tears import torn_patches
+    from sphere_patch.trace.tears import torn_patches
 
     row = {"mesh": os.path.basename(path)}
     with warnings.catch_warnings():

@@ -14,8 +14,12 @@ import time
 
 import numpy as np
 
+from .errors import SpherePatchError
+from .mesh import prepare as _mesh, topology as _topology
+from .trace.patchmesh import PatchMesh
+
 #: Modules that contribute subcommands, in the order they appear in ``--help``.
-COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.render",
+COMMANDS = ("sphere_patch.cli", "sphere_patch.study.accuracy", "sphere_patch.tools.render",
             "sphere_patch.study.compare")
 
 
@@ -27,10 +31,6 @@ def _topology_text(topo):
 
 def _info(args):
     import warnings
-
-    from . import mesh as _mesh
-    from . import topology as _topology
-    from .patchmesh import PatchMesh
 
     # The input as the file has it, by position (UV seams and split normals are no
     # boundaries), before anything is repaired; then what the repairs made of it.
@@ -62,8 +62,6 @@ def _info(args):
 
 
 def _tessellate(args):
-    from .patchmesh import PatchMesh
-
     t0 = time.perf_counter()
     m = PatchMesh.load(args.mesh, normals=args.normals, crease_angle=args.crease_angle,
                        mend_tears=not args.keep_tears)
@@ -98,7 +96,7 @@ def _positive(text):
 
 
 KEEP_TEARS = ("the paper's surface unchanged: do not mend the patches where it folds over "
-              "itself or jumps (sphere_patch.tears)")
+              "itself or jumps (sphere_patch.trace.tears)")
 
 
 def register(sub):
@@ -148,8 +146,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .errors import SpherePatchError
-
     args = build_parser().parse_args(argv)
     try:
         args.func(args)

@@ -1,5 +1,5 @@
 """The plugin reference, ``docs/plugins.md``: current (regenerated in memory from
-``sphere_patch/parameters.py`` and compared), and true to the code: every property the
+``sphere_patch/mitsuba/parameters.py`` and compared), and true to the code: every property the
 plugins read is declared there, and every declared property is read."""
 
 import importlib.util
@@ -9,7 +9,8 @@ import re
 import pytest
 
 import sphere_patch as sp
-from sphere_patch import parameters, properties
+from sphere_patch.mitsuba import parameters
+from sphere_patch.mitsuba import properties
 
 from conftest import ROOT, icosphere_ply
 
@@ -47,8 +48,8 @@ def variant():
 
 @pytest.fixture
 def reads(monkeypatch):
-    """``{plugin: set of property names}`` read through :func:`sphere_patch.properties.get`
-    (the only typed lookup; :func:`~sphere_patch.properties.reader` calls it) while the test
+    """``{plugin: set of property names}`` read through :func:`sphere_patch.mitsuba.properties.get`
+    (the only typed lookup; :func:`~sphere_patch.mitsuba.properties.reader` calls it) while the test
     runs."""
     seen = {}
     get = properties.get
@@ -129,7 +130,7 @@ def test_the_base_class_reads_its_own_properties(reads, name, value):
 
 
 def test_the_aov_types_documented_are_the_integrators():
-    from sphere_patch.aov import AOV_TYPES
+    from sphere_patch.mitsuba.aov import AOV_TYPES
 
     doc = next(p.doc for p in parameters.AOV if p.name == "aovs")
     listed = doc.split("Types:", 1)[1].rstrip(".").replace(" ", "").split(",")
@@ -143,7 +144,7 @@ def test_an_undeclared_property_cannot_be_read():
 
 
 def test_no_plugin_reads_a_property_around_its_declaration():
-    """Typed lookups go through :func:`sphere_patch.properties.reader`: no ``props.get`` or
+    """Typed lookups go through :func:`sphere_patch.mitsuba.properties.reader`: no ``props.get`` or
     direct ``properties.get`` in the package (which the reads above would not see either)."""
     offenders = []
     for folder, _, files in os.walk(os.path.join(ROOT, "sphere_patch")):

@@ -1,4 +1,4 @@
-"""The tear repair (sphere_patch.tears): on real meshes the paper's surface folds over itself
+"""The tear repair (sphere_patch.trace.tears): on real meshes the paper's surface folds over itself
 or jumps where corner normals lean far from their faces; at the defaults those patches are
 mended (their corners creased, crack-free), the rest of the mesh keeps the paper's surface,
 and the repair is reported. ``mend_tears=False`` keeps the paper's surface."""
@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import sphere_patch as sp
-from sphere_patch.creases import split_creases
-from sphere_patch.hulls import build_hulls
-from sphere_patch.tears import mend_tears, switching_patches, torn_patches
-from sphere_patch.topology import position_ids
+from sphere_patch.mesh.creases import split_creases
+from sphere_patch.trace.hulls import build_hulls
+from sphere_patch.trace.tears import mend_tears, switching_patches, torn_patches
+from sphere_patch.mesh.topology import position_ids
 
 from conftest import ROOT, icosphere
 from helpers import crack
@@ -47,7 +47,7 @@ def test_the_paper_surface_of_real_meshes_tears_and_the_defaults_mend_it(suzanne
     """suzanne.obj's paper surface has folding and jumping patches; at the defaults none is
     left, the repair is a MeshWarning naming the file and in ``prepared.repairs``."""
     (m, caught), (paper, _) = suzanne
-    from sphere_patch.sheets import folding_patches
+    from sphere_patch.trace.sheets import folding_patches
 
     assert folding_patches(paper).sum() >= 10 and switching_patches(paper).sum() >= 5
     assert not torn_patches(m).any()
