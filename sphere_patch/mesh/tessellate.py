@@ -60,6 +60,11 @@ QUADRATIC_FACTOR = SAMPLE_STEPS ** 2 / (SAMPLE_STEPS ** 2 - 1)
 BASE_LEVEL = 2
 #: Rounds of verification and refinement before giving up.
 MAX_ROUNDS = 24
+#: From this round on, patches still over the bound aim at it divided by ZIPPER_FACTOR (how
+#: much worse the zipped ring to a finer neighbour can be than the patch's own grid: up to
+#: 1.5x on spot).
+SETTLE_ROUNDS = 4
+ZIPPER_FACTOR = 1.5
 #: The most triangles an error-bounded tessellation may have.
 MAX_TRIANGLES = 20_000_000
 #: Points per Dr.Jit evaluation launch (bounds the memory of one launch).
@@ -412,7 +417,7 @@ def _ladder(x):
     return np.where(i < len(LEVELS), LEVELS[np.minimum(i, len(LEVELS) - 1)], MAX_LEVEL + 1)
 
 
-def _patch_errors(patch_mesh, fids, patterns):
+def patch_errors(patch_mesh, fids, patterns):
     """(len(fids),) the largest sampled error over the triangles of each patch ``fids`` cut
     on its pattern ``patterns`` (len(fids), 4) (level and edge segments, :func:`template`),
     its points evaluated on the patch itself. Where a neighbour shares them, the final mesh
@@ -497,17 +502,17 @@ def adaptive_levels(patch_mesh, max_error, max_triangles=MAX_TRIANGLES):
     levels = np.ones(F, np.int64)
     if len(fids):
         base = np.full((len(fids), 4), BASE_LEVEL)
-        levels[fids] = _predict(_patch_errors(pm, fids, base), BASE_LEVEL, target)
+        levels[fids] = _predict(patch_errors(pm, fids, base), BASE_LEVEL, target)
     p_id = _slots(pm.faces, fids, pm.sharp, position_ids(pm.vertices))[2]
     known = np.full((F, 4), -1, np.int64)            # the pattern each patch was verified with
     err = np.zeros(F)                                # and its largest sampled error there
     first = np.zeros((F, 2))                         # (level, error) when first verified
-    for _ in range(MAX_ROUNDS):
+    for round_ in range(MAX_ROUNDS):
         _check_levels(pm, levels, err, first, max_error, max_triangles)
         pattern = np.column_stack([levels, _edge_segments(p_id, fids, levels, F)])
         changed = (pattern != known).any(axis=1) & pm.valid
         ids = np.flatnonzero(changed)
-        err[ids] = _patch_errors(pm, ids, pattern[ids])
+        err[ids] = patch_errors(pm, ids, pattern[ids])
         known[ids] = pattern[ids]
         new = changed & (first[:, 0] == 0)
         first[new] = np.column_stack([levels[new], err[new]])
@@ -522,7 +527,12 @@ def adaptive_levels(patch_mesh, max_error, max_triangles=MAX_TRIANGLES):
                            "the error does not fall as the level grows: the surface is torn or "
                            "folded inside them",
                            "sharp edges (crease_angle) or other vertex normals may mend it")
-        levels[bad] = np.maximum(_predict(err[bad], levels[bad], target),
+        # After a few rounds, what is still bad was pushed over by its neighbours' finer
+        # edges (the zipped ring): aim below the target by that ring's factor, so that the
+        # next neighbour's refinement does not push it over again (noisy_sphere.obj: a front
+        # of such patches crossed the mesh one level a round and outlasted MAX_ROUNDS).
+        goal = target if round_ < SETTLE_ROUNDS else target / ZIPPER_FACTOR
+        levels[bad] = np.maximum(_predict(err[bad], levels[bad], goal),
                                  _ladder(levels[bad] + 1))
     raise _refusal(pm, bad, levels, err, first, max_error,
                    f"they still exceed it after {MAX_ROUNDS} rounds of refinement",

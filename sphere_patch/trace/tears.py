@@ -47,13 +47,22 @@ import numpy as np
 from ..cache import cached
 from ..mesh.creases import split_creases
 from ..mesh.prepare import MeshWarning, _prepared_arrays, _prepared_from_arrays
+from ..mesh.tessellate import patch_errors
 from ..mesh.topology import position_ids
 from ..surface.geometry import grid_bary, unit_face_normals
 from ..surface.paper import array_types, surface_jet
+from .hulls import corner_cos
 from .sheets import FOLD_STEPS, folding_patches
 
 #: Sampling steps per patch edge of :func:`switching_patches` (as the fold check's).
 SWITCH_STEPS = FOLD_STEPS
+#: Patches with a corner normal whose cos to the face normal is below this are measured by
+#: :func:`stalling_patches` (as :data:`sphere_patch.trace.hulls.LEANING_COS`) ...
+LEANING_COS = 0.7
+#: ... at these two levels (segments per patch edge) ...
+STALL_LEVELS = (4, 16)
+#: ... where an error below this fraction of the patch's longest edge counts as converged.
+STALL_FLOOR = 1e-6
 #: Patches per batch of :func:`switching_patches`.
 BATCH = 20_000
 #: The crease angles (degrees) of the rounds of step 1, in order.
@@ -135,9 +144,34 @@ def mend_tears(prep, make_patch_mesh):
 
 
 def torn_patches(patch_mesh, only=None):
-    """(F,) bool: the patches that fold (:func:`sphere_patch.trace.sheets.folding_patches`) or
-    jump (:func:`switching_patches`); ``only`` ((F,) bool): check those alone."""
-    return folding_patches(patch_mesh, only=only) | switching_patches(patch_mesh, only=only)
+    """(F,) bool: the patches that fold (:func:`sphere_patch.trace.sheets.folding_patches`),
+    jump (:func:`switching_patches`) or, leaning, do not converge under refinement
+    (:func:`stalling_patches`); ``only`` ((F,) bool): check those alone."""
+    return (folding_patches(patch_mesh, only=only) | switching_patches(patch_mesh, only=only)
+            | stalling_patches(patch_mesh, only=only))
+
+
+def stalling_patches(patch_mesh, only=None):
+    """(F,) bool: the patches with a corner normal further than :data:`LEANING_COS` from
+    their face's whose flat tessellation's error does not halve from :data:`STALL_LEVELS`
+    ``[0]`` to ``[1]`` segments per edge (a smooth patch's falls 16x, a kinked one's 4x): a
+    tear neither check above sees, such as the clamp where a guide line misses its sphere
+    (moebius.ply's seam, where the non-orientable band gives a corner a normal at 81 degrees
+    to its face). The tessellated mode refuses such a patch; only leaning patches are
+    measured, which keeps the check cheap."""
+    lo, hi = STALL_LEVELS
+    lean = corner_cos(patch_mesh).min(axis=1) < LEANING_COS
+    lean &= patch_mesh.valid if only is None else patch_mesh.valid & only
+    out = np.zeros(patch_mesh.face_count, bool)
+    f = np.flatnonzero(lean)
+    if len(f) == 0:
+        return out
+    coarse = patch_errors(patch_mesh, f, np.full((len(f), 4), lo))
+    fine = patch_errors(patch_mesh, f, np.full((len(f), 4), hi))
+    P = patch_mesh.vertices[patch_mesh.faces[f]]
+    edge = np.linalg.norm(P - np.roll(P, -1, axis=1), axis=2).max(axis=1)
+    out[f] = (fine > coarse / 2) & (fine > STALL_FLOOR * edge)
+    return out
 
 
 def switching_patches(patch_mesh, steps=SWITCH_STEPS, only=None):
