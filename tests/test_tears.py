@@ -33,7 +33,7 @@ def llvm():
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
-    sp.plugins.register()
+    sp.register()
     return mi
 
 
