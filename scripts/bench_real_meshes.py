@@ -160,6 +160,7 @@ def child(args):
     import numpy as np
 
     import sphere_patch as sp
+    from sphere_patch.mesh.prepare import read_mesh_file
 
     mi.set_variant("llvm_ad_rgb")
     if args.child == "drjit":
@@ -167,7 +168,7 @@ def child(args):
         pm.intersect(*numpy_rays(pm.vertices, DRJIT_RAYS))
     else:
         width, height = map(int, args.resolution.split("x"))
-        v = sp.mesh.read_mesh_file(args.child_mesh)[0]
+        v = read_mesh_file(args.child_mesh)[0]
         obj = {"type": "spherepatch", "filename": args.child_mesh, "bsdf": BSDF}
         scene = mi.load_dict(scene_dict(mi, obj, "path", np.asarray(v, np.float64), "floor",
                                         width, height, args.max_depth))
