@@ -16,7 +16,8 @@ surface), its 8-segment tessellation (64 triangles per patch, the surface's norm
 control mesh (its vertex normals) as native meshes through Mitsuba's ``path``; and, a part
 swapped out, the tessellation through ``spherepatch_path`` ("tess-ours": our integrator on a
 scene without smooth shapes, which renders as ``path`` does), which splits the smooth
-surface's extra time into the walk's and the integrator's shares. Hot render =
+surface's extra time into the walk's and the integrator's shares (the smooth shapes take
+the Dr.Jit route, ``bench_render.take_the_drjit_route``). Hot render =
 best of --repeat renders after a warm-up, the three methods of a setup one after another.
 
 Per mesh, in fresh processes (the ``floor`` setup; each prints its phases and its peak
@@ -43,7 +44,8 @@ mesh, all setups, 160x120, 16 spp); a short run:
     .venv/bin/python scripts/bench_corpus.py --meshes blub,drop --spp 4 --resolution 64x48
 
 Output goes to stdout and to --output (default ``docs/bench/bench_corpus.txt``, with the
-command at its top).
+command at its top). A quick run: ``--meshes cuboid --setups alone --spp 1 --resolution 16x12
+--repeat 1 --no-children --output /tmp/bench_corpus.txt``.
 """
 
 from __future__ import annotations
@@ -473,7 +475,8 @@ def summary(rows, setups, log):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", default="",
                     help="comma-separated corpus file names or stems (default: all)")
     ap.add_argument("--setups", default=",".join(SETUPS))
@@ -499,6 +502,9 @@ def main():
     args = ap.parse_args()
     args.res = tuple(int(x) for x in args.resolution.split("x"))
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # bench_render
+    from bench_render import take_the_drjit_route
+
+    take_the_drjit_route()
     if args.child:
         return child(args)
     args.setups = [s for s in args.setups.split(",") if s]

@@ -1,6 +1,6 @@
 """Passes on a local Dask cluster against one process, on this machine.
 
-Renders ``scenes/default.xml`` (spot, 480x360) at --spp samples in --passes passes with
+Renders ``scenes/default.xml`` (spot, --resolution 480x360) at --spp samples in --passes passes with
 ``sphere-patch render`` three ways, each a fresh command timed from start to exit (Python
 start-up, scene loads, cluster start and kernel loading from Dr.Jit's cache on disk
 included):
@@ -17,6 +17,9 @@ machine's load average before the runs (others' work on a shared machine stretch
 times; the CPU times show the work each way takes). Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_dask.py [--spp 256] [--repeat 3] [--out docs/bench/bench_dask.txt]
+
+Prints each run as it ends, then the table, which it also writes to --out. A quick run:
+``--spp 1 --passes 2 --repeat 1 --resolution 16x12 --out /tmp/bench_dask.txt``.
 """
 
 from __future__ import annotations
@@ -43,11 +46,11 @@ def cpu_seconds():
     return r.ru_utime + r.ru_stime
 
 
-def run(extra, spp, passes, out):
+def run(extra, spp, passes, resolution, out):
     """One ``sphere-patch render`` command: (wall seconds, seconds of its passes, CPU
     seconds of its processes)."""
     cmd = [sys.executable, "-m", "sphere_patch.cli", "render", SCENE, "-o", out, "--spp",
-           str(spp), "--passes", str(passes), "--fresh"] + extra
+           str(spp), "--passes", str(passes), "--resolution", resolution, "--fresh"] + extra
     cpu0, t0 = cpu_seconds(), time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - cpu0
@@ -58,12 +61,17 @@ def run(extra, spp, passes, out):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spp", type=int, default=256)
     ap.add_argument("--passes", type=int, default=8)
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "bench", "bench_dask.txt"))
+    ap.add_argument("--repeat", type=int, default=3, help="counted rounds (at least 1)")
+    ap.add_argument("--resolution", default="480x360")
+    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "bench", "bench_dask.txt"),
+                    help="where the table goes (default: %(default)s)")
     args = ap.parse_args(argv)
+    if args.repeat < 1:
+        ap.error("--repeat: at least 1")
     import distributed
     import drjit
     import mitsuba
@@ -75,7 +83,8 @@ def main(argv=None):
         for rnd in range(args.repeat + 1):
             for name, extra in CONFIGS.items():
                 load = os.getloadavg()[0]
-                wall, passes, cpu = run(extra, args.spp, args.passes, os.path.join(tmp, "b.exr"))
+                wall, passes, cpu = run(extra, args.spp, args.passes, args.resolution,
+                                        os.path.join(tmp, "b.exr"))
                 print(f"round {rnd}{' (warm-up, not counted)' if rnd == 0 else ''}: {name:<12} "
                       f"{wall:6.2f} s wall, {passes:6.2f} s passes, {cpu:6.2f} CPU s (load "
                       f"average before: {load:.2f})", flush=True)
@@ -83,7 +92,7 @@ def main(argv=None):
                     times[name].append((wall, passes, cpu))
                     loads.append(load)
     med = {n: [statistics.median(x[i] for x in t) for i in range(3)] for n, t in times.items()}
-    lines = [f"scenes/default.xml, 480x360, {args.spp} spp in {args.passes} passes, "
+    lines = [f"scenes/default.xml, {args.resolution}, {args.spp} spp in {args.passes} passes, "
              f"{cores} cores; drjit {drjit.__version__}, mitsuba {mitsuba.__version__}, "
              f"distributed {distributed.__version__}; {args.repeat} rounds after a warm-up; "
              f"1-minute load average before the counted runs {min(loads):.2f} to "

@@ -3,6 +3,9 @@
 calls after a warm-up (JIT compilation excluded). Not a test.
 
     .venv/bin/python scripts/bench_evaluate.py [--points 1000000] [--repeat 5]
+
+Prints one line per function on stdout (docs/bench/bench_evaluate.txt holds the default
+run's); writes nothing. A quick run: ``--points 2000 --repeat 1``.
 """
 
 import argparse
@@ -17,7 +20,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=10 ** 6)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()

@@ -15,7 +15,10 @@ Counted apart: transversal (|cos| >= 0.05 between ray and surface normal) and gr
 the mean of a small render of the icosphere on a floor, everything moved far away, against
 Mitsuba's analytic sphere in the same scene.
 
-    .venv/bin/python scripts/bench_far.py [--rays N]      (output: docs/bench/bench_far.txt)
+    .venv/bin/python scripts/bench_far.py [--rays N] [--offsets 0,1e3,1e4,1e5] [--spp 64]
+
+Prints two Markdown tables on stdout (docs/bench/bench_far.txt holds the default run's);
+writes nothing else. A quick run: ``--rays 2000 --offsets 0,1e5 --spp 1``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import warnings
 import numpy as np
 
 import sphere_patch as sp
+from sphere_patch.native.shape import drjit_route
 from sphere_patch.probes import kernel_slips, rays_at_surface
 
 CASES = [(1.0, 0.0), (1.0, 1e3), (1.0, 1e4), (1.0, 1e5), (1e-4, 0.0), (1e-4, 1e5)]
@@ -57,9 +61,10 @@ def kernel(v, f, n, offset, rays, tmp):
 
     path = os.path.join(tmp, "ico.ply")
     trimesh.Trimesh(v, f, vertex_normals=n, process=False).export(path)
-    scene = mi.load_dict({"type": "scene", "obj": {
-        "type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
-        "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
+    with drjit_route():   # the walk's kernel, which kernel_slips traces
+        scene = mi.load_dict({"type": "scene", "obj": {
+            "type": "spherepatch", "filename": path, "bsdf": {"type": "diffuse"},
+            "to_world": mi.ScalarTransform4f().translate([offset] * 3)}})
     o, d, _, _ = rays_at_surface(scene.shapes()[0].patch_mesh, rays, seed=11)
     slip, cos, meets = kernel_slips(scene, o, d)
     return (slip & (cos >= 0.05)).sum(), (slip & (cos < 0.05)).sum(), meets.sum()
@@ -104,9 +109,15 @@ def render_means(tmp, offsets=(0.0, 1e3, 1e4, 1e5), spp=64):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rays", type=int, default=1_000_000)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rays", type=int, default=1_000_000, help="rays per case")
+    ap.add_argument("--offsets", default="0,1e3,1e4,1e5",
+                    help="comma-separated distances from the origin: the cases and renders "
+                         "at these only")
+    ap.add_argument("--spp", type=int, default=64, help="samples per pixel of the renders")
     args = ap.parse_args(argv)
+    offsets = [float(x) for x in args.offsets.split(",")]
     import mitsuba as mi
 
     mi.set_variant("llvm_ad_rgb")
@@ -116,14 +127,14 @@ def main(argv=None):
     print("| icosphere | at | NumPy API (float64) | render kernel (float32) | rays meeting it (float32) |")
     print("|---|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as tmp:
-        for radius, offset in CASES:
+        for radius, offset in [c for c in CASES if c[1] in offsets]:
             v, f, n = icosphere(radius)
             a = api_slips(v, f, n, offset, args.rays)
             k = kernel(v, f, n, offset, args.rays, tmp)
             print(f"| radius {radius:g} | {offset:g} | {a[0]} / {a[1]} | {k[0]} / {k[1]} | {k[2]} |",
                   flush=True)
-        means = render_means(tmp)
-    print("\nRender means (96x96, 64 spp, seed 1; NaN pixels):")
+        means = render_means(tmp, offsets, args.spp)
+    print(f"\nRender means (96x96, {args.spp} spp, seed 1; NaN pixels):")
     print("| at | spherepatch under spherepatch_path | analytic sphere under path |")
     print("|---:|---:|---:|")
     for offset in sorted({o for _, o in means}):

@@ -12,6 +12,11 @@ Each is run once (JIT compilation) and then ``--repeat`` times; the best is repo
 the ratio. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_gradients.py [--spp 4] [--resolution 64x48] [--repeat 2]
+                                                [-o docs/bench/bench_gradients.txt]
+
+Prints the table and the ratio on stdout and writes them to -o/--output (default
+docs/bench/bench_gradients.txt). A quick run: ``--spp 1 --resolution 16x12 --repeat 1
+-o /tmp/bench_gradients.txt``.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import sphere_patch as sp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
-from bench_render import BSDF, native_mesh, placement, scene_dict  # noqa: E402
+from bench_render import BSDF, native_mesh, placement, scene_dict, take_the_drjit_route  # noqa: E402
 
 SPOT = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
 KEY = "obj.bsdf.diffuse_reflectance.value"
@@ -52,7 +57,8 @@ def reverse_pass(mi, dr, scene, spp, seed):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spp", type=int, default=4)
     ap.add_argument("--resolution", default="64x48")
     ap.add_argument("--repeat", type=int, default=2)
@@ -60,6 +66,7 @@ def main():
                                                            "bench_gradients.txt"))
     args = ap.parse_args()
     w, h = (int(x) for x in args.resolution.split("x"))
+    take_the_drjit_route()
     import drjit as dr
     import mitsuba as mi
 

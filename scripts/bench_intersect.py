@@ -11,6 +11,9 @@ ratios. Not a test: run it by hand.
 ``--heap`` copies the kernel's packed tables back into arrays built from NumPy (ordinary heap
 memory instead of Dr.Jit's pool, see ``sphere_patch.surface.pooled``), to see what the pool
 is worth; where the heap puts them varies, so it prints the prism records' address.
+
+Prints Markdown tables and ratios on stdout (docs/bench/bench_intersect.txt holds the default
+run's); writes nothing else. A quick run: ``--rays 4096 --repeat 1 --build-faces 1``.
 """
 
 from __future__ import annotations
@@ -155,7 +158,7 @@ def bench_case(mi, dr, name, m, n, repeat, rng, heap=False):
     return r_fine
 
 
-def bench_build(mi, m):
+def bench_build(mi, m, faces=90000):
     import dataclasses
 
     import drjit as dr
@@ -165,7 +168,7 @@ def bench_build(mi, m):
     from sphere_patch.tracer import Tracer
 
     big = trimesh.Trimesh(m.vertices, m.faces, process=False)
-    while len(big.faces) < 90000:   # spot x 16 = 93696 patches
+    while len(big.faces) < faces:   # 90000: spot x 16 = 93696 patches
         big = big.subdivide()
     bm = sp.PatchMesh(big.vertices, big.faces)
     t0 = time.perf_counter()
@@ -192,7 +195,8 @@ def bench_build(mi, m):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rays", type=int, default=2 ** 22)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
@@ -200,6 +204,9 @@ def main():
                     help="kernel tables in heap memory instead of Dr.Jit's pool")
     ap.add_argument("--method", default="paper", help="the surface construction (paper, smooth)")
     ap.add_argument("--no-build", action="store_true", help="skip the preprocessing benchmark")
+    ap.add_argument("--build-faces", type=int, default=90000,
+                    help="the preprocessing benchmark's mesh: spot subdivided until it has at "
+                         "least this many faces (default %(default)s)")
     args = ap.parse_args()
     import drjit as dr
     import mitsuba as mi
@@ -217,7 +224,7 @@ def main():
     bench_case(mi, dr, f"torus 12x8, method={args.method}", sp.PatchMesh(v, f, n, method=args.method),
                args.rays, args.repeat, rng, args.heap)
     if not args.no_build:
-        bench_build(mi, spot)
+        bench_build(mi, spot, args.build_faces)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,9 @@ Ratios are native / other; the summary gives the median and the worst over the m
     .venv/bin/python scripts/bench_native.py                      # the whole corpus
     .venv/bin/python scripts/bench_native.py --meshes avocado.obj --spp 4 --resolution 64x48
 
-Output goes to stdout and to ``--output`` (default ``docs/bench/bench_native.txt``).
+Output goes to stdout and to ``--output`` (default ``docs/bench/bench_native.txt``): one JSON
+line per mesh, then the tables. A quick run: ``--meshes cuboid.obj --setups alone --spp 1
+--resolution 16x12 --repeat 1 --output /tmp/bench_native.txt``.
 """
 
 from __future__ import annotations
@@ -180,7 +182,8 @@ def report(rows, args, log):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", default="", help="comma-separated corpus file names (default: all)")
     ap.add_argument("--setups", default=",".join(SETUPS))
     ap.add_argument("--spp", type=int, default=16)

@@ -34,7 +34,8 @@ from one process, before the absolute times):
                                                [--label TEXT] [--output docs/bench/bench_overhead.txt]
 
 Output goes to stdout and, with --output, to that file (appended, the command at the top of
-the section).
+the section; docs/bench/bench_overhead.txt holds the runs the docs quote). A quick run:
+``--repeat 1 --sizes 16x12x1,32x24x1``.
 """
 
 from __future__ import annotations
@@ -174,15 +175,21 @@ class _Opaque:
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--freeze", action="store_true", help="also time dr.freeze(mi.render)")
     ap.add_argument("--freeze-only", action="store_true", help="only that (section 3)")
     ap.add_argument("--label", default="", help="a line saying what tree was measured")
     ap.add_argument("--output", help="append the report to this file")
+    ap.add_argument("--sizes", default=",".join("x".join(map(str, s)) for s in SIZES),
+                    help="WxHxSPP of the line fit, comma-separated, the smallest first "
+                         "(default %(default)s)")
     args = ap.parse_args()
+    from bench_render import take_the_drjit_route
 
+    take_the_drjit_route()
     import drjit as dr
     import mitsuba as mi
 
@@ -201,13 +208,16 @@ def main():
     say(f"variant {args.variant}, package {os.path.dirname(sphere_patch.__file__)}, "
         f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start; "
         f"drjit {dr.__version__}, mitsuba {mi.__version__}")
-    all_scenes = scenes(mi, sorted({(w, h) for w, h, _ in SIZES}))
+    sizes = tuple(tuple(int(x) for x in size.split("x")) for size in args.sizes.split(","))
+    if len(sizes) < 2 or any(len(size) != 3 for size in sizes):
+        raise SystemExit("--sizes: at least two WxHxSPP, comma-separated")
+    all_scenes = scenes(mi, sorted({(w, h) for w, h, _ in sizes}))
     if not args.freeze_only:
-        sections(args, dr, mi, all_scenes, say)
+        sections(args, dr, mi, all_scenes, sizes, say)
     if args.freeze or args.freeze_only:
         say("\n3. dr.freeze(mi.render), the smooth scene's geometry an input: 6 calls in a row "
             "(s), recordings, largest difference from the unfrozen images of the same seeds")
-        for w, h, spp in (SIZES[0], SIZES[-1]):
+        for w, h, spp in (sizes[0], sizes[-1]):
             scene = all_scenes["smooth"][w, h]
             times, recordings, diff = freeze_run(dr, mi, scene, spp)
             plain = hot_time(mi, scene, spp, args.repeat)
@@ -219,17 +229,18 @@ def main():
             f.write("\n".join(lines) + "\n\n")
 
 
-def sections(args, dr, mi, all_scenes, say):
-    """Sections 1 (the line fit) and 2 (one hot call taken apart)."""
+def sections(args, dr, mi, all_scenes, sizes, say):
+    """Sections 1 (the line fit over ``sizes``, (w, h, spp) triples) and 2 (one hot call at
+    the first size taken apart)."""
     say("\n1. hot render time (s, best of %d after a warm-up) against n = pixels x spp; "
         "line fit t = a + b n" % args.repeat)
-    say("| case | " + " | ".join(f"{w}x{h}x{s}" for w, h, s in SIZES)
+    say("| case | " + " | ".join(f"{w}x{h}x{s}" for w, h, s in sizes)
         + " | a: fixed (s) | b: per sample (us) |")
-    say("|---|" + "---:|" * (len(SIZES) + 2))
+    say("|---|" + "---:|" * (len(sizes) + 2))
     fits = {}
     for case, by_size in all_scenes.items():
-        n = np.array([w * h * s for w, h, s in SIZES], dtype=np.float64)
-        t = np.array([hot_time(mi, by_size[w, h], s, args.repeat) for w, h, s in SIZES])
+        n = np.array([w * h * s for w, h, s in sizes], dtype=np.float64)
+        t = np.array([hot_time(mi, by_size[w, h], s, args.repeat) for w, h, s in sizes])
         b, a = np.polyfit(n, t, 1)
         fits[case] = (a, b)
         say(f"| {case} | " + " | ".join(f"{x:.4f}" for x in t) + f" | {a:.4f} | {b * 1e6:.3f} |")
@@ -239,7 +250,7 @@ def sections(args, dr, mi, all_scenes, say):
         f"tess-ours / path: fixed {fits['tess-ours'][0] / a_p:.1f}x, per sample "
         f"{fits['tess-ours'][1] / b_p:.2f}x")
 
-    w, h, spp = SIZES[0]
+    w, h, spp = sizes[0]
     say(f"\n2. one hot call at {w}x{h}, {spp} spp, taken apart")
     say("| case | wall (s) | launches (by type) | largest kernel: ops | codegen + cache "
         "lookup (ms) | execution, all launches (ms) | cache hits | in sample(): Python "

@@ -13,8 +13,13 @@ compilation and preprocessing included: the run has a preprocessing cache of its
 at its start, unless SPHERE_PATCH_CACHE names one) is reported separately, and so is a second process's time from its
 start to its image (the preprocessing cache and Dr.Jit's kernel cache on disk, filled by this
 one), beside Mitsuba's own load and render of the tessellation from a PLY file. Not a test: run it by hand.
+The smooth shapes take the Dr.Jit route (:func:`take_the_drjit_route`; SPHERE_PATCH_NATIVE=1
+measures the native shape instead, as scripts/bench_native.py does on the corpus).
 
     .venv/bin/python scripts/bench_render.py [--spp 16] [--resolution 320x240] [--smooth-method] [--second-only]
+
+Prints Markdown tables and the time ratios on stdout (docs/bench/bench_render.txt holds the
+default run's); writes nothing else. A quick run: ``--spp 1 --resolution 16x12 --repeat 1``.
 """
 
 from __future__ import annotations
@@ -30,6 +35,15 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPOT = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
+
+
+def take_the_drjit_route():
+    """Make the exact-mode ``spherepatch`` shapes of this process and of its children take
+    the Dr.Jit route (the walk of the ``spherepatch_*`` integrators), which the benchmarks
+    built on this scene measure, unless ``SPHERE_PATCH_NATIVE`` is set already: on the CPU
+    variants they would otherwise be native shapes (``scripts/bench_native.py`` measures
+    those)."""
+    os.environ.setdefault("SPHERE_PATCH_NATIVE", "0")
 
 
 def scene_dict(mi, obj, integrator, width, height, max_depth):
@@ -133,7 +147,8 @@ def child_cpu():
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--resolution", default="320x240")
     ap.add_argument("--max-depth", type=int, default=6)
@@ -147,6 +162,7 @@ def main():
     ap.add_argument("--child-ply", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.res = tuple(int(x) for x in args.resolution.split("x"))
+    take_the_drjit_route()
     if args.child:
         return child(args)
     # A preprocessing cache of this run's own (unless one is named): the shared default is

@@ -10,10 +10,12 @@ written to a temporary PLY. Each measurement runs in its own subprocess, so that
 * ``mitsuba``: ``mi.load_dict({"type": "ply", ...})`` of the same triangles, then a 64x48,
   1 spp render with Mitsuba's ``path`` integrator;
 * ``spherepatch``: ``PatchMesh.load`` (welding, normals, table), the bounding prisms, the
-  ``spherepatch`` shape through ``mi.load_dict`` (which rebuilds both), then a 64x48, 1 spp
-  render with ``spherepatch_path``.
+  ``spherepatch`` shape through ``mi.load_dict`` (which rebuilds both; the Dr.Jit route,
+  ``bench_render.take_the_drjit_route``), then a 64x48, 1 spp render with ``spherepatch_path``.
 
-Prints one table; times are wall seconds on this machine (2 cores, LLVM backend).
+Prints one table, then its numbers as one JSON line, on stdout (docs/bench/bench_scale.txt
+holds the default run's); writes nothing else. Times are wall seconds on this machine. A quick
+run: ``--levels 0 --mesh scenes/meshes/icosphere.ply``.
 """
 
 from __future__ import annotations
@@ -81,12 +83,15 @@ def run(mode, path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     ap.add_argument("--mesh", default=os.path.join(root, "scenes", "meshes", "spot.obj"))
     ap.add_argument("--levels", type=int, default=4)
     args = ap.parse_args(argv)
+    from bench_render import take_the_drjit_route   # (scripts/ is on the path: sys.path[0])
 
+    take_the_drjit_route()
     import numpy as np
     import trimesh
 

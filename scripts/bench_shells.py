@@ -31,6 +31,10 @@ grouped by how curved their patch is (:func:`by_curvature`). Not a test: run it 
 
     .venv/bin/python scripts/bench_shells.py [--meshes spot,avocado] [--shells auto,1,2,t0.01,t0.002:2]
                                               [--rays 524288] [--rounds 5] [--groups]
+
+Prints Markdown tables on stdout and writes them to --output (default
+docs/bench/bench_shells.txt). A quick run: ``--meshes cuboid --shells auto,1 --rays 1000
+--repeat 1 --output /tmp/bench_shells.txt``.
 """
 
 from __future__ import annotations
@@ -206,7 +210,8 @@ def alternate(calls, shells, kinds, rounds, say):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", default="spot,avocado,blub")
     ap.add_argument("--shells", default="auto,1,2")
     ap.add_argument("--rays", type=int, default=2 ** 19)

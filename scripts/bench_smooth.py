@@ -9,6 +9,9 @@ warm-up, so JIT compilation and the NumPy conversions are excluded. Not a test.
 
     .venv/bin/python scripts/bench_smooth.py [--points 1000000] [--repeat 5] [--float32]
         [--cpu-time] [--pad-before PACKETS]
+
+Prints the rates and the cost ratios on stdout; writes nothing. A quick run:
+``--points 2000 --repeat 1``.
 """
 
 from __future__ import annotations
@@ -72,7 +75,8 @@ class _Padded:
 def main():
     import drjit as dr
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mesh", default=os.path.join(ROOT, "scenes", "meshes", "spot.obj"))

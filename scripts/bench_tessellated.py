@@ -17,6 +17,10 @@ positions, normals, UVs and faces), and the process's peak resident memory; Embr
 in the latter only. Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_tessellated.py [--spp 16] [--resolution 320x240] [--repeat 3]
+        [--models spot,torus] [--levels 1e-3,1e-4,1e-5]
+
+Prints one Markdown table per model on stdout; writes nothing else. A quick run:
+``--models torus --levels 1e-3 --spp 1 --resolution 16x12 --repeat 1``.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import sphere_patch as sp
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 from bench_intersect import torus_mesh  # noqa: E402
-from bench_render import BSDF, placement, scene_dict  # noqa: E402
+from bench_render import BSDF, placement, scene_dict, take_the_drjit_route  # noqa: E402
 
 SPOT = os.path.join(ROOT, "scenes", "meshes", "spot.obj")
 LEVELS = (1e-3, 1e-4, 1e-5)
@@ -134,17 +138,23 @@ def run_case(args, model, case):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--resolution", default="320x240")
     ap.add_argument("--max-depth", type=int, default=6)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--variant", default="llvm_ad_rgb")
+    ap.add_argument("--models", default="spot,torus", help="comma-separated, of spot, torus")
+    ap.add_argument("--levels", default=",".join(f"{e:g}" for e in LEVELS),
+                    help="max_error_rel of the tessellated cases, comma-separated "
+                         "(default %(default)s)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--model", help=argparse.SUPPRESS)
     ap.add_argument("--case", help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.res = tuple(int(x) for x in args.resolution.split("x"))
+    take_the_drjit_route()   # the exact case (its kernel arrays are measured)
     if args.child:
         return child(args)
 
@@ -155,14 +165,14 @@ def main():
     print(f"variant {args.variant}, {w}x{h}, {args.spp} spp, max_depth {args.max_depth}, hot "
           f"render = best of {args.repeat} after a warm-up, one process per case; "
           f"{os.cpu_count()} cores; drjit {dr.__version__}, mitsuba {mi.__version__}")
-    for model in ("spot", "torus"):
+    for model in args.models.split(","):
         print(f"\n## {model}\n")
         print("| mode | max_error (of diagonal) | triangles | segments per patch edge | "
               "error bound (of diagonal) | object arrays (MiB) | peak RSS (MiB) | load (s) | "
               "first render (s) | hot render (s) | image mean |")
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         rows = [("none", "no object, path"), ("exact", "exact, spherepatch_path")] + \
-            [(f"{e:g}", "tessellated, path") for e in LEVELS]
+            [(f"{float(e):g}", "tessellated, path") for e in args.levels.split(",")]
         for case, label in rows:
             r = run_case(args, model, case)
             if case in ("none", "exact"):

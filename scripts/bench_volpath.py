@@ -15,6 +15,10 @@ compilation included, is reported apart). Not a test: run it by hand.
 
     .venv/bin/python scripts/bench_volpath.py [--spp 16] [--resolution 320x240]
                                               [--out docs/bench/bench_volpath.txt]
+
+Prints the table and the ratio on stdout and writes them to --out (default
+docs/bench/bench_volpath.txt). A quick run: ``--spp 1 --resolution 16x12 --repeat 1
+--out /tmp/bench_volpath.txt``.
 """
 
 from __future__ import annotations
@@ -29,7 +33,8 @@ import numpy as np
 import sphere_patch as sp
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from bench_render import ROOT, SPOT, placement, scene_dict, timed_renders  # noqa: E402
+from bench_render import (ROOT, SPOT, placement, scene_dict, take_the_drjit_route,  # noqa: E402
+                          timed_renders)
 
 GLASS = {"type": "dielectric", "int_ior": 1.5}
 MEDIUM = {"type": "homogeneous", "scale": 4.0, "sigma_t": {"type": "rgb", "value": [0.2, 0.5, 0.9]},
@@ -56,7 +61,8 @@ def medium_mesh(mi, vertices, faces, normals, to_world):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spp", type=int, default=16)
     ap.add_argument("--resolution", default="320x240")
     ap.add_argument("--max-depth", type=int, default=8)
@@ -65,6 +71,7 @@ def main():
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "bench", "bench_volpath.txt"))
     args = ap.parse_args()
     w, h = (int(x) for x in args.resolution.split("x"))
+    take_the_drjit_route()
 
     import drjit as dr
     import mitsuba as mi

@@ -18,7 +18,10 @@ In the chosen variant, for an icosphere with exact normals (its smooth surface i
    against Mitsuba's analytic ``sphere`` in the same variant, and a 2% larger sphere told
    apart by the same statistic (the check's power).
 
-Exit status 1 when any check fails. ``--variant llvm_ad_rgb`` runs the same checks on the CPU.
+Prints one line per check (ok or FAIL) and writes them to --out (default
+docs/bench/check_cuda.txt). Exit status 1 when any check fails. ``--variant llvm_ad_rgb``
+runs the same checks on the CPU; a quick run: ``--variant llvm_ad_rgb --rays 2000
+--out /tmp/check_cuda.txt`` (the image checks keep their statistics' sizes).
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ def icosphere_file(directory):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--variant", default="cuda_ad_rgb")
     p.add_argument("--rays", type=int, default=200_000)
     p.add_argument("--out", default=os.path.join(ROOT, "docs", "bench", "check_cuda.txt"))
@@ -92,10 +96,13 @@ def main(argv=None):
            f"{missed} of {a.rays} missed, largest |t - t_sphere| |cos| / diagonal {err.max():.2e}")
 
     # 2. the float32 render kernel, no slips
+    from sphere_patch.native.shape import drjit_route
+
     for name, path in (("icosphere", ico), ("spot", spot)):
-        scene = mi.load_dict({"type": "scene", "integrator": {"type": "spherepatch_path"},
-                              "obj": {"type": "spherepatch", "filename": path,
-                                      "bsdf": {"type": "diffuse"}}})
+        with drjit_route():   # (the CUDA variants' route; on the CPU the native shape's else)
+            scene = mi.load_dict({"type": "scene", "integrator": {"type": "spherepatch_path"},
+                                  "obj": {"type": "spherepatch", "filename": path,
+                                          "bsdf": {"type": "diffuse"}}})
         mm = sp.PatchMesh.load(path)
         o, d, L, cos = rays_at_surface(mm, a.rays, seed=2)
         slip, c, seen = kernel_slips(scene, o, d)

@@ -10,7 +10,8 @@ For each case it runs the pipeline of ``sphere-patch compare`` (sphere_patch/stu
 ``docs/gallery/summary.json`` (every number) and ``docs/gallery/summary.md`` (the per-case
 lines that the README quotes). With ``--workers K`` or ``--scheduler ADDRESS`` the panels of
 each case run as tasks on a Dask cluster (one cluster for the whole run); the cases follow one
-another."""
+another. ``--out`` and ``--gallery`` move both outputs; a quick run: ``--cases torus
+--resolution 32x24 --spp 1 --passes 1 --out /tmp/compare --gallery /tmp/gallery``."""
 
 import argparse
 import json
@@ -73,7 +74,8 @@ def case_line(s):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--resolution", default="256x192")
     ap.add_argument("--spp", type=int, default=32)

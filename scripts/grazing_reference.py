@@ -28,7 +28,9 @@ ray; at a unit sphere seen from 7 units, 1e-4 of the diagonal is 2.9 ulps across
 The s column: seconds of each float32 trace together with its exact (float64) twin.
 
     .venv/bin/python scripts/grazing_reference.py [--rays N] [--subdivisions S]
-    (output: docs/bench/grazing_reference.txt, with the command at the top)
+
+Prints one Markdown table on stdout (docs/bench/grazing_reference.txt holds the default run's,
+with the command at the top); writes nothing else. A quick run: ``--rays 2000``.
 """
 
 from __future__ import annotations
@@ -98,14 +100,19 @@ def icosphere_scene(subdivisions, folder):
     path = os.path.join(folder, "ico.ply")
     trimesh.Trimesh(v, ico.faces, vertex_normals=v / np.linalg.norm(v, axis=1, keepdims=True),
                     process=False).export(path, vertex_normal=True)
-    return mi.load_dict({"type": "scene", "obj": {"type": "spherepatch", "filename": path,
-                                                  "bsdf": {"type": "diffuse"}}}), len(ico.faces)
+    from sphere_patch.native.shape import drjit_route
+
+    with drjit_route():   # the walk's float32 kernel (and the shape's PatchMesh) on any variant
+        scene = mi.load_dict({"type": "scene", "obj": {"type": "spherepatch", "filename": path,
+                                                       "bsdf": {"type": "diffuse"}}})
+    return scene, len(ico.faces)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rays", type=int, default=1_000_000)
-    ap.add_argument("--subdivisions", type=int, default=2)
+    ap.add_argument("--subdivisions", type=int, default=2, help="of the icosphere")
     args = ap.parse_args(argv)
     import mitsuba as mi
 

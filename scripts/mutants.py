@@ -119,8 +119,10 @@ MUTANTS = [
            "polarized variants: the sampled BSDF's Mueller matrix left in its local frames"),
     # ---- shape -------------------------------------------------------------------------
     Mutant("standin_default_bsdf", "sphere_patch/shape.py",
-           'self._build_hulls()\n            inner = mi.Properties()\n            inner["bsdf"] = self.user_bsdf',
-           'self._build_hulls()\n            inner = mi.Properties()\n            inner["bsdf"] = mi.load_dict({"type": "diffuse"})',
+           'self._build_hulls()\n            _record_built(self)\n            inner = mi.Properties()\n'
+           '            inner["bsdf"] = self.user_bsdf',
+           'self._build_hulls()\n            _record_built(self)\n            inner = mi.Properties()\n'
+           '            inner["bsdf"] = mi.load_dict({"type": "diffuse"})',
            (f"{CLAIMS}::test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets",),
            "the exact shape's stand-in mesh carries Mitsuba's default BSDF, not the user's"),
     # ---- volpath and aov ---------------------------------------------------------------
@@ -247,7 +249,8 @@ def run_pytest(copy, tests, timeout):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", action="append", help="run only this mutant (repeatable)")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run")
     ap.add_argument("--list", action="store_true", help="list the mutants and exit")

@@ -49,8 +49,10 @@ slip through.
 
     .venv/bin/python scripts/pinholes.py [--rays N] [--crease-angle DEG] [--list] [mesh names]
     .venv/bin/python scripts/pinholes.py --native SEGMENTS [--rays N] [mesh names]
-    (output: docs/bench/pinholes.txt and docs/bench/pinholes_grazing.txt, with the command
-    at the top)
+
+Prints one Markdown table on stdout (docs/bench/pinholes.txt and pinholes_grazing.txt hold
+the default runs', with the command at the top); writes nothing else. A quick run:
+``--rays 2000 cuboid``.
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ import numpy as np
 
 import sphere_patch as sp
 from sphere_patch.mesh import read_mesh_file
+from sphere_patch.native.shape import drjit_route
 from sphere_patch.topology import position_topology
 from sphere_patch.probes import (PINHOLE_SLACK, TRANSVERSAL_COS, api_pinholes,
                                  flat_pinhole_rays, flat_rounded_ray_pinholes,
@@ -101,7 +104,7 @@ def _loaded(path, crease_angle=None):
     """(scene, its PatchMesh, the file's faces, closed by position) for one corpus mesh."""
     v, f, _, _ = read_mesh_file(path)
     closed = position_topology(v, f)["closed"]
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), drjit_route():   # the walk's kernel and the PatchMesh
         warnings.simplefilter("ignore", sp.MeshWarning)
         scene = shape_scene(path, crease_angle)
     return scene, scene.shapes()[0].patch_mesh, f, closed
@@ -221,7 +224,8 @@ def native_probe(path, rays, segments, seed=22, robust=False):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rays", type=int, default=1_000_000)
     ap.add_argument("--crease-angle", type=float, default=None)
     ap.add_argument("--native", type=int, default=None, metavar="SEGMENTS",

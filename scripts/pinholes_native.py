@@ -15,8 +15,11 @@ better); the rest are the native shape's own. Probes aimed at the rim of an open
 diagonal off the surface: false hits (the exact trace of the same float32 ray sees no surface
 there, or sees it farther by more than 1e-4 of the diagonal).
 
-    .venv/bin/python scripts/pinholes_native.py [--rays N] [mesh names]
-    (output: docs/bench/pinholes_native.txt, with the command at the top)
+    .venv/bin/python scripts/pinholes_native.py [--rays N] [--output PATH] [mesh names]
+
+Prints one line per mesh and the total on stdout and writes them to --output (default
+docs/bench/pinholes_native.txt, with the command at the top). A quick run: ``--rays 2000
+--output /tmp/pinholes_native.txt cuboid``.
 """
 
 from __future__ import annotations
@@ -96,7 +99,8 @@ def probe(path, rays, seed=22):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rays", type=int, default=100_000)
     ap.add_argument("--output", default=os.path.join(ROOT, "docs", "bench", "pinholes_native.txt"))
     ap.add_argument("meshes", nargs="*")

@@ -3,6 +3,7 @@
 # sphere-patch (editable) and its test dependencies. Safe to run again: it only does what is
 # missing. Source of truth for the two Quickstart commands (scripts/main.sh, scripts/test.sh).
 set -euo pipefail
+case "${1:-}" in -h|--help) sed -n '2,/^[^#]/s/^# \{0,1\}//p' "$0"; exit 0 ;; esac   # this header
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 

@@ -12,6 +12,7 @@
 # installed package is a quick no-op). tests/test_setup.py drives this script against fake
 # apt-get/id/sudo commands on PATH.
 set -euo pipefail
+case "${1:-}" in -h|--help) sed -n '2,/^[^#]/s/^# \{0,1\}//p' "$0"; exit 0 ;; esac   # this header
 
 say() { printf '%s\n' "$*" >&2; }
 

@@ -17,6 +17,7 @@
 # would depend on which side exits first (`apt-cache policy | grep -q` fails with SIGPIPE
 # under pipefail whenever grep stops reading early).
 set -euo pipefail
+case "${1:-}" in -h|--help) sed -n '2,/^[^#]/s/^# \{0,1\}//p' "$0"; exit 0 ;; esac   # this header
 
 LLVM_VERSIONS=(20 19 18 17 16)  # newest first; Dr.Jit 1.5 crashes with LLVM 14 and 15
 

@@ -1,10 +1,21 @@
 #!/usr/bin/env bash
 # Quickstart, tests: set up (idempotent), then run the test suite. Extra arguments go to pytest.
-set -euo pipefail
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bash "$root/scripts/setup.sh"
-cd "$root"
+#
+# Two tiers. By default the fast tier: every test not marked `slow` (the marker is registered
+# in pyproject.toml); it covers every module and every property the suite checks, in at most
+# 10 minutes on the 2-core development machine with a cold kernel cache. The slow tier holds
+# the rest: the long statistical and render tests and the larger script smoke runs, which
+# repeat on more samples, scenes or meshes what the fast tier checks once. SPHERE_PATCH_SLOW=1
+# runs both tiers (as .ci/run does); `-m slow` with it runs the slow tier alone.
+#
 # Two worker processes (pytest-xdist): the suite is mostly single-threaded Python and NumPy
 # (its user time equals its wall time run serially), and each worker peaks at several GB, so
 # two by default; SPHERE_PATCH_TEST_WORKERS=0 runs it in this process.
-exec .venv/bin/python -m pytest -n "${SPHERE_PATCH_TEST_WORKERS:-2}" "$@"
+set -euo pipefail
+case "${1:-}" in -h|--help) sed -n '2,/^[^#]/s/^# \{0,1\}//p' "$0"; exit 0 ;; esac   # this header
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+bash "$root/scripts/setup.sh"
+cd "$root"
+tier=(-m "not slow")
+if [ "${SPHERE_PATCH_SLOW:-0}" = 1 ]; then tier=(); fi
+exec .venv/bin/python -m pytest -n "${SPHERE_PATCH_TEST_WORKERS:-2}" "${tier[@]}" "$@"

@@ -43,8 +43,9 @@ values; then ``dt/db = -(dF/db) / (dF/dt)`` at fixed t (implicit function theore
 over Dr.Jit float32/float64 and every backend, and needs no AD inside symbolic loops.
 
 The variants tried before this one (a quadric vertex function, no rank-1 term, a smoothstep
-edge blend) and how they measured are in the README (*Smooth variant*); the script
-``scripts/smooth_variants.py`` reproduces that table.
+edge blend) and how they measured are in the README (*Smooth variant*); the script that
+measured them, ``scripts/smooth_variants.py``, was removed once the choice was made (git
+history keeps it).
 """
 
 from __future__ import annotations

@@ -12,6 +12,21 @@ if "SPHERE_PATCH_CACHE" not in os.environ:
     _CACHE = os.environ["SPHERE_PATCH_CACHE"] = tempfile.mkdtemp(prefix="sphere-patch-cache-")
 
 
+def pytest_configure(config):
+    # (here rather than in pyproject.toml, whose change would make scripts/setup.sh reinstall)
+    config.addinivalue_line(
+        "markers", "slow: the slow tier, which scripts/test.sh (the README's test command) "
+        "skips unless SPHERE_PATCH_SLOW=1, as .ci/run sets it")
+
+
+def pytest_collection_modifyitems(config, items):
+    from slow_tier import is_slow   # (tests/slow_tier.py: which tests, and why)
+
+    for item in items:
+        if is_slow(item.nodeid):
+            item.add_marker(pytest.mark.slow)
+
+
 def pytest_sessionfinish(session, exitstatus):
     if _CACHE:
         shutil.rmtree(_CACHE, ignore_errors=True)

@@ -1,0 +1,76 @@
+"""The slow tier: the tests that ``scripts/test.sh`` (the README's test command) skips unless
+``SPHERE_PATCH_SLOW=1`` (as ``.ci/run`` sets it). conftest.py marks them ``slow``.
+
+The fast tier keeps every module and every property the suite checks: what moves here is a
+repetition of a check the fast tier makes once (the same property on more corpus meshes,
+more variants or integrators, larger scenes), or a check whose only run is a long one and
+whose property a faster test covers as well (named beside it). Nothing here is loosened:
+a test in the slow tier is the same test, run by CI.
+
+``SLOW`` maps a node id, or a test's id without its parameters (all of them), to why it is
+slow; ``SLOW_MESHES``: corpus meshes whose tests are all slow (their preprocessing is the
+cost, paid by the first test that loads them: slowing some of their tests only moves it).
+tests/test_scripts.py checks that every entry names a test and that every module keeps a
+fast test.
+"""
+
+#: Corpus meshes whose every test in test_corpus.py and test_native.py is slow: the seven
+#: largest but drop.obj (stanford_bunny.ply's 69,451 faces take minutes to prepare; cubes29
+#: 17k, blub 14k, rounded_cylinder 5.2k, bunny_simple 5.0k, mixed_faring 4.5k, cuboid 4.1k).
+#: The fast tier keeps nine: drop (the needle fan), hexasphere, torus3 and noisy_sphere
+#: (closed), moebius (non-orientable), prout and avocado (open, rims), rounded_cube and
+#: thingi68254 (creases, folding CAD normals): every kind of case the corpus tests hold.
+SLOW_MESHES = ("stanford_bunny.ply", "cubes29.obj", "blub.obj", "rounded_cylinder.obj",
+               "bunny_simple.obj", "mixed_faring.obj", "cuboid.obj")
+
+_CORPUS = "tests/test_corpus.py::"
+_CREASES = "(a second preparation of the mesh, at crease_angle 30); fast on "
+
+SLOW = {
+    # ---- the corpus at crease_angle 30 -------------------------------------------------
+    **{f"{_CORPUS}test_corpus_with_creases_is_finite[{m}]":
+       _CREASES + "thingi68254, rounded_cube, noisy_sphere, prout"
+       for m in ("avocado.obj", "drop.obj", "hexasphere.obj", "moebius.ply", "torus3.obj")},
+    **{f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[{m}]":
+       _CREASES + "rounded_cube, noisy_sphere, hexasphere"
+       for m in ("drop.obj", "torus3.obj")},
+    # ---- the comparison pipeline -------------------------------------------------------
+    "tests/test_compare.py::test_writes_every_file_it_promises":
+        "every panel of the icosphere at 16 passes (the module's ico_run); the files the "
+        "pipeline promises: test_cli_compare",
+    "tests/test_compare.py::test_smooth_surface_is_the_sphere_within_noise_and_flat_is_not":
+        "ico_run, as above; the smooth surface against the analytic sphere, with the same "
+        "statistic's power: test_render.py's test_icosphere_renders_as_the_analytic_sphere",
+    # ---- renders repeated on more inputs -----------------------------------------------
+    "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[roughconductor]":
+        "fast: [diffuse]; roughconductor and dielectric sample for sample: "
+        "test_same_samples_as_path",
+    "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[dielectric]":
+        "as [roughconductor]",
+    **{f"tests/test_render.py::test_every_scene_loads_and_renders_finite[{x}]":
+       "fast: default.xml, icosphere.xml, spot.xml (and torus.xml, cylinder.xml render in "
+       "test_scene_renders_as_its_tessellation_under_path, test_cli_compare)"
+       for x in ("cone.xml", "cylinder.xml", "teapot.xml", "torus.xml")},
+    "tests/test_render.py::test_textures_follow_the_mesh_uvs[spot]": "fast: [torus]",
+    "tests/test_volpath.py::test_glass_with_a_medium_renders_as_volpath_on_the_analytic_sphere"
+    "[grey-scattering]": "fast: [scattering], [absorbing], [gridvolume]",
+    "tests/test_volpath.py::test_other_variants[llvm_ad_mono_polarized-scattering]":
+        "fast: [llvm_ad_spectral-absorbing]; the mono and polarized variants: test_aov.py, "
+        "test_polarized.py",
+    "tests/test_native.py::test_far_from_the_origin_nothing_slips[0.0]": "fast: [100000.0]",
+    "tests/test_native.py::test_far_from_the_origin_nothing_slips[1000.0]": "fast: [100000.0]",
+    "tests/test_robustness.py::test_far_from_the_origin_the_render_kernel_lets_nothing_slip[0.0]":
+        "fast: [100000.0]",
+    "tests/test_robustness.py::test_far_from_the_origin_the_render_kernel_lets_nothing_slip"
+    "[1000.0]": "fast: [100000.0]",
+}
+
+
+def is_slow(nodeid):
+    """Whether the test of ``nodeid`` (``tests/test_x.py::test_y[param]``) is in the slow
+    tier."""
+    base, _, params = nodeid.partition("[")
+    if nodeid in SLOW or base in SLOW:
+        return True
+    return (base.startswith((_CORPUS, "tests/test_native.py::"))
+            and any(m in params for m in SLOW_MESHES))
