@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Quickstart, tests: set up (idempotent), then run the test suite. Extra arguments go to pytest.
 #
-# Two tiers. By default the fast tier: every test not marked `slow` (the marker is registered
-# in pyproject.toml); it covers every module and every property the suite checks, in at most
-# 10 minutes on the 2-core development machine with a cold kernel cache. The slow tier holds
-# the rest: the long statistical and render tests and the larger script smoke runs, which
-# repeat on more samples, scenes or meshes what the fast tier checks once. SPHERE_PATCH_SLOW=1
-# runs both tiers (as .ci/run does); `-m slow` with it runs the slow tier alone.
+# Two tiers. By default the fast tier: every test not marked `slow`; it covers every module
+# and every property the suite checks, in at most 10 minutes on the 2-core development machine
+# with a cold kernel cache. The slow tier (tests/slow_tier.py says which tests and why; the
+# marker is registered in tests/conftest.py) repeats on more corpus meshes, inputs or
+# variants what the fast tier checks, and holds the longer smoke runs of scripts/
+# (tests/test_scripts.py). SPHERE_PATCH_SLOW=1 runs both tiers (as .ci/run does); with it,
+# `-m slow` runs the slow tier alone. Plain `.venv/bin/python -m pytest` runs both.
 #
 # Two worker processes (pytest-xdist): the suite is mostly single-threaded Python and NumPy
 # (its user time equals its wall time run serially), and each worker peaks at several GB, so

@@ -14,26 +14,28 @@ tests/test_scripts.py checks that every entry names a test and that every module
 fast test.
 """
 
-#: Corpus meshes whose every test in test_corpus.py and test_native.py is slow: the seven
-#: largest but drop.obj (stanford_bunny.ply's 69,451 faces take minutes to prepare; cubes29
-#: 17k, blub 14k, rounded_cylinder 5.2k, bunny_simple 5.0k, mixed_faring 4.5k, cuboid 4.1k).
-#: The fast tier keeps nine: drop (the needle fan), hexasphere, torus3 and noisy_sphere
-#: (closed), moebius (non-orientable), prout and avocado (open, rims), rounded_cube and
-#: thingi68254 (creases, folding CAD normals): every kind of case the corpus tests hold.
+#: Corpus meshes whose every test in test_corpus.py and test_native.py is slow: the largest
+#: (stanford_bunny.ply's 69,451 faces take minutes to prepare; cubes29 17k, blub 14k,
+#: rounded_cylinder 5.2k, bunny_simple 5.0k, mixed_faring 4.5k, cuboid 4.1k, hexasphere 3.5k),
+#: and the two whose rays cost the most Newton work per ray (thingi68254's folding CAD
+#: normals, rounded_cube's creases). The fast tier keeps six, every kind of case the corpus
+#: tests hold: drop (the needle fan), torus3 and noisy_sphere (closed), moebius
+#: (non-orientable), prout and avocado (open, rims); creases: test_robustness.py (fandisk),
+#: folds: test_folding_patches_are_those_whose_tangents_turn_over, and the fixed leaks of
+#: thingi68254 indexed by chunk (22g, 22h).
 SLOW_MESHES = ("stanford_bunny.ply", "cubes29.obj", "blub.obj", "rounded_cylinder.obj",
-               "bunny_simple.obj", "mixed_faring.obj", "cuboid.obj")
+               "bunny_simple.obj", "mixed_faring.obj", "cuboid.obj", "hexasphere.obj",
+               "thingi68254.stl", "rounded_cube.obj")
 
 _CORPUS = "tests/test_corpus.py::"
 _CREASES = "(a second preparation of the mesh, at crease_angle 30); fast on "
 
 SLOW = {
     # ---- the corpus at crease_angle 30 -------------------------------------------------
-    **{f"{_CORPUS}test_corpus_with_creases_is_finite[{m}]":
-       _CREASES + "thingi68254, rounded_cube, noisy_sphere, prout"
-       for m in ("avocado.obj", "drop.obj", "hexasphere.obj", "moebius.ply", "torus3.obj")},
-    **{f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[{m}]":
-       _CREASES + "rounded_cube, noisy_sphere, hexasphere"
-       for m in ("drop.obj", "torus3.obj")},
+    **{f"{_CORPUS}test_corpus_with_creases_is_finite[{m}]": _CREASES + "noisy_sphere, prout"
+       for m in ("avocado.obj", "drop.obj", "moebius.ply", "torus3.obj")},
+    f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[drop.obj]":
+        _CREASES + "noisy_sphere, torus3",
     # ---- the comparison pipeline -------------------------------------------------------
     "tests/test_compare.py::test_writes_every_file_it_promises":
         "every panel of the icosphere at 16 passes (the module's ico_run); the files the "
@@ -57,6 +59,10 @@ SLOW = {
     "tests/test_volpath.py::test_other_variants[llvm_ad_mono_polarized-scattering]":
         "fast: [llvm_ad_spectral-absorbing]; the mono and polarized variants: test_aov.py, "
         "test_polarized.py",
+    **{f"tests/test_native.py::test_mitsubas_integrators_render_it_as_its_fine_tessellation"
+       f"[integrator{k}]": "direct, volpathmis and prb (16 passes of 16 spp each, as the "
+       "others); fast: path, volpath, ptracer, and prb's gradients: "
+       "test_prb_gradients_of_the_bsdf_match_finite_differences" for k in (1, 3, 4)},
     "tests/test_native.py::test_far_from_the_origin_nothing_slips[0.0]": "fast: [100000.0]",
     "tests/test_native.py::test_far_from_the_origin_nothing_slips[1000.0]": "fast: [100000.0]",
     "tests/test_robustness.py::test_far_from_the_origin_the_render_kernel_lets_nothing_slip[0.0]":
