@@ -36,6 +36,11 @@ SLOW = {
        for m in ("avocado.obj", "drop.obj", "moebius.ply", "torus3.obj")},
     f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[drop.obj]":
         _CREASES + "noisy_sphere, torus3",
+    # ---- fixed leaks of thingi68254 by chunk of 250,000 probe rays: fast, the first ------
+    **{f"{_CORPUS}test_fixed_{api}_leaks_22g_stay_fixed[{c}]": "fast: [0]"
+       for api in ("api", "kernel") for c in (250000, 500000, 750000)},
+    **{f"{_CORPUS}test_fixed_api_leaks_22h_stay_fixed[{c}]": "fast: [250000]"
+       for c in (500000, 750000)},
     # ---- the comparison pipeline -------------------------------------------------------
     "tests/test_compare.py::test_writes_every_file_it_promises":
         "every panel of the icosphere at 16 passes (the module's ico_run); the files the "
