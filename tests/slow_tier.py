@@ -48,6 +48,10 @@ SLOW = {
     "tests/test_compare.py::test_smooth_surface_is_the_sphere_within_noise_and_flat_is_not":
         "ico_run, as above; the smooth surface against the analytic sphere, with the same "
         "statistic's power: test_render.py's test_icosphere_renders_as_the_analytic_sphere",
+    # ---- shells at a fixed subdivision on the larger meshes ------------------------------
+    **{f"tests/test_hulls.py::test_prisms_contain_their_patches[{m}-{k}]":
+       "fast: every mesh at the per-patch choice ([..-None], the shell renders use), and "
+       "the fixed k on torus and ico" for m in ("spot", "teapot") for k in (1, 2, 3)},
     # ---- renders repeated on more inputs -----------------------------------------------
     "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[roughconductor]":
         "fast: [diffuse]; roughconductor and dielectric sample for sample: "
