@@ -36,6 +36,15 @@ SLOW = {
        for m in ("avocado.obj", "drop.obj", "moebius.ply", "torus3.obj")},
     f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[drop.obj]":
         _CREASES + "noisy_sphere, torus3",
+    # ---- the corpus sweeps repeated on more of the fast meshes ---------------------------
+    **{f"{_CORPUS}test_render_kernel_sees_no_surface_where_there_is_none[{m}]":
+       "fast on drop and moebius (where the kernel's false hits were: "
+       "test_fixed_kernel_false_hits_stay_fixed)"
+       for m in ("avocado.obj", "noisy_sphere.obj", "prout.obj", "torus3.obj")},
+    **{f"tests/test_native.py::{t}[{m}]": "fast on drop, moebius and torus3"
+       for t in ("test_native_hits_are_the_drjit_kernels_hits",
+                 "test_no_transversal_pinholes_on_the_corpus")
+       for m in ("avocado.obj", "noisy_sphere.obj", "prout.obj")},
     # ---- fixed leaks of thingi68254 by chunk of 250,000 probe rays: fast, the first ------
     **{f"{_CORPUS}test_fixed_{api}_leaks_22g_stay_fixed[{c}]": "fast: [0]"
        for api in ("api", "kernel") for c in (250000, 500000, 750000)},
