@@ -61,6 +61,11 @@ SLOW = {
     **{f"tests/test_hulls.py::test_prisms_contain_their_patches[{m}-{k}]":
        "fast: every mesh at the per-patch choice ([..-None], the shell renders use), and "
        "the fixed k on torus and ico" for m in ("spot", "teapot") for k in (1, 2, 3)},
+    # ---- more inputs to the same check ------------------------------------------------
+    "tests/test_intersect.py::test_rays_that_say_where_they_leave_from_find_the_same_hits"
+    "[teapot]": "fast: [spot]",
+    **{f"tests/test_recording.py::test_every_loop_is_recorded_once_per_render_call[{c}]":
+       "with hide_emitters; fast: [path], [volpath-medium]" for c in ("path-hide", "volpath-hide")},
     # ---- renders repeated on more inputs -----------------------------------------------
     "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[roughconductor]":
         "fast: [diffuse]; roughconductor and dielectric sample for sample: "
