@@ -64,8 +64,6 @@ SLOW = {
     # ---- more inputs to the same check ------------------------------------------------
     "tests/test_intersect.py::test_rays_that_say_where_they_leave_from_find_the_same_hits"
     "[teapot]": "fast: [spot]",
-    **{f"tests/test_recording.py::test_every_loop_is_recorded_once_per_render_call[{c}]":
-       "with hide_emitters; fast: [path], [volpath-medium]" for c in ("path-hide", "volpath-hide")},
     # ---- renders repeated on more inputs -----------------------------------------------
     "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[roughconductor]":
         "fast: [diffuse]; roughconductor and dielectric sample for sample: "
