@@ -75,11 +75,6 @@ SLOW = {
        "test_scene_renders_as_its_tessellation_under_path, test_cli_compare)"
        for x in ("cone.xml", "cylinder.xml", "teapot.xml", "torus.xml")},
     "tests/test_render.py::test_textures_follow_the_mesh_uvs[spot]": "fast: [torus]",
-    "tests/test_volpath.py::test_glass_with_a_medium_renders_as_volpath_on_the_analytic_sphere"
-    "[grey-scattering]": "fast: [scattering], [absorbing], [gridvolume]",
-    "tests/test_volpath.py::test_other_variants[llvm_ad_mono_polarized-scattering]":
-        "fast: [llvm_ad_spectral-absorbing]; the mono and polarized variants: test_aov.py, "
-        "test_polarized.py",
     **{f"tests/test_native.py::test_mitsubas_integrators_render_it_as_its_fine_tessellation"
        f"[integrator{k}]": "direct, volpathmis and prb (16 passes of 16 spp each, as the "
        "others); fast: path, volpath, ptracer, and prb's gradients: "
