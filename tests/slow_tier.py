@@ -74,7 +74,6 @@ SLOW = {
        "fast: default.xml, icosphere.xml, spot.xml (and torus.xml, cylinder.xml render in "
        "test_scene_renders_as_its_tessellation_under_path, test_cli_compare)"
        for x in ("cone.xml", "cylinder.xml", "teapot.xml", "torus.xml")},
-    "tests/test_render.py::test_textures_follow_the_mesh_uvs[spot]": "fast: [torus]",
     **{f"tests/test_native.py::test_mitsubas_integrators_render_it_as_its_fine_tessellation"
        f"[integrator{k}]": "direct, volpathmis and prb (16 passes of 16 spp each, as the "
        "others); fast: path, volpath, ptracer, and prb's gradients: "
