@@ -65,11 +65,10 @@ SLOW = {
     "tests/test_intersect.py::test_rays_that_say_where_they_leave_from_find_the_same_hits"
     "[teapot]": "fast: [spot]",
     # ---- renders repeated on more inputs -----------------------------------------------
-    "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[roughconductor]":
-        "fast: [diffuse]; roughconductor and dielectric sample for sample: "
-        "test_same_samples_as_path",
     "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[dielectric]":
-        "as [roughconductor]",
+        "fast: [diffuse], [roughconductor]; glass on the same icosphere against the same "
+        "analytic sphere: test_volpath.py's test_glass_with_a_medium_renders_as_volpath_on_"
+        "the_analytic_sphere",
     **{f"tests/test_render.py::test_every_scene_loads_and_renders_finite[{x}]":
        "fast: default.xml, icosphere.xml, spot.xml (and torus.xml, cylinder.xml render in "
        "test_scene_renders_as_its_tessellation_under_path, test_cli_compare)"
