@@ -64,6 +64,9 @@ SLOW = {
     # ---- more inputs to the same check ------------------------------------------------
     "tests/test_intersect.py::test_rays_that_say_where_they_leave_from_find_the_same_hits"
     "[teapot]": "fast: [spot]",
+    "tests/test_dask.py::test_compare_panels_as_tasks_match_the_single_process":
+        "compare's panels as cluster tasks; tasks on the cluster give the single process's "
+        "result: test_two_workers_give_the_single_process_image_bit_for_bit",
     # ---- renders repeated on more inputs -----------------------------------------------
     "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[dielectric]":
         "fast: [diffuse], [roughconductor]; glass on the same icosphere against the same "
