@@ -2,8 +2,8 @@
 # Quickstart, tests: set up (idempotent), then run the test suite. Extra arguments go to pytest.
 #
 # Two tiers. By default the fast tier: every test not marked `slow`; it covers every module
-# and every property the suite checks, in at most 10 minutes on the 2-core development machine
-# with a cold kernel cache. The slow tier (tests/slow_tier.py says which tests and why; the
+# and every property the suite checks, and is sized for at most 10 minutes on the 2-core
+# development machine with a cold kernel cache (about half the whole suite's time). The slow tier (tests/slow_tier.py says which tests and why; the
 # marker is registered in tests/conftest.py) repeats on more corpus meshes, inputs or
 # variants what the fast tier checks, and holds the longer smoke runs of scripts/
 # (tests/test_scripts.py). SPHERE_PATCH_SLOW=1 runs both tiers (as .ci/run does); with it,
