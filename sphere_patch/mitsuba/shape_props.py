@@ -80,7 +80,7 @@ MODES = ("exact", "tessellated")
 
 
 def _positive(read, name, where):
-    """The float property ``name`` (``read`` by :func:`sphere_patch.properties.reader`), or
+    """The float property ``name`` (``read`` by :func:`sphere_patch.mitsuba.properties.reader`), or
     None where it is not given; a clear error unless it is a positive finite number."""
     x = read(name)
     if x is None:

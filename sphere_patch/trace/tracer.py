@@ -45,7 +45,7 @@ class Hit:
     crossings: np.ndarray    # (n,) prism crossings the walk saw
     newton_iterations: np.ndarray   # (n,) Newton iterations over all candidates
     capped: np.ndarray = None   # (n,) bool: the walk reached its step budget
-                                # (sphere_patch.intersect.MAX_STEPS) before it ended
+                                # (sphere_patch.trace.intersect.MAX_STEPS) before it ended
 
     @property
     def mask(self) -> np.ndarray:

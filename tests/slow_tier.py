@@ -1,0 +1,103 @@
+"""The slow tier: the tests that ``scripts/test.sh`` (the README's test command) skips unless
+``SPHERE_PATCH_SLOW=1`` (as ``.ci/run`` sets it). conftest.py marks them ``slow``.
+
+The fast tier keeps every module and every property the suite checks: what moves here is a
+repetition of a check the fast tier makes once (the same property on more corpus meshes,
+more variants or integrators, larger scenes), or a check whose only run is a long one and
+whose property a faster test covers as well (named beside it). Nothing here is loosened:
+a test in the slow tier is the same test, run by CI.
+
+``SLOW`` maps a node id, or a test's id without its parameters (all of them), to why it is
+slow; ``SLOW_MESHES``: corpus meshes whose tests are all slow (their preprocessing is the
+cost, paid by the first test that loads them: slowing some of their tests only moves it).
+tests/test_scripts.py checks that every entry names a test and that every module keeps a
+fast test.
+"""
+
+#: Corpus meshes whose every test in test_corpus.py and test_native.py is slow: the largest
+#: (stanford_bunny.ply's 69,451 faces take minutes to prepare; cubes29 17k, blub 14k,
+#: rounded_cylinder 5.2k, bunny_simple 5.0k, mixed_faring 4.5k, cuboid 4.1k, hexasphere 3.5k),
+#: and the two whose rays cost the most Newton work per ray (thingi68254's folding CAD
+#: normals, rounded_cube's creases). The fast tier keeps six, every kind of case the corpus
+#: tests hold: drop (the needle fan), torus3 and noisy_sphere (closed), moebius
+#: (non-orientable), prout and avocado (open, rims); creases: test_robustness.py (fandisk),
+#: folds: test_folding_patches_are_those_whose_tangents_turn_over, and the fixed leaks of
+#: thingi68254 indexed by chunk (22g, 22h).
+#: The six real meshes of the tear repair (suzanne, beetle, cow, alligator, homer,
+#: cheburashka) are slow here too: their torn patches and its repair are test_tears.py's,
+#: fast, on suzanne.obj.
+SLOW_MESHES = ("stanford_bunny.ply", "cubes29.obj", "blub.obj", "rounded_cylinder.obj",
+               "bunny_simple.obj", "mixed_faring.obj", "cuboid.obj", "hexasphere.obj",
+               "thingi68254.stl", "rounded_cube.obj", "suzanne.obj", "beetle.obj", "cow.obj",
+               "alligator.obj", "homer.obj", "cheburashka.obj")
+
+_CORPUS = "tests/test_corpus.py::"
+_CREASES = "(a second preparation of the mesh, at crease_angle 30); fast on "
+
+SLOW = {
+    # ---- the corpus at crease_angle 30 -------------------------------------------------
+    **{f"{_CORPUS}test_corpus_with_creases_is_finite[{m}]": _CREASES + "noisy_sphere, prout"
+       for m in ("avocado.obj", "drop.obj", "moebius.ply", "torus3.obj")},
+    f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[drop.obj]":
+        _CREASES + "noisy_sphere, torus3",
+    # ---- the corpus sweeps repeated on more of the fast meshes ---------------------------
+    **{f"{_CORPUS}test_render_kernel_sees_no_surface_where_there_is_none[{m}]":
+       "fast on drop and moebius (where the kernel's false hits were: "
+       "test_fixed_kernel_false_hits_stay_fixed)"
+       for m in ("avocado.obj", "noisy_sphere.obj", "prout.obj", "torus3.obj")},
+    **{f"tests/test_native.py::{t}[{m}]": "fast on drop, moebius and torus3"
+       for t in ("test_native_hits_are_the_drjit_kernels_hits",
+                 "test_no_transversal_pinholes_on_the_corpus")
+       for m in ("avocado.obj", "noisy_sphere.obj", "prout.obj")},
+    # ---- fixed leaks of thingi68254 by chunk of 250,000 probe rays: fast, the first ------
+    **{f"{_CORPUS}test_fixed_{api}_leaks_22g_stay_fixed[{c}]": "fast: [0]"
+       for api in ("api", "kernel") for c in (250000, 500000, 750000)},
+    **{f"{_CORPUS}test_fixed_api_leaks_22h_stay_fixed[{c}]": "fast: [250000]"
+       for c in (500000, 750000)},
+    # ---- the comparison pipeline -------------------------------------------------------
+    "tests/test_compare.py::test_writes_every_file_it_promises":
+        "every panel of the icosphere at 16 passes (the module's ico_run); the files the "
+        "pipeline promises: test_cli_compare",
+    "tests/test_compare.py::test_smooth_surface_is_the_sphere_within_noise_and_flat_is_not":
+        "ico_run, as above; the smooth surface against the analytic sphere, with the same "
+        "statistic's power: test_render.py's test_icosphere_renders_as_the_analytic_sphere",
+    # ---- shells at a fixed subdivision on the larger meshes ------------------------------
+    **{f"tests/test_hulls.py::test_prisms_contain_their_patches[{m}-{k}]":
+       "fast: every mesh at the per-patch choice ([..-None], the shell renders use), and "
+       "the fixed k on torus and ico" for m in ("spot", "teapot") for k in (1, 2, 3)},
+    # ---- more inputs to the same check ------------------------------------------------
+    "tests/test_intersect.py::test_rays_that_say_where_they_leave_from_find_the_same_hits"
+    "[teapot]": "fast: [spot]",
+    "tests/test_dask.py::test_compare_panels_as_tasks_match_the_single_process":
+        "compare's panels as cluster tasks; tasks on the cluster give the single process's "
+        "result: test_two_workers_give_the_single_process_image_bit_for_bit",
+    # ---- renders repeated on more inputs -----------------------------------------------
+    "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[dielectric]":
+        "fast: [diffuse], [roughconductor]; glass on the same icosphere against the same "
+        "analytic sphere: test_volpath.py's test_glass_with_a_medium_renders_as_volpath_on_"
+        "the_analytic_sphere",
+    **{f"tests/test_render.py::test_every_scene_loads_and_renders_finite[{x}]":
+       "fast: default.xml, icosphere.xml, spot.xml (and torus.xml, cylinder.xml render in "
+       "test_scene_renders_as_its_tessellation_under_path, test_cli_compare)"
+       for x in ("cone.xml", "cylinder.xml", "teapot.xml", "torus.xml")},
+    **{f"tests/test_native.py::test_mitsubas_integrators_render_it_as_its_fine_tessellation"
+       f"[integrator{k}]": "direct, volpathmis and prb (16 passes of 16 spp each, as the "
+       "others); fast: path, volpath, ptracer, and prb's gradients: "
+       "test_prb_gradients_of_the_bsdf_match_finite_differences" for k in (1, 3, 4)},
+    "tests/test_native.py::test_far_from_the_origin_nothing_slips[0.0]": "fast: [100000.0]",
+    "tests/test_native.py::test_far_from_the_origin_nothing_slips[1000.0]": "fast: [100000.0]",
+    "tests/test_robustness.py::test_far_from_the_origin_the_render_kernel_lets_nothing_slip[0.0]":
+        "fast: [100000.0]",
+    "tests/test_robustness.py::test_far_from_the_origin_the_render_kernel_lets_nothing_slip"
+    "[1000.0]": "fast: [100000.0]",
+}
+
+
+def is_slow(nodeid):
+    """Whether the test of ``nodeid`` (``tests/test_x.py::test_y[param]``) is in the slow
+    tier."""
+    base, _, params = nodeid.partition("[")
+    if nodeid in SLOW or base in SLOW:
+        return True
+    return (base.startswith((_CORPUS, "tests/test_native.py::"))
+            and any(m in params for m in SLOW_MESHES))
