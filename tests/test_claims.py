@@ -68,8 +68,8 @@ def test_gouraud_normals_are_the_angle_weighted_mean():
 
 
 def test_repair_false_skips_duplicate_winding_and_normal_repairs():
-    """docs/robustness.md: ``repair=False`` skips the duplicate, winding and normal repairs; degenerate
-    faces are always dropped. With repairs on, the same input is repaired (the test can fail
+    """docs/robustness.md: ``repair=False`` skips the duplicate, winding and normal repairs
+    (the tear repair has its own switch, ``mend_tears``); degenerate faces are always dropped. With repairs on, the same input is repaired (the test can fail
     both ways)."""
     v, f, n = icosphere(2)
     rng = np.random.default_rng(0)
@@ -79,7 +79,7 @@ def test_repair_false_skips_duplicate_winding_and_normal_repairs():
     g = np.vstack([g, g[:5], [[0, 0, 1]]])                       # 5 duplicates, 1 degenerate
     bad_n = n.copy()
     bad_n[:10] *= -1                                             # normals against their faces
-    kept, said = caught_warnings(sp.PatchMesh, v, g, bad_n, repair=False)
+    kept, said = caught_warnings(sp.PatchMesh, v, g, bad_n, repair=False, mend_tears=False)
     assert kept.face_count == len(g)                             # rows kept
     np.testing.assert_array_equal(kept.faces[kept.valid], g[:-1])  # no face reversed or dropped
     assert not kept.valid[-1]                                    # the degenerate one dropped

@@ -307,12 +307,15 @@ def _probe_set(m, name, rays, seed=22):
 
 def _scene(mi, name):
     """The Mitsuba scene of one spherepatch shape of the corpus mesh, and its PatchMesh
-    (kept for the three tests below: building the prisms is most of their time)."""
+    (kept for the three tests below: building the prisms is most of their time). The
+    paper's surface (``mend_tears`` false): the fixed leaks below were found, and index
+    their rays, on it, and the walk must still trace it for users who keep it."""
     if name not in _SCENES:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", sp.MeshWarning)
             _SCENES[name] = mi.load_dict({"type": "scene", "obj": {
-                "type": "spherepatch", "filename": corpus(name), "bsdf": {"type": "diffuse"}}})
+                "type": "spherepatch", "filename": corpus(name), "mend_tears": False,
+                "bsdf": {"type": "diffuse"}}})
     scene = _SCENES[name]
     return scene, scene.shapes()[0].patch_mesh
 

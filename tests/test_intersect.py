@@ -362,7 +362,7 @@ def test_bracket_finds_the_first_crossing_past_a_tear():
     from sphere_patch.surface.geometry import grid_bary
     from test_corpus import corpus, quiet_load
 
-    m = quiet_load(corpus("thingi68254.stl"))
+    m = quiet_load(corpus("thingi68254.stl"), mend_tears=False)   # its torn patches
     tr = m.tracer()
     ps, F, A3 = tr.patchset, tr.Float, tr.Array3
     U = mi.UInt32
@@ -503,7 +503,7 @@ def test_guide_start_takes_the_guide_line_nearest_the_prism_map():
     from sphere_patch.trace.guide import guide_coordinates, guide_start
     from test_corpus import corpus, quiet_load
 
-    m = quiet_load(corpus("thingi68254.stl"))
+    m = quiet_load(corpus("thingi68254.stl"), mend_tears=False)   # its torn patches
     tr = m.tracer()
     ps, F, A3 = tr.patchset, tr.Float, tr.Array3
     rng = np.random.default_rng(1)
