@@ -59,8 +59,8 @@ def test_corpus_is_what_sources_md_says():
 def test_topology_by_position_agrees_with_trimesh(name):
     """Closed, boundary and non-manifold edge counts and components by position, against
     trimesh on the same arrays with its vertices merged by position (UV and normals ignored).
-    Components: trimesh's body_count (vertex-connected); ours are edge-connected, the same
-    on this corpus (no two parts touch at a lone vertex)."""
+    Components: ours are edge-connected, against the edge-connected components of
+    trimesh's merged faces."""
     import trimesh
 
     v, f, _, _ = read_mesh_file(corpus(name))
@@ -71,7 +71,17 @@ def test_topology_by_position_agrees_with_trimesh(name):
     assert ours["closed"] == t.is_watertight
     assert ours["boundary"] == np.count_nonzero(count == 1)
     assert ours["non_manifold"] == np.count_nonzero(count > 2)
-    assert ours["components"] == t.body_count
+    # edge-connected components of trimesh's merged mesh (faces joined through every edge
+    # they share, non-manifold ones included); trimesh's body_count joins parts that touch
+    # at a lone vertex too (suzanne.obj's eyes touch its head so), where ours do not
+    import scipy.sparse as sps
+    from scipy.sparse.csgraph import connected_components
+
+    _, edge = np.unique(t.edges_sorted, axis=0, return_inverse=True)
+    E, F = int(edge.max()) + 1, len(t.faces)
+    incidence = sps.coo_matrix((np.ones(len(edge)), (t.edges_face, edge.ravel())), shape=(F, E))
+    joined = (incidence @ incidence.T).tocsr()
+    assert ours["components"] == connected_components(joined, directed=False)[0]
 
 
 def test_info_reports_input_topology_and_repairs_apart(capsys):
