@@ -205,7 +205,7 @@ API_FIXED = {
 def test_fixed_api_leaks_stay_fixed(name, mitsuba_variant):
     """The rays of API_FIXED hit within the pinhole slack of their target (a handful of
     rays per mesh: the whole 10^5-ray set is generated, ~1 s, and these are traced)."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _probe_set(m, name, 100_000)
     idx = np.array(API_FIXED[name])
     holes = api_pinholes(m, o[idx], d[idx], L[idx])
@@ -271,7 +271,7 @@ API_FIXED_22D = {
 def test_fixed_api_leaks_22d_stay_fixed(name, fix, mitsuba_variant):
     """The rays of API_FIXED_22D hit within the pinhole slack of their target (the 250,000
     rays are generated, ~2 s, and these traced)."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _probe_set(m, name, 250_000)
     idx = np.array(API_FIXED_22D[name, fix])
     holes = api_pinholes(m, o[idx], d[idx], L[idx])
@@ -315,18 +315,18 @@ def _probe_set(m, name, rays, seed=22):
     return pinhole_rays(m, rays, seed=seed, closed=position_topology(v, f)["closed"])
 
 
-def _scene(mi, name):
+def _scene(mi, name, paper=False):
     """The Mitsuba scene of one spherepatch shape of the corpus mesh, and its PatchMesh
-    (kept for the three tests below: building the prisms is most of their time). The
-    paper's surface (``mend_tears`` false): the fixed leaks below were found, and index
-    their rays, on it, and the walk must still trace it for users who keep it."""
-    if name not in _SCENES:
+    (kept for the tests below: building the prisms is most of their time). With ``paper``,
+    the paper's surface (``mend_tears`` false): the fixed leaks were found, and index their
+    rays, on it, and the walk must still trace it for users who keep it."""
+    if (name, paper) not in _SCENES:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", sp.MeshWarning)
-            _SCENES[name] = mi.load_dict({"type": "scene", "obj": {
-                "type": "spherepatch", "filename": corpus(name), "mend_tears": False,
+            _SCENES[name, paper] = mi.load_dict({"type": "scene", "obj": {
+                "type": "spherepatch", "filename": corpus(name), "mend_tears": not paper,
                 "bsdf": {"type": "diffuse"}}})
-    scene = _SCENES[name]
+    scene = _SCENES[name, paper]
     return scene, scene.shapes()[0].patch_mesh
 
 
@@ -393,7 +393,7 @@ FALSE_HITS_FIXED = {"moebius.ply": [71991], "thingi68254.stl": [13898, 93188, 93
 @pytest.mark.parametrize("name", sorted(FALSE_HITS_FIXED))
 def test_fixed_kernel_false_hits_stay_fixed(name, mitsuba_variant):
     """The rays of FALSE_HITS_FIXED: no kernel hit off the surface."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d = near_miss_rays(m, 250_000, seed=29)
     idx = np.array(FALSE_HITS_FIXED[name])
     assert not kernel_false_hits(scene, o[idx], d[idx]).any()
@@ -432,7 +432,7 @@ def test_fixed_grazing_depth_errors_stay_fixed(name, mitsuba_variant):
     on any of them (before the fixes every one was, by 1.0 to 9 slacks)."""
     from sphere_patch.tools.probes import PINHOLE_SLACK, rounded_ray_pinholes
 
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     seed, closed, idx = GRAZING_FIXED[name]
     o, d, L, cos = pinhole_rays(m, 250_000, seed=seed, closed=closed)
     idx = np.array(idx)
@@ -559,7 +559,7 @@ def test_fixed_kernel_edge_leaks_stay_fixed(name, mitsuba_variant):
     largest coordinate on the way, origins within 2 diagonals: 3 D), and that point off the
     float32 ray by no more than Newton's acceptance distance (the same bound;
     _kernel_hits_on_surface_and_ray)."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _probe_set(m, name, 250_000)
     idx = np.array(KERNEL_EDGE_FIXED[name])
     holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
@@ -641,7 +641,7 @@ def _kernel_hits_on_surface_and_ray(scene, m, o, d):
 def test_fixed_kernel_rim_leaks_22i_stay_fixed(name, mitsuba_variant):
     """The rays of KERNEL_FIXED_22I: no kernel pinhole (each was one), every hit a point of
     the surface on its float32 ray (_kernel_hits_on_surface_and_ray's bound)."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _probe_set(m, name, 250_000)
     idx = np.array(KERNEL_FIXED_22I[name])
     holes = kernel_pinholes(scene, o[idx], d[idx], L[idx])
@@ -780,7 +780,7 @@ def test_fixed_api_leaks_22g_stay_fixed(chunk, mitsuba_variant):
     NumPy API (each chunk's 250,000 rays are generated, ~2 s, and these traced); every one
     is transversal (|cos| >= TRANSVERSAL_COS), so a miss is a leak, not a grazing call."""
     name = "thingi68254.stl"
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     v, f, _, _ = read_mesh_file(corpus(name))
     o, d, L, cos = pinhole_rays(m, 250_000, seed=22 + chunk,
                                 closed=position_topology(v, f)["closed"])
@@ -814,7 +814,7 @@ def test_fixed_kernel_leaks_22g_stay_fixed(chunk, mitsuba_variant):
     """The rays of API_FIXED_22G but KERNEL_OPEN_22G hit within the pinhole slack through
     the float32 render kernel too (main at 817f7a2 let every one through)."""
     name = "thingi68254.stl"
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     v, f, _, _ = read_mesh_file(corpus(name))
     o, d, L, cos = pinhole_rays(m, 250_000, seed=22 + chunk,
                                 closed=position_topology(v, f)["closed"])
@@ -844,7 +844,7 @@ API_FIXED_22H = {250_000: [191082], 500_000: [169560, 195906, 196466], 750_000: 
 def test_fixed_api_leaks_22h_stay_fixed(chunk, mitsuba_variant):
     """The rays of API_FIXED_22H hit moebius.ply within the pinhole slack of their target,
     through the float64 API and the float32 kernel (both leaked them before: the same walk)."""
-    scene, m = _scene(mitsuba_variant, "moebius.ply")
+    scene, m = _scene(mitsuba_variant, "moebius.ply", paper=True)
     o, d, L, cos = _probe_set(m, "moebius.ply", 250_000, seed=22 + chunk)
     idx = np.array(API_FIXED_22H[chunk])
     assert (cos[idx] >= TRANSVERSAL_COS).all()                     # transversal leaks
@@ -900,7 +900,7 @@ def _fixed_rays(m, name, rays):
 @pytest.mark.parametrize("name, fix", sorted(API_FIXED_22F))
 def test_fixed_api_leaks_22f_stay_fixed(name, fix, mitsuba_variant):
     """The rays of API_FIXED_22F hit within the pinhole slack of their target (float64)."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _fixed_rays(m, name, API_FIXED_22F[name, fix])
     holes = api_pinholes(m, o, d, L)
     assert not holes.any(), np.array(API_FIXED_22F[name, fix])[holes]
@@ -929,7 +929,7 @@ KERNEL_FIXED_22F = {
 def test_fixed_kernel_leaks_22f_stay_fixed(name, fix, mitsuba_variant):
     """The rays of KERNEL_FIXED_22F hit within the pinhole slack of their target through
     the float32 render kernel."""
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _fixed_rays(m, name, KERNEL_FIXED_22F[name, fix])
     holes = kernel_pinholes(scene, o, d, L)
     assert not holes.any(), np.array(KERNEL_FIXED_22F[name, fix])[holes]
@@ -999,7 +999,7 @@ def test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches(name, mitsub
     such corners the gate leaves no patch hard."""
     from sphere_patch.trace import hulls, sheets
 
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _fixed_rays(m, name, _SEEDED_OR_BRACKETED[name])
     hit = m.intersect(o, d)
     assert hit.mask.all()
@@ -1032,7 +1032,7 @@ def test_fixed_leaks_22l_stay_fixed(fix, mitsuba_variant):
     """The rays of FIXED_22L hit thingi68254.stl within the pinhole slack of their target
     through both APIs; every one is transversal."""
     name = "thingi68254.stl"
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _fixed_rays(m, name, FIXED_22L[fix])
     assert (cos >= TRANSVERSAL_COS).all()
     assert not api_pinholes(m, o, d, L).any()
@@ -1057,7 +1057,7 @@ def test_fixed_leaks_22m_stay_fixed(fix, mitsuba_variant):
     """The rays of FIXED_22M hit their mesh within the pinhole slack of their target
     through both APIs; both are transversal."""
     name, seed, index = FIXED_22M[fix]
-    scene, m = _scene(mitsuba_variant, name)
+    scene, m = _scene(mitsuba_variant, name, paper=True)
     o, d, L, cos = _fixed_rays(m, name, [(seed, index)])
     assert (cos >= TRANSVERSAL_COS).all()
     assert not api_pinholes(m, o, d, L).any()
