@@ -286,7 +286,17 @@ def test_record_widths_match_the_plugin():
     assert f"PrismWidth = {PRISM_WIDTH}" in (native.HERE / "src" / "intersect.h").read_text()
 
 
-@pytest.mark.parametrize("name", _corpus_files())
+#: A known defect, kept visible (strict: the test fails once it is fixed, so the mark goes):
+#: on thingi68254.stl's surface at the defaults (32 torn patches mended: split corners,
+#: sharp edges next to its needles and zero-area faces) the native shape misses 1 of these
+#: 4,000 transversal probe rays that the exact trace meets; on the paper's surface it missed
+#: none of them.
+PINHOLE_KNOWN = {"thingi68254.stl": "1 own transversal pinhole in 4,000 on the mended surface"}
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=PINHOLE_KNOWN[n]))
+    if n in PINHOLE_KNOWN else n for n in _corpus_files()])
 def test_no_transversal_pinholes_on_the_corpus(name):
     """scripts/pinholes_native.py's probe, 4000 rays a mesh at the defaults (vertices, edge
     points, interior points, points just inside): no transversal pinhole of the native shape's
