@@ -66,7 +66,9 @@ def hot(fn, repeat):
     return best
 
 
-def rays(mi, vertices, n, seed=0):
+def numpy_rays(vertices, n, seed=0):
+    """``n`` random rays (origins, unit directions; float64 NumPy) from a sphere of the mesh
+    box's diagonal around its centre, aimed at uniform points of the box."""
     import numpy as np
 
     rng = np.random.default_rng(seed)
@@ -75,7 +77,14 @@ def rays(mi, vertices, n, seed=0):
     o = rng.normal(size=(n, 3))
     o = c + diag * o / np.linalg.norm(o, axis=1, keepdims=True)
     d = c + rng.uniform(-0.5, 0.5, size=(n, 3)) * (hi - lo) - o
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def rays(mi, vertices, n, seed=0):
+    """:func:`numpy_rays` as a float32 ``mi.Ray3f``."""
+    import numpy as np
+
+    o, d = numpy_rays(vertices, n, seed)
     return mi.Ray3f(mi.Point3f(o.T.astype(np.float32)), mi.Vector3f(d.T.astype(np.float32)))
 
 

@@ -46,7 +46,7 @@ import warnings
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "scripts"))
 from bench_corpus import corpus_meshes, scene_dict  # noqa: E402
-from bench_native import BSDF, hot, rays  # noqa: E402
+from bench_native import BSDF, hot, numpy_rays, rays  # noqa: E402
 
 #: meshes up to this many faces are held to the first-call target
 FIRST_CALL_FACES = 20_000
@@ -69,19 +69,6 @@ def expected_candidates(pm):
     hulls = build_hulls(pm)
     areas = box_area(hulls.corners.min(axis=1), hulls.corners.max(axis=1))
     return float(areas.sum() / box_area(pm.vertices.min(axis=0), pm.vertices.max(axis=0)))
-
-
-def numpy_rays(vertices, n, seed=0):
-    """The rays of :func:`bench_native.rays` as float64 NumPy arrays."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed)
-    lo, hi = vertices.min(0), vertices.max(0)
-    c, diag = 0.5 * (lo + hi), float(np.linalg.norm(hi - lo))
-    o = rng.normal(size=(n, 3))
-    o = c + diag * o / np.linalg.norm(o, axis=1, keepdims=True)
-    d = c + rng.uniform(-0.5, 0.5, size=(n, 3)) * (hi - lo) - o
-    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def bench_mesh(args, path, work):
