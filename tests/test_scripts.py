@@ -49,8 +49,9 @@ def run(script, *args, timeout=600, env=None):
     the test, with the script's output, unless it exits 0."""
     path = os.path.join(SCRIPTS, script)
     cmd = (["bash", path] if script.endswith(".sh") else [sys.executable, path]) + list(args)
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                       env=None if env is None else {**os.environ, **env})
+    # (a crash of a script prints where it was: Python's fault handler, unbuffered output)
+    env = {**os.environ, "PYTHONFAULTHANDLER": "1", "PYTHONUNBUFFERED": "1", **(env or {})}
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
     assert p.returncode == 0, (f"{' '.join(cmd)} exited {p.returncode}\n--- stdout\n"
                                f"{p.stdout[-4000:]}\n--- stderr\n{p.stderr[-4000:]}")
     return p.stdout

@@ -130,7 +130,7 @@ def test_random_triangles(pts, tilt, seed):
         return
     fn = cross / area2
     n = np.array([_tilted(fn, tilt[2 * i:2 * i + 2]) for i in range(3)])
-    m = sp.PatchMesh(p, [[0, 1, 2]], n)
+    m = sp.PatchMesh(p, [[0, 1, 2]], n, mend_tears=False)   # the paper's construction
     rng = np.random.default_rng(seed)
     b = random_bary(rng, 400)
     fid = np.zeros(len(b), int)
@@ -143,7 +143,7 @@ def test_random_triangles(pts, tilt, seed):
     assert np.all(cos > np.cos(1e-3))
     # edge points depend only on the edge: a neighbour with a different third vertex agrees
     q = p[0] + p[1] - p[2]          # mirror of p2 across edge 01's midpoint
-    m2 = sp.PatchMesh(np.vstack([p, q]), [[0, 1, 2], [1, 0, 3]], np.vstack([n, fn]))
+    m2 = sp.PatchMesh(np.vstack([p, q]), [[0, 1, 2], [1, 0, 3]], np.vstack([n, fn]), mend_tears=False)
     t = np.linspace(0, 1, 17)
     b0 = np.stack([1 - t, t, 0 * t], 1)
     b1 = np.stack([t, 1 - t, 0 * t], 1)
