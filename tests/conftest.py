@@ -19,12 +19,30 @@ def pytest_configure(config):
         "skips unless SPHERE_PATCH_SLOW=1, as .ci/run sets it")
 
 
+#: Modules whose tests build one scene per corpus mesh and keep it for the module's other
+#: tests of that mesh (test_corpus.py's _scene, test_native.py's): scripts/test.sh runs
+#: pytest-xdist with ``--dist loadgroup``, and these tests are grouped by mesh, so that one
+#: worker builds a mesh's scene once instead of each worker building it.
+_BY_MESH = ("tests/test_corpus.py::", "tests/test_native.py::")
+
+
+def _corpus_names():
+    corpus = os.path.join(ROOT, "data", "corpus")
+    return [n for n in os.listdir(corpus) if not n.endswith(".md")]
+
+
 def pytest_collection_modifyitems(config, items):
     from slow_tier import is_slow   # (tests/slow_tier.py: which tests, and why)
 
+    names = _corpus_names()
     for item in items:
         if is_slow(item.nodeid):
             item.add_marker(pytest.mark.slow)
+        if item.nodeid.startswith(_BY_MESH) and "[" in item.nodeid:
+            params = item.nodeid.partition("[")[2]
+            mesh = next((n for n in names if n in params), None)
+            if mesh is not None:
+                item.add_marker(pytest.mark.xdist_group(f"{item.nodeid.split('::')[0]}:{mesh}"))
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -90,6 +90,60 @@ SLOW = {
         "fast: [100000.0]",
     "tests/test_robustness.py::test_far_from_the_origin_the_render_kernel_lets_nothing_slip"
     "[1000.0]": "fast: [100000.0]",
+    # ---- the Dr.Jit route's renders (the CUDA variants' integrators): on the CPU variants
+    # the native shape is traced by Mitsuba's own integrators (test_native.py, fast) --------
+    **{f"tests/test_volpath.py::{t}": "spherepatch_volpath, the CUDA variants' route; fast: "
+       "its other variants (test_other_variants) and test_recording's volpath loops; media "
+       "through the native shape under Mitsuba's volpath: test_native.py's "
+       "test_volpath_renders_its_media_as_the_analytic_spheres"
+       for t in ("test_glass_with_a_medium_renders_as_volpath_on_the_analytic_sphere",
+                 "test_hide_emitters_and_alpha_as_in_volpath",
+                 "test_without_spherepatch_it_renders_as_volpath",
+                 "test_exterior_medium_and_the_sensors_medium",
+                 "test_null_spherepatch_bounding_a_medium")},
+    "tests/test_emitters.py::test_emitting_spherepatch_in_a_fog_under_volpath":
+        "spherepatch_volpath, as above; fast: "
+        "test_emitting_spherepatch_lights_as_an_emitting_sphere",
+    "tests/test_render.py::test_vertex_shading_is_the_blended_vertex_normal":
+        "the Dr.Jit route's shading frame; the native shape's: test_native.py",
+    "tests/test_tessellated.py::test_tessellated_icosphere_renders_as_the_analytic_sphere"
+    "[volpath-absorbing-glass]": "fast: [path-diffuse]; the tessellated mode is a Mitsuba "
+        "mesh, volpath through it is Mitsuba's own",
+    # ---- long runs whose property a faster test also checks ------------------------------
+    "tests/test_tears.py::test_native_shape_traces_the_mended_surface":
+        "suzanne.obj's paper surface through both routes; the native shape on mended "
+        "surfaces: test_native.py's test_native_hits_are_the_drjit_kernels_hits[moebius.ply] "
+        "(5 patches mended at the defaults)",
+    "tests/test_robustness.py::test_real_files_load_build_intersect_render[fandisk-30]":
+        "fast: [spot-None], [teapot-None]; fandisk's creases: "
+        "test_fandisk_creases_are_crack_free_and_flat_faces_flat",
+    "tests/test_robustness.py::test_touching_meshes_do_not_leak[True]": "fast: [False]",
+    "tests/test_scene_graph.py::test_update_of_a_mesh_without_normals_recomputes_them":
+        "fast: test_update_renders_the_changed_scene (update() of the control mesh)",
+    "tests/test_intersect.py::test_first_hit_matches_dense_tessellation":
+        "the first hit against a 64-segment tessellation; fast: "
+        "test_hits_lie_on_their_patch_and_on_the_ray, test_sphere_million_rays",
+    "tests/test_robustness.py::test_random_meshes_intersect_without_nan":
+        "fast: test_random_meshes_never_nan",
+    "tests/test_robustness.py::test_open_boundaries_are_well_defined":
+        "fast: test_corpus.py's test_numpy_api_surface_ends_at_the_rim (prout, avocado)",
+    "tests/test_robustness.py::test_fandisk_has_no_pinholes":
+        "fast: the corpus pinhole tests; fandisk's creases: "
+        "test_fandisk_creases_are_crack_free_and_flat_faces_flat",
+    "tests/test_robustness.py::test_real_files_load_build_intersect_render[teapot-None]":
+        "fast: [spot-None]",
+    "tests/test_hulls.py::test_folding_patches_of_a_real_mesh_lie_inside_their_prisms":
+        "fast: test_prisms_contain_their_patches on every mesh at the defaults, and "
+        "test_corpus.py's test_drop_tip_surface_lies_inside_its_own_shell",
+    **{f"tests/test_tessellated.py::test_every_triangle_is_within_max_error[{x}]":
+       "fast: [torus-0.001], [spot-0.001], [ico-gouraud-0.0001]"
+       for x in ("fandisk-creases-0.001", "torus-0.0001")},
+    "tests/test_native.py::test_no_transversal_pinholes_on_the_corpus[drop.obj]":
+        "fast on moebius and torus3",
+    "tests/test_corpus.py::test_corpus_pinholes_numpy_api[avocado.obj]":
+        "fast on drop, moebius, noisy_sphere, prout and torus3",
+    "tests/test_recording.py::test_every_loop_is_recorded_once_per_render_call[volpath-hide]":
+        "fast: [path-hide], [volpath-medium]",
 }
 
 

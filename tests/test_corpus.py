@@ -27,6 +27,16 @@ pytestmark = pytest.mark.usefixtures("drjit_module")
 CORPUS = sorted(f for f in glob.glob(os.path.join(ROOT, "data", "corpus", "*"))
                 if not f.endswith(".md"))
 NAMES = [os.path.basename(f) for f in CORPUS]
+#: The six meshes added for the tear repair (data/corpus/SOURCES.md): their surfaces are
+#: swept through the NumPy API here, and through the native shape, which traces them on the
+#: CPU variants, in test_native.py; the Dr.Jit render kernel (the CUDA variants' route) and
+#: the crease_angle 30 preparation are swept on the other sixteen.
+TEAR_MESHES = ("suzanne.obj", "beetle.obj", "cow.obj", "alligator.obj", "homer.obj",
+               "cheburashka.obj")
+#: ... and without stanford_bunny.ply's 69,451 faces at crease_angle 30 (minutes of
+#: preparation; its default preparation is swept).
+KERNEL_NAMES = [n for n in NAMES if n not in TEAR_MESHES]
+CREASE_NAMES = [n for n in KERNEL_NAMES if n != "stanford_bunny.ply"]
 
 
 def corpus(name):
@@ -135,7 +145,7 @@ def test_tessellate_of_a_closed_input_is_watertight(name, tmp_path):
         assert not b.is_watertight
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", CREASE_NAMES)
 def test_corpus_with_creases_is_finite(name):
     """With crease_angle 30 (the pinhole test below covers the default): evaluate, normal
     and 2000 rays aimed at the surface give finite results, and most of those rays hit."""
@@ -358,7 +368,7 @@ def test_corpus_pinholes_numpy_api(name, mitsuba_variant):
     assert np.count_nonzero(holes & ~steep) <= 1
 
 
-@pytest.mark.parametrize("name", [_known(n, KERNEL_LEAKS) for n in NAMES])
+@pytest.mark.parametrize("name", [_known(n, KERNEL_LEAKS) for n in KERNEL_NAMES])
 def test_corpus_pinholes_render_kernel(name, mitsuba_variant):
     """The same rays through the renderer's float32 kernel: no transversal pinhole off the
     open boundary (a ray aimed exactly at the boundary curve of an open surface passes on
@@ -370,7 +380,7 @@ def test_corpus_pinholes_render_kernel(name, mitsuba_variant):
     assert np.count_nonzero(holes & steep & ~on_boundary) == 0
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", KERNEL_NAMES)
 def test_render_kernel_sees_no_surface_where_there_is_none(name, mitsuba_variant):
     """Near-miss rays (1e-4 of the diagonal off the surface, probes.near_miss_rays): no hit
     of the float32 kernel that the exact trace does not confirm and that lies off the

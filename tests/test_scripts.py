@@ -95,6 +95,7 @@ def test_main_sh(tmp_path):
     assert (tmp_path / "default.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@SLOW
 def test_test_sh_runs_the_fast_tier():
     """The README's test command: setup, then pytest on the fast tier only, unless
     SPHERE_PATCH_SLOW=1 asks for both (as .ci/run does). Collected over the whole suite:
