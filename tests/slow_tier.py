@@ -18,15 +18,15 @@ fast test.
 #: (stanford_bunny.ply's 69,451 faces take minutes to prepare; cubes29 17k, blub 14k,
 #: rounded_cylinder 5.2k, bunny_simple 5.0k, mixed_faring 4.5k, cuboid 4.1k, hexasphere 3.5k),
 #: and the two whose rays cost the most Newton work per ray (thingi68254's folding CAD
-#: normals, rounded_cube's creases). The fast tier keeps six, every kind of case the corpus
-#: tests hold: drop (the needle fan), torus3 and noisy_sphere (closed), moebius
-#: (non-orientable), prout and avocado (open, rims); creases: test_robustness.py (fandisk),
-#: folds: test_folding_patches_are_those_whose_tangents_turn_over, and the fixed leaks of
-#: thingi68254 indexed by chunk (22g, 22h).
+#: normals, rounded_cube's creases), and avocado.obj (a second open mesh with rims). The fast
+#: tier keeps five, every kind of case the corpus tests hold: drop (the needle fan), torus3
+#: and noisy_sphere (closed), moebius (non-orientable, mended at the defaults), prout (open,
+#: rims); creases: test_robustness.py (fandisk), folds:
+#: test_folding_patches_are_those_whose_tangents_turn_over.
 #: The six real meshes of the tear repair (suzanne, beetle, cow, alligator, homer,
 #: cheburashka) are slow here too: their torn patches and its repair are test_tears.py's,
 #: fast, on suzanne.obj.
-SLOW_MESHES = ("stanford_bunny.ply", "cubes29.obj", "blub.obj", "rounded_cylinder.obj",
+SLOW_MESHES = ("avocado.obj", "stanford_bunny.ply", "cubes29.obj", "blub.obj", "rounded_cylinder.obj",
                "bunny_simple.obj", "mixed_faring.obj", "cuboid.obj", "hexasphere.obj",
                "thingi68254.stl", "rounded_cube.obj", "suzanne.obj", "beetle.obj", "cow.obj",
                "alligator.obj", "homer.obj", "cheburashka.obj")
@@ -36,8 +36,8 @@ _CREASES = "(a second preparation of the mesh, at crease_angle 30); fast on "
 
 SLOW = {
     # ---- the corpus at crease_angle 30 -------------------------------------------------
-    **{f"{_CORPUS}test_corpus_with_creases_is_finite[{m}]": _CREASES + "noisy_sphere, prout"
-       for m in ("avocado.obj", "drop.obj", "moebius.ply", "torus3.obj")},
+    **{f"{_CORPUS}test_corpus_with_creases_is_finite[{m}]": _CREASES + "noisy_sphere"
+       for m in ("drop.obj", "moebius.ply", "prout.obj", "torus3.obj")},
     f"{_CORPUS}test_tessellate_of_a_closed_input_is_watertight[drop.obj]":
         _CREASES + "noisy_sphere, torus3",
     # ---- the corpus sweeps repeated on more of the fast meshes ---------------------------
@@ -49,11 +49,6 @@ SLOW = {
        for t in ("test_native_hits_are_the_drjit_kernels_hits",
                  "test_no_transversal_pinholes_on_the_corpus")
        for m in ("avocado.obj", "noisy_sphere.obj", "prout.obj")},
-    # ---- fixed leaks of thingi68254 by chunk of 250,000 probe rays: fast, the first ------
-    **{f"{_CORPUS}test_fixed_{api}_leaks_22g_stay_fixed[{c}]": "fast: [0]"
-       for api in ("api", "kernel") for c in (250000, 500000, 750000)},
-    **{f"{_CORPUS}test_fixed_api_leaks_22h_stay_fixed[{c}]": "fast: [250000]"
-       for c in (500000, 750000)},
     # ---- the comparison pipeline -------------------------------------------------------
     "tests/test_compare.py::test_writes_every_file_it_promises":
         "every panel of the icosphere at 16 passes (the module's ico_run); the files the "
@@ -144,6 +139,29 @@ SLOW = {
         "fast on drop, moebius, noisy_sphere, prout and torus3",
     "tests/test_recording.py::test_every_loop_is_recorded_once_per_render_call[volpath-hide]":
         "fast: [path-hide], [volpath-medium]",
+    # ---- regression rays: the rays that leaked, or were seen wrong, before a fix (each
+    # list in test_corpus.py says which fix); fast: the corpus sweeps of the same APIs on
+    # the fast meshes, with fresh rays -------------------------------------------------
+    **{f"{_CORPUS}{t}": "a fixed leak's rays; fast: the sweeps test_corpus_pinholes_numpy_api, "
+       "test_corpus_pinholes_render_kernel, test_render_kernel_sees_no_surface_where_there_is_none"
+       for t in ("test_fixed_api_leaks_stay_fixed", "test_fixed_api_leaks_22d_stay_fixed",
+                 "test_fixed_kernel_false_hits_stay_fixed",
+                 "test_fixed_grazing_depth_errors_stay_fixed",
+                 "test_fixed_kernel_edge_leaks_stay_fixed",
+                 "test_fixed_kernel_rim_leaks_22i_stay_fixed",
+                 "test_fixed_api_leaks_22g_stay_fixed", "test_fixed_kernel_leaks_22g_stay_fixed",
+                 "test_fixed_api_leaks_22h_stay_fixed", "test_fixed_api_leaks_22f_stay_fixed",
+                 "test_fixed_kernel_leaks_22f_stay_fixed",
+                 "test_rays_that_needed_the_seeds_or_the_bracket_hit_hard_patches",
+                 "test_fixed_leaks_22l_stay_fixed", "test_fixed_leaks_22m_stay_fixed",
+                 "test_grazing_rays_that_needed_the_seeds_or_the_bracket_stay_fixed")},
+    "tests/test_hulls.py::test_prisms_contain_their_patches[spot-None]":
+        "fast: [teapot-None] (three patches mended), [torus-None], [ico-None]",
+    "tests/test_native.py::test_native_hits_are_the_drjit_kernels_hits[drop.obj]":
+        "fast on moebius and torus3",
+    "tests/test_tessellated.py::test_torn_surface_refused_at_load":
+        "fast: test_torn_surface_is_refused_with_the_patches_named, and test_tears.py's "
+        "test_tessellated_mode_loads_the_mended_mesh_and_refuses_the_torn_one",
 }
 
 

@@ -315,10 +315,17 @@ def test_bench_corpus(tmp_path):
 def test_bench_real_meshes(tmp_path):
     """One small torn mesh through every column, the fresh processes included: the paper's
     surface of suzanne.obj tears and its prisms reach far, the defaults mend it, the
-    tessellated mode loads, and each target line is printed."""
+    tessellated mode loads, and each target line is printed.
+
+    It runs in a home of its own (empty preprocessing and kernel caches, a first-time user's
+    state). Sharing the suite's caches, its process died twice of a segmentation fault
+    inside a Dr.Jit evaluation of the paper's surface of suzanne.obj (building its prisms);
+    fourteen runs outside the suite, cold and warm, did not repeat it (docs/testing.md)."""
     path = tmp_path / "bench_real_meshes.txt"
+    home = tmp_path / "home"
     out = run("bench_real_meshes.py", "--meshes", "suzanne.obj", "--spp", "1", "--resolution",
-              "16x12", "--repeat", "1", "--output", str(path))
+              "16x12", "--repeat", "1", "--output", str(path),
+              env={"HOME": str(home), "SPHERE_PATCH_CACHE": str(home / "cache")})
     text = path.read_text()
     assert text.startswith("$ scripts/bench_real_meshes.py"), out
     row = json.loads(text.splitlines()[1])
