@@ -162,6 +162,14 @@ SLOW = {
     "tests/test_tessellated.py::test_torn_surface_refused_at_load":
         "fast: test_torn_surface_is_refused_with_the_patches_named, and test_tears.py's "
         "test_tessellated_mode_loads_the_mended_mesh_and_refuses_the_torn_one",
+    "tests/test_robustness.py::test_hostile_geometry_is_repaired_with_a_warning[normals_random]":
+        "fast: the other hostile inputs ([degenerate], [needle], ...)",
+    "tests/test_scene_graph.py::test_default_bsdf_is_mitsubas_diffuse":
+        "a scene without a BSDF; the native shape is a Mitsuba shape, whose base class "
+        "gives it Mitsuba's default; fast: test_claims.py's "
+        "test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets",
+    "tests/test_robustness.py::test_cone_apex_no_crack_and_straight_slant_edges":
+        "fast: test_accuracy.py's test_cone_apex_normals",
 }
 
 

@@ -191,6 +191,7 @@ def test_pinholes_native(tmp_path):
     assert re.search(r"own pinholes in all: \d+ transversal, \d+ grazing", text)
 
 
+@SLOW
 def test_grazing_reference():
     out = run("grazing_reference.py", "--rays", "2000", "--subdivisions", "1")
     assert len(table_rows(out, "Mitsuba `sphere`")) == 1
