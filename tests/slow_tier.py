@@ -170,6 +170,17 @@ SLOW = {
         "test_a_scene_s_shape_carries_the_user_s_bsdf_on_a_triangle_no_ray_meets",
     "tests/test_robustness.py::test_cone_apex_no_crack_and_straight_slant_edges":
         "fast: test_accuracy.py's test_cone_apex_normals",
+    "tests/test_hulls.py::test_prisms_contain_their_patches[teapot-None]":
+        "fast: [torus-None], [ico-None]; the corpus meshes' prisms: the native pinhole "
+        "sweep (test_native.py, fast on torus3), which a prism missing its surface fails",
+    "tests/test_robustness.py::test_hostile_geometry_is_repaired_with_a_warning[needle]":
+        "fast: the other hostile inputs ([degenerate], ...)",
+    "tests/test_native.py::test_no_transversal_pinholes_on_the_corpus[moebius.ply]":
+        "fast on torus3; moebius's mended surface through the native shape: "
+        "test_native_hits_are_the_drjit_kernels_hits[moebius.ply]",
+    **{f"{_CORPUS}{t}[moebius.ply]": "fast on drop, noisy_sphere, prout and torus3"
+       for t in ("test_corpus_pinholes_numpy_api", "test_corpus_pinholes_render_kernel",
+                 "test_render_kernel_sees_no_surface_where_there_is_none")},
 }
 
 
