@@ -219,6 +219,21 @@ MUTANTS = [
            "crease = cos < np.cos(np.radians(float(crease_angle) / 2))",
            ("tests/test_robustness.py", "-k", "creases_are_crack_free"),
            "crease_angle taken as half the angle given"),
+    Mutant("mend_tears_off", "sphere_patch/trace/patchmesh.py",
+           'def load(cls, path, normals="file", method="paper", mend_tears=True,',
+           'def load(cls, path, normals="file", method="paper", mend_tears=False,',
+           ("tests/test_tears.py", "-k", "defaults_mend_it"),
+           "PatchMesh.load keeps the paper's torn patches by default"),
+    Mutant("mend_creases_not_sharp", "sphere_patch/trace/tears.py",
+           "mended = dataclasses.replace(prep, sharp_mode=True)",
+           "mended = dataclasses.replace(prep)",
+           ("tests/test_tears.py", "-k", "crack_free"),
+           "the tear repair's creases are not made sharp edges"),
+    Mutant("tear_jumps_unchecked", "sphere_patch/trace/tears.py",
+           "return (folding_patches(patch_mesh, only=only) | switching_patches(patch_mesh, only=only)",
+           "return (folding_patches(patch_mesh, only=only)",
+           ("tests/test_tears.py", "-k", "blow_up or defaults_mend_it or tessellated_mode"),
+           "the tear check misses patches whose root jumps"),
 ]
 
 

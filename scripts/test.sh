@@ -11,8 +11,9 @@
 #
 # Two worker processes (pytest-xdist): the suite is mostly single-threaded Python and NumPy
 # (its user time equals its wall time run serially), and each worker peaks at several GB, so
-# two by default; SPHERE_PATCH_TEST_WORKERS=0 runs it in this process. `--dist loadgroup`:
-# the corpus tests of one mesh run in one worker, which builds its scene once (conftest.py).
+# two by default; SPHERE_PATCH_TEST_WORKERS=0 runs it in this process. The fast tier runs with
+# `--dist loadgroup`: the corpus tests of one mesh in one worker, which builds its scene once
+# (conftest.py).
 set -euo pipefail
 case "${1:-}" in -h|--help) sed -n '2,/^[^#]/s/^# \{0,1\}//p' "$0"; exit 0 ;; esac   # this header
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -21,5 +22,8 @@ cd "$root"
 tier=(-m "not slow")
 if [ "${SPHERE_PATCH_SLOW:-0}" = 1 ]; then tier=(); fi
 workers=(-n "${SPHERE_PATCH_TEST_WORKERS:-2}")
-if [ "${SPHERE_PATCH_TEST_WORKERS:-2}" != 0 ]; then workers+=(--dist loadgroup); fi
+# (the fast tier only: on both tiers the largest meshes' groups end the run on one worker)
+if [ "${SPHERE_PATCH_TEST_WORKERS:-2}" != 0 ] && [ "${SPHERE_PATCH_SLOW:-0}" != 1 ]; then
+  workers+=(--dist loadgroup)
+fi
 exec .venv/bin/python -m pytest "${workers[@]}" "${tier[@]}" "$@"

@@ -21,7 +21,8 @@ A tear costs everything downstream: the adaptive tessellation's error does not f
 level (the tessellated mode refuses the mesh), and the bounding prisms of a torn patch,
 built from guide lines that cross or from samples on both sides of a jump, reach far outside
 the mesh, so that every ray through the scene tests them: the exact mode's per-ray cost grows
-by orders of magnitude (``scripts/tears.py`` prints both, per mesh).
+by orders of magnitude (``scripts/bench_real_meshes.py`` prints both, per mesh: its
+columns ``tess``, ``cand paper`` and ``cand``).
 
 The repair (on by default; ``mend_tears=False`` keeps the paper's surface unchanged). For the
 torn patches, in rounds:
