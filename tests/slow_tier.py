@@ -67,10 +67,14 @@ SLOW = {
         "compare's panels as cluster tasks; tasks on the cluster give the single process's "
         "result: test_two_workers_give_the_single_process_image_bit_for_bit",
     # ---- renders repeated on more inputs -----------------------------------------------
-    "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[dielectric]":
-        "fast: [diffuse], [roughconductor]; glass on the same icosphere against the same "
-        "analytic sphere: test_volpath.py's test_glass_with_a_medium_renders_as_volpath_on_"
-        "the_analytic_sphere",
+    **{f"tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[{r}-dielectric]":
+       "fast: [..-diffuse], [native-roughconductor]; glass on the same icosphere against the "
+       "same analytic sphere: test_volpath.py's test_glass_with_a_medium_renders_as_volpath_on_"
+       "the_analytic_sphere" for r in ("native", "drjit")},
+    "tests/test_render.py::test_icosphere_renders_as_the_analytic_sphere[drjit-roughconductor]":
+        "fast: [drjit-diffuse], [native-roughconductor]",
+    "tests/test_render.py::test_textures_follow_the_mesh_uvs[drjit-spot]":
+        "fast: [drjit-torus], [native-spot]",
     **{f"tests/test_render.py::test_every_scene_loads_and_renders_finite[{x}]":
        "fast: default.xml, icosphere.xml, spot.xml (and torus.xml, cylinder.xml render in "
        "test_scene_renders_as_its_tessellation_under_path, test_cli_compare)"

@@ -101,7 +101,12 @@ def test_same_samples_as_path(case):
     {"type": "roughconductor", "material": "Cu", "alpha": 0.2},
     {"type": "dielectric", "int_ior": 1.5},
 ], ids=["diffuse", "roughconductor", "dielectric"])
-def test_icosphere_renders_as_the_analytic_sphere(bsdf, ico_file):
+@pytest.mark.parametrize("route", ["native", "drjit"])
+def test_icosphere_renders_as_the_analytic_sphere(bsdf, route, ico_file, monkeypatch):
+    """Per route: the native shape (the CPU variants' default) and the Dr.Jit route (its walk
+    and query layer, which the CUDA variants take)."""
+    if route == "drjit":
+        monkeypatch.setenv("SPHERE_PATCH_NATIVE", "0")
     ref = passes(sphere_scene("sphere", bsdf, "path"), 4, 0)
     ours = passes(sphere_scene("patch", bsdf, path=ico_file), 4, 1000)
     assert np.all(np.isfinite(ours))
@@ -396,7 +401,8 @@ def uv_torus(tmp_path_factory):
 
 
 @pytest.mark.parametrize("mesh", ["spot", "torus"])
-def test_textures_follow_the_mesh_uvs(mesh, uv_torus):
+@pytest.mark.parametrize("route", ["native", "drjit"])
+def test_textures_follow_the_mesh_uvs(mesh, route, uv_torus, monkeypatch):
     """A texture that shows u in red and v in green, on spot (whose UVs are kept per corner
     through welding, seams included) and on the coarse torus (large faces in uv): exact mode
     under spherepatch_path is, per block and channel, within noise of Mitsuba's path on the
@@ -406,6 +412,8 @@ def test_textures_follow_the_mesh_uvs(mesh, uv_torus):
     corner uvs taken one corner off (on spot, with faces about a pixel wide, that moves the
     texture by under a pixel and the blocks cannot see it), and a u/v swap everywhere (the
     red and green channels differ)."""
+    if route == "drjit":   # (the native shape's uvs, and the Dr.Jit route's query layer's)
+        monkeypatch.setenv("SPHERE_PATCH_NATIVE", "0")
     filename = os.path.join(ROOT, "scenes", "meshes", "spot.obj") if mesh == "spot" else uv_torus
 
     def scene(mode, integrator, flip_v=False):
