@@ -20,9 +20,9 @@ def pytest_configure(config):
 
 
 #: Modules whose tests build one scene per corpus mesh and keep it for the module's other
-#: tests of that mesh (test_corpus.py's _scene, test_native.py's): scripts/test.sh runs
-#: pytest-xdist with ``--dist loadgroup``, and these tests are grouped by mesh, so that one
-#: worker builds a mesh's scene once instead of each worker building it.
+#: tests of that mesh (test_corpus.py's _scene, test_native.py's): their tests are grouped by
+#: mesh, and scripts/test.sh runs the fast tier with ``--dist loadgroup``, so that one worker
+#: builds a mesh's scene once instead of each worker building it.
 _BY_MESH = ("tests/test_corpus.py::", "tests/test_native.py::")
 
 

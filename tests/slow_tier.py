@@ -26,10 +26,11 @@ fast test.
 #: The six real meshes of the tear repair (suzanne, beetle, cow, alligator, homer,
 #: cheburashka) are slow here too: their torn patches and its repair are test_tears.py's,
 #: fast, on suzanne.obj.
+TEAR_MESHES = ("suzanne.obj", "beetle.obj", "cow.obj", "alligator.obj", "homer.obj",
+               "cheburashka.obj")
 SLOW_MESHES = ("avocado.obj", "stanford_bunny.ply", "cubes29.obj", "blub.obj", "rounded_cylinder.obj",
                "bunny_simple.obj", "mixed_faring.obj", "cuboid.obj", "hexasphere.obj",
-               "thingi68254.stl", "rounded_cube.obj", "suzanne.obj", "beetle.obj", "cow.obj",
-               "alligator.obj", "homer.obj", "cheburashka.obj")
+               "thingi68254.stl", "rounded_cube.obj", *TEAR_MESHES)
 
 _CORPUS = "tests/test_corpus.py::"
 _CREASES = "(a second preparation of the mesh, at crease_angle 30); fast on "

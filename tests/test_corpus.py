@@ -19,6 +19,7 @@ from sphere_patch.tools.probes import (TRANSVERSAL_COS, api_pinholes, kernel_fal
 
 from conftest import ROOT
 from helpers import random_bary
+from slow_tier import TEAR_MESHES
 
 #: Exact-mode shapes here take the Dr.Jit route (its walk, integrators and query layer);
 #: the native shape has its own tests (test_native.py).
@@ -27,12 +28,10 @@ pytestmark = pytest.mark.usefixtures("drjit_module")
 CORPUS = sorted(f for f in glob.glob(os.path.join(ROOT, "data", "corpus", "*"))
                 if not f.endswith(".md"))
 NAMES = [os.path.basename(f) for f in CORPUS]
-#: The six meshes added for the tear repair (data/corpus/SOURCES.md): their surfaces are
-#: swept through the NumPy API here, and through the native shape, which traces them on the
+#: The six meshes added for the tear repair (slow_tier.TEAR_MESHES, data/corpus/SOURCES.md):
+#: their surfaces are swept through the NumPy API here, and through the native shape, which traces them on the
 #: CPU variants, in test_native.py; the Dr.Jit render kernel (the CUDA variants' route) and
 #: the crease_angle 30 preparation are swept on the other sixteen.
-TEAR_MESHES = ("suzanne.obj", "beetle.obj", "cow.obj", "alligator.obj", "homer.obj",
-               "cheburashka.obj")
 #: ... and without stanford_bunny.ply's 69,451 faces at crease_angle 30 (minutes of
 #: preparation; its default preparation is swept).
 KERNEL_NAMES = [n for n in NAMES if n not in TEAR_MESHES]
